@@ -1,0 +1,260 @@
+"""The configuration and runtime parameters: one set of pydantic models.
+
+The config loader (TOML), the HTTP API and the dashboard all validate through these
+models, so a value that is rejected in one place is rejected everywhere. SI units:
+rad, s, Nm on the motor side. Every model forbids unknown keys and NaN/infinity.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+GEAR_RATIO = 448.0 / 3.0
+DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "default.toml"
+LEGS = ("right", "left")
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, validate_assignment=True)
+
+
+class ControlParams(_Section):
+    rate_hz: float = Field(1000.0, ge=50.0, le=2000.0, description="control rate, Hz")
+    torque_limit: float = Field(
+        0.275, gt=0.0, le=1.0, description="saturation of the commanded torque, Nm motor side"
+    )
+
+
+class TransparencyParams(_Section):
+    enabled: bool = True
+    k_t: float = Field(20.0, ge=0.0, le=200.0, description="K_T, Nm (motor side) per rad")
+
+
+class AssistanceParams(_Section):
+    k_a: float = Field(0.7, ge=0.0, le=10.0, description="K_A, Nm (motor side) per rad")
+    horizon: float = Field(0.1, ge=0.0, le=0.5, description="prediction horizon Δt, s")
+    p_max: float = Field(0.05, gt=0.0, le=0.5, description="|p| below which w_A > 0.5, rad")
+    epsilon: float = Field(0.01, gt=0.0, le=0.2, description="width of the w_A transition, rad")
+    right: bool = True
+    left: bool = True
+
+
+class OscillatorParams(_Section):
+    variant: Literal["paper", "robust"] = "robust"
+    n: int = Field(4, ge=1, le=8, description="number of oscillators (harmonics)")
+    k_phi: float = Field(30.0, ge=0.0, le=1000.0, description="phase coupling gain, 1/(rad s)")
+    k_omega: float = Field(30.0, ge=0.0, le=1000.0, description="frequency gain, 1/(rad s^2)")
+    k_alpha: float = Field(1.5, ge=0.0, le=200.0, description="amplitude gain, 1/s")
+    omega_init: float = Field(5.3, gt=0.0, le=30.0, description="initial ω, rad/s")
+    omega_min: float = Field(1.9, gt=0.0, le=30.0, description="lower ω bound (robust), rad/s")
+    omega_max: float = Field(10.0, gt=0.0, le=30.0, description="upper ω bound (robust), rad/s")
+    # --- robust additions; each one can be switched off (see docs/oscillators.md) ---
+    clamp_omega: bool = Field(True, description="robust: keep ω within [omega_min, omega_max]")
+    amplitude_max: float = Field(1.2, gt=0.0, le=5.0, description="robust: |α_i| bound, rad")
+    init_offset: bool = Field(True, description="robust: α_0 starts at the first sample of q")
+    gate_standing: bool = Field(True, description="robust: freeze learning, fade out assistance")
+    standing_rms: float = Field(
+        0.03,
+        gt=0.0,
+        le=0.5,
+        description="robust: RMS of q about its mean below which the user stands, rad",
+    )
+    activity_tau: float = Field(0.4, gt=0.0, le=5.0, description="robust: walking detector, s")
+    gate_tau: float = Field(0.15, gt=0.0, le=5.0, description="robust: gate fade time constant, s")
+    filter_p: bool = Field(True, description="robust: w_A from a low-passed |p|")
+    p_filter_tau: float = Field(0.3, gt=0.0, le=5.0, description="robust: |p| filter, s")
+
+    @model_validator(mode="after")
+    def _bounds_ordered(self) -> OscillatorParams:
+        if self.omega_min >= self.omega_max:
+            raise ValueError("oscillator.omega_min must be below oscillator.omega_max")
+        return self
+
+
+class SafetyParams(_Section):
+    stale_cycles: int = Field(3, ge=1, le=100, description="cycles without feedback => fault")
+    encoder_disagreement: float = Field(
+        0.0349, gt=0.0, le=0.5, description="|q - q_M| beyond the backlash => fault, rad"
+    )
+    overrun_streak: int = Field(20, ge=1, le=10000, description="consecutive late cycles => fault")
+    late_threshold_s: float = Field(0.0005, gt=0.0, le=0.1, description="a cycle this late is late")
+
+
+class CanParams(_Section):
+    interface: str = "virtual"
+    channel: str = "exoassist"
+    bitrate: int = Field(1_000_000, ge=10_000, le=1_000_000)
+
+
+class JointParams(_Section):
+    name: str = Field(..., min_length=1, max_length=32)
+    side: Literal["right", "left"]
+    role: Literal["hip", "knee"] = "hip"
+    node_id: int = Field(..., ge=1, le=127)
+    present: bool = True
+    gear_ratio: float = Field(GEAR_RATIO, gt=0.0)
+    motor_counts_per_rev: int = Field(4096, ge=4, description="incremental encoder, quad counts")
+    output_counts_per_rev: int = Field(16384, ge=4, description="absolute encoder at the output")
+    motor_sign: Literal[-1, 1] = 1
+    output_sign: Literal[-1, 1] = 1
+    output_offset: float = Field(0.0, ge=-math.pi, le=math.pi, description="absolute zero, rad")
+    rated_torque: float = Field(0.5, gt=0.0, description="0x6076 motor rated torque, Nm")
+
+
+def _default_joints() -> list[JointParams]:
+    return [
+        JointParams(name="hip_right", side="right", role="hip", node_id=1),
+        JointParams(name="hip_left", side="left", role="hip", node_id=2),
+    ]
+
+
+class HardwareParams(_Section):
+    kind: Literal["sim", "can"] = "sim"
+    can: CanParams = Field(default_factory=CanParams)
+    heartbeat_ms: int = Field(100, ge=10, le=10000, description="host heartbeat period, ms")
+    joints: list[JointParams] = Field(default_factory=_default_joints)
+
+    @model_validator(mode="after")
+    def _unique_joints(self) -> HardwareParams:
+        names = [j.name for j in self.joints]
+        nodes = [j.node_id for j in self.joints if j.present]
+        if len(set(names)) != len(names):
+            raise ValueError("hardware.joints: names must be unique")
+        if len(set(nodes)) != len(nodes):
+            raise ValueError("hardware.joints: node ids must be unique")
+        hips = [(j.side) for j in self.joints if j.role == "hip"]
+        if len(set(hips)) != len(hips):
+            raise ValueError("hardware.joints: at most one hip per side")
+        return self
+
+
+class SimParams(_Section):
+    """Plant and human of the simulator (see controller/plant.py)."""
+
+    link_mass: float = Field(4.0, gt=0.0, description="leg mass, kg")
+    com_distance: float = Field(0.25, gt=0.0, description="hip to centre of mass, m")
+    link_inertia: float = Field(0.35, gt=0.0, description="leg inertia about the hip, kg m^2")
+    link_damping: float = Field(0.05, ge=0.0, description="passive joint damping, Nm s/rad")
+    backlash: float = Field(math.radians(0.5), ge=0.0, le=0.1, description="± half-play, rad")
+    motor_inertia: float = Field(9.3e-6, gt=0.0, description="rotor + gear input, kg m^2")
+    gear_efficiency: float = Field(0.75, gt=0.0, le=1.0)
+    friction_coulomb: float = Field(0.004, ge=0.0, description="motor side, Nm")
+    friction_viscous: float = Field(1.0e-5, ge=0.0, description="motor side, Nm s/rad")
+    motor_torque_limit: float = Field(0.5, gt=0.0, description="motor side peak torque, Nm")
+    human_stiffness: float = Field(200.0, ge=0.0, description="human-leg coupling, Nm/rad")
+    human_damping: float = Field(4.0, ge=0.0, description="human-leg coupling, Nm s/rad")
+    sensor_noise: float = Field(math.radians(0.02), ge=0.0, description="angle noise SD, rad")
+    seed: int = 1
+    substeps: int = Field(4, ge=1, le=100, description="physics steps per control cycle")
+
+
+class Params(_Section):
+    control: ControlParams = Field(default_factory=ControlParams)
+    transparency: TransparencyParams = Field(default_factory=TransparencyParams)
+    assistance: AssistanceParams = Field(default_factory=AssistanceParams)
+    oscillator: OscillatorParams = Field(default_factory=OscillatorParams)
+    safety: SafetyParams = Field(default_factory=SafetyParams)
+    hardware: HardwareParams = Field(default_factory=HardwareParams)
+    sim: SimParams = Field(default_factory=SimParams)
+
+
+# Sections that may change while the loop runs; the rest needs a restart.
+TUNABLE_SECTIONS = ("control", "transparency", "assistance", "oscillator", "safety")
+# Keys that must not change while the loop runs even inside a tunable section.
+RESTART_KEYS = {("control", "rate_hz"), ("oscillator", "n")}
+
+
+class ConfigError(ValueError):
+    """A configuration or parameter change that was refused; the message says why."""
+
+
+def deep_merge(base: dict[str, Any], patch: dict[str, Any]) -> dict[str, Any]:
+    out = copy.deepcopy(base)
+    for key, value in patch.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = deep_merge(out[key], value)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def apply_patch(params: Params, patch: dict[str, Any], *, running: bool = False) -> Params:
+    """Return a new validated Params with `patch` (nested sections) merged in.
+
+    Raises ConfigError (with every problem named) and leaves `params` untouched.
+    With running=True, only tunable sections and keys may change.
+    """
+    if not isinstance(patch, dict):
+        raise ConfigError("a parameter patch is an object of sections")
+    if running:
+        for section, body in patch.items():
+            if section not in TUNABLE_SECTIONS:
+                raise ConfigError(f"{section}: cannot change while the controller runs")
+            if isinstance(body, dict):
+                for key in body:
+                    if (section, key) in RESTART_KEYS and body[key] != getattr(
+                        getattr(params, section), key, None
+                    ):
+                        raise ConfigError(f"{section}.{key}: cannot change while running")
+    from pydantic import ValidationError
+
+    try:
+        return Params.model_validate(deep_merge(params.model_dump(), patch))
+    except ValidationError as exc:
+        raise ConfigError(format_validation_error(exc)) from None
+
+
+def format_validation_error(exc: Any) -> str:
+    parts = []
+    for err in exc.errors():
+        loc = ".".join(str(x) for x in err.get("loc", ()))
+        parts.append(f"{loc}: {err.get('msg')}" if loc else str(err.get("msg")))
+    return "; ".join(parts)
+
+
+def parse_override(text: str) -> dict[str, Any]:
+    """`section.key=value` (value in TOML syntax, bare words as strings) -> nested dict."""
+    if "=" not in text:
+        raise ConfigError(f"--set {text!r}: expected section.key=value")
+    path, raw = text.split("=", 1)
+    keys = [k.strip() for k in path.split(".")]
+    if len(keys) < 2 or not all(keys):
+        raise ConfigError(f"--set {text!r}: expected section.key=value")
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    patch: dict[str, Any] = {keys[-1]: value}
+    for key in reversed(keys[:-1]):
+        patch = {key: patch}
+    return patch
+
+
+def load_params(path: str | Path | None = None, overrides: list[str] | None = None) -> Params:
+    """Load a TOML config (default: configs/default.toml) and apply `--set` overrides."""
+    cfg_path = Path(path) if path is not None else DEFAULT_CONFIG
+    try:
+        data = tomllib.loads(cfg_path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"config file not found: {cfg_path}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{cfg_path}: invalid TOML: {exc}") from None
+    for text in overrides or []:
+        data = deep_merge(data, parse_override(text))
+    from pydantic import ValidationError
+
+    try:
+        return Params.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(f"{cfg_path}: {format_validation_error(exc)}") from None
+
+
+def hip_legs(params: Params) -> list[str]:
+    """The sides that have a present hip joint (they get the oscillator assistance)."""
+    return [j.side for j in params.hardware.joints if j.role == "hip" and j.present]

@@ -1,0 +1,67 @@
+"""The one narrow interface between the control loop and the web side (SPEC section 2).
+
+`app/` talks to the controller only through `ControlInterface`: parameter updates that
+the loop applies atomically between two cycles, commands, and snapshots/telemetry read
+from a ring buffer. The implementation is controller/loop.py (a thread); if the loop
+moves into its own process, a proxy with the same methods takes its place and nothing
+above it changes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal, Protocol
+
+from controller.config import Params
+
+Mode = Literal["running", "stopped", "fault", "estop"]
+
+
+@dataclass(frozen=True)
+class ParamChange:
+    """One entry of the audit log: every control change, with its source."""
+
+    t: float  # controller time, s
+    wall: float  # time.time() at the change
+    key: str  # "assistance.k_a", "assistance.left", "oscillators.reset", "estop", ...
+    old: Any
+    new: Any
+    source: str  # "api", "gui", "cli", "preset:3", ...
+
+
+class ControlInterface(Protocol):
+    def params(self) -> Params: ...
+
+    def update_params(self, patch: dict[str, Any], source: str) -> Params:
+        """Validate and queue a nested patch; returns the new Params once the loop has
+        applied it (within one cycle). Raises controller.config.ConfigError and changes
+        nothing on bad input."""
+        ...
+
+    def set_assist(self, leg: str, enabled: bool, source: str) -> None: ...
+
+    def reset_oscillators(self, source: str) -> None: ...
+
+    def estop(self, source: str) -> None:
+        """Zero torque now, assistance off, mode 'estop' until enable()."""
+        ...
+
+    def enable(self, source: str) -> None:
+        """Clear faults/e-stop and (re-)enable the drives."""
+        ...
+
+    def snapshot(self) -> dict[str, Any]:
+        """The GET /api/state body: t, mode, faults, legs (column names), loop."""
+        ...
+
+    def telemetry(self, since: int) -> tuple[list[dict[str, Any]], int]:
+        """Frames newer than sequence number `since` from the ring buffer, and the
+        sequence number to pass next time."""
+        ...
+
+    def changes(self) -> list[ParamChange]: ...
+
+    def start_recording(self, path: Path, meta: dict[str, Any]) -> None: ...
+
+    def stop_recording(self) -> Path | None: ...

@@ -1,0 +1,147 @@
+"""The control law of SPEC section 1, per joint and for all joints at once.
+
+Pure code: no I/O, no clocks, no threads. Angles in rad at the gear output, torques in
+Nm on the motor side.
+
+    tau_T = K_T * (q - q_M)                                   transparency
+    tau_A = K_A * (qpred - qhat)                              assistance
+    w_A   = 0.5 * (1 - tanh((|p| - p_max) / epsilon))         weight
+    tau   = sat(tau_T + w_A * tau_A, ±torque_limit)           command
+
+Every hip joint gets the oscillator pool and the assistance; every other joint gets
+transparency only.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from controller.config import Params
+from controller.oscillators import OscillatorPool
+
+
+def transparency_torque(q: float, q_motor: float, k_t: float) -> float:
+    return k_t * (q - q_motor)
+
+
+def assistance_torque(qpred: float, qhat: float, k_a: float) -> float:
+    return k_a * (qpred - qhat)
+
+
+def assistance_weight(p_abs: float, p_max: float, epsilon: float) -> float:
+    return 0.5 * (1.0 - math.tanh((p_abs - p_max) / epsilon))
+
+
+def saturate(tau: float, limit: float) -> float:
+    """Clip to ±limit; anything not finite becomes zero torque."""
+    if not math.isfinite(tau):
+        return 0.0
+    if tau > limit:
+        return limit
+    if tau < -limit:
+        return -limit
+    return tau
+
+
+@dataclass(slots=True)
+class JointOutput:
+    """One cycle of one joint: the recording's columns without the leg suffix."""
+
+    q: float
+    q_motor: float
+    qhat: float
+    qpred: float
+    p: float
+    w: float
+    omega: float
+    alpha: tuple[float, ...]
+    tau_t: float
+    tau_a: float
+    tau: float
+    assist: bool
+
+
+class JointLaw:
+    """Transparency for one joint, plus oscillator assistance if it is a hip."""
+
+    def __init__(self, params: Params, side: str, hip: bool = True) -> None:
+        self.side = side
+        self.dt = 1.0 / params.control.rate_hz
+        self.pool = OscillatorPool(params.oscillator, self.dt) if hip else None
+        self.params = params
+        self.assist_enabled = bool(getattr(params.assistance, side, False)) and hip
+
+    def set_params(self, params: Params) -> None:
+        if self.pool is not None:
+            self.pool.set_params(params.oscillator)
+            self.assist_enabled = bool(getattr(params.assistance, self.side))
+        self.params = params
+
+    def reset(self) -> None:
+        if self.pool is not None:
+            self.pool.reset()
+
+    def step(self, q: float, q_motor: float) -> JointOutput:
+        prm = self.params
+        limit = prm.control.torque_limit
+        if not (math.isfinite(q) and math.isfinite(q_motor)):
+            # Bad feedback: command nothing and keep the learned state unpoisoned.
+            return self._idle(q, q_motor)
+        tau_t = (
+            transparency_torque(q, q_motor, prm.transparency.k_t)
+            if prm.transparency.enabled
+            else 0.0
+        )
+        if self.pool is None:
+            tau = saturate(tau_t, limit)
+            return JointOutput(q, q_motor, q, q, 0.0, 0.0, 0.0, (), tau_t, 0.0, tau, False)
+        a = prm.assistance
+        est = self.pool.step(q, a.horizon)
+        w = assistance_weight(est.p_weight, a.p_max, a.epsilon) * est.gate
+        tau_a = assistance_torque(est.qpred, est.qhat, a.k_a)
+        assist = self.assist_enabled
+        tau = saturate(tau_t + w * tau_a if assist else tau_t, limit)
+        s = self.pool.state
+        return JointOutput(
+            q, q_motor, est.qhat, est.qpred, est.p, w, s.omega, tuple(s.alpha),
+            tau_t, tau_a, tau, assist,
+        )  # fmt: skip
+
+    def _idle(self, q: float, q_motor: float) -> JointOutput:
+        if self.pool is None:
+            return JointOutput(q, q_motor, q, q, 0.0, 0.0, 0.0, (), 0.0, 0.0, 0.0, False)
+        s = self.pool.state
+        qhat, qpred = self.pool.predict(self.params.assistance.horizon)
+        return JointOutput(
+            q, q_motor, qhat, qpred, 0.0, 0.0, s.omega, tuple(s.alpha), 0.0, 0.0, 0.0, False
+        )
+
+
+class ControlLaw:
+    """All joints of the config; hips by side ("right", "left") in `legs`."""
+
+    def __init__(self, params: Params) -> None:
+        self.params = params
+        self.joints: dict[str, JointLaw] = {}
+        self.legs: dict[str, JointLaw] = {}
+        for j in params.hardware.joints:
+            if not j.present:
+                continue
+            law = JointLaw(params, j.side, hip=j.role == "hip")
+            self.joints[j.name] = law
+            if j.role == "hip":
+                self.legs[j.side] = law
+
+    def set_params(self, params: Params) -> None:
+        for law in self.joints.values():
+            law.set_params(params)
+        self.params = params
+
+    def reset(self) -> None:
+        for law in self.joints.values():
+            law.reset()
+
+    def step(self, q: dict[str, float], q_motor: dict[str, float]) -> dict[str, JointOutput]:
+        """q, q_motor by joint name -> output by joint name."""
+        return {name: law.step(q[name], q_motor[name]) for name, law in self.joints.items()}

@@ -1,0 +1,222 @@
+"""A pool of adaptive oscillators that learns a periodic joint angle (SPEC section 1).
+
+    dphi_i/dt   = i*omega + k_phi * p * cos(phi_i)            i = 1..N
+    domega/dt   = k_omega * p * cos(phi_1)
+    dalpha_0/dt = k_alpha * p
+    dalpha_i/dt = k_alpha * p * sin(phi_i)
+    p = q - qhat,  qhat = alpha_0 + sum_i alpha_i sin(phi_i)
+    qpred = alpha_0 + sum_i alpha_i sin(phi_i + i*omega*horizon)
+
+`OscillatorPool` is the scalar form run by the control loop (plain floats and `math`:
+for N <= 8 this is several times faster than numpy, see bench/bench_law.py).
+`controller/oscillator_batch.py` holds the same rules over a numpy batch for tuning;
+a test binds the two together.
+
+Variants (oscillator.variant):
+- "paper": the rules above, explicit Euler, derivatives at the old state, phi = 0,
+  alpha = 0, omega = omega_init. Nothing else.
+- "robust": the same rules plus, each switchable (docs/oscillators.md):
+  clamp_omega     omega kept in [omega_min, omega_max]; |alpha_i| <= amplitude_max
+  init_offset     alpha_0 starts at the first sample, so the first strides are not
+                  spent learning the posture (p would otherwise start at q itself)
+  gate_standing   a walking detector (RMS of q about its slow mean) fades a gate g;
+                  the learning of omega, phases and amplitudes is scaled by g (so omega
+                  does not drift to 0 while the user stands) and w_A is multiplied by g
+  filter_p        w_A is computed from a low-passed |p| (p crosses zero every stride,
+                  so w_A from the raw |p| flickers)
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import NamedTuple
+
+from controller.config import OscillatorParams
+
+TWO_PI = 2.0 * math.pi
+
+
+@dataclass
+class PoolState:
+    """Everything that evolves; plain data so it can be copied, reset and serialised."""
+
+    phi: list[float]
+    omega: float
+    alpha: list[float]  # alpha[0] is the offset, alpha[1..N] the harmonic amplitudes
+    p_filt: float = 1.0  # low-passed |p| (robust); starts large: no assistance at reset
+    q_mean: float = 0.0  # slow mean of q (walking detector)
+    activity: float = 0.0  # low-passed (q - q_mean)^2
+    walking: bool = False
+    gate: float = 0.0  # 0 standing .. 1 walking (robust)
+    started: bool = False
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class PoolParams:
+    """OscillatorParams resolved for the inner loop (variant flags folded in)."""
+
+    n: int
+    k_phi: float
+    k_omega: float
+    k_alpha: float
+    omega_init: float
+    omega_min: float
+    omega_max: float
+    amplitude_max: float
+    clamp: bool
+    init_offset: bool
+    gate: bool
+    filter_p: bool
+    standing_rms: float
+    activity_tau: float
+    gate_tau: float
+    p_filter_tau: float
+    extra: dict = field(default_factory=dict)
+
+    @classmethod
+    def from_params(cls, p: OscillatorParams) -> PoolParams:
+        robust = p.variant == "robust"
+        return cls(
+            n=p.n,
+            k_phi=p.k_phi,
+            k_omega=p.k_omega,
+            k_alpha=p.k_alpha,
+            omega_init=p.omega_init,
+            omega_min=p.omega_min,
+            omega_max=p.omega_max,
+            amplitude_max=p.amplitude_max,
+            clamp=robust and p.clamp_omega,
+            init_offset=robust and p.init_offset,
+            gate=robust and p.gate_standing,
+            filter_p=robust and p.filter_p,
+            standing_rms=p.standing_rms,
+            activity_tau=p.activity_tau,
+            gate_tau=p.gate_tau,
+            p_filter_tau=p.p_filter_tau,
+        )
+
+
+class Estimate(NamedTuple):
+    qhat: float
+    qpred: float
+    p: float
+    p_weight: float  # the |p| that w_A is computed from (raw or filtered)
+    gate: float  # multiplies w_A (1 unless the standing gate is on)
+
+
+def initial_state(pp: PoolParams) -> PoolState:
+    omega = pp.omega_init
+    if pp.clamp:
+        omega = min(max(omega, pp.omega_min), pp.omega_max)
+    return PoolState(phi=[0.0] * pp.n, omega=omega, alpha=[0.0] * (pp.n + 1))
+
+
+class OscillatorPool:
+    """N adaptive oscillators for one joint, stepped once per control cycle."""
+
+    def __init__(self, params: OscillatorParams, dt: float) -> None:
+        self.dt = dt
+        self.pp = PoolParams.from_params(params)
+        self.state = initial_state(self.pp)
+
+    def set_params(self, params: OscillatorParams) -> None:
+        """New gains/bounds between cycles; the state is kept (N must not change)."""
+        pp = PoolParams.from_params(params)
+        if pp.n != self.pp.n:
+            raise ValueError("oscillator.n cannot change without a reset")
+        self.pp = pp
+
+    def reset(self) -> None:
+        self.state = initial_state(self.pp)
+
+    def predict(self, horizon: float) -> tuple[float, float]:
+        """(qhat, qpred) from the current state, without stepping."""
+        s = self.state
+        a = s.alpha
+        qhat = a[0]
+        qpred = a[0]
+        w_h = s.omega * horizon
+        for i, ph in enumerate(s.phi, start=1):
+            qhat += a[i] * math.sin(ph)
+            qpred += a[i] * math.sin(ph + i * w_h)
+        return qhat, qpred
+
+    def step(self, q: float, horizon: float) -> Estimate:
+        """One sample: estimate from the current state, then one Euler step."""
+        s = self.state
+        pp = self.pp
+        dt = self.dt
+        sin = math.sin
+        cos = math.cos
+        if not s.started:
+            s.started = True
+            s.q_mean = q
+            if pp.init_offset:
+                s.alpha[0] = q
+
+        phi = s.phi
+        alpha = s.alpha
+        omega = s.omega
+        w_h = omega * horizon
+        qhat = alpha[0]
+        qpred = alpha[0]
+        sines = [0.0] * len(phi)
+        for k, ph in enumerate(phi):
+            sp = sin(ph)
+            sines[k] = sp
+            qhat += alpha[k + 1] * sp
+            qpred += alpha[k + 1] * sin(ph + (k + 1) * w_h)
+        p = q - qhat
+
+        # --- robust: walking detector, gate and filtered |p| (paper: g = 1, raw |p|) ---
+        g = 1.0
+        if pp.gate:
+            a_tau = dt / pp.activity_tau
+            dev = q - s.q_mean
+            s.q_mean += a_tau * dev
+            s.activity += a_tau * (dev * dev - s.activity)
+            rms = math.sqrt(s.activity)
+            # hysteresis so that the gate does not chatter at the threshold
+            if s.walking:
+                s.walking = rms > 0.7 * pp.standing_rms
+            else:
+                s.walking = rms > pp.standing_rms
+            s.gate += dt / pp.gate_tau * ((1.0 if s.walking else 0.0) - s.gate)
+            g = s.gate
+        abs_p = abs(p)
+        if pp.filter_p:
+            s.p_filt += dt / pp.p_filter_tau * (abs_p - s.p_filt)
+            p_w = s.p_filt
+        else:
+            p_w = abs_p
+
+        # --- explicit Euler, every derivative at the old state ---
+        kp = pp.k_phi * p * g
+        ka = pp.k_alpha * p
+        ka_i = ka * g
+        cos1 = cos(phi[0])
+        for k, ph in enumerate(phi):
+            c = cos1 if k == 0 else cos(ph)
+            phi[k] = ph + dt * ((k + 1) * omega + kp * c)
+            alpha[k + 1] += dt * ka_i * sines[k]
+        alpha[0] += dt * ka
+        omega += dt * pp.k_omega * p * g * cos1
+
+        if pp.clamp:
+            omega = min(max(omega, pp.omega_min), pp.omega_max)
+            amax = pp.amplitude_max
+            for k in range(1, len(alpha)):
+                a = alpha[k]
+                if a > amax:
+                    alpha[k] = amax
+                elif a < -amax:
+                    alpha[k] = -amax
+            for k, ph in enumerate(phi):
+                if ph > TWO_PI or ph < -TWO_PI:
+                    phi[k] = math.fmod(ph, TWO_PI)
+        s.omega = omega
+        return Estimate(qhat, qpred, p, p_w, g)
