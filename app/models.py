@@ -1,0 +1,226 @@
+"""The web side's contract: request and response models of the HTTP API (SPEC section 6).
+
+Parameters are not redefined here: `ParamsPatch` is derived field by field from
+controller/config.py's models (same types, same bounds, every field optional, unknown
+keys forbidden, NaN/infinity refused), and the full parameter set is returned as
+`controller.config.Params` itself. The final word on a patch stays with
+`controller.config.apply_patch`, which the control loop runs for the API and the
+dashboard alike; `ParamsPatch` only lets the API refuse malformed bodies early and
+document the shape in OpenAPI.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, create_model
+from pydantic.fields import FieldInfo
+
+from controller.config import (
+    TUNABLE_SECTIONS,
+    AssistanceParams,
+    ControlParams,
+    OscillatorParams,
+    Params,
+    SafetyParams,
+    TransparencyParams,
+)
+
+Leg = Literal["right", "left"]
+
+_STRICT = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
+
+
+class _Body(BaseModel):
+    """Request bodies: unknown keys and NaN/infinity are errors."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+def _partial(model: type[BaseModel]) -> type[BaseModel]:
+    """`model` with every field optional (None = leave unchanged), same constraints.
+
+    Strict: a string is not a number and 1 is not `true` (JSON ints still pass as
+    floats), so a typo in a client fails loudly instead of being coerced.
+    """
+    fields: dict[str, Any] = {}
+    for name, info in model.model_fields.items():
+        partial = FieldInfo.merge_field_infos(info, default=None)
+        fields[name] = (info.annotation | None, partial)
+    return create_model(  # type: ignore[call-overload, no-any-return]
+        f"{model.__name__}Patch",
+        __config__=_STRICT,
+        __doc__=f"Partial {model.__name__}: only the keys present are changed.",
+        **fields,
+    )
+
+
+_SECTION_MODELS: dict[str, type[BaseModel]] = {
+    "control": ControlParams,
+    "transparency": TransparencyParams,
+    "assistance": AssistanceParams,
+    "oscillator": OscillatorParams,
+    "safety": SafetyParams,
+}
+assert tuple(_SECTION_MODELS) == TUNABLE_SECTIONS
+
+ParamsPatch: type[BaseModel] = create_model(  # type: ignore[call-overload]
+    "ParamsPatch",
+    __config__=_STRICT,
+    __doc__="PATCH /api/params: tunable sections and keys, nested, all optional.",
+    **{name: (_partial(m) | None, None) for name, m in _SECTION_MODELS.items()},
+)
+
+
+def patch_dict(patch: BaseModel) -> dict[str, Any]:
+    """The nested dict of what the client actually sent (unset keys dropped)."""
+    return patch.model_dump(exclude_unset=True)
+
+
+def tunable_params(params: Params) -> dict[str, Any]:
+    """The sections a preset stores: everything that may change while the loop runs."""
+    dump = params.model_dump()
+    return {section: dump[section] for section in TUNABLE_SECTIONS}
+
+
+# ---- control ------------------------------------------------------------------------
+
+
+class AssistRequest(_Body):
+    enabled: StrictBool
+
+
+class Ack(BaseModel):
+    ok: bool = True
+    mode: str
+    detail: str = ""
+
+
+class Health(BaseModel):
+    status: Literal["ok"] = "ok"
+    version: str
+    mode: str
+    hardware: str
+    rate_hz: float
+    gui_url: str | None = None
+    auth_required: bool = False
+
+
+class LoopStats(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    rate_hz: float | None = None
+    cycles: int | None = None
+    late_cycles: int | None = None
+    period_error_us: dict[str, float | None] | None = None
+
+
+class State(BaseModel):
+    """GET /api/state: legs hold the recording's signals by column name (no suffix)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    t: float
+    mode: Literal["running", "stopped", "fault", "estop"]
+    faults: list[Any]
+    legs: dict[str, dict[str, Any]]
+    loop: LoopStats
+
+
+# ---- subjects and presets -----------------------------------------------------------
+
+
+class SubjectCreate(_Body):
+    name: str = Field(..., min_length=1, max_length=100, pattern=r"\S")
+    notes: str = Field("", max_length=4000)
+
+
+class Subject(BaseModel):
+    id: int
+    name: str
+    notes: str
+    created_at: datetime
+
+
+class PresetCreate(_Body):
+    name: str = Field(..., min_length=1, max_length=100, pattern=r"\S")
+    notes: str = Field("", max_length=4000)
+    params: ParamsPatch | None = Field(  # type: ignore[valid-type]
+        None, description="merged onto the parameters in effect; default: those parameters"
+    )
+
+
+class Preset(BaseModel):
+    id: int
+    subject_id: int
+    name: str
+    notes: str
+    params: dict[str, dict[str, Any]] = Field(description="the tunable sections, complete")
+    created_at: datetime
+    updated_at: datetime
+
+
+# ---- recordings ---------------------------------------------------------------------
+
+
+class RecordingStart(_Body):
+    subject_id: int | None = Field(None, ge=1)
+    preset_id: int | None = Field(None, ge=1)
+    notes: str = Field("", max_length=4000)
+
+
+class LegSummary(BaseModel):
+    rom_deg: float | None = Field(description="hip range of motion per stride, mean, deg")
+    peak_flexion_deg: float | None
+    peak_extension_deg: float | None
+    strides: int
+    assist_enabled_s: float = Field(description="time with the leg's assistance switched on")
+    assist_active_s: float = Field(description="... and its weight w_A above 0.5")
+
+
+class Summary(BaseModel):
+    """The session summary of one trial (app/summary.py)."""
+
+    duration_s: float
+    walking_time_s: float
+    strides: int
+    cadence_steps_per_min: float | None = Field(description="from ω while walking")
+    stride_time_s: float | None
+    legs: dict[str, LegSummary]
+    rom_symmetry_index_pct: float | None = Field(
+        description="2|R-L|/(R+L) of the hip ROM, %: 0 is perfect symmetry"
+    )
+    assist_active_s: float = Field(description="time with assistance active on any leg")
+    max_abs_tau: float
+    faults: list[Any]
+
+
+class RecordingFiles(BaseModel):
+    csv: str | None = None
+    json_sidecar: str | None = None
+    mcap: str | None = None
+    report_png: str | None = None
+
+
+class Recording(BaseModel):
+    id: int
+    subject_id: int | None
+    preset_id: int | None
+    notes: str
+    status: Literal["recording", "done", "interrupted"]
+    started_at: datetime
+    stopped_at: datetime | None
+    files: RecordingFiles
+    summary: Summary | None
+    urls: dict[str, str] = Field(default_factory=dict, description="downloads of this trial")
+
+
+class ChangeOut(BaseModel):
+    t: float
+    wall: float
+    key: str
+    old: Any
+    new: Any
+    source: str
+    recording_id: int | None = None
