@@ -137,10 +137,23 @@ class HardwareParams(_Section):
 class SimParams(_Section):
     """Plant and human of the simulator (see controller/plant.py)."""
 
-    link_mass: float = Field(4.0, gt=0.0, description="leg mass, kg")
-    com_distance: float = Field(0.25, gt=0.0, description="hip to centre of mass, m")
-    link_inertia: float = Field(0.35, gt=0.0, description="leg inertia about the hip, kg m^2")
-    link_damping: float = Field(0.05, ge=0.0, description="passive joint damping, Nm s/rad")
+    # The link is the exoskeleton's thigh segment strapped to the user (the user's own
+    # leg is the human's business): what the drive moves and the cuff must drag.
+    link_mass: float = Field(1.5, gt=0.0, description="exoskeleton link mass, kg")
+    com_distance: float = Field(0.2, gt=0.0, description="hip axis to centre of mass, m")
+    com_angle: float = Field(
+        0.1, ge=-1.0, le=1.0, description="eccentric CoM: the link hangs at q = com_angle, rad"
+    )
+    link_inertia: float = Field(0.075, gt=0.0, description="link inertia about the hip, kg m^2")
+    link_damping: float = Field(0.1, ge=0.0, description="passive joint damping, Nm s/rad")
+    gravity: float = Field(9.81, ge=0.0, description="m/s^2")
+    gear_stiffness: float = Field(
+        5000.0, gt=0.0, description="contact stiffness outside the backlash, Nm/rad output side"
+    )
+    gear_damping: float = Field(8.0, ge=0.0, description="contact damping, Nm s/rad output side")
+    friction_smoothing: float = Field(
+        2.0, gt=0.0, description="motor speed over which coulomb friction builds up, rad/s"
+    )
     backlash: float = Field(math.radians(0.5), ge=0.0, le=0.1, description="± half-play, rad")
     motor_inertia: float = Field(9.3e-6, gt=0.0, description="rotor + gear input, kg m^2")
     gear_efficiency: float = Field(0.75, gt=0.0, le=1.0)

@@ -1,0 +1,124 @@
+"""The mechanics behind one simulated drive: motor, gear with backlash, link, human.
+
+    motor (motor side)   J_m dw_m/dt = tau_m - tau_c / N - F(w_m)
+    link (output side)   J_l dw/dt   = tau_c + tau_h - m g l sin(q - q_com) - c w
+    gear contact         tau_c = k_g e + d_g (w_M - w)   only while |q_M - q| > b
+                         (e = penetration beyond the play b, q_M = theta_m / N;
+                          inside the play nothing is transmitted, and the contact only
+                          pushes: a separating damper must not pull)
+    gear friction        F(w) = (F_c + (1 - eta) |tau_c| / N) tanh(w / w_s) + c_v w
+                         (losses grow with the transmitted torque; tanh smooths the
+                          coulomb step so that the integrator stays stable at w = 0)
+
+Semi-implicit Euler with `substeps` steps per call; the friction is linearised about
+the current speed and taken implicitly, so the light rotor (J_m ~ 1e-5 kg m^2) does not
+limit the step. Angles are continuous (never wrapped): quantisation to encoder counts is
+the drive's job. `step()` is called by the simulated drive on every SYNC, so a headless
+run is deterministic.
+"""
+
+from __future__ import annotations
+
+import math
+
+from controller.config import GEAR_RATIO, SimParams
+from controller.human import Human
+
+
+def eccentric_equilibrium(sim: SimParams) -> float:
+    """Where the released link comes to rest without friction: q = com_angle (rad)."""
+    return sim.com_angle
+
+
+class JointPlant:
+    """One joint: motor + gear (ratio N, backlash ±b) + link pendulum + optional human."""
+
+    def __init__(
+        self,
+        sim: SimParams,
+        gear_ratio: float = GEAR_RATIO,
+        human: Human | None = None,
+        q0: float = 0.0,
+    ) -> None:
+        self.sim = sim
+        self.gear_ratio = gear_ratio
+        self.human = human
+        self.t = 0.0
+        self.output_angle = q0  # rad at the gear output (the link)
+        self.output_velocity = 0.0
+        self.motor_angle = q0 * gear_ratio  # rad at the motor shaft: centred in the play
+        self.motor_velocity = 0.0
+        self.torque_actual = 0.0  # Nm motor side, after the motor's limit
+        self.interaction_torque = 0.0  # Nm output side, human on the link (step mean)
+        self.contact_torque = 0.0  # Nm output side, gear on the link (step mean)
+        # A held motor shaft (brake / non-backdrivable drive): the `pendulum-stiff` case.
+        self.motor_locked = False
+        self._mgl = sim.link_mass * sim.gravity * sim.com_distance
+
+    @property
+    def motor_output_angle(self) -> float:
+        """q_M: the motor angle seen at the output (rad)."""
+        return self.motor_angle / self.gear_ratio
+
+    def step(self, torque_motor_nm: float, dt: float) -> None:
+        """Advance by dt (s) with the motor torque (Nm, motor side) held constant."""
+        sim = self.sim
+        lim = sim.motor_torque_limit
+        tau_m = torque_motor_nm if math.isfinite(torque_motor_nm) else 0.0
+        tau_m = lim if tau_m > lim else -lim if tau_m < -lim else tau_m
+        self.torque_actual = tau_m
+
+        n_sub = sim.substeps
+        h = dt / n_sub
+        n = self.gear_ratio
+        b = sim.backlash
+        k_g, d_g = sim.gear_stiffness, sim.gear_damping
+        j_l, j_m = sim.link_inertia, sim.motor_inertia
+        c_l = sim.link_damping
+        f_c, c_v, w_s = sim.friction_coulomb, sim.friction_viscous, sim.friction_smoothing
+        loss = 1.0 - sim.gear_efficiency
+        mgl, q_com = self._mgl, sim.com_angle
+        locked = self.motor_locked
+        if self.human is not None:
+            q_ref, dq_ref, k_h, d_h = self.human.target(self.t)
+        else:
+            q_ref = dq_ref = k_h = d_h = 0.0
+
+        q, w = self.output_angle, self.output_velocity
+        th, wm = self.motor_angle, self.motor_velocity
+        sin, tanh = math.sin, math.tanh
+        sum_h = sum_c = 0.0
+        s = 0.0
+        for _ in range(n_sub):
+            delta = th / n - q
+            if delta > b:
+                e = delta - b
+            elif delta < -b:
+                e = delta + b
+            else:
+                e = 0.0
+            tau_c = 0.0
+            if e != 0.0:
+                tau_c = k_g * e + d_g * (wm / n - w)
+                if tau_c * e < 0.0:  # separating: a contact does not pull
+                    tau_c = 0.0
+            tau_h = k_h * (q_ref + dq_ref * s - q) + d_h * (dq_ref - w)
+            w += h * (tau_c + tau_h - mgl * sin(q - q_com) - c_l * w) / j_l
+            q += h * w
+            if locked:
+                wm = 0.0
+            else:
+                f_mag = f_c + loss * abs(tau_c) / n
+                th_s = tanh(wm / w_s)
+                fric = f_mag * th_s + c_v * wm
+                dfric = f_mag * (1.0 - th_s * th_s) / w_s + c_v
+                wm += h * (tau_m - tau_c / n - fric) / (j_m + h * dfric)
+                th += h * wm
+            sum_h += tau_h
+            sum_c += tau_c
+            s += h
+        self.output_angle, self.output_velocity = q, w
+        self.motor_angle, self.motor_velocity = th, wm
+        self.interaction_torque = sum_h / n_sub
+        self.contact_torque = sum_c / n_sub
+        self.t += dt
