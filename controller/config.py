@@ -69,6 +69,16 @@ class OscillatorParams(_Section):
     gate_tau: float = Field(0.15, gt=0.0, le=5.0, description="robust: gate fade time constant, s")
     filter_p: bool = Field(True, description="robust: w_A from a low-passed |p|")
     p_filter_tau: float = Field(0.3, gt=0.0, le=5.0, description="robust: |p| filter, s")
+    positive_amplitude: bool = Field(
+        True, description="robust: keep α_i >= 0 by moving the sign into the phase"
+    )
+    lock_guard: bool = Field(True, description="robust: undo a lock to half the stride frequency")
+    lock_ratio: float = Field(
+        1.5, gt=1.0, le=10.0, description="robust: α_2 > lock_ratio * α_1 means a half lock"
+    )
+    lock_min_amplitude: float = Field(
+        0.05, ge=0.0, le=1.0, description="robust: ... and α_2 above this, rad"
+    )
 
     @model_validator(mode="after")
     def _bounds_ordered(self) -> OscillatorParams:
@@ -90,6 +100,11 @@ class CanParams(_Section):
     interface: str = "virtual"
     channel: str = "exoassist"
     bitrate: int = Field(1_000_000, ge=10_000, le=1_000_000)
+    host_node_id: int = Field(127, ge=1, le=127, description="this host's heartbeat: 0x700 + id")
+    sdo_timeout_s: float = Field(0.5, gt=0.0, le=10.0, description="SDO answer timeout, s")
+    tpdo_timeout_periods: float = Field(
+        0.8, gt=0.0, le=1.0, description="wait for the TPDOs answering a SYNC, control periods"
+    )
 
 
 class JointParams(_Section):
