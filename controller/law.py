@@ -97,14 +97,17 @@ class JointLaw:
             tau = saturate(tau_t, limit)
             return JointOutput(q, q_motor, q, q, 0.0, 0.0, 0.0, (), tau_t, 0.0, tau, False)
         a = prm.assistance
+        # ω and α as they were when qhat and qpred were computed (the row is coherent)
+        s = self.pool.state
+        omega = s.omega
+        alpha = tuple(s.alpha)
         est = self.pool.step(q, a.horizon)
         w = assistance_weight(est.p_weight, a.p_max, a.epsilon) * est.gate
         tau_a = assistance_torque(est.qpred, est.qhat, a.k_a)
         assist = self.assist_enabled
         tau = saturate(tau_t + w * tau_a if assist else tau_t, limit)
-        s = self.pool.state
         return JointOutput(
-            q, q_motor, est.qhat, est.qpred, est.p, w, s.omega, tuple(s.alpha),
+            q, q_motor, est.qhat, est.qpred, est.p, w, omega, alpha,
             tau_t, tau_a, tau, assist,
         )  # fmt: skip
 

@@ -10,26 +10,36 @@
 `OscillatorPool` is the scalar form run by the control loop (plain floats and `math`:
 for N <= 8 this is several times faster than numpy, see bench/bench_law.py).
 `controller/oscillator_batch.py` holds the same rules over a numpy batch for tuning;
-a test binds the two together.
+tests/test_oscillators.py binds the two together sample for sample.
 
 Variants (oscillator.variant):
 - "paper": the rules above, explicit Euler, derivatives at the old state, phi = 0,
   alpha = 0, omega = omega_init. Nothing else.
-- "robust": the same rules plus, each switchable (docs/oscillators.md):
-  clamp_omega     omega kept in [omega_min, omega_max]; |alpha_i| <= amplitude_max
-  init_offset     alpha_0 starts at the first sample, so the first strides are not
-                  spent learning the posture (p would otherwise start at q itself)
-  gate_standing   a walking detector (RMS of q about its slow mean) fades a gate g;
-                  the learning of omega, phases and amplitudes is scaled by g (so omega
-                  does not drift to 0 while the user stands) and w_A is multiplied by g
-  filter_p        w_A is computed from a low-passed |p| (p crosses zero every stride,
-                  so w_A from the raw |p| flickers)
+- "robust": the same rules plus, each switchable (docs/oscillators.md explains why):
+  clamp_omega        omega kept in [omega_min, omega_max]; |alpha_i| <= amplitude_max
+                     (i >= 1); phases wrapped to (-2π, 2π)
+  init_offset        alpha_0 starts at the first sample (no strides spent on posture)
+  gate_standing      a walking detector (RMS of q about its slow mean) drives a gate g in
+                     [0, 1]; the learning of ω, phases and amplitudes is scaled by g (ω
+                     does not drift to 0 while the user stands) and w_A is multiplied by g
+  filter_p           w_A from a low-passed |p| (p crosses zero twice a stride, so w_A from
+                     the raw |p| flickers)
+  positive_amplitude alpha_i < 0 is stored as -alpha_i with phi_i + π (the same qhat); the
+                     phase and frequency rules assume alpha_i > 0 and push the wrong way
+                     otherwise, which made the first strides after a reset slow
+  lock_guard         if the second oscillator carries clearly more amplitude than the
+                     first (lock_ratio), the pool has locked to half the stride frequency:
+                     ω is doubled and oscillator 2i takes over as oscillator i
+
+Order of one robust sample (the batch form follows it exactly): start-up, estimate,
+walking detector and gate, |p| filter, Euler step, positive amplitudes, lock guard,
+clamps and phase wrap.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from typing import NamedTuple
 
 from controller.config import OscillatorParams
@@ -48,14 +58,15 @@ class PoolState:
     q_mean: float = 0.0  # slow mean of q (walking detector)
     activity: float = 0.0  # low-passed (q - q_mean)^2
     walking: bool = False
-    gate: float = 0.0  # 0 standing .. 1 walking (robust)
+    gate: float = 0.0  # 0 standing .. 1 walking (robust); 1 in the paper variant
     started: bool = False
+    relocks: int = 0  # how often the lock guard re-seated the pool
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
-@dataclass
+@dataclass(frozen=True)
 class PoolParams:
     """OscillatorParams resolved for the inner loop (variant flags folded in)."""
 
@@ -71,11 +82,14 @@ class PoolParams:
     init_offset: bool
     gate: bool
     filter_p: bool
+    positive: bool
+    lock_guard: bool
+    lock_ratio: float
+    lock_min_amplitude: float
     standing_rms: float
     activity_tau: float
     gate_tau: float
     p_filter_tau: float
-    extra: dict = field(default_factory=dict)
 
     @classmethod
     def from_params(cls, p: OscillatorParams) -> PoolParams:
@@ -93,6 +107,10 @@ class PoolParams:
             init_offset=robust and p.init_offset,
             gate=robust and p.gate_standing,
             filter_p=robust and p.filter_p,
+            positive=robust and p.positive_amplitude,
+            lock_guard=robust and p.lock_guard and p.n >= 2,
+            lock_ratio=p.lock_ratio,
+            lock_min_amplitude=p.lock_min_amplitude,
             standing_rms=p.standing_rms,
             activity_tau=p.activity_tau,
             gate_tau=p.gate_tau,
@@ -112,7 +130,8 @@ def initial_state(pp: PoolParams) -> PoolState:
     omega = pp.omega_init
     if pp.clamp:
         omega = min(max(omega, pp.omega_min), pp.omega_max)
-    return PoolState(phi=[0.0] * pp.n, omega=omega, alpha=[0.0] * (pp.n + 1))
+    gate = 0.0 if pp.gate else 1.0
+    return PoolState(phi=[0.0] * pp.n, omega=omega, alpha=[0.0] * (pp.n + 1), gate=gate)
 
 
 class OscillatorPool:
@@ -128,6 +147,8 @@ class OscillatorPool:
         pp = PoolParams.from_params(params)
         if pp.n != self.pp.n:
             raise ValueError("oscillator.n cannot change without a reset")
+        if not pp.gate:
+            self.state.gate = 1.0
         self.pp = pp
 
     def reset(self) -> None:
@@ -161,15 +182,18 @@ class OscillatorPool:
         phi = s.phi
         alpha = s.alpha
         omega = s.omega
+        n = len(phi)
         w_h = omega * horizon
         qhat = alpha[0]
         qpred = alpha[0]
-        sines = [0.0] * len(phi)
-        for k, ph in enumerate(phi):
+        sines = [0.0] * n
+        for k in range(n):
+            ph = phi[k]
             sp = sin(ph)
             sines[k] = sp
-            qhat += alpha[k + 1] * sp
-            qpred += alpha[k + 1] * sin(ph + (k + 1) * w_h)
+            a = alpha[k + 1]
+            qhat += a * sp
+            qpred += a * sin(ph + (k + 1) * w_h)
         p = q - qhat
 
         # --- robust: walking detector, gate and filtered |p| (paper: g = 1, raw |p|) ---
@@ -199,23 +223,48 @@ class OscillatorPool:
         ka = pp.k_alpha * p
         ka_i = ka * g
         cos1 = cos(phi[0])
-        for k, ph in enumerate(phi):
+        for k in range(n):
+            ph = phi[k]
             c = cos1 if k == 0 else cos(ph)
             phi[k] = ph + dt * ((k + 1) * omega + kp * c)
             alpha[k + 1] += dt * ka_i * sines[k]
         alpha[0] += dt * ka
         omega += dt * pp.k_omega * p * g * cos1
 
+        # --- robust additions on the new state ---
+        if pp.positive:
+            for k in range(n):
+                if alpha[k + 1] < 0.0:
+                    alpha[k + 1] = -alpha[k + 1]
+                    phi[k] += math.pi
+        if (
+            pp.lock_guard
+            and alpha[2] > pp.lock_ratio * alpha[1]
+            and alpha[2] > pp.lock_min_amplitude
+            and 2.0 * omega <= pp.omega_max
+        ):
+            # oscillator 2i carries harmonic i of the true stride: re-seat
+            omega = 2.0 * omega
+            for k in range(n):
+                j = 2 * (k + 1)
+                if j <= n:
+                    phi[k] = phi[j - 1]
+                    alpha[k + 1] = alpha[j]
+                else:
+                    phi[k] = (k + 1) * phi[0]
+                    alpha[k + 1] = 0.0
+            s.relocks += 1
         if pp.clamp:
             omega = min(max(omega, pp.omega_min), pp.omega_max)
             amax = pp.amplitude_max
-            for k in range(1, len(alpha)):
+            for k in range(1, n + 1):
                 a = alpha[k]
                 if a > amax:
                     alpha[k] = amax
                 elif a < -amax:
                     alpha[k] = -amax
-            for k, ph in enumerate(phi):
+            for k in range(n):
+                ph = phi[k]
                 if ph > TWO_PI or ph < -TWO_PI:
                     phi[k] = math.fmod(ph, TWO_PI)
         s.omega = omega

@@ -1,0 +1,196 @@
+"""The oscillator pool of controller/oscillators.py over a numpy batch (for tuning).
+
+Row b of the batch is one independent pool with its own parameters (gains, N, bounds);
+state arrays have shape (batch, N_max) for the phases and (batch, N_max + 1) for the
+amplitudes (column 0 is the offset). A row with n < N_max keeps its extra amplitudes at
+exactly zero, so its qhat is the one of an n-oscillator pool. The variant switches
+(clamp, gate, ...) are shared by the whole batch; the numbers are per row.
+
+Every operation mirrors OscillatorPool.step in the same order, so the two agree to
+rounding (tests/test_oscillators.py checks 1e-9 sample for sample). Time is stepped by
+the caller in a Python loop; each step is a few dozen numpy operations on (batch,)
+arrays, which is what makes a search over hundreds of candidates x trials x legs fast.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from controller.config import OscillatorParams
+from controller.oscillators import TWO_PI, PoolParams
+
+_FLAGS = ("clamp", "init_offset", "gate", "filter_p", "positive")
+_NUMBERS = (
+    "k_phi",
+    "k_omega",
+    "k_alpha",
+    "omega_init",
+    "omega_min",
+    "omega_max",
+    "amplitude_max",
+    "lock_ratio",
+    "lock_min_amplitude",
+    "standing_rms",
+    "activity_tau",
+    "gate_tau",
+    "p_filter_tau",
+)
+
+
+@dataclass
+class BatchParams:
+    """Per-row numbers (shape (batch,)) and batch-wide variant switches."""
+
+    n: np.ndarray  # int, oscillators per row
+    numbers: dict[str, np.ndarray]
+    flags: dict[str, bool]
+    lock_guard: np.ndarray  # bool per row (the guard needs n >= 2)
+
+    @property
+    def size(self) -> int:
+        return len(self.n)
+
+    @classmethod
+    def from_params(cls, rows: Sequence[OscillatorParams]) -> BatchParams:
+        pps = [PoolParams.from_params(r) for r in rows]
+        if not pps:
+            raise ValueError("an empty batch")
+        flags = {f: getattr(pps[0], f) for f in _FLAGS}
+        for pp in pps:
+            for f in _FLAGS:
+                if getattr(pp, f) != flags[f]:
+                    raise ValueError(f"the batch must share the variant switch {f!r}")
+        numbers = {k: np.array([getattr(pp, k) for pp in pps], dtype=float) for k in _NUMBERS}
+        return cls(
+            n=np.array([pp.n for pp in pps], dtype=np.int64),
+            numbers=numbers,
+            flags=flags,
+            lock_guard=np.array([pp.lock_guard for pp in pps], dtype=bool),
+        )
+
+
+class BatchPool:
+    """`batch` oscillator pools stepped together; the same rules as OscillatorPool."""
+
+    def __init__(self, params: BatchParams, dt: float) -> None:
+        self.bp = params
+        self.dt = dt
+        self.n_max = int(params.n.max())
+        cols = np.arange(self.n_max)
+        self.mask = (cols[None, :] < params.n[:, None]).astype(float)  # (B, N)
+        self.harmonic = (cols + 1).astype(float)  # i = 1..N
+        nb = params.numbers
+        self.a_act = dt / nb["activity_tau"]
+        self.a_gate = dt / nb["gate_tau"]
+        self.a_filt = dt / nb["p_filter_tau"]
+        # re-seat source column for the lock guard: oscillator 2i -> i, if 2i <= n
+        self.reseat_src = np.minimum(2 * (cols + 1) - 1, self.n_max - 1)
+        self.reseat_ok = (2 * (cols[None, :] + 1)) <= params.n[:, None]  # (B, N)
+        self.reset()
+
+    def reset(self) -> None:
+        b = self.bp.size
+        nb = self.bp.numbers
+        omega = nb["omega_init"].copy()
+        if self.bp.flags["clamp"]:
+            omega = np.minimum(np.maximum(omega, nb["omega_min"]), nb["omega_max"])
+        self.phi = np.zeros((b, self.n_max))
+        self.alpha = np.zeros((b, self.n_max + 1))
+        self.omega = omega
+        self.p_filt = np.ones(b)
+        self.q_mean = np.zeros(b)
+        self.activity = np.zeros(b)
+        self.walking = np.zeros(b, dtype=bool)
+        self.gate = np.zeros(b) if self.bp.flags["gate"] else np.ones(b)
+        self.started = False
+        self.relocks = np.zeros(b, dtype=np.int64)
+
+    def step(
+        self, q: np.ndarray, horizon: float | np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """One sample for every row: (qhat, qpred, p, p_weight, gate), each (batch,)."""
+        fl = self.bp.flags
+        nb = self.bp.numbers
+        dt = self.dt
+        n = self.n_max
+        if not self.started:
+            self.started = True
+            self.q_mean = q.astype(float).copy()
+            if fl["init_offset"]:
+                self.alpha[:, 0] = q
+
+        phi = self.phi
+        alpha = self.alpha
+        omega = self.omega
+        w_h = omega * horizon
+        sines = np.sin(phi)
+        qhat = alpha[:, 0].copy()
+        qpred = alpha[:, 0].copy()
+        for k in range(n):  # sequential sums: the scalar form's order, bit for bit
+            a = alpha[:, k + 1]
+            qhat = qhat + a * sines[:, k]
+            qpred = qpred + a * np.sin(phi[:, k] + (k + 1) * w_h)
+        p = q - qhat
+
+        if fl["gate"]:
+            dev = q - self.q_mean
+            self.q_mean = self.q_mean + self.a_act * dev
+            self.activity = self.activity + self.a_act * (dev * dev - self.activity)
+            rms = np.sqrt(self.activity)
+            sr = nb["standing_rms"]
+            self.walking = np.where(self.walking, rms > 0.7 * sr, rms > sr)
+            self.gate = self.gate + self.a_gate * (self.walking.astype(float) - self.gate)
+            g = self.gate
+        else:
+            g = np.ones_like(p)
+        abs_p = np.abs(p)
+        if fl["filter_p"]:
+            self.p_filt = self.p_filt + self.a_filt * (abs_p - self.p_filt)
+            p_w = self.p_filt
+        else:
+            p_w = abs_p
+
+        kp = nb["k_phi"] * p * g
+        ka = nb["k_alpha"] * p
+        ka_i = ka * g
+        cosines = np.cos(phi)
+        cos1 = cosines[:, 0]
+        new_phi = phi + dt * (self.harmonic[None, :] * omega[:, None] + kp[:, None] * cosines)
+        alpha[:, 1:] = alpha[:, 1:] + (dt * ka_i)[:, None] * sines * self.mask
+        alpha[:, 0] = alpha[:, 0] + dt * ka
+        omega = omega + dt * nb["k_omega"] * p * g * cos1
+        phi = new_phi
+
+        if fl["positive"]:
+            neg = alpha[:, 1:] < 0.0
+            alpha[:, 1:] = np.where(neg, -alpha[:, 1:], alpha[:, 1:])
+            phi = np.where(neg, phi + math.pi, phi)
+        if n >= 2:
+            lock = (
+                self.bp.lock_guard
+                & (alpha[:, 2] > nb["lock_ratio"] * alpha[:, 1])
+                & (alpha[:, 2] > nb["lock_min_amplitude"])
+                & (2.0 * omega <= nb["omega_max"])
+            )
+            if lock.any():
+                omega = np.where(lock, 2.0 * omega, omega)
+                src_phi = phi[:, self.reseat_src]
+                src_alpha = alpha[:, 1:][:, self.reseat_src]
+                base = src_phi[:, :1]  # the new fundamental: the old oscillator 2
+                re_phi = np.where(self.reseat_ok, src_phi, self.harmonic[None, :] * base)
+                re_alpha = np.where(self.reseat_ok, src_alpha, 0.0)
+                phi = np.where(lock[:, None], re_phi, phi)
+                alpha[:, 1:] = np.where(lock[:, None], re_alpha, alpha[:, 1:])
+                self.relocks += lock
+        if fl["clamp"]:
+            omega = np.minimum(np.maximum(omega, nb["omega_min"]), nb["omega_max"])
+            amax = nb["amplitude_max"][:, None]
+            alpha[:, 1:] = np.minimum(np.maximum(alpha[:, 1:], -amax), amax)
+            phi = np.where(np.abs(phi) > TWO_PI, np.fmod(phi, TWO_PI), phi)
+        self.phi = phi
+        self.omega = omega
+        return qhat, qpred, p, p_w, g
