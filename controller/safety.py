@@ -21,6 +21,7 @@ import math
 from dataclasses import dataclass
 from typing import Any, Protocol
 
+from controller.canopen.cia402 import OPERATION_ENABLED
 from controller.config import SafetyParams
 
 STATUSWORD_FAULT = 1 << 3  # CiA 402 statusword bit 3: Fault
@@ -136,6 +137,12 @@ class SafetySupervisor:
                 continue
             if fb.statusword & STATUSWORD_FAULT:
                 self.trip(t, "drive", name, f"drive fault: {name} statusword 0x{fb.statusword:04X}")
+                continue
+            state = getattr(fb, "state", OPERATION_ENABLED)
+            if state != OPERATION_ENABLED and not self.tripped:
+                # the drive dropped out of operation by itself (its heartbeat consumer,
+                # a quick stop, a power cut): torque is no longer under our control
+                self.trip(t, "drive", name, f"drive left operation: {name} is in {state!r}")
                 continue
             gap = abs(fb.q - fb.q_motor)
             if gap > p.encoder_disagreement:

@@ -1,0 +1,544 @@
+"""The control loop: drives -> safety -> law -> safety -> drives, once per period.
+
+`ControlLoop` implements controller/interface.py's ControlInterface. It runs either in
+its own thread (`start()`/`stop()`, the dashboard's mode) or in the calling thread
+(`run_for()`, headless runs and tests: SPEC section 4 keeps `run` in the calling process
+so a tool can share the virtual bus). One cycle:
+
+1. drain the command queue (parameter patches, assist toggles, resets, enable): every
+   change lands between two cycles, all of a patch at once, and is logged
+2. `network.cycle(torques)`: send last cycle's (already gated) torques, SYNC, collect
+   feedback; then the drive events
+3. the supervisor checks feedback and events (controller/safety.py)
+4. the law computes the next torques from the usable feedback (controller/law.py)
+5. the supervisor gates them: zero for everything once anything tripped
+6. telemetry row, recording row
+
+Timing (thread or `realtime=True`): absolute deadlines on perf_counter_ns; sleep until
+shortly before the deadline (the margin follows the measured sleep overshoot), then
+spin. Period error = actual period - nominal; a cycle that starts more than
+safety.late_threshold_s after its deadline is late; after a stall of more than a few
+periods the schedule is re-anchored instead of bursting to catch up.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import queue
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from controller.config import ConfigError, Params, apply_patch
+from controller.interface import Mode, ParamChange
+from controller.law import ControlLaw, JointOutput
+from controller.safety import SafetySupervisor
+from controller.telemetry import EXTRA_SIGNALS, TelemetryRing, leg_columns
+
+STATS_WINDOW = 65536  # cycles of period error kept for the percentiles (~65 s at 1 kHz)
+APPLY_TIMEOUT_S = 2.0  # how long update_params() waits for the loop to take a change
+
+
+class DriveNetworkLike(Protocol):
+    """What the loop needs from controller/canopen's DriveNetwork (or a stand-in)."""
+
+    def bring_up(self) -> None: ...
+    def cycle(self, torques: dict[str, float]) -> dict[str, Any]: ...
+    def events(self) -> list[Any]: ...
+    def disable_all(self) -> None: ...
+    def fault_reset(self) -> None: ...
+    def close(self) -> None: ...
+
+
+class _Command:
+    __slots__ = ("arg", "done", "error", "kind", "source")
+
+    def __init__(self, kind: str, arg: Any, source: str) -> None:
+        self.kind = kind
+        self.arg = arg
+        self.source = source
+        self.done = threading.Event()
+        self.error: BaseException | None = None
+
+
+def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flatten(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+class LoopStats:
+    """Period error and lateness of a paced loop (all in ns internally)."""
+
+    def __init__(self, window: int = STATS_WINDOW) -> None:
+        self._err = np.zeros(window)  # |period error|, µs
+        self._cost = np.zeros(window)  # cycle computation time, µs
+        self._n = 0
+        self.paced = 0  # cycles with a measured period
+        self.late_cycles = 0
+        self.max_err_us = 0.0
+        self.max_late_us = 0.0
+        self._cache: tuple[int, dict[str, float], dict[str, float]] | None = None
+
+    def add(self, period_err_us: float, late_us: float, cost_us: float, late: bool) -> None:
+        i = self._n % len(self._err)
+        a = abs(period_err_us)
+        self._err[i] = a
+        self._cost[i] = cost_us
+        self._n += 1
+        self.paced += 1
+        if a > self.max_err_us:
+            self.max_err_us = a
+        if late_us > self.max_late_us:
+            self.max_late_us = late_us
+        if late:
+            self.late_cycles += 1
+
+    def percentiles(self) -> tuple[dict[str, float], dict[str, float]]:
+        """({p50, p99, max} of |period error|, same of the cycle cost), µs; cached so
+        that 30 Hz snapshots do not sort 65k numbers each time."""
+        n = min(self._n, len(self._err))
+        if self._cache is not None and self._n - self._cache[0] < 200:
+            return self._cache[1], self._cache[2]
+        if n == 0:
+            zero = {"p50": 0.0, "p99": 0.0, "max": 0.0}
+            return zero, dict(zero)
+        e = self._err[:n]
+        c = self._cost[:n]
+        p_e = np.percentile(e, [50, 99])
+        p_c = np.percentile(c, [50, 99])
+        err = {"p50": float(p_e[0]), "p99": float(p_e[1]), "max": float(self.max_err_us)}
+        cost = {"p50": float(p_c[0]), "p99": float(p_c[1]), "max": float(c.max())}
+        self._cache = (self._n, err, cost)
+        return err, cost
+
+
+class ControlLoop:
+    """The soft real-time control loop with its safety supervisor (ControlInterface)."""
+
+    def __init__(
+        self,
+        params: Params,
+        network: DriveNetworkLike,
+        *,
+        interaction: Callable[[], dict[str, float]] | None = None,
+        telemetry_capacity: int = 8192,
+    ) -> None:
+        self._params = params
+        self.network = network
+        self._interaction = interaction  # sim only: the human's cuff torque per leg
+        self.dt = 1.0 / params.control.rate_hz
+        self.joints = [j for j in params.hardware.joints if j.present]
+        self.joint_names = [j.name for j in self.joints]
+        self.law = ControlLaw(params)
+        self.legs = {j.side: j.name for j in self.joints if j.role == "hip"}  # side -> joint
+        self.leg_order = [s for s in ("right", "left") if s in self.legs]
+        self.safety = SafetySupervisor(
+            params.safety, self.joint_names, {j.node_id: j.name for j in self.joints}
+        )
+        self.n_osc = params.oscillator.n
+        self.leg_cols = leg_columns(self.n_osc)
+        cols = ["t"] + [f"{c}_{leg}" for leg in self.leg_order for c in self.leg_cols]
+        self.record_columns = list(cols)
+        self.telemetry_ring = TelemetryRing([*cols, *EXTRA_SIGNALS], telemetry_capacity)
+        self.stats = LoopStats()
+        self.cycles = 0
+        self._tau_out = dict.fromkeys(self.joint_names, 0.0)
+        self._outputs: dict[str, JointOutput] = {}
+        self._changes: list[ParamChange] = []
+        self._commands: queue.SimpleQueue[_Command] = queue.SimpleQueue()
+        self._estop_request: str | None = None  # set from any thread, taken at cycle top
+        self._active = False  # a thread or run_for() is cycling
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._brought_up = False
+        self._recorder: Any = None
+        self._recording_path: Path | None = None
+        self._period_err_us = 0.0
+        self._stopped = True
+        self.error: BaseException | None = None  # what ended the thread, if anything
+
+    # ------------------------------------------------------------------ interface
+    def params(self) -> Params:
+        return self._params
+
+    def update_params(self, patch: dict[str, Any], source: str) -> Params:
+        # Validate here so that the caller gets the error and nothing is queued; the loop
+        # merges the patch (not a whole Params) into what is in effect when it applies
+        # it, so a queued patch cannot undo a change made meanwhile (assistance off
+        # after a fault).
+        apply_patch(self._params, patch, running=True)
+        return self._submit("params", patch, source).arg
+
+    def set_assist(self, leg: str, enabled: bool, source: str) -> None:
+        if leg not in ("right", "left"):
+            raise ConfigError(f"unknown leg {leg!r}; expected 'right' or 'left'")
+        self.update_params({"assistance": {leg: bool(enabled)}}, source)
+
+    def reset_oscillators(self, source: str) -> None:
+        self._submit("reset", None, source)
+
+    def estop(self, source: str) -> None:
+        # Taken at the top of the next cycle without waiting for the queue; if no loop is
+        # cycling, the torques are zeroed and the drives disabled right here.
+        self._estop_request = source
+        if not self._active:
+            self._take_estop()
+            with contextlib.suppress(Exception):
+                self.network.disable_all()
+
+    def enable(self, source: str) -> None:
+        self._submit("enable", None, source)
+
+    def snapshot(self) -> dict[str, Any]:
+        row = self.telemetry_ring.latest()
+        legs: dict[str, dict[str, Any]] = {}
+        for leg in self.leg_order:
+            d: dict[str, Any] = {}
+            for c in self.leg_cols:
+                v = row[f"{c}_{leg}"] if row else 0.0
+                d[c] = bool(v) if c == "assist" else v
+            d["interaction"] = row[f"interaction_{leg}"] if row else 0.0
+            legs[leg] = d
+        return {
+            "t": row["t"] if row else 0.0,
+            "mode": self.mode,
+            "faults": self.safety.reasons(),
+            "legs": legs,
+            "loop": self.loop_stats(),
+            "recording": str(self._recording_path) if self._recording_path else None,
+        }
+
+    def telemetry(self, since: int) -> tuple[list[dict[str, Any]], int]:
+        return self.telemetry_ring.frames(since, limit=2048)
+
+    def changes(self) -> list[ParamChange]:
+        return list(self._changes)
+
+    def start_recording(self, path: Path, meta: dict[str, Any]) -> None:
+        self._submit("record", (Path(path), dict(meta)), str(meta.get("source", "api")))
+
+    def stop_recording(self) -> Path | None:
+        cmd = self._submit("unrecord", None, "api")
+        return cmd.arg
+
+    # ------------------------------------------------------------------ state
+    @property
+    def mode(self) -> Mode:
+        if self._stopped and not self.safety.tripped:
+            return "stopped"
+        return self.safety.mode  # type: ignore[return-value]
+
+    @property
+    def faults(self) -> list[dict[str, Any]]:
+        """Every fault since start (not only the latched ones)."""
+        return [f.to_dict() for f in self.safety.history]
+
+    @property
+    def t(self) -> float:
+        return self.cycles * self.dt
+
+    def loop_stats(self) -> dict[str, Any]:
+        err, cost = self.stats.percentiles()
+        return {
+            "rate_hz": self._params.control.rate_hz,
+            "cycles": self.cycles,
+            "late_cycles": self.stats.late_cycles,
+            "period_error_us": err,
+            "paced": self.stats.paced > 0,
+            "max_late_us": self.stats.max_late_us,
+            "cycle_cost_us": cost,
+        }
+
+    # ------------------------------------------------------------------ lifecycle
+    def bring_up(self) -> None:
+        if not self._brought_up:
+            self.network.bring_up()
+            self._brought_up = True
+
+    def start(self) -> None:
+        """Bring the drives up and run the loop in its own thread."""
+        if self._thread is not None and self._thread.is_alive():
+            return
+        self.bring_up()
+        # A woken control thread waits for the GIL up to the switch interval (5 ms by
+        # default) while another thread computes: shorten it for the whole process.
+        sys.setswitchinterval(min(sys.getswitchinterval(), 0.0005))
+        self._stop.clear()
+        self._active = True
+        self._stopped = False
+        self._thread = threading.Thread(target=self._thread_main, name="control-loop")
+        self._thread.daemon = True
+        self._thread.start()
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Stop the thread, send zero torque, disable the drives."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+            self._thread = None
+        self._shutdown()
+
+    def close(self) -> None:
+        self.stop()
+        with contextlib.suppress(Exception):
+            self.network.close()
+
+    def run_for(self, duration: float, realtime: bool = False) -> int:
+        """Cycle in the calling thread for `duration` s of controller time; returns the
+        number of cycles run. Disables the drives on any exception (the caller decides
+        when to close)."""
+        self.bring_up()
+        n = round(duration / self.dt)
+        self._active = True
+        self._stopped = False
+        try:
+            if realtime:
+                self._paced(lambda k: k < n)
+            else:
+                for _ in range(n):
+                    self._cycle(late=False)
+        except BaseException:
+            self._shutdown()
+            raise
+        finally:
+            self._active = False
+            self._fail_pending()
+        return n
+
+    # ------------------------------------------------------------------ internals
+    def _thread_main(self) -> None:
+        try:
+            self._paced(lambda k: not self._stop.is_set())
+        except BaseException as exc:  # the loop must never die with torque applied
+            self.error = exc
+            self.safety.trip(self.t, "drive", None, f"control loop crashed: {exc!r}")
+            self._shutdown()
+        finally:
+            self._active = False
+            self._fail_pending()
+
+    def _paced(self, keep_going: Callable[[int], bool]) -> None:
+        period = round(1e9 / self._params.control.rate_hz)
+        clock = time.perf_counter_ns
+        sleep = time.sleep
+        margin = 300_000  # ns before the deadline at which sleeping stops; adapts below
+        next_t = clock() + period
+        prev_start = 0
+        k = 0
+        while keep_going(k):
+            late_thr = round(self._params.safety.late_threshold_s * 1e9)
+            wake = next_t - margin
+            now = clock()
+            if wake > now:
+                sleep((wake - now) * 1e-9)
+                over = clock() - wake
+                # track the sleep overshoot: jump up at once, decay slowly
+                margin = max(100_000, min(800_000, max(margin - 2_000, over + 80_000)))
+            while clock() < next_t:
+                pass
+            start = clock()
+            late_ns = start - next_t
+            err_us = (start - prev_start - period) / 1000.0 if prev_start else 0.0
+            late = late_ns > late_thr
+            self._period_err_us = err_us
+            blocked = self._cycle(late=late)
+            end = clock()
+            if prev_start:
+                self.stats.add(err_us, late_ns / 1000.0, (end - start) / 1000.0, late)
+            prev_start = start
+            next_t += period
+            if blocked or end - next_t > 5 * period:
+                # a blocking command (enable: SDO traffic) or a stall: re-anchor rather
+                # than burst through the missed deadlines
+                next_t = clock() + period
+                prev_start = 0
+            k += 1
+
+    def _take_estop(self) -> None:
+        source = self._estop_request
+        if source is None:
+            return
+        self._estop_request = None
+        was = self.safety.mode
+        self.safety.estop(self.t, source)
+        self._tau_out = dict.fromkeys(self.joint_names, 0.0)
+        self._log("estop", was, "estop", source)
+        self._assistance_off("safety")
+
+    def _cycle(self, late: bool) -> bool:
+        """One control cycle; returns True if a blocking command ran in it."""
+        blocked = False
+        if self._estop_request is not None:
+            self._take_estop()
+        while True:
+            try:
+                cmd = self._commands.get_nowait()
+            except queue.Empty:
+                break
+            blocked |= self._execute(cmd)
+        t = self.cycles * self.dt
+        safety = self.safety
+        if safety.tripped:
+            self._tau_out = dict.fromkeys(self.joint_names, 0.0)
+        feedback = self.network.cycle(self._tau_out)
+        events = self.network.events()
+        usable = safety.check_inputs(t, feedback, events, late)
+        nan = math.nan
+        q: dict[str, float] = {}
+        q_motor: dict[str, float] = {}
+        for name in self.joint_names:
+            fb = feedback.get(name)
+            if name in usable:
+                q[name] = fb.q
+                q_motor[name] = fb.q_motor
+            else:
+                q[name] = nan if fb is None else fb.q
+                q_motor[name] = nan
+        outputs = self.law.step(q, q_motor)
+        tau = {name: out.tau for name, out in outputs.items()}
+        limit = self._params.control.torque_limit
+        gated = safety.gate(t, tau, usable)
+        for name, v in gated.items():  # every torque path saturates, whatever came before
+            gated[name] = limit if v > limit else -limit if v < -limit else v
+        if safety.tripped:
+            a = self._params.assistance
+            if any(getattr(a, s) for s in self.leg_order):
+                self._assistance_off("safety")
+        self._tau_out = gated
+        self._outputs = outputs
+        self._write_row(t, outputs, gated)
+        self.cycles += 1
+        return blocked
+
+    def _write_row(self, t: float, outputs: dict[str, JointOutput], gated: dict[str, float]):
+        row: list[float] = [t]
+        tripped = self.safety.tripped
+        for leg in self.leg_order:
+            name = self.legs[leg]
+            o = outputs[name]
+            assist = o.assist and not tripped
+            row += [o.q, o.q_motor, o.qhat, o.qpred, o.p, o.w, o.omega]
+            row += o.alpha if o.alpha else [0.0] * (self.n_osc + 1)
+            row += [o.tau_t, o.tau_a, gated[name], 1.0 if assist else 0.0]
+        rec = self._recorder
+        if rec is not None:
+            rec.write_row(row)
+        inter = self._interaction() if self._interaction is not None else {}
+        row.append(inter.get("right", 0.0))
+        row.append(inter.get("left", 0.0))
+        row.append(self._period_err_us)
+        self.telemetry_ring.write(row)
+
+    # ---- commands (run in the loop between two cycles) ----
+    def _submit(self, kind: str, arg: Any, source: str) -> _Command:
+        cmd = _Command(kind, arg, source)
+        if self._active:
+            self._commands.put(cmd)
+            if not cmd.done.wait(APPLY_TIMEOUT_S):
+                raise TimeoutError(f"the control loop did not take the {kind} command")
+        else:
+            self._execute(cmd)
+        if cmd.error is not None:
+            raise cmd.error
+        return cmd
+
+    def _fail_pending(self) -> None:
+        """When cycling ends: apply what is still queued (nothing runs to take it)."""
+        while True:
+            try:
+                cmd = self._commands.get_nowait()
+            except queue.Empty:
+                return
+            self._execute(cmd)
+
+    def _execute(self, cmd: _Command) -> bool:
+        blocked = False
+        try:
+            if cmd.kind == "params":
+                new = apply_patch(self._params, cmd.arg, running=True)
+                self._apply_params(new, cmd.source)
+                cmd.arg = new
+            elif cmd.kind == "reset":
+                self.law.reset()
+                self._log("oscillators.reset", None, None, cmd.source)
+            elif cmd.kind == "enable":
+                was = self.safety.mode
+                self.network.fault_reset()
+                self.safety.enable()
+                self._stopped = not self._active
+                self._log("enable", was, "running", cmd.source)
+                blocked = True
+            elif cmd.kind == "record":
+                self._open_recording(*cmd.arg)
+            elif cmd.kind == "unrecord":
+                cmd.arg = self._close_recording()
+        except BaseException as exc:
+            cmd.error = exc
+        finally:
+            cmd.done.set()
+        return blocked
+
+    def _apply_params(self, new: Params, source: str) -> None:
+        old = self._params
+        if new.oscillator.n != old.oscillator.n or new.control.rate_hz != old.control.rate_hz:
+            raise ConfigError("oscillator.n and control.rate_hz need a restart")
+        self.law.set_params(new)
+        self.safety.set_params(new.safety)
+        self._params = new
+        a, b = _flatten(old.model_dump()), _flatten(new.model_dump())
+        for key, value in b.items():
+            if a.get(key) != value:
+                self._log(key, a.get(key), value, source)
+        if self._recorder is not None and hasattr(self._recorder, "set_params"):
+            self._recorder.set_params(new)
+
+    def _assistance_off(self, source: str) -> None:
+        patch = {"assistance": dict.fromkeys(self.leg_order, False)}
+        self._apply_params(apply_patch(self._params, patch, running=True), source)
+
+    def _log(self, key: str, old: Any, new: Any, source: str) -> None:
+        change = ParamChange(self.t, time.time(), key, old, new, source)
+        self._changes.append(change)
+        rec = self._recorder
+        if rec is not None and hasattr(rec, "log_change"):
+            rec.log_change(change)
+
+    # ---- recording ----
+    def _open_recording(self, path: Path, meta: dict[str, Any]) -> None:
+        from controller.recording import Recorder
+
+        self._close_recording()
+        self._recorder = Recorder(path, self.record_columns, self._params, meta)
+        self._recording_path = path
+
+    def _close_recording(self) -> Path | None:
+        rec, path = self._recorder, self._recording_path
+        self._recorder = None
+        self._recording_path = None
+        if rec is not None:
+            rec.close()
+        return path
+
+    def _shutdown(self) -> None:
+        """Zero torque out, drives disabled, recording closed; safe to call twice."""
+        self._tau_out = dict.fromkeys(self.joint_names, 0.0)
+        if self._brought_up:
+            with contextlib.suppress(Exception):
+                self.network.cycle(self._tau_out)
+            with contextlib.suppress(Exception):
+                self.network.disable_all()
+        with contextlib.suppress(Exception):
+            self._close_recording()
+        self._stopped = True

@@ -1,0 +1,146 @@
+"""The simulated exoskeleton: one JointPlant + Human per joint, behind simulated drives.
+
+`SimulatedExoskeleton` builds, per present joint of the config, the plant
+(controller/plant.py) and the user (controller/human.py) for a named scenario, and the
+SimulatedDrive nodes (controller/canopen/sim_drive.py) that speak CANopen for them on a
+python-can `virtual` bus; the master is the same DriveNetwork that runs real drives.
+`PlantNetwork` is the same plants without CAN (feedback straight from the plant): the
+baseline that shows what the CAN layer costs (bench/bench_run.py).
+
+Scenarios (`exoassist run --scenario`):
+- walk, speed-change, stop-go, stand, asymmetric: controller/gait.py's named gaits; the
+  user walks the link along them through the cuff
+- pendulum: the user holds the link 20° beyond its eccentric equilibrium and lets go at
+  0.5 s; the link should swing and settle at `sim.com_angle`
+  (see DRIVE_MODES for running it passive, transparent or stiff)
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from controller.config import JointParams, Params
+from controller.gait import SCENARIOS as GAIT_SCENARIOS
+from controller.gait import scenario as gait_scenario
+from controller.human import Human
+from controller.plant import JointPlant
+
+PENDULUM_DEFLECTION = math.radians(20.0)
+PENDULUM_RELEASE_S = 0.5
+SCENARIOS = (*GAIT_SCENARIOS, "pendulum")
+
+# How the drive takes part (`exoassist run --drive`):
+#   config       as configured (transparency, and assistance per leg)
+#   passive      zero torque: the drive is backdriven through the gear, as if disabled
+#   transparent  transparency only, assistance off
+#   assist       transparency + assistance on both legs
+#   stiff        (sim only) the motor shaft held: a non-backdrivable drive; the link
+#                moves within the backlash only
+DRIVE_MODES = ("config", "passive", "transparent", "assist", "stiff")
+
+
+def drive_mode_patch(mode: str) -> dict[str, Any]:
+    """The parameter patch that puts the controller into a drive mode."""
+    if mode not in DRIVE_MODES:
+        raise ValueError(f"unknown drive mode {mode!r}; known: {', '.join(DRIVE_MODES)}")
+    if mode in ("passive", "stiff"):
+        return {"transparency": {"enabled": False}, "assistance": {"right": False, "left": False}}
+    if mode == "transparent":
+        return {"transparency": {"enabled": True}, "assistance": {"right": False, "left": False}}
+    if mode == "assist":
+        return {"transparency": {"enabled": True}, "assistance": {"right": True, "left": True}}
+    return {}
+
+
+@dataclass
+class SimJoint:
+    joint: JointParams
+    plant: JointPlant
+    human: Human
+
+
+def build_joints(
+    params: Params, scenario: str, duration: float, drive_mode: str = "config"
+) -> dict[str, SimJoint]:
+    """Plant + human per present joint for `scenario` lasting `duration` s."""
+    if scenario not in SCENARIOS:
+        raise ValueError(f"unknown scenario {scenario!r}; known: {', '.join(SCENARIOS)}")
+    sim = params.sim
+    rate = params.control.rate_hz
+    out: dict[str, SimJoint] = {}
+    spec = None
+    if scenario != "pendulum":
+        # a little longer than the run, so the reference never runs out mid-cycle
+        spec = gait_scenario(scenario, duration + 1.0, seed=sim.seed)
+    for j in params.hardware.joints:
+        if not j.present:
+            continue
+        if scenario == "pendulum":
+            q0 = sim.com_angle + PENDULUM_DEFLECTION
+            human = Human.holding(sim, q0, release_at=PENDULUM_RELEASE_S)
+        elif j.role == "hip" and spec is not None:
+            human = Human.walking(sim, spec, j.side, rate)
+            q0 = human.target(0.0)[0]
+        else:  # knees: the synthetic gait is hip-only; the user keeps the knee still
+            q0 = 0.0
+            human = Human.holding(sim, q0)
+        plant = JointPlant(sim, j.gear_ratio, human, q0=q0)
+        plant.motor_locked = drive_mode == "stiff"
+        out[j.name] = SimJoint(j, plant, human)
+    return out
+
+
+def interaction_by_leg(joints: dict[str, SimJoint]) -> dict[str, float]:
+    """The user's cuff torque at each hip (Nm), from the last step."""
+    return {
+        sj.joint.side: sj.plant.interaction_torque
+        for sj in joints.values()
+        if sj.joint.role == "hip"
+    }
+
+
+@dataclass(slots=True)
+class PlantFeedback:
+    """The fields of the drive layer's JointFeedback, read straight off the plant."""
+
+    q: float
+    q_motor: float
+    torque_actual: float
+    statusword: int = 0x1237  # Operation enabled, voltage enabled, remote, target reached
+    state: str = "Operation enabled"
+    fresh: bool = True
+
+
+class PlantNetwork:
+    """The plants without CAN: cycle() steps each plant one period with the torque and
+    returns exact angles. Only for measuring what the CAN layer costs."""
+
+    def __init__(self, params: Params, joints: dict[str, SimJoint]) -> None:
+        self.joints = joints
+        self.dt = 1.0 / params.control.rate_hz
+
+    def bring_up(self) -> None:
+        pass
+
+    def cycle(self, torques: dict[str, float]) -> dict[str, PlantFeedback]:
+        out = {}
+        dt = self.dt
+        for name, sj in self.joints.items():
+            pl = sj.plant
+            pl.step(torques.get(name, 0.0), dt)
+            out[name] = PlantFeedback(pl.output_angle, pl.motor_output_angle, pl.torque_actual)
+        return out
+
+    def events(self) -> list[Any]:
+        return []
+
+    def disable_all(self) -> None:
+        pass
+
+    def fault_reset(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
