@@ -11,6 +11,8 @@ exoskeleton along (the transparency measure, SPEC section 5 `interaction_rms`).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from controller.config import SimParams
@@ -27,6 +29,7 @@ class Human:
         stiffness: float,
         damping: float,
         release_at: float | None = None,
+        repeat: bool = False,
     ) -> None:
         q_ref = np.asarray(q_ref, dtype=float)
         if q_ref.ndim != 1 or len(q_ref) == 0 or not np.all(np.isfinite(q_ref)):
@@ -37,6 +40,10 @@ class Human:
         self.stiffness = stiffness
         self.damping = damping
         self.release_at = release_at
+        # repeat: start over at the end (for open-ended runs: a gait that starts and
+        # ends standing, such as stop-go, repeats without a jump)
+        self.repeat = repeat
+        self.period = len(self._q) * dt
 
     @classmethod
     def holding(cls, sim: SimParams, angle: float, release_at: float | None = None) -> Human:
@@ -44,15 +51,20 @@ class Human:
         return cls(np.array([angle]), 1.0, sim.human_stiffness, sim.human_damping, release_at)
 
     @classmethod
-    def walking(cls, sim: SimParams, spec: GaitSpec, leg: str, rate_hz: float) -> Human:
+    def walking(
+        cls, sim: SimParams, spec: GaitSpec, leg: str, rate_hz: float, repeat: bool = False
+    ) -> Human:
         """Walks the link along the noise-free synthetic gait of `leg`."""
         trace = synthesize(spec, rate_hz)
-        return cls(trace.q_true[leg], 1.0 / rate_hz, sim.human_stiffness, sim.human_damping)
+        q = trace.q_true[leg]
+        return cls(q, 1.0 / rate_hz, sim.human_stiffness, sim.human_damping, repeat=repeat)
 
     def target(self, t: float) -> tuple[float, float, float, float]:
         """(q_ref, dq_ref, k_h, d_h) at time t; after the release the cuff is slack."""
         if self.release_at is not None and t >= self.release_at:
             return 0.0, 0.0, 0.0, 0.0
+        if self.repeat:
+            t = math.fmod(t, self.period)
         k = int(t / self.dt + 1e-9)
         last = len(self._q) - 1
         if k >= last:

@@ -30,6 +30,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -38,8 +39,9 @@ import numpy as np
 from controller.config import ConfigError, Params, apply_patch
 from controller.interface import Mode, ParamChange
 from controller.law import ControlLaw, JointOutput
+from controller.recording import RecordingWriter, columns, leg_signals
 from controller.safety import SafetySupervisor
-from controller.telemetry import EXTRA_SIGNALS, TelemetryRing, leg_columns
+from controller.telemetry import EXTRA_SIGNALS, TelemetryRing
 
 STATS_WINDOW = 65536  # cycles of period error kept for the percentiles (~65 s at 1 kHz)
 APPLY_TIMEOUT_S = 2.0  # how long update_params() waits for the loop to take a change
@@ -134,10 +136,12 @@ class ControlLoop:
         *,
         interaction: Callable[[], dict[str, float]] | None = None,
         telemetry_capacity: int = 8192,
+        on_close: Callable[[], None] | None = None,
     ) -> None:
         self._params = params
         self.network = network
         self._interaction = interaction  # sim only: the human's cuff torque per leg
+        self._on_close = on_close  # releases the hardware (bus, simulator)
         self.dt = 1.0 / params.control.rate_hz
         self.joints = [j for j in params.hardware.joints if j.present]
         self.joint_names = [j.name for j in self.joints]
@@ -148,9 +152,8 @@ class ControlLoop:
             params.safety, self.joint_names, {j.node_id: j.name for j in self.joints}
         )
         self.n_osc = params.oscillator.n
-        self.leg_cols = leg_columns(self.n_osc)
-        cols = ["t"] + [f"{c}_{leg}" for leg in self.leg_order for c in self.leg_cols]
-        self.record_columns = list(cols)
+        self.leg_cols = leg_signals(self.n_osc)
+        cols = columns(self.n_osc, self.leg_order)
         self.telemetry_ring = TelemetryRing([*cols, *EXTRA_SIGNALS], telemetry_capacity)
         self.stats = LoopStats()
         self.cycles = 0
@@ -163,7 +166,8 @@ class ControlLoop:
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._brought_up = False
-        self._recorder: Any = None
+        self._recorder: RecordingWriter | None = None
+        self._faults_logged = 0
         self._recording_path: Path | None = None
         self._period_err_us = 0.0
         self._stopped = True
@@ -291,9 +295,13 @@ class ControlLoop:
         self._shutdown()
 
     def close(self) -> None:
+        """stop(), then release the drives and the hardware."""
         self.stop()
         with contextlib.suppress(Exception):
             self.network.close()
+        if self._on_close is not None:
+            on_close, self._on_close = self._on_close, None
+            on_close()
 
     def run_for(self, duration: float, realtime: bool = False) -> int:
         """Cycle in the calling thread for `duration` s of controller time; returns the
@@ -416,25 +424,31 @@ class ControlLoop:
             a = self._params.assistance
             if any(getattr(a, s) for s in self.leg_order):
                 self._assistance_off("safety")
+        tripped = safety.tripped
+        for name, o in outputs.items():
+            # what is recorded is what goes out: the gated torque, assistance as applied
+            if gated[name] != o.tau or (tripped and o.assist):
+                outputs[name] = replace(o, tau=gated[name], assist=o.assist and not tripped)
         self._tau_out = gated
         self._outputs = outputs
-        self._write_row(t, outputs, gated)
+        if len(safety.history) != self._faults_logged:
+            self._log_faults()
+        self._write_row(t, outputs)
         self.cycles += 1
         return blocked
 
-    def _write_row(self, t: float, outputs: dict[str, JointOutput], gated: dict[str, float]):
+    def _write_row(self, t: float, outputs: dict[str, JointOutput]) -> None:
         row: list[float] = [t]
-        tripped = self.safety.tripped
+        by_leg = {}
         for leg in self.leg_order:
-            name = self.legs[leg]
-            o = outputs[name]
-            assist = o.assist and not tripped
+            o = outputs[self.legs[leg]]
+            by_leg[leg] = o
             row += [o.q, o.q_motor, o.qhat, o.qpred, o.p, o.w, o.omega]
             row += o.alpha if o.alpha else [0.0] * (self.n_osc + 1)
-            row += [o.tau_t, o.tau_a, gated[name], 1.0 if assist else 0.0]
+            row += [o.tau_t, o.tau_a, o.tau, 1.0 if o.assist else 0.0]
         rec = self._recorder
         if rec is not None:
-            rec.write_row(row)
+            rec.append(t, by_leg)
         inter = self._interaction() if self._interaction is not None else {}
         row.append(inter.get("right", 0.0))
         row.append(inter.get("left", 0.0))
@@ -501,8 +515,6 @@ class ControlLoop:
         for key, value in b.items():
             if a.get(key) != value:
                 self._log(key, a.get(key), value, source)
-        if self._recorder is not None and hasattr(self._recorder, "set_params"):
-            self._recorder.set_params(new)
 
     def _assistance_off(self, source: str) -> None:
         patch = {"assistance": dict.fromkeys(self.leg_order, False)}
@@ -512,15 +524,23 @@ class ControlLoop:
         change = ParamChange(self.t, time.time(), key, old, new, source)
         self._changes.append(change)
         rec = self._recorder
-        if rec is not None and hasattr(rec, "log_change"):
-            rec.log_change(change)
+        if rec is not None:
+            rec.log_change(change.t, key, old, new, source, change.wall)
+
+    def _log_faults(self) -> None:
+        rec = self._recorder
+        for f in self.safety.history[self._faults_logged :]:
+            if rec is not None:
+                rec.log_fault(f.t, f.kind, f.reason)
+        self._faults_logged = len(self.safety.history)
 
     # ---- recording ----
     def _open_recording(self, path: Path, meta: dict[str, Any]) -> None:
-        from controller.recording import Recorder
-
         self._close_recording()
-        self._recorder = Recorder(path, self.record_columns, self._params, meta)
+        body = {"config": self._params.model_dump(mode="json"), **meta}
+        self._recorder = RecordingWriter(
+            path, self.n_osc, self.leg_order, body, background=True, flush_interval=0.5
+        )
         self._recording_path = path
 
     def _close_recording(self) -> Path | None:

@@ -62,9 +62,14 @@ class SimJoint:
 
 
 def build_joints(
-    params: Params, scenario: str, duration: float, drive_mode: str = "config"
+    params: Params,
+    scenario: str,
+    duration: float,
+    drive_mode: str = "config",
+    repeat: bool = False,
 ) -> dict[str, SimJoint]:
-    """Plant + human per present joint for `scenario` lasting `duration` s."""
+    """Plant + human per present joint for `scenario` lasting `duration` s (`repeat`:
+    the gait starts over after `duration`, for open-ended runs such as `serve`)."""
     if scenario not in SCENARIOS:
         raise ValueError(f"unknown scenario {scenario!r}; known: {', '.join(SCENARIOS)}")
     sim = params.sim
@@ -73,7 +78,7 @@ def build_joints(
     spec = None
     if scenario != "pendulum":
         # a little longer than the run, so the reference never runs out mid-cycle
-        spec = gait_scenario(scenario, duration + 1.0, seed=sim.seed)
+        spec = gait_scenario(scenario, duration + (0.0 if repeat else 1.0), seed=sim.seed)
     for j in params.hardware.joints:
         if not j.present:
             continue
@@ -81,7 +86,7 @@ def build_joints(
             q0 = sim.com_angle + PENDULUM_DEFLECTION
             human = Human.holding(sim, q0, release_at=PENDULUM_RELEASE_S)
         elif j.role == "hip" and spec is not None:
-            human = Human.walking(sim, spec, j.side, rate)
+            human = Human.walking(sim, spec, j.side, rate, repeat=repeat)
             q0 = human.target(0.0)[0]
         else:  # knees: the synthetic gait is hip-only; the user keeps the knee still
             q0 = 0.0

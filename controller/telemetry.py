@@ -1,7 +1,7 @@
 """A fixed-size ring of per-cycle signals, written by the loop, read by the web side.
 
-One row per control cycle: `t`, then per leg the recording's columns (SPEC section 5,
-`q_right`, ..., `assist_left`), then a few loop signals. Rows are numbered by a sequence
+One row per control cycle: the recording's columns (controller/recording.py `columns()`:
+`t`, `q_right`, ..., `assist_left`), then EXTRA_SIGNALS. Rows are numbered by a sequence
 number that only grows, so a reader asks for "everything after n" and learns how much
 it missed if it fell more than `capacity` rows behind. The writer copies one list of
 floats per cycle under a lock; readers copy out under the same lock.
@@ -14,14 +14,9 @@ from typing import Any
 
 import numpy as np
 
-LEG_SIGNALS = ("q", "q_motor", "qhat", "qpred", "p", "w", "omega")
-LEG_TORQUES = ("tau_t", "tau_a", "tau", "assist")
+# After the recording's columns: the user's cuff torque per leg (sim only, else 0) and
+# the cycle's period error.
 EXTRA_SIGNALS = ("interaction_right", "interaction_left", "period_error_us")
-
-
-def leg_columns(n_osc: int) -> list[str]:
-    """Per-leg column names without the suffix: q ... omega, alpha0..alphaN, tau_t ... assist."""
-    return [*LEG_SIGNALS, *(f"alpha{i}" for i in range(n_osc + 1)), *LEG_TORQUES]
 
 
 class TelemetryRing:
