@@ -119,7 +119,7 @@ def sidecar_path(csv_path: str | Path) -> Path:
 
 _U = np.uint32
 _Z = _U(48)
-_LIMIT = 1e13  # |x| * 1e9 below this fits the fixed layout: 4 integer digits
+_LIMIT = 9999.9999999995  # |x| below this fits the fixed layout: 4 integer digits
 
 
 def _digits(x: np.ndarray, count: int) -> list[np.ndarray]:
@@ -142,18 +142,16 @@ def _format_fixed(a: np.ndarray, flags: np.ndarray) -> bytes:
     Requires finite values with |x| < 1e4 (the caller checks).
     """
     nrow, ncol = a.shape
-    m = np.rint(np.abs(a) * 1e9)
-    ipart = np.floor(m * 1e-9)
-    frac = (m - ipart * 1e9).astype(np.int64)  # exact: integers below 2**53
-    over = frac >= 1_000_000_000
-    ipart += over
-    frac -= over * 1_000_000_000
-    under = frac < 0
-    ipart -= under
-    frac += under * 1_000_000_000
+    absa = np.abs(a)
+    ipart = np.floor(absa)
+    # the fraction is exact in float64, so only frac * 1e9 rounds (error ~1e-7 of a unit)
+    frac = np.rint((absa - ipart) * 1e9)
+    carry = frac >= 1e9
+    ipart += carry
+    frac -= carry * 1e9
     ip = ipart.astype(_U)
     fp = frac.astype(_U)
-    neg = (a < 0) & (m > 0)  # no "-0.000000000"
+    neg = (a < 0) & ((ipart > 0) | (frac > 0))  # no "-0.000000000"
     i4, i3, i2, i1 = _digits(ip, 4)
     d = _digits(fp, 9)
     words = np.empty((nrow, ncol, 4), _U)
@@ -192,7 +190,8 @@ def _format_general(a: np.ndarray, flags: np.ndarray) -> bytes:
             elif is_flag:
                 cells.append("1" if x != 0 else "0")
             else:
-                cells.append(f"{x:.9f}")
+                text = f"{x:.9f}"
+                cells.append(text[1:] if text == "-0.000000000" else text)
         out.write(",".join(cells))
         out.write("\n")
     return out.getvalue().encode()
@@ -209,7 +208,7 @@ def format_rows(a: np.ndarray, flags: Sequence[bool] | np.ndarray) -> bytes:
     parts = []
     for k in range(0, a.shape[0], _BLOCK_ROWS):
         block = a[k : k + _BLOCK_ROWS]
-        if np.isfinite(block).all() and (np.abs(block) * 1e9 < _LIMIT).all():
+        if np.isfinite(block).all() and (np.abs(block) < _LIMIT).all():
             parts.append(_format_fixed(block, flags_arr))
         else:
             parts.append(_format_general(block, flags_arr))

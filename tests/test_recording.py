@@ -1,0 +1,244 @@
+"""The recording format: columns, CSV text, the writer (streaming and atomic), the reader."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from controller.config import Params
+from controller.law import ControlLaw, JointOutput
+from controller.recording import (
+    RecordingError,
+    RecordingWriter,
+    columns,
+    format_rows,
+    parse_columns,
+    read_recording,
+    sidecar_path,
+)
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_columns_follow_spec_section_5():
+    leg = [
+        "q", "q_motor", "qhat", "qpred", "p", "w", "omega",
+        "alpha0", "alpha1", "alpha2", "alpha3", "alpha4",
+        "tau_t", "tau_a", "tau", "assist",
+    ]  # fmt: skip
+    assert columns(4) == ["t"] + [f"{s}_right" for s in leg] + [f"{s}_left" for s in leg]
+    # legs always in the product's order, one leg alone, N = 1
+    assert columns(4, ["left", "right"]) == columns(4)
+    assert columns(1, ["left"]) == ["t"] + [
+        f"{s}_left"
+        for s in [
+            "q",
+            "q_motor",
+            "qhat",
+            "qpred",
+            "p",
+            "w",
+            "omega",
+            "alpha0",
+            "alpha1",
+            "tau_t",
+            "tau_a",
+            "tau",
+            "assist",
+        ]
+    ]
+    assert parse_columns(columns(3, ["right"])) == (3, ["right"])
+    with pytest.raises(ValueError, match="unknown leg"):
+        columns(4, ["middle"])
+    with pytest.raises(RecordingError, match="missing alpha4_left"):
+        parse_columns([c for c in columns(4) if c != "alpha4_left"])
+
+
+def test_format_rows_matches_python_fixed_point_text():
+    rng = np.random.default_rng(3)
+    a = rng.normal(0.0, 1.0, (3000, 6)) * np.array([1e-4, 0.1, 1.0, 10.0, 300.0, 2000.0])
+    a = a[np.all(np.abs(a) < 1e4, axis=1)]  # beyond: %.9g (below)
+    a = a[np.all(np.abs(a) >= 5e-10, axis=1)]  # f-strings write "-0.000000000" for tiny < 0
+    text = format_rows(a, [False] * 6)
+    expected = "".join(",".join(f"{x:.9f}" for x in row) + "\n" for row in a.tolist())
+    assert text.decode() == expected
+    # flags as 0/1, the slow path for what the fixed layout cannot hold
+    b = np.array([[0.25, 1.0], [-0.0, 0.0], [math.nan, 1.0], [-12345.5, 0.0], [math.inf, 1.0]])
+    assert format_rows(b, [False, True]).decode().splitlines() == [
+        "0.250000000,1",
+        "0.000000000,0",
+        "nan,1",
+        "-12345.5,0",
+        "inf,1",
+    ]
+
+
+def _outputs(n_cycles: int, params: Params) -> list[tuple[float, dict[str, JointOutput]]]:
+    law = ControlLaw(params)
+    dt = 1.0 / params.control.rate_hz
+    out = []
+    for k in range(n_cycles):
+        t = k * dt
+        q = {"hip_right": 0.3 * math.sin(5.3 * t), "hip_left": 0.3 * math.sin(5.3 * t + 3.1)}
+        qm = {name: v - 0.004 for name, v in q.items()}
+        res = law.step(q, qm)
+        out.append((t, {"right": res["hip_right"], "left": res["hip_left"]}))
+    return out
+
+
+def test_writer_round_trip_with_sidecar(tmp_path):
+    params = Params()
+    cycles = _outputs(2500, params)
+    path = tmp_path / "rec.csv"
+    with RecordingWriter(path, 4, ["right", "left"], {"config": params, "subject": "S01"}) as rec:
+        for k, (t, outs) in enumerate(cycles):
+            rec.append(t, outs)
+            if k % 700 == 0:
+                rec.flush()
+            if k == 1200:
+                rec.log_change(t, "assistance.k_a", 0.7, 0.9, "api")
+        rec.log_fault(2.4, "estop", "e-stop pressed")
+    data, meta = read_recording(path)
+    assert list(data) == columns(4)
+    assert len(data["t"]) == 2500
+    for leg in ("right", "left"):
+        for name in ("q", "q_motor", "qhat", "qpred", "p", "w", "omega", "tau_t", "tau_a", "tau"):
+            expected = np.array([getattr(outs[leg], name) for _, outs in cycles])
+            assert np.max(np.abs(data[f"{name}_{leg}"] - expected)) <= 5.1e-10, (leg, name)
+        for i in range(5):
+            expected = np.array([outs[leg].alpha[i] for _, outs in cycles])
+            assert np.max(np.abs(data[f"alpha{i}_{leg}"] - expected)) <= 5.1e-10
+        assist = np.array([outs[leg].assist for _, outs in cycles], dtype=float)
+        assert np.array_equal(data[f"assist_{leg}"], assist)
+    assert meta["complete"] is True and meta["rows"] == 2500
+    assert meta["subject"] == "S01"
+    assert meta["config"]["assistance"]["k_a"] == 0.7
+    assert meta["columns"] == columns(4)
+    assert meta["changes"] == [
+        {
+            "t": cycles[1200][0],
+            "wall": meta["changes"][0]["wall"],
+            "key": "assistance.k_a",
+            "old": 0.7,
+            "new": 0.9,
+            "source": "api",
+        }
+    ]
+    assert meta["faults"][0]["kind"] == "estop"
+    assert meta["start_time"].endswith("+00:00")
+    assert meta["software_version"]
+    assert json.loads(sidecar_path(path).read_text()) == meta | {"n": 4, "legs": meta["legs"]}
+
+
+def test_write_block_and_single_leg(tmp_path):
+    cols = columns(2, ["left"])
+    n = 10
+    arrays = {c: np.linspace(0.0, 1.0, n) + k for k, c in enumerate(cols)}
+    arrays["t"] = np.arange(n) * 0.002
+    arrays["assist_left"] = np.array([0, 1] * 5, dtype=float)
+    path = tmp_path / "left.csv"
+    with RecordingWriter(path, 2, ["left"], atomic=True) as rec:
+        assert rec.write_block(arrays) == n
+    data, meta = read_recording(path)
+    assert meta["legs"] == ["left"] and meta["n"] == 2
+    for c in cols:
+        assert np.allclose(data[c], arrays[c], atol=5.1e-10)
+    with pytest.raises(ValueError, match="missing columns alpha2_left"):
+        RecordingWriter(tmp_path / "x.csv", 2, ["left"], atomic=True).write_block(
+            {c: v for c, v in arrays.items() if c != "alpha2_left"}
+        )
+
+
+def test_atomic_writer_leaves_nothing_on_error(tmp_path):
+    path = tmp_path / "out.csv"
+    with pytest.raises(RuntimeError, match="boom"):  # noqa: SIM117
+        with RecordingWriter(path, 4, atomic=True) as rec:
+            rec.write_block(np.zeros((5, len(columns(4)))))
+            raise RuntimeError("boom")
+    assert list(tmp_path.iterdir()) == []
+    rec = RecordingWriter(path, 4, atomic=True)
+    rec.write_block(np.zeros((5, len(columns(4)))))
+    assert not path.exists()  # not visible until closed
+    rec.abort()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_streaming_recording_survives_sigkill(tmp_path):
+    """A killed recorder leaves a readable CSV up to its last flush (< 1 s ago)."""
+    path = tmp_path / "killed.csv"
+    child = textwrap.dedent(
+        f"""
+        import sys, time
+        sys.path.insert(0, {str(ROOT)!r})
+        from controller.law import JointOutput
+        from controller.recording import RecordingWriter
+        rec = RecordingWriter({str(path)!r}, 1, ["right"], {{"subject": "k"}},
+                              background=True, flush_interval=0.2)
+        t0 = time.monotonic()
+        k = 0
+        while True:
+            t = time.monotonic() - t0
+            o = JointOutput(0.1, 0.1, 0.09, 0.11, 0.01, 0.5, 5.3, (0.0, 0.2), 0.0, 0.1, 0.05, True)
+            rec.append(t, {{"right": o}})
+            k += 1
+            if k == 50:
+                print("running", flush=True)
+            time.sleep(0.001)
+        """
+    )
+    proc = subprocess.Popen([sys.executable, "-c", child], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None and proc.stdout.readline().strip() == "running"
+        time.sleep(1.5)
+        killed_after = 1.5
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == -signal.SIGKILL
+    data, meta = read_recording(path)
+    assert meta["complete"] is False and meta["subject"] == "k"
+    t = data["t"]
+    assert len(t) > 100
+    assert t[-1] >= killed_after - 1.0  # at most a second lost
+    assert np.all(np.diff(t) > 0)
+    assert np.all(data["assist_right"] == 1.0) and np.all(data["alpha1_right"] == 0.2)
+    assert path.read_bytes().endswith(b"\n")  # whole lines only
+
+
+def test_reader_rejects_bad_files_and_drops_partial_last_line(tmp_path):
+    header = ",".join(columns(1, ["right"]))
+    row = "0.0,0.1,0.1,0.1,0.1,0.0,0.5,5.3,0.0,0.2,0.0,0.1,0.1,1"
+    row2 = "0.001" + row[3:]
+    p = tmp_path / "r.csv"
+    p.write_text(f"{header}\n{row}\n{row2}\n0.002,0.1,0.")  # killed mid-line, no sidecar
+    data, _ = read_recording(p)
+    assert len(data["t"]) == 2
+    cases = {
+        "": "empty file",
+        "t,x\n1,2\n": "q_right and/or q_left",
+        f"{header}\n{row}\n{row}\n": "not strictly increasing at line 3",
+        f"{header}\n{row.replace('5.3', 'abc')}\n": "line 2, column omega_right: 'abc' is not",
+        f"{header}\n{row.replace(',5.3', ',')}\n": "line 2, column omega_right: an empty cell",
+        f"{header}\n{row[:-2]}\n": "line 2: 13 cells, the header has 14",
+        f"{header}\n{row[:-1]}7\n": "assist_right must be 0 or 1",
+    }
+    for k, (text, message) in enumerate(cases.items()):
+        bad = tmp_path / f"bad{k}.csv"
+        bad.write_text(text)
+        with pytest.raises(RecordingError, match=message):
+            read_recording(bad)
+    with pytest.raises(RecordingError, match="file not found"):
+        read_recording(tmp_path / "missing.csv")
+    os.remove(p)
