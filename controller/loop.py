@@ -303,20 +303,28 @@ class ControlLoop:
             on_close, self._on_close = self._on_close, None
             on_close()
 
-    def run_for(self, duration: float, realtime: bool = False) -> int:
+    def run_for(
+        self,
+        duration: float,
+        realtime: bool = False,
+        on_cycle: Callable[[int], None] | None = None,
+    ) -> int:
         """Cycle in the calling thread for `duration` s of controller time; returns the
-        number of cycles run. Disables the drives on any exception (the caller decides
-        when to close)."""
+        number of cycles run. `realtime` paces the cycles by the clock (else as fast as
+        the machine allows); `on_cycle(k)` runs after every cycle, inside the timing.
+        Disables the drives on any exception (the caller decides when to close)."""
         self.bring_up()
         n = round(duration / self.dt)
         self._active = True
         self._stopped = False
         try:
             if realtime:
-                self._paced(lambda k: k < n)
+                self._paced(lambda k: k < n, on_cycle)
             else:
-                for _ in range(n):
+                for k in range(n):
                     self._cycle(late=False)
+                    if on_cycle is not None:
+                        on_cycle(k)
         except BaseException:
             self._shutdown()
             raise
@@ -337,7 +345,9 @@ class ControlLoop:
             self._active = False
             self._fail_pending()
 
-    def _paced(self, keep_going: Callable[[int], bool]) -> None:
+    def _paced(
+        self, keep_going: Callable[[int], bool], on_cycle: Callable[[int], None] | None = None
+    ) -> None:
         period = round(1e9 / self._params.control.rate_hz)
         clock = time.perf_counter_ns
         sleep = time.sleep
@@ -362,6 +372,8 @@ class ControlLoop:
             late = late_ns > late_thr
             self._period_err_us = err_us
             blocked = self._cycle(late=late)
+            if on_cycle is not None:
+                on_cycle(k)
             end = clock()
             if prev_start:
                 self.stats.add(err_us, late_ns / 1000.0, (end - start) / 1000.0, late)

@@ -1,0 +1,198 @@
+"""`exoassist run`: the controller headless against the simulator (or real drives).
+
+    exoassist run --duration S [--scenario NAME] [--drive MODE] [--realtime]
+                  [--record OUT.csv] [--metrics OUT.json]
+
+The loop runs in the calling thread (SPEC section 4), so a tool in the same process can
+share the `virtual` bus. Without --realtime the cycles follow each other as fast as the
+machine allows (SYNC-driven: the result is the same); with it they are paced at
+control.rate_hz. Scenarios: controller/sim.py SCENARIOS; drive modes: DRIVE_MODES
+(passive, transparent, assist, stiff, or config: as configured). The transparency check
+of the paper is `--scenario pendulum` with `--drive passive|transparent|stiff`; the
+objective measure is `interaction_rms` of `--scenario walk` under passive, transparent
+and assist (docs/control-loop.md). Exit 0 on success, 1 if any fault occurred.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from controller.config import ConfigError, Params, apply_patch
+from controller.loop import ControlLoop
+from controller.metrics import leg_metrics
+from controller.recording import write_json_atomic
+from controller.sim import DRIVE_MODES, SCENARIOS, drive_mode_patch
+
+DRAIN_EVERY = 500  # cycles between copies out of the telemetry ring (it holds 8192)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--duration", type=float, required=True, help="seconds of control")
+    parser.add_argument("--scenario", choices=SCENARIOS, default="walk")
+    parser.add_argument(
+        "--drive", choices=DRIVE_MODES, default="config",
+        help="passive (zero torque), transparent, assist, stiff (sim: motor held), config",
+    )  # fmt: skip
+    parser.add_argument("--realtime", action="store_true", help="pace SYNC by the clock")
+    parser.add_argument("--record", type=Path, default=None, metavar="OUT.csv")
+    parser.add_argument("--metrics", type=Path, default=None, metavar="OUT.json")
+    parser.add_argument("--subject", default=None, help="subject name for the recording")
+
+
+class RunCollector:
+    """Copies the signals the metrics need out of the loop's telemetry ring."""
+
+    def __init__(self, loop: ControlLoop) -> None:
+        self.loop = loop
+        ring = loop.telemetry_ring
+        self.names = ["t", "interaction_right", "interaction_left"]
+        for leg in loop.leg_order:
+            self.names += [f"{c}_{leg}" for c in ("q", "qhat", "qpred", "w", "omega", "tau")]
+        self.idx = [ring.index[n] for n in self.names if n in ring.index]
+        self.names = [n for n in self.names if n in ring.index]
+        self.chunks: list[np.ndarray] = []
+        self.seq = ring.seq
+        self.lost = 0
+
+    def drain(self, _k: int = 0) -> None:
+        rows, self.seq, lost = self.loop.telemetry_ring.since(self.seq)
+        self.lost += lost
+        if len(rows):
+            self.chunks.append(rows[:, self.idx])
+
+    def on_cycle(self, k: int) -> None:
+        if k % DRAIN_EVERY == DRAIN_EVERY - 1:
+            self.drain()
+
+    def columns(self) -> dict[str, np.ndarray]:
+        data = np.concatenate(self.chunks) if self.chunks else np.zeros((0, len(self.names)))
+        return {n: data[:, i] for i, n in enumerate(self.names)}
+
+
+def _finite_or_none(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def compute_metrics(loop: ControlLoop, cols: dict[str, np.ndarray]) -> dict[str, Any]:
+    """The metrics JSON of SPEC section 5 for `run`."""
+    horizon = loop.params().assistance.horizon
+    t = cols["t"]
+    legs = {}
+    taus = []
+    for leg in loop.leg_order:
+        legs[leg] = leg_metrics(
+            t, cols[f"q_{leg}"], cols[f"qhat_{leg}"], cols[f"qpred_{leg}"],
+            cols[f"w_{leg}"], cols[f"omega_{leg}"], horizon,
+        )  # fmt: skip
+        taus.append(cols[f"tau_{leg}"])
+    inter = np.concatenate([cols["interaction_right"], cols["interaction_left"]])
+    max_abs_tau = float(np.max(np.abs(np.concatenate(taus)))) if taus and len(t) else 0.0
+    return {
+        "legs": legs,
+        "max_abs_tau": max_abs_tau,
+        "interaction_rms": _finite_or_none(float(np.sqrt(np.mean(inter**2)))) if len(t) else None,
+        "interaction_rms_by_leg": {
+            leg: _finite_or_none(float(np.sqrt(np.mean(cols[f"interaction_{leg}"] ** 2))))
+            for leg in loop.leg_order
+            if len(t)
+        },
+        "loop": loop.loop_stats(),
+        "faults": loop.faults,
+        "samples": len(t),
+    }
+
+
+class _Interrupted(BaseException):
+    """SIGTERM, delivered as an exception so that every `finally` runs."""
+
+
+def run(args: argparse.Namespace, params: Params) -> int:
+    if not (args.duration > 0 and math.isfinite(args.duration)):
+        raise ConfigError("--duration must be a positive number of seconds")
+    if args.drive == "stiff" and params.hardware.kind != "sim":
+        raise ConfigError("--drive stiff holds the simulated motor: it needs --hardware sim")
+    for path in (args.record, args.metrics):
+        if path is not None and not path.parent.is_dir():
+            raise ConfigError(f"folder does not exist: {path.parent}")
+    params = apply_patch(params, drive_mode_patch(args.drive))
+
+    from controller.hardware import build_controller
+
+    loop, _hw = build_controller(
+        params, scenario=args.scenario, duration=args.duration, drive_mode=args.drive
+    )
+    collector = RunCollector(loop)
+    old_term = signal.getsignal(signal.SIGTERM)
+    in_main = _in_main_thread()
+
+    def _on_term(signum: int, frame: object) -> None:
+        raise _Interrupted()
+
+    if in_main:
+        signal.signal(signal.SIGTERM, _on_term)
+    interrupted = False
+    try:
+        loop.bring_up()
+        if args.record is not None:
+            meta = {
+                "subject": args.subject,
+                "scenario": args.scenario,
+                "drive": args.drive,
+                "source": "cli",
+                "command": "run",
+            }
+            loop.start_recording(args.record, meta)
+        loop.run_for(args.duration, realtime=args.realtime, on_cycle=collector.on_cycle)
+        collector.drain()
+    except (KeyboardInterrupt, _Interrupted):
+        interrupted = True
+        collector.drain()
+    finally:
+        try:
+            loop.stop_recording()
+        finally:
+            loop.close()  # zero torque, drives disabled, bus released
+            if in_main:
+                signal.signal(signal.SIGTERM, old_term)
+
+    metrics = compute_metrics(loop, collector.columns())
+    metrics["scenario"] = args.scenario
+    metrics["drive"] = args.drive
+    metrics["interrupted"] = interrupted
+    if args.metrics is not None:
+        write_json_atomic(args.metrics, metrics)
+    _print_summary(metrics, args)
+    if interrupted:
+        return 130
+    return 1 if metrics["faults"] else 0
+
+
+def _in_main_thread() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
+
+
+def _print_summary(m: dict[str, Any], args: argparse.Namespace) -> None:
+    lp = m["loop"]
+    pe = lp["period_error_us"]
+    out = {
+        "scenario": args.scenario,
+        "drive": args.drive,
+        "cycles": lp["cycles"],
+        "interaction_rms": m["interaction_rms"],
+        "max_abs_tau": m["max_abs_tau"],
+        "late_cycles": lp["late_cycles"],
+        "period_error_us": pe if lp["paced"] else "not paced",
+        "faults": [f["reason"] for f in m["faults"]],
+        "legs": m["legs"],
+    }
+    print(json.dumps(out, indent=1, default=str), file=sys.stdout)

@@ -1,0 +1,141 @@
+"""The simulated plant and human against independent expectations (physics by hand)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from controller.config import GEAR_RATIO, SimParams
+from controller.gait import scenario, synthesize
+from controller.human import Human
+from controller.plant import JointPlant, eccentric_equilibrium
+
+DT = 1e-3
+N = GEAR_RATIO
+
+
+def test_backlash_transmits_nothing_inside_the_play() -> None:
+    # no gravity, no friction: a motor torque spins the rotor through the play while the
+    # link stays exactly still; the contact starts when q_M - q reaches the half-play b
+    sim = SimParams(gravity=0.0, friction_coulomb=0.0, friction_viscous=0.0, link_damping=0.0)
+    plant = JointPlant(sim)
+    tau = 0.01
+    t_contact = None
+    for k in range(200):
+        plant.step(tau, DT)
+        if plant.contact_torque != 0.0 and t_contact is None:
+            t_contact = (k + 1) * DT
+            break
+        assert plant.output_angle == 0.0 and plant.output_velocity == 0.0
+    # free rotor: theta = tau t^2 / (2 J_m); contact when theta / N = b
+    expected = math.sqrt(2.0 * sim.backlash * N * sim.motor_inertia / tau)
+    assert t_contact is not None
+    assert t_contact == pytest.approx(expected, abs=2 * DT)
+
+
+def test_backdriving_moves_reflected_inertia() -> None:
+    # in contact, motor + link accelerate together: alpha = N tau / (J_l + J_m N^2)
+    sim = SimParams(
+        gravity=0.0, friction_coulomb=0.0, friction_viscous=0.0, link_damping=0.0,
+        gear_efficiency=1.0,
+    )  # fmt: skip
+    plant = JointPlant(sim)
+    tau = 0.02
+    for _ in range(300):  # through the play, contact transient dies out (gear damping)
+        plant.step(tau, DT)
+    w0 = plant.output_velocity
+    for _ in range(100):
+        plant.step(tau, DT)
+    alpha = (plant.output_velocity - w0) / (100 * DT)
+    expected = N * tau / (sim.link_inertia + sim.motor_inertia * N * N)
+    assert alpha == pytest.approx(expected, rel=0.02)
+
+
+def test_motor_torque_limit_and_nan_command() -> None:
+    sim = SimParams()
+    plant = JointPlant(sim)
+    plant.step(10.0, DT)
+    assert plant.torque_actual == sim.motor_torque_limit
+    plant.step(-10.0, DT)
+    assert plant.torque_actual == -sim.motor_torque_limit
+    plant.step(math.nan, DT)
+    assert plant.torque_actual == 0.0
+    assert math.isfinite(plant.motor_angle) and math.isfinite(plant.output_angle)
+
+
+def test_free_link_swings_at_pendulum_frequency_and_settles_at_eccentric_equilibrium() -> None:
+    # a wide play and a held rotor leave the link free: small oscillations about
+    # q = com_angle with omega_n = sqrt(m g l / J)
+    sim = SimParams(backlash=0.1, link_damping=0.02)
+    q_eq = eccentric_equilibrium(sim)
+    plant = JointPlant(sim, q0=q_eq)
+    plant.motor_locked = True
+    plant.output_angle = q_eq + 0.03
+    qs = []
+    for _ in range(20000):
+        plant.step(0.0, DT)
+        qs.append(plant.output_angle)
+    q = np.array(qs) - q_eq
+    up = np.nonzero((q[:-1] < 0) & (q[1:] >= 0))[0]
+    period = float(np.mean(np.diff(up))) * DT
+    omega_n = math.sqrt(sim.link_mass * sim.gravity * sim.com_distance / sim.link_inertia)
+    assert period == pytest.approx(2 * math.pi / omega_n, rel=0.01)
+    # viscous decay of the amplitude: exp(-c t / (2 J))
+    tail = np.abs(q[-int(period / DT) :])
+    t_peak = (len(q) - len(tail) + int(np.argmax(tail)) + 1) * DT
+    expected = 0.03 * math.exp(-sim.link_damping * t_peak / (2 * sim.link_inertia))
+    assert tail.max() == pytest.approx(expected, rel=0.05)
+    assert plant.contact_torque == 0.0  # never left the play
+
+
+def test_angles_are_continuous_over_many_turns() -> None:
+    sim = SimParams(gravity=0.0)
+    plant = JointPlant(sim)
+    prev = 0.0
+    for _ in range(6000):
+        plant.step(0.3, DT)
+        # no jumps: each step moves by the speed times the step, nothing more
+        assert abs(plant.output_angle - prev) <= abs(plant.output_velocity) * DT * 1.05 + 1e-12
+        prev = plant.output_angle
+    assert plant.output_angle > 4 * math.pi  # several turns, never wrapped
+    assert abs(plant.motor_output_angle - plant.output_angle) < sim.backlash + 0.01
+
+
+def test_human_holds_releases_and_walks() -> None:
+    sim = SimParams()
+    hold = Human.holding(sim, 0.3, release_at=1.0)
+    assert hold.target(0.5) == (0.3, 0.0, sim.human_stiffness, sim.human_damping)
+    assert hold.target(1.0)[2:] == (0.0, 0.0)
+
+    spec = scenario("walk", 5.0)
+    walker = Human.walking(sim, spec, "left", 1000.0)
+    trace = synthesize(spec, 1000.0)
+    for t in (0.0, 1.2345, 3.0):
+        k = int(t * 1000)
+        expected = trace.q_true["left"][k] + (t * 1000 - k) * (
+            trace.q_true["left"][k + 1] - trace.q_true["left"][k]
+        )
+        assert walker.target(t)[0] == pytest.approx(expected, abs=1e-12)
+    with pytest.raises(ValueError):
+        Human(np.array([0.0, math.nan]), DT, 1.0, 1.0)
+
+
+def test_walking_plant_tracks_gait_and_interaction_is_cuff_torque() -> None:
+    sim = SimParams()
+    spec = scenario("walk", 4.0)
+    human = Human.walking(sim, spec, "right", 1000.0)
+    plant = JointPlant(sim, human=human, q0=human.target(0.0)[0])
+    errs = []
+    for k in range(4000):
+        t = k * DT
+        q_ref, dq_ref, kh, dh = human.target(t)
+        q, w = plant.output_angle, plant.output_velocity
+        plant.step(0.0, DT)
+        # the mean over the substeps is close to the spring-damper at the step start
+        assert plant.interaction_torque == pytest.approx(
+            kh * (q_ref - q) + dh * (dq_ref - w), abs=0.5
+        )
+        errs.append(plant.output_angle - human.target(t + DT)[0])
+    assert max(abs(e) for e in errs) < math.radians(3.0)
