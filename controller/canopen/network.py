@@ -1,0 +1,607 @@
+"""The CANopen master for the EPOS4-class drives: bring-up, cyclic exchange, shutdown.
+
+One `DriveNetwork` owns a raw python-can bus (no Notifier: the 1 kHz path is plain
+send/recv) and every present joint of the config. `bring_up()` configures each drive
+over SDO and walks the CiA 402 state machine to Operation enabled; then the control
+loop calls `cycle(torques)` once per period: RPDO1 per drive, SYNC, and the TPDOs that
+answer it. `disable_all()` is safe from finally, atexit and signal handlers.
+
+With the simulator, `after_sync` is the simulated bus's `pump`: it is called after
+every SYNC and after every SDO/NMT request, and once it returns every answer is
+already queued, so the master never waits. For real drives it is None.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import struct
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Literal, TypeVar
+
+import can
+
+from controller.canopen import cia402, od
+from controller.canopen.emcy import EmcyFormatError, parse_emcy
+from controller.canopen.nmt import NmtCommand, NmtState
+from controller.canopen.sdo import SdoClient, SdoError
+from controller.canopen.units import (
+    interpolation_period,
+    motor_counts_to_rad,
+    output_counts_to_rad,
+    permille_to_torque,
+    torque_to_permille,
+)
+from controller.config import JointParams, Params
+
+EventKind = Literal["emcy", "heartbeat_lost", "state", "bus"]
+T = TypeVar("T")
+
+# The consumers (the drive's 0x1016 for the host, ours for each drive's 0x1017) allow
+# this many heartbeat periods of silence: one lost frame is not a fault.
+HEARTBEAT_TOLERANCE = 3
+# Relative mismatch between 0x6076 on the drive and JointParams.rated_torque refused at
+# bring-up: the per-mille conversion of every torque depends on it.
+RATED_TORQUE_TOLERANCE = 0.01
+STATE_TIMEOUT_S = 0.5  # per CiA 402 transition
+MAX_EVENTS = 1000
+_FAULT_STATES = (cia402.FAULT, cia402.FAULT_REACTION_ACTIVE)
+
+
+class DriveError(Exception):
+    """A drive could not be brought up or operated; the message names node and cause."""
+
+    def __init__(self, node: int, message: str) -> None:
+        super().__init__(f"node {node}: {message}")
+        self.node = node
+
+
+@dataclass(slots=True)
+class JointFeedback:
+    q: float  # rad at the gear output (absolute encoder)
+    q_motor: float  # rad: motor angle / gear ratio (incremental encoder, aligned)
+    torque_actual: float  # Nm motor side, joint direction (0x6077)
+    statusword: int  # 0x6041
+    state: str  # CiA 402 state name (controller.canopen.cia402)
+    fresh: bool  # both TPDOs answered this cycle's SYNC
+
+
+@dataclass(frozen=True, slots=True)
+class DriveEvent:
+    node: int
+    kind: EventKind
+    message: str
+    code: int | None = None
+
+
+class _Drive:
+    """What the master knows about one node."""
+
+    def __init__(self, joint: JointParams) -> None:
+        self.joint = joint
+        self.node = joint.node_id
+        self.tpdo1_id = od.tpdo_cob_id(1, self.node)
+        self.tpdo2_id = od.tpdo_cob_id(2, self.node)
+        self.rpdo1_id = od.rpdo_cob_id(1, self.node)
+        self.controlword = cia402.CW_DISABLE_VOLTAGE
+        self.motor_offset = 0.0  # rad, set by the alignment at bring-up
+        self.aligned = False
+        self.counts: tuple[int, int] | None = None  # last TPDO1 (motor, output)
+        self.status: tuple[int, int] | None = None  # last TPDO2 (statusword, torque)
+        self.got1 = False
+        self.got2 = False
+        self.state = cia402.NOT_READY_TO_SWITCH_ON
+        self.last_heartbeat: float | None = None
+        self.heartbeat_lost = False
+        self.nmt_state: int | None = None
+
+
+class DriveNetwork:
+    """CiA 301/402 master for the present joints of `joints` on `bus`."""
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        joints: list[JointParams],
+        params: Params,
+        after_sync: Callable[[], None] | None = None,
+    ) -> None:
+        self.bus = bus
+        self.params = params
+        self.after_sync = after_sync
+        self.period = 1.0 / params.control.rate_hz
+        self.torque_limit = params.control.torque_limit
+        can_params = params.hardware.can
+        self.host_node_id = can_params.host_node_id
+        self.heartbeat_period = params.hardware.heartbeat_ms / 1000.0
+        self.heartbeat_timeout = HEARTBEAT_TOLERANCE * self.heartbeat_period
+        self.tpdo_timeout = can_params.tpdo_timeout_periods * self.period
+        self.drives = [_Drive(j) for j in joints if j.present]
+        if not self.drives:
+            raise DriveError(0, "no present joint in the config")
+        for d in self.drives:
+            if d.node == self.host_node_id:
+                raise DriveError(d.node, "node id is hardware.can.host_node_id (the host's)")
+        self.by_name = {d.joint.name: d for d in self.drives}
+        self._dispatch: dict[int, tuple[_Drive, str]] = {}
+        for d in self.drives:
+            self._dispatch[d.tpdo1_id] = (d, "tpdo1")
+            self._dispatch[d.tpdo2_id] = (d, "tpdo2")
+            self._dispatch[od.emcy_cob_id(d.node)] = (d, "emcy")
+            self._dispatch[od.heartbeat_cob_id(d.node)] = (d, "heartbeat")
+        self._sdo = {
+            d.node: SdoClient(
+                bus, d.node, can_params.sdo_timeout_s, self._service, self._handle_frame
+            )
+            for d in self.drives
+        }
+        self._events: deque[DriveEvent] = deque(maxlen=MAX_EVENTS)
+        self._lock = threading.RLock()
+        self._sync_msg = can.Message(arbitration_id=od.SYNC_COB_ID, data=b"", is_extended_id=False)
+        self._heartbeat_msg = can.Message(
+            arbitration_id=od.heartbeat_cob_id(self.host_node_id),
+            data=bytes([NmtState.OPERATIONAL]),
+            is_extended_id=False,
+        )
+        self.time = 0.0  # network time: control periods since start (s)
+        self._next_heartbeat = 0.0
+        self.cycles = 0
+        self.late_tpdos = 0
+        self.closed = False
+        self.enabled = False
+
+    # --- context manager -----------------------------------------------------------
+    def __enter__(self) -> DriveNetwork:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # --- events --------------------------------------------------------------------
+    def events(self) -> list[DriveEvent]:
+        """The events since the last call, oldest first."""
+        out = []
+        while self._events:
+            out.append(self._events.popleft())
+        return out
+
+    def _event(self, node: int, kind: EventKind, message: str, code: int | None = None) -> None:
+        self._events.append(DriveEvent(node, kind, message, code))
+
+    # --- frames --------------------------------------------------------------------
+    def _service(self) -> None:
+        if self.after_sync is not None:
+            self.after_sync()
+
+    def _send(self, arbitration_id: int, data: bytes) -> bool:
+        try:
+            self.bus.send(
+                can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
+            )
+        except can.CanError as exc:
+            self._event(0, "bus", f"send 0x{arbitration_id:03X} failed: {exc}")
+            return False
+        return True
+
+    def _handle_frame(self, msg: can.Message) -> None:
+        """Every received frame outside the TPDO collection goes through here."""
+        if msg.is_error_frame:
+            self._event(0, "bus", "error frame on the bus")
+            return
+        entry = self._dispatch.get(msg.arbitration_id)
+        if entry is None or msg.is_extended_id or msg.is_remote_frame:
+            return  # another device's traffic
+        drive, kind = entry
+        if kind == "emcy":
+            self._on_emcy(drive, msg.data)
+        elif kind == "heartbeat":
+            self._on_heartbeat(drive, msg.data)
+        else:
+            self.late_tpdos += 1  # a TPDO outside its cycle: stale, ignored
+
+    def _on_emcy(self, drive: _Drive, data: bytearray) -> None:
+        try:
+            emcy = parse_emcy(data)
+        except EmcyFormatError as exc:
+            self._event(drive.node, "bus", f"{drive.joint.name}: malformed EMCY ignored: {exc}")
+            return
+        if emcy.is_reset:
+            text = "error reset (no error)"
+        else:
+            text = f"{emcy.describe()} (error register: {emcy.register_text()})"
+        self._event(drive.node, "emcy", f"{drive.joint.name}: EMCY {text}", emcy.code)
+
+    def _on_heartbeat(self, drive: _Drive, data: bytearray) -> None:
+        if len(data) != 1:
+            self._event(drive.node, "bus", f"{drive.joint.name}: malformed heartbeat ignored")
+            return
+        state = data[0] & 0x7F
+        if state == NmtState.BOOT_UP and drive.nmt_state is not None:
+            # A reboot resets the incremental encoder and the whole configuration.
+            drive.aligned = False
+            self._event(drive.node, "state", f"{drive.joint.name}: drive rebooted (boot-up)")
+        if drive.heartbeat_lost:
+            self._event(drive.node, "state", f"{drive.joint.name}: heartbeat back")
+        drive.heartbeat_lost = False
+        drive.nmt_state = state
+        drive.last_heartbeat = self.time
+
+    def _drain(self) -> None:
+        while True:
+            try:
+                msg = self.bus.recv(timeout=0.0)
+            except can.CanError as exc:
+                self._event(0, "bus", f"receive failed: {exc}")
+                return
+            if msg is None:
+                return
+            self._handle_frame(msg)
+
+    def _check_heartbeats(self) -> None:
+        for d in self.drives:
+            if d.last_heartbeat is None or d.heartbeat_lost:
+                continue
+            if self.time - d.last_heartbeat > self.heartbeat_timeout:
+                d.heartbeat_lost = True
+                self._event(
+                    d.node,
+                    "heartbeat_lost",
+                    f"{d.joint.name}: no heartbeat for {self.time - d.last_heartbeat:.3f} s "
+                    f"(timeout {self.heartbeat_timeout:.3f} s)",
+                )
+
+    # --- the cyclic exchange -------------------------------------------------------
+    def cycle(self, torques: dict[str, float]) -> dict[str, JointFeedback | None]:
+        """RPDO1 per drive (torque saturated), SYNC, then the TPDOs answering it.
+
+        A joint missing from `torques` gets zero torque; a drive that is not in
+        Operation enabled is always sent zero. Returns per joint name the feedback, or
+        None if its TPDOs did not arrive within the timeout.
+        """
+        with self._lock:
+            self.time += self.period
+            self.cycles += 1
+            self._drain()
+            for d in self.drives:
+                tau = torques.get(d.joint.name, 0.0)
+                if d.state not in cia402.TORQUE_STATES or not self.enabled:
+                    tau = 0.0
+                value = torque_to_permille(tau, d.joint, self.torque_limit)
+                self._send(d.rpdo1_id, struct.pack(od.RPDO1_FORMAT, d.controlword, value))
+                d.got1 = d.got2 = False
+            if self.time >= self._next_heartbeat:
+                self._next_heartbeat = self.time + self.heartbeat_period
+                with contextlib.suppress(can.CanError):
+                    self.bus.send(self._heartbeat_msg)
+            try:
+                self.bus.send(self._sync_msg)
+            except can.CanError as exc:
+                self._event(0, "bus", f"SYNC send failed: {exc}")
+            self._service()
+            self._collect()
+            self._check_heartbeats()
+            return {d.joint.name: self._feedback(d) for d in self.drives}
+
+    def _collect(self) -> None:
+        pending = 2 * len(self.drives)
+        synchronous = self.after_sync is not None
+        deadline = time.monotonic() + self.tpdo_timeout
+        bus, dispatch = self.bus, self._dispatch
+        while pending > 0:
+            timeout = 0.0 if synchronous else max(deadline - time.monotonic(), 0.0)
+            try:
+                msg = bus.recv(timeout=timeout)
+            except can.CanError as exc:
+                self._event(0, "bus", f"receive failed: {exc}")
+                return
+            if msg is None:
+                return
+            entry = dispatch.get(msg.arbitration_id)
+            if entry is None or entry[1] not in ("tpdo1", "tpdo2") or msg.is_remote_frame:
+                self._handle_frame(msg)
+                continue
+            d, kind = entry
+            data = msg.data
+            if kind == "tpdo1":
+                if len(data) != 8:
+                    self._malformed(d, 1, msg)
+                    continue
+                d.counts = struct.unpack(od.TPDO1_FORMAT, data)
+                pending -= not d.got1
+                d.got1 = True
+            else:
+                if len(data) != 4:
+                    self._malformed(d, 2, msg)
+                    continue
+                d.status = struct.unpack(od.TPDO2_FORMAT, data)
+                pending -= not d.got2
+                d.got2 = True
+
+    def _malformed(self, d: _Drive, n: int, msg: can.Message) -> None:
+        expected = 8 if n == 1 else 4
+        self._event(
+            d.node,
+            "bus",
+            f"{d.joint.name}: TPDO{n} (0x{msg.arbitration_id:03X}) has {len(msg.data)} bytes, "
+            f"expected {expected}; ignored",
+        )
+
+    def _feedback(self, d: _Drive) -> JointFeedback | None:
+        if not (d.got1 or d.got2) or d.counts is None or d.status is None:
+            return None
+        statusword, torque = d.status
+        state = cia402.state_from_statusword(statusword)
+        if state != d.state:
+            self._event(d.node, "state", f"{d.joint.name}: {d.state} -> {state}", statusword)
+            d.state = state
+        motor, output = d.counts
+        joint = d.joint
+        return JointFeedback(
+            q=output_counts_to_rad(output, joint),
+            q_motor=motor_counts_to_rad(motor, joint, d.motor_offset),
+            torque_actual=permille_to_torque(torque, joint),
+            statusword=statusword,
+            state=state,
+            fresh=d.got1 and d.got2,
+        )
+
+    # --- bring-up ------------------------------------------------------------------
+    def nmt(self, command: NmtCommand, node: int = 0) -> None:
+        """Send an NMT command (node 0: all nodes)."""
+        self._send(od.NMT_COB_ID, bytes([command, node]))
+        self._service()
+
+    def sdo(self, node: int) -> SdoClient:
+        return self._sdo[node]
+
+    def bring_up(self) -> None:
+        """SDO configuration, NMT start, state machine to Operation enabled.
+
+        Raises DriveError naming the node and the step that failed; the drives are
+        then left disabled (zero torque, controlword disable voltage).
+        """
+        with self._lock:
+            try:
+                for d in self.drives:
+                    self.nmt(NmtCommand.ENTER_PRE_OPERATIONAL, d.node)
+                    self._configure(d)
+                for d in self.drives:
+                    self.nmt(NmtCommand.START, d.node)
+                self._align_encoders()
+                for d in self.drives:
+                    if d.last_heartbeat is None:
+                        d.last_heartbeat = self.time  # a drive that never beats is lost too
+                faulted = [d for d in self.drives if d.state in _FAULT_STATES]
+                for d in faulted:
+                    self._event(d.node, "state", f"{d.joint.name}: in {d.state} at bring-up; "
+                                "fault reset")  # fmt: skip
+                if faulted:
+                    self.fault_reset()
+                else:
+                    self.enable()
+            except DriveError:
+                self.disable_all()
+                raise
+
+    def _configure(self, d: _Drive) -> None:
+        sdo = self._sdo[d.node]
+        j = d.joint
+
+        def step(what: str, fn: Callable[[], T]) -> T:
+            try:
+                return fn()
+            except SdoError as exc:
+                raise DriveError(d.node, f"{j.name}: {what}: {exc}") from exc
+
+        device_type = step("read device type", lambda: sdo.upload_int(od.DEVICE_TYPE))
+        if device_type & 0xFFFF != od.DEVICE_PROFILE_402:
+            raise DriveError(
+                d.node, f"{j.name}: 0x1000 device type 0x{device_type:08X} is not a CiA 402 drive"
+            )
+        vendor = step("read vendor id", lambda: sdo.upload_int(od.VENDOR_ID))
+        if vendor != od.VENDOR_ID_MAXON:
+            raise DriveError(
+                d.node, f"{j.name}: 0x1018:01 vendor 0x{vendor:08X} is not maxon (0x000000FB)"
+            )
+        modes = step("read supported modes", lambda: sdo.upload_int(od.SUPPORTED_DRIVE_MODES))
+        if not modes & od.SUPPORTED_MODE_CST_BIT:
+            raise DriveError(d.node, f"{j.name}: 0x6502 = 0x{modes:08X}: no cyclic sync. torque")
+        rated = step("read rated torque", lambda: sdo.upload_int(od.MOTOR_RATED_TORQUE))
+        rated_nm = rated * od.RATED_TORQUE_UNIT
+        if abs(rated_nm - j.rated_torque) > RATED_TORQUE_TOLERANCE * j.rated_torque:
+            raise DriveError(
+                d.node,
+                f"{j.name}: 0x6076 motor rated torque is {rated_nm:.4f} Nm on the drive, "
+                f"{j.rated_torque:.4f} Nm in the config (hardware.joints.rated_torque)",
+            )
+        value, index = interpolation_period(self.period)
+        hb_ms = round(self.heartbeat_period * 1000)
+        consumer = (self.host_node_id << 16) | round(self.heartbeat_timeout * 1000)
+        writes: list[tuple[od.Obj, int]] = [
+            (od.CONTROLWORD, cia402.CW_DISABLE_VOLTAGE),
+            (od.TARGET_TORQUE, 0),
+            (od.MODES_OF_OPERATION, od.MODE_CST),
+            (od.INTERPOLATION_TIME_PERIOD_VALUE, value),
+            (od.INTERPOLATION_TIME_INDEX, index),
+        ]
+        writes += _pdo_mapping_writes(d.node)
+        writes += [
+            (od.PRODUCER_HEARTBEAT_TIME, hb_ms),
+            (od.CONSUMER_HEARTBEAT_TIME_1, consumer),
+        ]
+        for obj, v in writes:
+            step(f"write {obj} = 0x{v:X}", lambda obj=obj, v=v: sdo.download(obj, v))  # type: ignore[misc]
+        mode = step("read mode display", lambda: sdo.upload_int(od.MODES_OF_OPERATION_DISPLAY))
+        if mode != od.MODE_CST:
+            raise DriveError(d.node, f"{j.name}: 0x6061 mode display is {mode}, expected 10 (CST)")
+        d.controlword = cia402.CW_DISABLE_VOLTAGE
+
+    def _align_encoders(self) -> None:
+        """Zero-torque cycles until every drive answered; then q_M := q (within the play).
+
+        The incremental encoder counts from wherever the motor stood at power-up, so the
+        first simultaneous sample of both encoders sets the motor offset.
+        """
+        deadline = time.monotonic() + STATE_TIMEOUT_S
+        for _ in range(max(3, round(STATE_TIMEOUT_S / self.period))):
+            fb = self._zero_cycle()
+            if all(f is not None and f.fresh for f in fb.values()):
+                for d in self.drives:
+                    motor, output = d.counts  # type: ignore[misc]
+                    q = output_counts_to_rad(output, d.joint)
+                    d.motor_offset = motor_counts_to_rad(motor, d.joint) - q
+                    d.aligned = True
+                return
+            if time.monotonic() > deadline:
+                break
+        missing = [d for d in self.drives if not (d.got1 and d.got2)]
+        d = missing[0] if missing else self.drives[0]
+        raise DriveError(d.node, f"{d.joint.name}: no TPDOs after NMT start")
+
+    def _zero_cycle(self) -> dict[str, JointFeedback | None]:
+        fb = self.cycle({})
+        if self.after_sync is None:
+            time.sleep(self.period)  # real drives: keep SYNC near its period
+        return fb
+
+    def _walk(self, drives: list[_Drive], target: str) -> None:
+        """Controlword commands in zero-torque cycles until every drive is in `target`."""
+        deadline = time.monotonic() + STATE_TIMEOUT_S
+        n_max = max(8, round(STATE_TIMEOUT_S / self.period))
+        for _ in range(n_max):
+            fb = self._zero_cycle()
+            done = True
+            for d in drives:
+                f = fb[d.joint.name]
+                state = f.state if f is not None else d.state
+                if state == target:
+                    continue
+                done = False
+                if state in _FAULT_STATES:
+                    raise DriveError(d.node, f"{d.joint.name}: in {state}; call fault_reset()")
+                d.controlword = cia402.COMMAND_TOWARDS_ENABLED.get(state, cia402.CW_SHUTDOWN)
+            if done:
+                return
+            if self.after_sync is None and time.monotonic() > deadline:
+                break
+        d = next(d for d in drives if d.state != target)
+        raise DriveError(d.node, f"{d.joint.name}: stuck in {d.state}, wanted {target}")
+
+    def enable(self) -> None:
+        """Walk every drive to Operation enabled (zero torque meanwhile)."""
+        with self._lock:
+            self.enabled = False
+            for d in self.drives:
+                if d.state not in _FAULT_STATES:
+                    d.controlword = cia402.COMMAND_TOWARDS_ENABLED.get(d.state, cia402.CW_SHUTDOWN)
+            self._walk(self.drives, cia402.OPERATION_ENABLED)
+            self.enabled = True
+
+    def fault_reset(self) -> None:
+        """Fault reset (rising edge of 0x6040 bit 7) on every drive in Fault, then enable."""
+        with self._lock:
+            self.enabled = False
+            faulted = [d for d in self.drives if d.state in _FAULT_STATES]
+            for d in faulted:
+                d.controlword = cia402.CW_DISABLE_VOLTAGE
+            self._zero_cycle()
+            for d in faulted:
+                d.controlword = cia402.CW_FAULT_RESET
+            fb = self._zero_cycle()
+            for d in faulted:
+                f = fb[d.joint.name]
+                if f is None or f.state in _FAULT_STATES:
+                    raise DriveError(d.node, f"{d.joint.name}: fault reset did not clear the fault")
+                d.controlword = cia402.CW_SHUTDOWN
+            self.enable()
+
+    # --- shutdown ------------------------------------------------------------------
+    def disable_all(self) -> None:
+        """Zero torque, then controlword shutdown and disable voltage, on every drive.
+
+        Safe to call twice, after close(), and from finally/atexit/signal handlers:
+        it never raises and never waits for an answer.
+        """
+        with self._lock:
+            self.enabled = False
+            for cw in (cia402.CW_SHUTDOWN, cia402.CW_DISABLE_VOLTAGE):
+                for d in self.drives:
+                    d.controlword = cw
+                    self._send_quietly(d.rpdo1_id, struct.pack(od.RPDO1_FORMAT, cw, 0))
+                self._send_quietly(od.SYNC_COB_ID, b"")
+                with contextlib.suppress(Exception):  # a shutdown path must not raise
+                    self._service()
+
+    def _send_quietly(self, arbitration_id: int, data: bytes) -> None:
+        if self.closed:
+            return
+        with contextlib.suppress(Exception):  # the bus may already be gone
+            self.bus.send(
+                can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
+            )
+
+    def close(self) -> None:
+        """Disable the drives, stop their host-heartbeat watch, return them to
+        pre-operational. Never raises; safe to call twice. Does not shut the bus."""
+        with self._lock:
+            if self.closed:
+                return
+            self.disable_all()
+            for d in self.drives:
+                sdo = self._sdo[d.node]
+                saved, sdo.timeout = sdo.timeout, min(sdo.timeout, 0.05)
+                try:
+                    # A clean exit must not leave the drives to fault on our silence.
+                    sdo.download(od.CONSUMER_HEARTBEAT_TIME_1, 0)
+                except (SdoError, can.CanError) as exc:
+                    self._event(d.node, "bus", f"{d.joint.name}: on close: {exc}")
+                finally:
+                    sdo.timeout = saved
+            self._send_quietly(od.NMT_COB_ID, bytes([NmtCommand.ENTER_PRE_OPERATIONAL, 0]))
+            with contextlib.suppress(Exception):
+                self._service()
+            self.closed = True
+
+    # --- introspection -------------------------------------------------------------
+    def joint_names(self) -> list[str]:
+        return [d.joint.name for d in self.drives]
+
+    def state_of(self, name: str) -> str:
+        return self.by_name[name].state
+
+
+def _pdo_mapping_writes(node: int) -> list[tuple[od.Obj, int]]:
+    """CiA 301 PDO (re)mapping: invalidate, clear, map, count, validate.
+
+    RPDO1 and TPDO1/TPDO2 are the project's layout; every other PDO is invalidated so
+    that nothing else loads the bus.
+    """
+    U8, U32 = od.U8, od.U32
+    writes: list[tuple[od.Obj, int]] = []
+    layouts = {
+        ("rpdo", 1): od.RPDO1_MAP,
+        ("tpdo", 1): od.TPDO1_MAP,
+        ("tpdo", 2): od.TPDO2_MAP,
+    }
+    for kind, comm, mapping in (("rpdo", od.RPDO_COMMUNICATION, od.RPDO_MAPPING),
+                                ("tpdo", od.TPDO_COMMUNICATION, od.TPDO_MAPPING)):  # fmt: skip
+        for n in range(1, od.PDO_COUNT + 1):
+            cob = od.rpdo_cob_id(n, node) if kind == "rpdo" else od.tpdo_cob_id(n, node)
+            cob_obj = od.Obj(comm + n - 1, 1, U32, f"{kind.upper()}{n} COB-ID")
+            writes.append((cob_obj, od.PDO_COB_ID_INVALID | cob))
+            entries = layouts.get((kind, n))
+            if entries is None:
+                continue
+            count = od.Obj(mapping + n - 1, 0, U8, f"{kind.upper()}{n} number of mapped objects")
+            writes.append((od.Obj(comm + n - 1, 2, U8, f"{kind.upper()}{n} transmission type"),
+                           od.TRANSMISSION_SYNC_EVERY))  # fmt: skip
+            writes.append((count, 0))
+            for i, obj in enumerate(entries, start=1):
+                entry = od.Obj(mapping + n - 1, i, U32, f"{kind.upper()}{n} mapped object {i}")
+                writes.append((entry, obj.mapping))
+            writes.append((count, len(entries)))
+            writes.append((cob_obj, cob))
+    return writes

@@ -1,0 +1,180 @@
+"""CiA 301 SDO: protocol constants, abort codes, and a small synchronous client.
+
+The client talks on a raw python-can bus (no Notifier), so the same bus can carry the
+1 kHz PDO exchange afterwards. Expedited download (≤ 4 bytes) and expedited or
+segmented upload; that is all the bring-up needs.
+"""
+
+from __future__ import annotations
+
+import struct
+import time
+from collections.abc import Callable
+
+import can
+
+from controller.canopen.od import DataType, Obj, decode, encode, sdo_rx_cob_id, sdo_tx_cob_id
+
+# Command specifiers (byte 0, bits 5..7)
+CCS_DOWNLOAD_SEGMENT = 0
+CCS_INITIATE_DOWNLOAD = 1
+CCS_INITIATE_UPLOAD = 2
+CCS_UPLOAD_SEGMENT = 3
+CS_ABORT = 4
+SCS_UPLOAD_SEGMENT = 0
+SCS_DOWNLOAD_SEGMENT = 1
+SCS_INITIATE_UPLOAD = 2
+SCS_INITIATE_DOWNLOAD = 3
+# Byte 0 flags of the initiate frames
+FLAG_SIZE = 0x01  # s: size indicated
+FLAG_EXPEDITED = 0x02  # e
+TOGGLE = 0x10  # t, segments
+
+ABORT_CODES: dict[int, str] = {
+    0x0503_0000: "toggle bit not alternated",
+    0x0504_0000: "SDO protocol timed out",
+    0x0504_0001: "command specifier not valid or unknown",
+    0x0601_0000: "unsupported access to an object",
+    0x0601_0001: "attempt to read a write only object",
+    0x0601_0002: "attempt to write a read only object",
+    0x0602_0000: "object does not exist in the object dictionary",
+    0x0604_0041: "object cannot be mapped to the PDO",
+    0x0604_0042: "the number and length of the objects to be mapped would exceed PDO length",
+    0x0604_0043: "general parameter incompatibility",
+    0x0607_0010: "data type does not match, length of service parameter does not match",
+    0x0609_0011: "sub-index does not exist",
+    0x0609_0030: "value range of parameter exceeded",
+    0x0609_0031: "value of parameter written too high",
+    0x0609_0032: "value of parameter written too low",
+    0x0800_0000: "general error",
+    0x0800_0020: "data cannot be transferred or stored to the application",
+    0x0800_0022: "data cannot be transferred because of the present device state",
+}
+
+
+def describe_abort(code: int) -> str:
+    return f"0x{code:08X} {ABORT_CODES.get(code, 'unknown abort code')}"
+
+
+class SdoError(Exception):
+    """An SDO transfer failed; the message names node, object and reason."""
+
+    def __init__(self, node: int, obj: str, reason: str, abort_code: int | None = None):
+        super().__init__(f"node {node}: SDO {obj}: {reason}")
+        self.node = node
+        self.abort_code = abort_code
+
+
+def abort_frame(index: int, subindex: int, code: int) -> bytes:
+    return struct.pack("<BHBI", CS_ABORT << 5, index, subindex, code)
+
+
+class SdoClient:
+    """Synchronous SDO client for one node on a raw bus.
+
+    `service` is called after each request (the simulator's pump; None for real drives);
+    when it is set, the answer is already queued when it returns, so nothing waits.
+    Frames that are not this node's SDO answers are passed to `on_other_frame`.
+    """
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        node: int,
+        timeout: float = 0.5,
+        service: Callable[[], None] | None = None,
+        on_other_frame: Callable[[can.Message], None] | None = None,
+    ) -> None:
+        self.bus = bus
+        self.node = node
+        self.timeout = timeout
+        self.service = service
+        self.on_other_frame = on_other_frame
+        self._rx_id = sdo_rx_cob_id(node)
+        self._tx_id = sdo_tx_cob_id(node)
+
+    def _request(self, data: bytes, what: str) -> bytes:
+        self.bus.send(can.Message(arbitration_id=self._rx_id, data=data, is_extended_id=False))
+        if self.service is not None:
+            self.service()
+        deadline = time.monotonic() + self.timeout
+        while True:
+            remaining = 0.0 if self.service is not None else deadline - time.monotonic()
+            msg = self.bus.recv(timeout=max(remaining, 0.0))
+            if msg is None:
+                raise SdoError(self.node, what, f"no answer within {self.timeout:.3f} s")
+            if msg.arbitration_id == self._tx_id and not msg.is_extended_id:
+                if len(msg.data) != 8:
+                    raise SdoError(self.node, what, f"answer has {len(msg.data)} bytes, not 8")
+                return bytes(msg.data)
+            if self.on_other_frame is not None:
+                self.on_other_frame(msg)
+
+    def _check(self, answer: bytes, index: int, subindex: int, scs: int, what: str) -> None:
+        if answer[0] >> 5 == CS_ABORT:
+            code = struct.unpack_from("<I", answer, 4)[0]
+            raise SdoError(self.node, what, f"aborted: {describe_abort(code)}", code)
+        if answer[0] >> 5 != scs:
+            raise SdoError(self.node, what, f"unexpected answer 0x{answer[0]:02X}")
+        got = struct.unpack_from("<HB", answer, 1)
+        if got != (index, subindex):
+            raise SdoError(
+                self.node, what, f"answer is for 0x{got[0]:04X}:{got[1]:02X}, not this object"
+            )
+
+    def download(self, obj: Obj, value: int) -> None:
+        """Write an integer object (expedited)."""
+        try:
+            payload = encode(obj.dtype, value)
+        except struct.error:
+            raise SdoError(self.node, str(obj), f"value {value} does not fit its type") from None
+        n = len(payload)
+        cmd = (CCS_INITIATE_DOWNLOAD << 5) | ((4 - n) << 2) | FLAG_EXPEDITED | FLAG_SIZE
+        data = struct.pack("<BHB", cmd, obj.index, obj.subindex) + payload.ljust(4, b"\x00")
+        answer = self._request(data, f"write {obj} = {value}")
+        self._check(answer, obj.index, obj.subindex, SCS_INITIATE_DOWNLOAD, f"write {obj}")
+
+    def upload_bytes(self, index: int, subindex: int, what: str) -> bytes:
+        data = struct.pack("<BHB4x", CCS_INITIATE_UPLOAD << 5, index, subindex)
+        answer = self._request(data, f"read {what}")
+        self._check(answer, index, subindex, SCS_INITIATE_UPLOAD, f"read {what}")
+        cmd = answer[0]
+        if cmd & FLAG_EXPEDITED:
+            n = 4 - ((cmd >> 2) & 0x3) if cmd & FLAG_SIZE else 4
+            return answer[4 : 4 + n]
+        size = struct.unpack_from("<I", answer, 4)[0] if cmd & FLAG_SIZE else None
+        out = bytearray()
+        toggle = 0
+        while True:
+            answer = self._request(bytes([(CCS_UPLOAD_SEGMENT << 5) | toggle]) + bytes(7), what)
+            if answer[0] >> 5 == CS_ABORT:
+                self._check(answer, index, subindex, SCS_UPLOAD_SEGMENT, f"read {what}")
+            if answer[0] >> 5 != SCS_UPLOAD_SEGMENT or answer[0] & TOGGLE != toggle:
+                raise SdoError(self.node, f"read {what}", "segment out of sequence")
+            n = 7 - ((answer[0] >> 1) & 0x7)
+            out += answer[1 : 1 + n]
+            if answer[0] & 0x01:  # c: no more segments
+                break
+            if len(out) > 4096:
+                raise SdoError(self.node, f"read {what}", "segmented answer too long")
+            toggle ^= TOGGLE
+        if size is not None and len(out) != size:
+            raise SdoError(self.node, f"read {what}", f"got {len(out)} bytes, announced {size}")
+        return bytes(out)
+
+    def upload(self, obj: Obj) -> int | str:
+        """Read an object: int for the integer types, str for VISIBLE_STRING."""
+        raw = self.upload_bytes(obj.index, obj.subindex, str(obj))
+        if obj.dtype == DataType.VISIBLE_STRING:
+            return raw.decode("ascii", errors="replace").rstrip("\x00")
+        try:
+            return decode(obj.dtype, raw)
+        except struct.error:
+            raise SdoError(
+                self.node, f"read {obj}", f"answer has {len(raw)} data bytes for {obj.dtype.name}"
+            ) from None
+
+    def upload_int(self, obj: Obj) -> int:
+        value = self.upload(obj)
+        assert isinstance(value, int)
+        return value

@@ -1,0 +1,580 @@
+"""Simulated EPOS4-class drives: CiA 301/402 slaves on a python-can `virtual` bus.
+
+`SimulatedBus` owns the slave side of a virtual channel and one `SimulatedDrive` per
+present joint. Nothing runs in a thread: `pump()` processes every pending frame
+synchronously (SDO, NMT, RPDO, heartbeats) and, on SYNC, steps each drive's plant one
+period and sends its TPDOs. The master calls it through `DriveNetwork(after_sync=...)`,
+so its code path is the one used with real drives, and a headless run is deterministic.
+
+Fault injection (per drive, between two cycles; each is visible to the master):
+
+    drive.drop_tpdos(cycles=1, pdo=None)    TPDOs missing -> JointFeedback None / not fresh
+    drive.raise_emcy(code=0x2310)           EMCY frame, Fault reaction active -> Fault
+    drive.glitch_encoder(sensor, counts, cycles=1)   0x60E4:01 (1) or :02 (2) jumps
+    drive.go_bus_off() / recover_bus()      silent: no TPDO, heartbeat, SDO or EMCY;
+                                            the drive faults (0x81FD, EMCY on recovery)
+    drive.stop_heartbeat() / resume_heartbeat()   only the 0x1017 heartbeat stops
+
+The drive's own protection: once it has heard the host's heartbeat (0x1016), a silence
+longer than the consumer time sends EMCY 0x8130 and faults (zero torque).
+Drive time advances with each SYNC by the 0x60C2 period; `SimulatedBus.advance()`
+lets time pass without SYNC (a host that stopped altogether).
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections.abc import Callable
+from typing import Protocol
+
+import can
+
+from controller.canopen import cia402, od
+from controller.canopen.emcy import build_emcy, error_register_for
+from controller.canopen.nmt import NmtCommand, NmtState
+from controller.canopen.sdo import (
+    CCS_DOWNLOAD_SEGMENT,
+    CCS_INITIATE_DOWNLOAD,
+    CCS_INITIATE_UPLOAD,
+    CCS_UPLOAD_SEGMENT,
+    CS_ABORT,
+    FLAG_EXPEDITED,
+    FLAG_SIZE,
+    SCS_DOWNLOAD_SEGMENT,
+    SCS_INITIATE_DOWNLOAD,
+    SCS_INITIATE_UPLOAD,
+    SCS_UPLOAD_SEGMENT,
+    TOGGLE,
+    abort_frame,
+)
+from controller.canopen.sim_od import (
+    ABORT_COMMAND,
+    ABORT_DEVICE_STATE,
+    ABORT_INCOMPATIBLE,
+    ABORT_PDO_LENGTH,
+    SdoAbort,
+    SimObjectDictionary,
+)
+from controller.canopen.units import rad_to_motor_counts, rad_to_output_counts
+from controller.config import JointParams, Params
+
+EMCY_HEARTBEAT = 0x8130
+EMCY_BUS_OFF = 0x81FD
+EMCY_PDO_LENGTH = 0x8210
+
+
+class Plant(Protocol):
+    """The mechanics behind a drive (controller.plant.JointPlant is the real one)."""
+
+    motor_angle: float  # rad at the motor shaft (before the gear)
+    output_angle: float  # rad at the gear output
+    torque_actual: float  # Nm motor side
+
+    def step(self, torque_motor_nm: float, dt: float) -> None: ...
+
+
+Send = Callable[[int, bytes], None]
+
+
+class SimulatedDrive:
+    """One CiA 402 node: object dictionary, NMT, SDO server, PDOs, state machine."""
+
+    def __init__(self, joint: JointParams, plant: Plant, send: Send, period: float) -> None:
+        self.joint = joint
+        self.node = joint.node_id
+        self.plant = plant
+        self._send_raw = send
+        self.default_period = period
+        self.on_cob_ids_changed: Callable[[], None] = lambda: None
+        # fault injection state
+        self.bus_off = False
+        self.heartbeat_stopped = False
+        self._drop: dict[int, int] = {1: 0, 2: 0}
+        self._glitch: dict[int, tuple[int, int]] = {}
+        self._pending_emcy: list[bytes] = []
+        self.power_on()
+
+    # --- life cycle ----------------------------------------------------------------
+    def power_on(self) -> None:
+        """Boot: defaults in the object dictionary, Switch on disabled, boot-up frame."""
+        self.od = SimObjectDictionary(self.node, self.joint.rated_torque)
+        self.nmt_state = NmtState.PRE_OPERATIONAL
+        self.state = cia402.SWITCH_ON_DISABLED
+        self.previous_controlword = 0
+        self.t = 0.0
+        self.error_code = 0
+        self.fault_persists = False
+        self._motor_zero = self.plant.motor_angle  # incremental: zero where it stands
+        self._rpdo_latched: dict[int, bytes] = {}
+        self._sync_count = 0
+        self._next_heartbeat = math.inf
+        self._consumer_armed: dict[int, float] = {}  # producer node -> last heartbeat t
+        self._download: tuple[int, int, bytearray, int] | None = None
+        self._upload: tuple[bytes, int, int] | None = None
+        self._update_inputs()
+        self._send(od.heartbeat_cob_id(self.node), bytes([NmtState.BOOT_UP]))
+        self.on_cob_ids_changed()
+
+    def _send(self, cob_id: int, data: bytes) -> None:
+        if not self.bus_off:
+            self._send_raw(cob_id, data)
+
+    @property
+    def period(self) -> float:
+        value = self.od[(0x60C2, 1)]
+        return value * 10.0 ** self.od[(0x60C2, 2)] if value else self.default_period
+
+    # --- fault injection (public API) ------------------------------------------------
+    def drop_tpdos(self, cycles: int = 1, pdo: int | None = None) -> None:
+        """Send no TPDO1 and/or TPDO2 (pdo=None: both) on the next `cycles` SYNCs."""
+        for n in (1, 2) if pdo is None else (pdo,):
+            self._drop[n] = cycles
+
+    def raise_emcy(self, code: int = 0x2310, persistent: bool = False) -> None:
+        """An internal error: EMCY `code`, Fault reaction active, then Fault.
+
+        persistent=True: the cause stays, so a fault reset does not clear it.
+        """
+        self.fault_persists = persistent
+        self._enter_fault(code)
+
+    def clear_persistent_fault(self) -> None:
+        self.fault_persists = False
+
+    def glitch_encoder(self, sensor: int, counts: int, cycles: int = 1) -> None:
+        """Add `counts` to 0x60E4:0<sensor> (1 motor, 2 output) for `cycles` SYNCs."""
+        if sensor not in (1, 2):
+            raise ValueError("sensor is 1 (motor, 0x60E4:01) or 2 (output, 0x60E4:02)")
+        self._glitch[sensor] = (counts, cycles)
+
+    def go_bus_off(self) -> None:
+        """The controller leaves the bus: nothing sent or received; the drive faults."""
+        self._enter_fault(EMCY_BUS_OFF)  # its EMCY is queued, the bus is gone
+        self.bus_off = True
+
+    def recover_bus(self) -> None:
+        """Back on the bus: the queued EMCY goes out; the drive stays in Fault."""
+        self.bus_off = False
+        for data in self._pending_emcy:
+            self._send(od.emcy_cob_id(self.node), data)
+        self._pending_emcy.clear()
+
+    def stop_heartbeat(self) -> None:
+        self.heartbeat_stopped = True
+
+    def resume_heartbeat(self) -> None:
+        self.heartbeat_stopped = False
+
+    # --- faults ----------------------------------------------------------------------
+    def _enter_fault(self, code: int) -> None:
+        register = error_register_for(code)
+        self.error_code = code
+        self.od[(0x603F, 0)] = code
+        self.od[(0x1001, 0)] = register
+        for i in range(5, 1, -1):  # 0x1003: newest first
+            self.od[(0x1003, i)] = self.od[(0x1003, i - 1)]
+        self.od[(0x1003, 1)] = code
+        self.od[(0x1003, 0)] = min(5, self.od[(0x1003, 0)] + 1)
+        if self.state != cia402.FAULT:
+            self.state = cia402.FAULT_REACTION_ACTIVE
+        frame = build_emcy(code, register)
+        if self.bus_off:
+            self._pending_emcy.append(frame)
+        else:
+            self._send(od.emcy_cob_id(self.node), frame)
+        self._update_statusword()
+
+    def _apply_controlword(self, cw: int) -> None:
+        new = cia402.next_state(self.state, cw, self.previous_controlword)
+        if self.state == cia402.FAULT and new != cia402.FAULT:
+            if self.fault_persists or self.bus_off:
+                new = cia402.FAULT
+            else:
+                self.error_code = 0
+                self.od[(0x603F, 0)] = 0
+                self.od[(0x1001, 0)] = 0
+                self._send(od.emcy_cob_id(self.node), build_emcy(0, 0))  # error reset
+        self.state = new
+        self.previous_controlword = cw
+        self._update_statusword()
+
+    def _update_statusword(self) -> None:
+        sw = cia402.STATUSWORD_OF_STATE[self.state] | cia402.SW_REMOTE
+        if self.state == cia402.OPERATION_ENABLED and self.od[(0x6061, 0)] == od.MODE_CST:
+            sw |= cia402.SW_TARGET_REACTED
+        self.od[(0x6041, 0)] = sw
+
+    # --- frames ----------------------------------------------------------------------
+    def on_nmt(self, command: int) -> None:
+        if self.bus_off:
+            return
+        if command == NmtCommand.START:
+            self.nmt_state = NmtState.OPERATIONAL
+        elif command in (NmtCommand.STOP, NmtCommand.ENTER_PRE_OPERATIONAL):
+            if self.state == cia402.OPERATION_ENABLED:
+                self._apply_controlword(cia402.CW_DISABLE_VOLTAGE)  # no PDOs: no torque
+            self.nmt_state = (
+                NmtState.STOPPED if command == NmtCommand.STOP else NmtState.PRE_OPERATIONAL
+            )
+        elif command in (NmtCommand.RESET_NODE, NmtCommand.RESET_COMMUNICATION):
+            self.power_on()
+
+    def on_rpdo(self, n: int, data: bytes) -> None:
+        if self.nmt_state != NmtState.OPERATIONAL or self.bus_off:
+            return
+        objs = self._mapping(od.RPDO_MAPPING, n)
+        if len(data) != sum(bits for *_, bits in objs) // 8:
+            self._enter_fault(EMCY_PDO_LENGTH)
+            return
+        if self.od[(od.RPDO_COMMUNICATION + n - 1, 2)] <= 240:
+            self._rpdo_latched[n] = data  # synchronous: applied at the next SYNC
+        else:
+            self._apply_rpdo(objs, data)
+
+    def _apply_rpdo(self, objs: list[tuple[int, int, int]], data: bytes) -> None:
+        self.od.unpack_into(objs, data)
+        if any(i == 0x6040 for i, _, _ in objs):
+            self._apply_controlword(self.od[(0x6040, 0)])
+
+    def on_heartbeat(self, producer: int, data: bytes) -> None:
+        if not self.bus_off and len(data) == 1 and self._consumer_time(producer) is not None:
+            self._consumer_armed[producer] = self.t
+
+    def _consumer_time(self, producer: int) -> float | None:
+        for sub in (1, 2):
+            value = self.od[(0x1016, sub)]
+            if (value >> 16) & 0x7F == producer and value & 0xFFFF:
+                return (value & 0xFFFF) / 1000.0
+        return None
+
+    def tick(self, dt: float, sync: bool) -> None:
+        """One period of drive time: latched RPDOs, torque, plant, TPDOs, heartbeat."""
+        self.t += dt
+        operational = self.nmt_state == NmtState.OPERATIONAL and not self.bus_off
+        if sync and operational:
+            for n, data in sorted(self._rpdo_latched.items()):
+                self._apply_rpdo(self._mapping(od.RPDO_MAPPING, n), data)
+            self._rpdo_latched.clear()
+        torque = 0.0
+        if self.state in cia402.TORQUE_STATES and self.od[(0x6061, 0)] == od.MODE_CST:
+            permille = self.od[(0x6071, 0)]
+            torque = self.joint.motor_sign * permille * self.joint.rated_torque / 1000.0
+        self.plant.step(torque, dt)
+        self._update_inputs()
+        if sync and operational:
+            self._sync_count += 1
+            self._send_tpdos()
+        if self.state == cia402.FAULT_REACTION_ACTIVE:
+            self.state = cia402.FAULT  # the reaction (torque off) took one period
+            self._update_statusword()
+        self._produce_heartbeat()
+        self._check_consumer()
+
+    def _update_inputs(self) -> None:
+        j, p = self.joint, self.plant
+        motor = rad_to_motor_counts(p.motor_angle - self._motor_zero, j)
+        output = rad_to_output_counts(p.output_angle, j)
+        for sensor in (1, 2):
+            if sensor in self._glitch:
+                counts, cycles = self._glitch[sensor]
+                if sensor == 1:
+                    motor += counts
+                else:
+                    output += counts
+                if cycles <= 1:
+                    del self._glitch[sensor]
+                else:
+                    self._glitch[sensor] = (counts, cycles - 1)
+        self.od[(0x60E4, 1)] = max(-(2**31), min(2**31 - 1, motor))
+        self.od[(0x60E4, 2)] = output
+        tq = round(j.motor_sign * p.torque_actual / j.rated_torque * 1000.0)
+        self.od[(0x6077, 0)] = max(-32768, min(32767, tq))
+
+    def _send_tpdos(self) -> None:
+        for n in range(1, od.PDO_COUNT + 1):
+            cob = self.od[(od.TPDO_COMMUNICATION + n - 1, 1)]
+            if cob & od.PDO_COB_ID_INVALID:
+                continue
+            ttype = self.od[(od.TPDO_COMMUNICATION + n - 1, 2)]
+            if not 1 <= ttype <= 240 or self._sync_count % ttype:
+                continue
+            if self._drop.get(n, 0) > 0:
+                self._drop[n] -= 1
+                continue
+            self._send(cob & 0x7FF, self.od.pack(self._mapping(od.TPDO_MAPPING, n)))
+
+    def _produce_heartbeat(self) -> None:
+        period_ms = self.od[(0x1017, 0)]
+        if not period_ms:
+            self._next_heartbeat = math.inf
+            return
+        if self._next_heartbeat == math.inf:
+            self._next_heartbeat = self.t + period_ms / 1000.0
+        if self.t + 1e-9 >= self._next_heartbeat:
+            self._next_heartbeat += period_ms / 1000.0
+            if not self.heartbeat_stopped:
+                self._send(od.heartbeat_cob_id(self.node), bytes([self.nmt_state]))
+
+    def _check_consumer(self) -> None:
+        for producer, last in list(self._consumer_armed.items()):
+            timeout = self._consumer_time(producer)
+            if timeout is None:
+                del self._consumer_armed[producer]
+            elif self.t - last > timeout + 1e-9:
+                del self._consumer_armed[producer]  # re-armed by the next heartbeat
+                self._enter_fault(EMCY_HEARTBEAT)
+
+    def _mapping(self, base: int, n: int) -> list[tuple[int, int, int]]:
+        count = self.od[(base + n - 1, 0)]
+        out = []
+        for k in range(1, count + 1):
+            m = self.od[(base + n - 1, k)]
+            out.append((m >> 16, (m >> 8) & 0xFF, m & 0xFF))
+        return out
+
+    def rpdo_cob_ids(self) -> dict[int, int]:
+        """Valid RPDO COB-ID -> RPDO number."""
+        out = {}
+        for n in range(1, od.PDO_COUNT + 1):
+            cob = self.od[(od.RPDO_COMMUNICATION + n - 1, 1)]
+            if not cob & od.PDO_COB_ID_INVALID:
+                out[cob & 0x7FF] = n
+        return out
+
+    # --- SDO server ------------------------------------------------------------------
+    def on_sdo(self, data: bytes) -> None:
+        if len(data) != 8 or self.bus_off:
+            return  # not an SDO request (a real drive ignores it too), or off the bus
+        cs = data[0] >> 5
+        index, sub = struct.unpack_from("<HB", data, 1)
+        try:
+            answer = self._sdo_answer(cs, data, index, sub)
+        except SdoAbort as abort:
+            self._download = self._upload = None
+            answer = abort_frame(index, sub, abort.code)
+        if answer is not None:
+            self._send(od.sdo_tx_cob_id(self.node), answer)
+
+    def _sdo_answer(self, cs: int, data: bytes, index: int, sub: int) -> bytes | None:
+        if cs == CCS_INITIATE_DOWNLOAD:
+            if data[0] & FLAG_EXPEDITED:
+                n = 4 - ((data[0] >> 2) & 0x3) if data[0] & FLAG_SIZE else 4
+                self._write(index, sub, data[4 : 4 + n])
+            else:
+                self.od.entry(index, sub)
+                self._download = (index, sub, bytearray(), 0)
+            return struct.pack("<BHB4x", SCS_INITIATE_DOWNLOAD << 5, index, sub)
+        if cs == CCS_DOWNLOAD_SEGMENT:
+            if self._download is None:
+                raise SdoAbort(ABORT_COMMAND)
+            index, sub, buf, toggle = self._download
+            if data[0] & TOGGLE != toggle:
+                raise SdoAbort(0x0503_0000)
+            buf += data[1 : 1 + 7 - ((data[0] >> 1) & 0x7)]
+            if data[0] & 0x01:
+                self._download = None
+                self._write(index, sub, bytes(buf))
+            else:
+                self._download = (index, sub, buf, toggle ^ TOGGLE)
+            return bytes([(SCS_DOWNLOAD_SEGMENT << 5) | toggle]) + bytes(7)
+        if cs == CCS_INITIATE_UPLOAD:
+            raw = self.od.read_bytes(index, sub)
+            if len(raw) <= 4:
+                cmd = (
+                    (SCS_INITIATE_UPLOAD << 5) | ((4 - len(raw)) << 2) | FLAG_EXPEDITED | FLAG_SIZE
+                )
+                return struct.pack("<BHB", cmd, index, sub) + raw.ljust(4, b"\x00")
+            self._upload = (raw, 0, 0)
+            return struct.pack(
+                "<BHBI", (SCS_INITIATE_UPLOAD << 5) | FLAG_SIZE, index, sub, len(raw)
+            )
+        if cs == CCS_UPLOAD_SEGMENT:
+            if self._upload is None:
+                raise SdoAbort(ABORT_COMMAND)
+            raw, pos, toggle = self._upload
+            if data[0] & TOGGLE != toggle:
+                raise SdoAbort(0x0503_0000)
+            chunk = raw[pos : pos + 7]
+            last = pos + 7 >= len(raw)
+            self._upload = None if last else (raw, pos + 7, toggle ^ TOGGLE)
+            cmd = (SCS_UPLOAD_SEGMENT << 5) | toggle | ((7 - len(chunk)) << 1) | int(last)
+            return bytes([cmd]) + chunk.ljust(7, b"\x00")
+        if cs == CS_ABORT:
+            self._download = self._upload = None
+            return None
+        raise SdoAbort(ABORT_COMMAND)
+
+    def _write(self, index: int, sub: int, raw: bytes) -> None:
+        value = self.od.decode_write(index, sub, raw)
+        if od.RPDO_COMMUNICATION <= index < od.RPDO_COMMUNICATION + od.PDO_COUNT or (
+            od.TPDO_COMMUNICATION <= index < od.TPDO_COMMUNICATION + od.PDO_COUNT
+        ):
+            self._check_pdo_communication(index, sub, value)
+        elif od.RPDO_MAPPING <= index < od.RPDO_MAPPING + od.PDO_COUNT:
+            self._check_pdo_mapping(od.RPDO_COMMUNICATION, index, sub, value, receive=True)
+        elif od.TPDO_MAPPING <= index < od.TPDO_MAPPING + od.PDO_COUNT:
+            self._check_pdo_mapping(od.TPDO_COMMUNICATION, index, sub, value, receive=False)
+        elif (index, sub) == (0x6060, 0) and not (
+            0 < value <= 31 and self.od[(0x6502, 0)] & (1 << (value - 1))
+        ):
+            raise SdoAbort(0x0609_0030)
+        self.od[(index, sub)] = value
+        if (index, sub) == (0x6040, 0):
+            self._apply_controlword(value)
+        elif (index, sub) == (0x6060, 0):
+            self.od[(0x6061, 0)] = value
+            self._update_statusword()
+        elif (index, sub) == (0x1003, 0):
+            for i in range(1, 6):
+                self.od[(0x1003, i)] = 0
+        elif index == 0x1016:
+            self._consumer_armed.clear()  # re-armed by the next heartbeat
+        elif (index, sub) == (0x1017, 0):
+            self._next_heartbeat = math.inf
+        elif index in range(od.RPDO_COMMUNICATION, od.RPDO_COMMUNICATION + od.PDO_COUNT):
+            self.on_cob_ids_changed()
+
+    def _check_pdo_communication(self, index: int, sub: int, value: int) -> None:
+        if self.nmt_state == NmtState.OPERATIONAL:
+            raise SdoAbort(ABORT_DEVICE_STATE)  # EPOS4: PDO configuration in pre-op only
+        if sub == 1:
+            old = self.od[(index, 1)]
+            valid_before = not old & od.PDO_COB_ID_INVALID
+            if valid_before and not value & od.PDO_COB_ID_INVALID and value != old:
+                raise SdoAbort(0x0609_0030)  # CiA 301: invalidate before changing the id
+        elif sub == 2 and 241 <= value <= 251:
+            raise SdoAbort(0x0609_0030)  # reserved transmission types
+
+    def _check_pdo_mapping(
+        self, comm: int, index: int, sub: int, value: int, receive: bool
+    ) -> None:
+        n = index & 0xFF
+        if self.nmt_state == NmtState.OPERATIONAL:
+            raise SdoAbort(ABORT_DEVICE_STATE)
+        if not self.od[(comm + n, 1)] & od.PDO_COB_ID_INVALID:
+            raise SdoAbort(ABORT_INCOMPATIBLE)  # map only an invalidated PDO
+        if sub == 0:
+            objs = [self.od[(index, k)] for k in range(1, value + 1)]
+            bits = 0
+            for m in objs:
+                bits += self.od.mappable_obj(m, receive)[2]
+            if bits > 64:
+                raise SdoAbort(ABORT_PDO_LENGTH)
+        else:
+            if self.od[(index, 0)] != 0:
+                raise SdoAbort(ABORT_INCOMPATIBLE)  # CiA 301: sub0 = 0 first
+            if value != 0:
+                self.od.mappable_obj(value, receive)
+
+
+class SimulatedBus:
+    """The slave side of a `virtual` channel with a simulated drive per present joint."""
+
+    def __init__(
+        self,
+        params: Params,
+        channel: str | None = None,
+        plants: dict[str, Plant] | None = None,
+    ) -> None:
+        self.params = params
+        self.channel = channel if channel is not None else params.hardware.can.channel
+        self.bus = can.Bus(interface="virtual", channel=self.channel)
+        self._master_buses: list[can.BusABC] = []
+        period = 1.0 / params.control.rate_hz
+        plants = dict(plants or {})
+        self.drives: dict[str, SimulatedDrive] = {}
+        for j in params.hardware.joints:
+            if not j.present:
+                continue
+            plant = plants.get(j.name) or _default_plant(params, j)
+            drive = SimulatedDrive(j, plant, self._send, period)
+            drive.on_cob_ids_changed = self._rebuild_dispatch
+            self.drives[j.name] = drive
+        self.by_node = {d.node: d for d in self.drives.values()}
+        self._pumping = False
+        self.frames_received = 0
+        self._rebuild_dispatch()
+
+    def __enter__(self) -> SimulatedBus:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def drive(self, key: str | int) -> SimulatedDrive:
+        """By joint name or node id."""
+        return self.drives[key] if isinstance(key, str) else self.by_node[key]
+
+    def _send(self, cob_id: int, data: bytes) -> None:
+        self.bus.send(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False))
+
+    def _rebuild_dispatch(self) -> None:
+        if not hasattr(self, "by_node"):
+            return
+        table: dict[int, Callable[[bytes], None]] = {}
+        for d in self.by_node.values():
+            table[od.sdo_rx_cob_id(d.node)] = d.on_sdo
+            for cob, n in d.rpdo_cob_ids().items():
+                table[cob] = lambda data, d=d, n=n: d.on_rpdo(n, data)
+        self._dispatch = table
+
+    def pump(self) -> None:
+        """Process every pending frame now (re-entrant calls return at once)."""
+        if self._pumping:
+            return
+        self._pumping = True
+        try:
+            recv, dispatch = self.bus.recv, self._dispatch
+            while (msg := recv(timeout=0.0)) is not None:
+                self.frames_received += 1
+                if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
+                    continue
+                cob, data = msg.arbitration_id, bytes(msg.data)
+                if cob == od.SYNC_COB_ID:
+                    for d in self.by_node.values():
+                        # a bus-off drive hears no SYNC, but its time passes all the same
+                        d.tick(d.period, sync=not d.bus_off)
+                elif cob == od.NMT_COB_ID:
+                    if len(data) == 2:
+                        for d in self.by_node.values():
+                            if data[1] in (0, d.node):
+                                d.on_nmt(data[0])
+                elif 0x701 <= cob <= 0x77F:
+                    for d in self.by_node.values():
+                        d.on_heartbeat(cob - 0x700, data)
+                else:
+                    handler = dispatch.get(cob)
+                    if handler is not None:
+                        handler(data)
+                        dispatch = self._dispatch  # a write may have moved an RPDO
+        finally:
+            self._pumping = False
+
+    def advance(self, seconds: float) -> None:
+        """Let drive time pass without SYNC (plants step with what they apply)."""
+        for d in self.by_node.values():
+            steps = max(1, round(seconds / d.period))
+            for _ in range(steps):
+                d.tick(d.period, sync=False)
+
+    def master_network(self, joints: list[JointParams] | None = None):  # -> DriveNetwork
+        """A DriveNetwork on a second bus of this channel, pumped by this simulator."""
+        from controller.canopen.network import DriveNetwork
+
+        bus = can.Bus(interface="virtual", channel=self.channel)
+        self._master_buses.append(bus)
+        joints = joints if joints is not None else self.params.hardware.joints
+        return DriveNetwork(bus, joints, self.params, after_sync=self.pump)
+
+    def close(self) -> None:
+        for bus in self._master_buses:
+            bus.shutdown()
+        self._master_buses.clear()
+        self.bus.shutdown()
+
+
+def _default_plant(params: Params, joint: JointParams) -> Plant:
+    from controller.plant import JointPlant
+
+    return JointPlant(params.sim, joint.gear_ratio)

@@ -1,0 +1,190 @@
+"""The simulated drive's own object dictionary: a small table written for this project.
+
+It holds the objects an EPOS4 offers that the master uses (controller/canopen/od.py),
+with CiA 301 types and access rights, and answers reads and writes with the SDO abort
+codes a real drive gives. Values are Python ints (strings for VISIBLE_STRING).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+from controller.canopen import od
+from controller.canopen.od import DataType
+
+Access = Literal["ro", "rw", "rww", "const"]
+
+SIM_PRODUCT_CODE = 0x0E10_0001  # not a maxon product code: this is the simulator
+SIM_REVISION = 0x0001_0000
+SIM_DEVICE_NAME = "exoassist simulated EPOS4"
+SIM_SUPPORTED_MODES = 0x0000_03A5  # pp, pv, hm, csp, csv, cst (as an EPOS4)
+
+
+class SdoAbort(Exception):
+    """A request the object dictionary refuses, with its CiA 301 abort code."""
+
+    def __init__(self, code: int) -> None:
+        super().__init__(f"SDO abort 0x{code:08X}")
+        self.code = code
+
+
+ABORT_NO_OBJECT = 0x0602_0000
+ABORT_NO_SUBINDEX = 0x0609_0011
+ABORT_READ_ONLY = 0x0601_0002
+ABORT_LENGTH = 0x0607_0010
+ABORT_RANGE_HIGH = 0x0609_0031
+ABORT_RANGE_LOW = 0x0609_0032
+ABORT_CANNOT_MAP = 0x0604_0041
+ABORT_PDO_LENGTH = 0x0604_0042
+ABORT_INCOMPATIBLE = 0x0604_0043
+ABORT_DEVICE_STATE = 0x0800_0022
+ABORT_COMMAND = 0x0504_0001
+
+
+@dataclass
+class Entry:
+    dtype: DataType
+    access: Access
+    value: int | str
+    low: int | None = None
+    high: int | None = None
+    mappable: bool = False
+
+    @property
+    def writable(self) -> bool:
+        return self.access in ("rw", "rww")
+
+
+def _table(node: int, rated_torque_unm: int) -> dict[tuple[int, int], Entry]:
+    U8, U16, U32 = DataType.UNSIGNED8, DataType.UNSIGNED16, DataType.UNSIGNED32
+    I8, I16, I32 = DataType.INTEGER8, DataType.INTEGER16, DataType.INTEGER32
+    t: dict[tuple[int, int], Entry] = {
+        (0x1000, 0): Entry(U32, "ro", 0x0002_0192),  # servo drive, CiA 402
+        (0x1001, 0): Entry(U8, "ro", 0),
+        (0x1003, 0): Entry(U8, "rw", 0, 0, 0),  # writing 0 clears the history
+        (0x1005, 0): Entry(U32, "const", od.SYNC_COB_ID),
+        (0x1008, 0): Entry(DataType.VISIBLE_STRING, "ro", SIM_DEVICE_NAME),
+        (0x1014, 0): Entry(U32, "ro", od.emcy_cob_id(node)),
+        (0x1016, 0): Entry(U8, "ro", 2),
+        (0x1016, 1): Entry(U32, "rw", 0),
+        (0x1016, 2): Entry(U32, "rw", 0),
+        (0x1017, 0): Entry(U16, "rw", 0),
+        (0x1018, 0): Entry(U8, "ro", 4),
+        (0x1018, 1): Entry(U32, "ro", od.VENDOR_ID_MAXON),  # it stands in for an EPOS4
+        (0x1018, 2): Entry(U32, "ro", SIM_PRODUCT_CODE),
+        (0x1018, 3): Entry(U32, "ro", SIM_REVISION),
+        (0x1018, 4): Entry(U32, "ro", 0x5100_0000 + node),
+        (0x603F, 0): Entry(U16, "ro", 0, mappable=True),
+        (0x6040, 0): Entry(U16, "rw", 0, mappable=True),
+        (0x6041, 0): Entry(U16, "ro", 0x0240, mappable=True),
+        (0x6060, 0): Entry(I8, "rww", 0, -128, 127, mappable=True),
+        (0x6061, 0): Entry(I8, "ro", 0, mappable=True),
+        (0x6071, 0): Entry(I16, "rww", 0, -od.TARGET_TORQUE_LIMIT, od.TARGET_TORQUE_LIMIT, True),
+        (0x6076, 0): Entry(U32, "rw", rated_torque_unm),
+        (0x6077, 0): Entry(I16, "ro", 0, mappable=True),
+        (0x60C2, 0): Entry(U8, "const", 2),
+        (0x60C2, 1): Entry(U8, "rww", 0, 0, 100, mappable=True),
+        (0x60C2, 2): Entry(I8, "rww", -3, -6, 0, mappable=True),
+        (0x60E4, 0): Entry(U8, "const", 3),
+        (0x60E4, 1): Entry(I32, "ro", 0, mappable=True),
+        (0x60E4, 2): Entry(I32, "ro", 0, mappable=True),
+        (0x60E4, 3): Entry(I32, "ro", 0, mappable=True),
+        (0x6502, 0): Entry(U32, "ro", SIM_SUPPORTED_MODES, mappable=True),
+    }
+    for i in range(1, 6):
+        t[(0x1003, i)] = Entry(U32, "ro", 0)
+    # Power-on PDO configuration like an EPOS4 out of the box: RPDO1/TPDO1 valid,
+    # controlword / statusword mapped; the master remaps them at bring-up.
+    for n in range(1, od.PDO_COUNT + 1):
+        rx, tx = od.rpdo_cob_id(n, node), od.tpdo_cob_id(n, node)
+        valid = 0 if n == 1 else od.PDO_COB_ID_INVALID
+        t[(od.RPDO_COMMUNICATION + n - 1, 0)] = Entry(U8, "ro", 2)
+        t[(od.RPDO_COMMUNICATION + n - 1, 1)] = Entry(U32, "rw", valid | rx)
+        t[(od.RPDO_COMMUNICATION + n - 1, 2)] = Entry(U8, "rw", 255)
+        t[(od.TPDO_COMMUNICATION + n - 1, 0)] = Entry(U8, "ro", 3)
+        t[(od.TPDO_COMMUNICATION + n - 1, 1)] = Entry(U32, "rw", valid | tx)
+        t[(od.TPDO_COMMUNICATION + n - 1, 2)] = Entry(U8, "rw", 255)
+        t[(od.TPDO_COMMUNICATION + n - 1, 3)] = Entry(U16, "rw", 0)
+        for base, first in ((od.RPDO_MAPPING, od.CONTROLWORD), (od.TPDO_MAPPING, od.STATUSWORD)):
+            t[(base + n - 1, 0)] = Entry(U8, "rw", 1, 0, od.PDO_MAX_ENTRIES)
+            for k in range(1, od.PDO_MAX_ENTRIES + 1):
+                t[(base + n - 1, k)] = Entry(U32, "rw", first.mapping if k == 1 else 0)
+    return t
+
+
+class SimObjectDictionary:
+    """Typed storage with CiA 301 access checks; the drive adds the side effects."""
+
+    def __init__(self, node: int, rated_torque_nm: float) -> None:
+        self.node = node
+        self.entries = _table(node, round(rated_torque_nm / od.RATED_TORQUE_UNIT))
+
+    def entry(self, index: int, subindex: int) -> Entry:
+        e = self.entries.get((index, subindex))
+        if e is None:
+            if any(i == index for i, _ in self.entries):
+                raise SdoAbort(ABORT_NO_SUBINDEX)
+            raise SdoAbort(ABORT_NO_OBJECT)
+        return e
+
+    def __getitem__(self, key: tuple[int, int]) -> int:
+        value = self.entries[key].value
+        assert isinstance(value, int)
+        return value
+
+    def __setitem__(self, key: tuple[int, int], value: int) -> None:
+        """Internal update by the drive itself (no access check)."""
+        self.entries[key].value = value
+
+    def read_bytes(self, index: int, subindex: int) -> bytes:
+        e = self.entry(index, subindex)
+        if e.dtype == DataType.VISIBLE_STRING:
+            return str(e.value).encode("ascii")
+        return od.encode(e.dtype, int(e.value))
+
+    def decode_write(self, index: int, subindex: int, data: bytes) -> int:
+        """Check access, length and range of an SDO write; the value it would store."""
+        e = self.entry(index, subindex)
+        if not e.writable:
+            raise SdoAbort(ABORT_READ_ONLY)
+        if e.dtype == DataType.VISIBLE_STRING or len(data) != od.size_of(e.dtype):
+            raise SdoAbort(ABORT_LENGTH)
+        value = od.decode(e.dtype, data)
+        if e.high is not None and value > e.high:
+            raise SdoAbort(ABORT_RANGE_HIGH)
+        if e.low is not None and value < e.low:
+            raise SdoAbort(ABORT_RANGE_LOW)
+        return value
+
+    def mappable_obj(self, mapping: int, receive: bool) -> tuple[int, int, int]:
+        """A PDO mapping entry -> (index, subindex, bits); aborts if it cannot be mapped."""
+        index, subindex, bits = mapping >> 16, (mapping >> 8) & 0xFF, mapping & 0xFF
+        e = self.entries.get((index, subindex))
+        if e is None or not e.mappable or e.dtype == DataType.VISIBLE_STRING:
+            raise SdoAbort(ABORT_CANNOT_MAP)
+        if receive and not e.writable:
+            raise SdoAbort(ABORT_CANNOT_MAP)
+        if bits != 8 * od.size_of(e.dtype):
+            raise SdoAbort(ABORT_LENGTH)
+        return index, subindex, bits
+
+    def pack(self, objs: list[tuple[int, int, int]]) -> bytes:
+        return b"".join(od.encode(self.entries[(i, s)].dtype, self[(i, s)]) for i, s, _ in objs)
+
+    def unpack_into(self, objs: list[tuple[int, int, int]], data: bytes) -> None:
+        offset = 0
+        for i, s, bits in objs:
+            e = self.entries[(i, s)]
+            n = bits // 8
+            value = od.decode(e.dtype, data[offset : offset + n])
+            if e.high is not None:
+                value = min(e.high, value)
+            if e.low is not None:
+                value = max(e.low, value)
+            e.value = value
+            offset += n
+
+
+def pdo_length(objs: list[tuple[int, int, int]]) -> int:
+    return sum(bits for _, _, bits in objs) // 8
