@@ -149,3 +149,45 @@ class PlantNetwork:
 
     def close(self) -> None:
         pass
+
+
+class SimulatedExoskeleton:
+    """The plants and users of a scenario behind SimulatedDrives on a `virtual` bus."""
+
+    def __init__(
+        self,
+        params: Params,
+        scenario: str = "stop-go",
+        duration: float = 120.0,
+        *,
+        drive_mode: str = "config",
+        repeat: bool = False,
+        channel: str | None = None,
+    ) -> None:
+        from controller.canopen.sim_drive import SimulatedBus
+
+        self.params = params
+        self.scenario = scenario
+        self.joints = build_joints(params, scenario, duration, drive_mode, repeat)
+        plants = {name: sj.plant for name, sj in self.joints.items()}
+        self.bus = SimulatedBus(params, channel, plants)
+
+    def master_network(self) -> Any:
+        """The master DriveNetwork on its own end of the channel, pumped by this bus."""
+        return self.bus.master_network()
+
+    def pump(self) -> None:
+        self.bus.pump()
+
+    def drive(self, name: str) -> Any:
+        """The SimulatedDrive of a joint (for fault injection)."""
+        return self.bus.drive(name)
+
+    def plant(self, name: str) -> JointPlant:
+        return self.joints[name].plant
+
+    def interaction(self) -> dict[str, float]:
+        return interaction_by_leg(self.joints)
+
+    def close(self) -> None:
+        self.bus.close()

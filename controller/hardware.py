@@ -1,0 +1,98 @@
+"""Hardware selection: `hardware.kind` sim | can -> a bus, a DriveNetwork, a ControlLoop.
+
+- sim: a python-can `virtual` bus on `hardware.can.channel`, one SimulatedDrive per
+  present joint (a JointPlant + Human behind each, controller/sim.py
+  SimulatedExoskeleton), and the master DriveNetwork on its own end of the same bus.
+- can: a python-can bus from `hardware.can` (interface, channel, bitrate); with
+  interface = "config" python-can's own configuration (~/.canrc, CAN_INTERFACE, ...)
+  decides.
+
+Both give the same master code path (controller/canopen/network.py DriveNetwork).
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import can
+
+from controller.config import Params
+from controller.loop import ControlLoop, DriveNetworkLike
+
+
+@dataclass
+class Hardware:
+    """What a ControlLoop runs against; close() releases all of it."""
+
+    network: DriveNetworkLike
+    bus: can.BusABC | None = None
+    sim: Any = None  # controller.sim.SimulatedExoskeleton when kind = sim
+    _closers: list[Callable[[], None]] = field(default_factory=list)
+
+    def interaction(self) -> dict[str, float]:
+        """The simulated user's cuff torque per leg (Nm); {} on real hardware."""
+        return self.sim.interaction() if self.sim is not None else {}
+
+    def close(self) -> None:
+        for close in reversed(self._closers):
+            with contextlib.suppress(Exception):
+                close()
+        self._closers.clear()
+
+
+def open_can_bus(params: Params) -> can.BusABC:
+    """The python-can bus of `hardware.can` (interface "config": python-can decides)."""
+    c = params.hardware.can
+    if c.interface == "config":
+        return can.Bus()
+    return can.Bus(interface=c.interface, channel=c.channel, bitrate=c.bitrate)
+
+
+def open_hardware(
+    params: Params,
+    *,
+    scenario: str = "stop-go",
+    duration: float = 120.0,
+    drive_mode: str = "config",
+    repeat: bool = False,
+) -> Hardware:
+    """Bus + drives for `params.hardware.kind`; the scenario only matters for sim."""
+    from controller.canopen.network import DriveNetwork
+
+    if params.hardware.kind == "sim":
+        from controller.sim import SimulatedExoskeleton
+
+        sim = SimulatedExoskeleton(params, scenario, duration, drive_mode=drive_mode, repeat=repeat)
+        try:
+            network = sim.master_network()  # DriveNetwork(bus, joints, params, after_sync=pump)
+        except BaseException:
+            sim.close()
+            raise
+        hw = Hardware(network, None, sim)
+        hw._closers += [sim.close, network.close]
+        return hw
+    bus = open_can_bus(params)
+    try:
+        network = DriveNetwork(bus, params.hardware.joints, params)
+    except BaseException:
+        bus.shutdown()
+        raise
+    hw = Hardware(network, bus)
+    hw._closers += [bus.shutdown, network.close]
+    return hw
+
+
+def build_controller(params: Params, **kwargs: Any) -> tuple[ControlLoop, Hardware]:
+    """A ControlLoop on the configured hardware (not yet started: call start() or
+    run_for()); `loop.close()` stops it and releases the hardware."""
+    hw = open_hardware(params, **kwargs)
+    loop = ControlLoop(
+        params,
+        hw.network,
+        interaction=hw.interaction if hw.sim is not None else None,
+        on_close=hw.close,
+    )
+    return loop, hw
