@@ -51,6 +51,7 @@ SIGNALS_HEAD = ("q", "q_motor", "qhat", "qpred", "p", "w", "omega")
 SIGNALS_TAIL = ("tau_t", "tau_a", "tau", "assist")
 FLAG_SIGNALS = frozenset({"assist"})
 DECIMALS = 9
+FILE_MODE = 0o644  # mkstemp's 0600 would hide recordings from the other lab accounts
 _BLOCK_ROWS = 2048  # rows formatted per numpy pass (keeps the temporaries in cache)
 
 
@@ -252,6 +253,7 @@ def _write_temp(path: Path, text: str) -> Path:
     """`text` in a fsynced temporary file next to `path` (for os.replace)."""
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, FILE_MODE)
         with os.fdopen(fd, "w") as f:
             f.write(text)
             f.write("\n")
@@ -349,9 +351,10 @@ class RecordingWriter:
             )
             self._csv_tmp: Path | None = Path(tmp)
             self._fd = fd
+            os.fchmod(fd, FILE_MODE)
         else:
             self._csv_tmp = None
-            self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+            self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, FILE_MODE)
         try:
             self._write((",".join(self.columns) + "\n").encode())
             if not atomic:
@@ -568,7 +571,7 @@ class RecordingWriter:
 # ---------------------------------------------------------------- reader
 
 
-def _read_header(path: Path) -> tuple[list[str], bytes]:
+def read_header(path: Path) -> tuple[list[str], bytes]:
     try:
         data = path.read_bytes()
     except FileNotFoundError:
@@ -654,7 +657,7 @@ def read_recording(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, A
     crash: that line is dropped.
     """
     path = Path(path)
-    header, body = _read_header(path)
+    header, body = read_header(path)
     try:
         n, legs = parse_columns(header)
     except RecordingError as exc:
@@ -670,7 +673,7 @@ def read_recording(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, A
         if len(bad):
             raise RecordingError(
                 f"{path}: t is not strictly increasing at line {bad[0] + 3} "
-                f"({t[bad[0]]!r} then {t[bad[0] + 1]!r})"
+                f"({float(t[bad[0]])!r} then {float(t[bad[0] + 1])!r})"
             )
     for leg in legs:
         a = data[f"assist_{leg}"]

@@ -1,0 +1,128 @@
+"""Replay throughput: a 60 s two-leg 1 kHz walk through `exoassist replay`, I/O included.
+
+Prints the wall time of `app.cli.main(["replay", ...])` in-process (best and median of
+--repeat runs), the real-time factor, and a breakdown by stage (read+check, the law per
+leg, assembling the arrays, formatting+writing the CSV, metrics) measured with the same
+functions. Target: < 1 s for the whole command. `--profile` adds a cProfile listing.
+
+    .venv/bin/python bench/bench_replay.py [--duration 60] [--repeat 3] [--profile]
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import os
+import pstats
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from app.cli import main
+from controller.config import load_params
+from controller.gait import scenario, synthesize
+from controller.law import JointLaw
+from controller.metrics import leg_metrics
+from controller.recording import RecordingWriter, format_rows
+from controller.replay import params_for, read_input, replay, run_leg
+
+TARGET_S = 1.0
+
+
+def write_input(path: Path, duration: float, rate: float) -> None:
+    tr = synthesize(scenario("walk", duration), rate)
+    a = np.column_stack([tr.t, tr.q["right"], tr.q["left"]])
+    text = format_rows(a, [False, False, False])
+    path.write_bytes(b"t,q_right,q_left\n" + text)
+
+
+def timed(fn, *args):
+    t0 = time.perf_counter()
+    out = fn(*args)
+    return out, time.perf_counter() - t0
+
+
+def main_bench() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=60.0)
+    ap.add_argument("--rate", type=float, default=1000.0)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--profile", action="store_true")
+    args = ap.parse_args()
+    print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()}")
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        inp_path = tmp / "walk.csv"
+        write_input(inp_path, args.duration, args.rate)
+        out = tmp / "out.csv"
+        met = tmp / "out.json"
+        argv = ["replay", str(inp_path), "--out", str(out), "--metrics", str(met), "--quiet"]
+        runs = []
+        for _ in range(args.repeat):
+            rc, dt = timed(main, argv)
+            if rc != 0:
+                print(f"replay failed with exit code {rc}")
+                return 1
+            runs.append(dt)
+        best, med = min(runs), statistics.median(runs)
+        rows = sum(1 for _ in out.open()) - 1
+        print(
+            f"exoassist replay, {args.duration:g} s two-leg recording at {args.rate:g} Hz "
+            f"({rows} rows, {out.stat().st_size / 1e6:.1f} MB out): best {best:.3f} s, "
+            f"median {med:.3f} s over {args.repeat} runs; real-time factor "
+            f"{args.duration / best:.0f}x; target < {TARGET_S} s: "
+            f"{'met' if best < TARGET_S else 'MISSED'}"
+        )
+
+        # ---- breakdown with the same functions the command uses
+        params = load_params()
+        inp, t_read = timed(read_input, inp_path)
+        prm = params_for(inp, params)
+        t_law = {}
+        sigs = {}
+        for leg in inp.legs:
+            law = JointLaw(prm, leg)
+            ql, qm = inp.q[leg].tolist(), inp.q_motor[leg].tolist()
+            step = law.step
+            t0 = time.perf_counter()
+            outs = [step(a, b) for a, b in zip(ql, qm, strict=True)]
+            t_law[leg] = time.perf_counter() - t0
+            del outs
+            sigs[leg], _ = timed(run_leg, JointLaw(prm, leg), inp.q[leg], inp.q_motor[leg])
+        t_run_leg, t_total_compute = 0.0, 0.0
+        result, t_total_compute = timed(replay, inp, params)
+        t0 = time.perf_counter()
+        for leg in inp.legs:
+            s = sigs[leg]
+            leg_metrics(inp.t, s["q"], s["qhat"], s["qpred"], s["w"], s["omega"], 0.1)
+        t_metrics = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        with RecordingWriter(tmp / "w.csv", prm.oscillator.n, inp.legs, {}, atomic=True) as rec:
+            rec.write_block(result.arrays)
+        t_write = time.perf_counter() - t0
+        law_s = sum(t_law.values())
+        t_run_leg = t_total_compute - t_metrics
+        n = len(inp.t)
+        print("breakdown (s):")
+        print(f"  read + check input       {t_read:.3f}")
+        for leg, v in t_law.items():
+            print(f"  JointLaw.step, {leg:<5}     {v:.3f}  ({v / n * 1e6:.2f} us/sample)")
+        print(f"  collect outputs          {t_run_leg - law_s:.3f}  (run_leg minus the steps)")
+        print(f"  metrics                  {t_metrics:.3f}")
+        print(f"  format + write CSV       {t_write:.3f}")
+        print(f"  sum                      {t_read + t_total_compute + t_write:.3f}")
+        if args.profile:
+            prof = cProfile.Profile()
+            prof.runcall(main, argv)
+            pstats.Stats(prof).sort_stats("tottime").print_stats(15)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main_bench())
