@@ -88,13 +88,13 @@ def parse_columns(header: Sequence[str]) -> tuple[int, list[str]]:
     """(n, legs) of a recording header; RecordingError unless it is exactly `columns()`."""
     header = list(header)
     if not header or header[0] != "t":
-        raise RecordingError("a recording's first column must be 't'")
+        raise RecordingError("not a recording header: the first column must be 't'")
     legs = [leg for leg in LEGS if f"q_{leg}" in header]
     if not legs:
-        raise RecordingError("a recording needs q_right and/or q_left columns")
+        raise RecordingError("not a recording header: it needs q_right and/or q_left columns")
     n = sum(1 for h in header if h.startswith("alpha") and h.endswith(f"_{legs[0]}")) - 1
     if n < 0:
-        raise RecordingError(f"no alpha0_{legs[0]} column")
+        raise RecordingError(f"not a recording header: no alpha0_{legs[0]} column")
     expected = columns(n, legs)
     if header != expected:
         missing = [c for c in expected if c not in header]

@@ -1,0 +1,152 @@
+"""A recording drawn like the paper's figures (used by `exoassist report` and the trials page).
+
+One column per leg, four rows sharing the time axis:
+
+1. hip angle in degrees: measured q, estimated qhat, predicted qpred (qhat one horizon
+   ahead), with the time where assistance is active (toggle on and w_A > 0.5) shaded;
+2. torques in Nm (motor side): transparency tau_T dashed, applied assistance
+   w_A·tau_A solid (0 while the toggle is off), the command tau, and ±torque_limit;
+3. ω in rad/s with the stride frequency ω/2π in Hz on the right axis;
+4. the α coefficients (offset α0 and amplitudes α1…αN) in degrees.
+
+Matplotlib with the Agg backend: no display needed. The image is written atomically.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.figure import Figure
+
+from controller.config import ControlParams
+from controller.recording import RecordingError, leg_view, read_recording
+
+FIG_SIZE = (14.0, 10.0)  # inches
+DPI = 100  # -> 1400 x 1000 px
+FORMATS = ("png", "pdf", "svg")
+ACTIVE_COLOUR = "#2ca02c"
+
+
+def _torque_limit(meta: dict[str, Any]) -> tuple[float, bool]:
+    """The recording's torque limit from its sidecar, else the default (flagged)."""
+    try:
+        return float(meta["config"]["control"]["torque_limit"]), True
+    except (KeyError, TypeError, ValueError):
+        return float(ControlParams().torque_limit), False
+
+
+def _title(path: Path, meta: dict[str, Any], n_rows: int, t: np.ndarray) -> str:
+    parts = [path.name]
+    if meta.get("subject"):
+        parts.append(f"subject {meta['subject']}")
+    if meta.get("start_time"):
+        parts.append(str(meta["start_time"]))
+    if len(t):
+        parts.append(f"{t[-1] - t[0]:.1f} s, {n_rows} cycles")
+    if meta.get("complete") is False:
+        parts.append("INCOMPLETE (not closed)")
+    return " — ".join(parts)
+
+
+def build_figure(data: dict[str, np.ndarray], meta: dict[str, Any], title: str = "") -> Figure:
+    legs = [leg for leg in ("right", "left") if f"q_{leg}" in data]
+    fig, axes = plt.subplots(
+        4, len(legs), figsize=FIG_SIZE, dpi=DPI, sharex=True, squeeze=False,
+        gridspec_kw={"height_ratios": [1.4, 1.1, 0.8, 0.9]},
+    )  # fmt: skip
+    t = data["t"]
+    limit, from_meta = _torque_limit(meta)
+    for col, leg in enumerate(legs):
+        s = leg_view(data, leg)
+        active = (s["assist"] > 0.5) & (s["w"] > 0.5)
+        ax = axes[0, col]
+        ax.fill_between(
+            t, 0, 1, where=active, transform=ax.get_xaxis_transform(), color=ACTIVE_COLOUR,
+            alpha=0.15, linewidth=0, label="assistance active",
+        )  # fmt: skip
+        ax.plot(t, np.degrees(s["q"]), color="black", lw=1.0, label="q measured")
+        ax.plot(t, np.degrees(s["qhat"]), color="tab:blue", lw=1.0, label="q̂ estimated")
+        ax.plot(t, np.degrees(s["qpred"]), color="tab:orange", lw=0.9, ls="--", label="q̂ predicted")
+        ax.set_title(f"{leg} hip", fontsize=12)
+        ax.set_ylabel("angle (deg)")
+        ax.legend(loc="upper right", fontsize=8, ncol=2)
+
+        ax = axes[1, col]
+        applied = s["w"] * s["tau_a"] * (s["assist"] > 0.5)
+        ax.plot(t, s["tau_t"], color="tab:purple", lw=0.9, ls="--", label="τ_T transparency")
+        ax.plot(t, applied, color=ACTIVE_COLOUR, lw=1.0, label="w_A·τ_A assistance")
+        ax.plot(t, s["tau"], color="black", lw=0.8, alpha=0.8, label="τ command")
+        lim_label = "±torque limit" if from_meta else "±torque limit (default)"
+        for sign in (1, -1):
+            ax.axhline(sign * limit, color="tab:red", lw=0.8, ls=":",
+                       label=lim_label if sign > 0 else None)  # fmt: skip
+        ax.set_ylim(-1.25 * limit, 1.25 * limit)
+        ax.set_ylabel("torque (Nm, motor)")
+        ax.legend(loc="upper right", fontsize=8, ncol=2)
+
+        ax = axes[2, col]
+        ax.plot(t, s["omega"], color="tab:blue", lw=1.0, label="ω")
+        ax.set_ylabel("ω (rad/s)")
+        sec = ax.secondary_yaxis(
+            "right", functions=(lambda w: w / (2 * math.pi), lambda f: f * 2 * math.pi)
+        )
+        sec.set_ylabel("stride freq. (Hz)")
+
+        ax = axes[3, col]
+        alpha = s["alpha"]
+        for i in range(alpha.shape[1]):
+            ax.plot(t, np.degrees(alpha[:, i]), lw=0.9, label=f"α{i}")
+        ax.set_ylabel("α (deg)")
+        ax.set_xlabel("time (s)")
+        ax.legend(loc="upper right", fontsize=8, ncol=min(alpha.shape[1], 5))
+        for ax in axes[:, col]:
+            ax.grid(True, lw=0.3, alpha=0.6)
+    if len(t) > 1:
+        axes[0, 0].set_xlim(t[0], t[-1])
+    if title:
+        fig.suptitle(title, fontsize=11)
+    fig.tight_layout()
+    return fig
+
+
+def draw_report(recording_path: str | Path, out_path: str | Path) -> Path:
+    """Draw the recording at `recording_path` into `out_path` (.png, .pdf or .svg).
+
+    Raises RecordingError for a file that is not a readable recording and ValueError for
+    an unusable output path; nothing is written then."""
+    recording_path, out_path = Path(recording_path), Path(out_path)
+    fmt = out_path.suffix.lower().lstrip(".")
+    if fmt not in FORMATS:
+        raise ValueError(f"{out_path}: the figure must end in .{', .'.join(FORMATS)}")
+    if not out_path.parent.is_dir():
+        raise ValueError(f"{out_path}: folder {out_path.parent} does not exist")
+    if out_path.resolve() == recording_path.resolve():
+        raise ValueError(f"{out_path}: would overwrite the recording")
+    data, meta = read_recording(recording_path)
+    if len(data["t"]) < 2:
+        raise RecordingError(f"{recording_path}: fewer than 2 rows, nothing to draw")
+    fig = build_figure(data, meta, _title(recording_path, meta, len(data["t"]), data["t"]))
+    fd, tmp = tempfile.mkstemp(prefix=f".{out_path.name}.", suffix=".tmp", dir=out_path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            fig.savefig(f, format=fmt, dpi=DPI)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, out_path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+    finally:
+        plt.close(fig)
+    return out_path
