@@ -26,6 +26,7 @@ import can
 
 from controller.canopen import cia402, od
 from controller.canopen.emcy import EmcyFormatError, parse_emcy
+from controller.canopen.frames import frame
 from controller.canopen.nmt import NmtCommand, NmtState
 from controller.canopen.sdo import SdoClient, SdoError
 from controller.canopen.units import (
@@ -140,11 +141,9 @@ class DriveNetwork:
         }
         self._events: deque[DriveEvent] = deque(maxlen=MAX_EVENTS)
         self._lock = threading.RLock()
-        self._sync_msg = can.Message(arbitration_id=od.SYNC_COB_ID, data=b"", is_extended_id=False)
-        self._heartbeat_msg = can.Message(
-            arbitration_id=od.heartbeat_cob_id(self.host_node_id),
-            data=bytes([NmtState.OPERATIONAL]),
-            is_extended_id=False,
+        self._sync_msg = frame(od.SYNC_COB_ID)
+        self._heartbeat_msg = frame(
+            od.heartbeat_cob_id(self.host_node_id), bytes([NmtState.OPERATIONAL])
         )
         self.time = 0.0  # network time: control periods since start (s)
         self._next_heartbeat = 0.0
@@ -178,9 +177,7 @@ class DriveNetwork:
 
     def _send(self, arbitration_id: int, data: bytes) -> bool:
         try:
-            self.bus.send(
-                can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
-            )
+            self.bus.send(frame(arbitration_id, data))
         except can.CanError as exc:
             self._event(0, "bus", f"send 0x{arbitration_id:03X} failed: {exc}")
             return False
@@ -200,7 +197,11 @@ class DriveNetwork:
         elif kind == "heartbeat":
             self._on_heartbeat(drive, msg.data)
         else:
-            self.late_tpdos += 1  # a TPDO outside its cycle: stale, ignored
+            n = 1 if kind == "tpdo1" else 2
+            if len(msg.data) != (8 if n == 1 else 4):
+                self._malformed(drive, n, msg)
+            else:
+                self.late_tpdos += 1  # a TPDO outside its cycle: stale, ignored
 
     def _on_emcy(self, drive: _Drive, data: bytearray) -> None:
         try:
@@ -539,9 +540,7 @@ class DriveNetwork:
         if self.closed:
             return
         with contextlib.suppress(Exception):  # the bus may already be gone
-            self.bus.send(
-                can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
-            )
+            self.bus.send(frame(arbitration_id, data))
 
     def close(self) -> None:
         """Disable the drives, stop their host-heartbeat watch, return them to

@@ -13,6 +13,7 @@ from collections.abc import Callable
 
 import can
 
+from controller.canopen.frames import frame
 from controller.canopen.od import DataType, Obj, decode, encode, sdo_rx_cob_id, sdo_tx_cob_id
 
 # Command specifiers (byte 0, bits 5..7)
@@ -94,7 +95,7 @@ class SdoClient:
         self._tx_id = sdo_tx_cob_id(node)
 
     def _request(self, data: bytes, what: str) -> bytes:
-        self.bus.send(can.Message(arbitration_id=self._rx_id, data=data, is_extended_id=False))
+        self.bus.send(frame(self._rx_id, data))
         if self.service is not None:
             self.service()
         deadline = time.monotonic() + self.timeout

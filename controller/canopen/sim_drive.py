@@ -26,12 +26,14 @@ from __future__ import annotations
 import math
 import struct
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Protocol
 
 import can
 
 from controller.canopen import cia402, od
 from controller.canopen.emcy import build_emcy, error_register_for
+from controller.canopen.frames import frame
 from controller.canopen.nmt import NmtCommand, NmtState
 from controller.canopen.sdo import (
     CCS_DOWNLOAD_SEGMENT,
@@ -53,6 +55,7 @@ from controller.canopen.sim_od import (
     ABORT_DEVICE_STATE,
     ABORT_INCOMPATIBLE,
     ABORT_PDO_LENGTH,
+    Entry,
     SdoAbort,
     SimObjectDictionary,
 )
@@ -75,6 +78,28 @@ class Plant(Protocol):
 
 
 Send = Callable[[int, bytes], None]
+
+
+@dataclass(frozen=True, slots=True)
+class _Tpdo:
+    n: int
+    cob_id: int
+    every: int  # transmission type 1..240: every n-th SYNC
+    fmt: str
+    entries: list[Entry]
+
+
+@dataclass(frozen=True, slots=True)
+class _Rpdo:
+    fmt: str
+    size: int
+    entries: list[Entry]
+    controlword: Entry | None
+    synchronous: bool  # transmission type 0..240: latched until the next SYNC
+
+
+def _format(entries: list[Entry]) -> str:
+    return "<" + "".join(od.STRUCT_FORMAT[e.dtype][1] for e in entries)
 
 
 class SimulatedDrive:
@@ -112,6 +137,12 @@ class SimulatedDrive:
         self._consumer_armed: dict[int, float] = {}  # producer node -> last heartbeat t
         self._download: tuple[int, int, bytearray, int] | None = None
         self._upload: tuple[bytes, int, int] | None = None
+        e = self.od.entries
+        # hot objects, touched on every SYNC
+        self._statusword, self._mode_display = e[(0x6041, 0)], e[(0x6061, 0)]
+        self._target_torque, self._torque_actual = e[(0x6071, 0)], e[(0x6077, 0)]
+        self._sensor_1, self._sensor_2 = e[(0x60E4, 1)], e[(0x60E4, 2)]
+        self._pdo_cache: tuple[list[_Tpdo], dict[int, _Rpdo]] | None = None
         self._update_inputs()
         self._send(od.heartbeat_cob_id(self.node), bytes([NmtState.BOOT_UP]))
         self.on_cob_ids_changed()
@@ -201,9 +232,9 @@ class SimulatedDrive:
 
     def _update_statusword(self) -> None:
         sw = cia402.STATUSWORD_OF_STATE[self.state] | cia402.SW_REMOTE
-        if self.state == cia402.OPERATION_ENABLED and self.od[(0x6061, 0)] == od.MODE_CST:
+        if self.state == cia402.OPERATION_ENABLED and self._mode_display.value == od.MODE_CST:
             sw |= cia402.SW_TARGET_REACTED
-        self.od[(0x6041, 0)] = sw
+        self._statusword.value = sw
 
     # --- frames ----------------------------------------------------------------------
     def on_nmt(self, command: int) -> None:
@@ -223,19 +254,26 @@ class SimulatedDrive:
     def on_rpdo(self, n: int, data: bytes) -> None:
         if self.nmt_state != NmtState.OPERATIONAL or self.bus_off:
             return
-        objs = self._mapping(od.RPDO_MAPPING, n)
-        if len(data) != sum(bits for *_, bits in objs) // 8:
+        rpdo = self._pdos()[1].get(n)
+        if rpdo is None:
+            return
+        if len(data) != rpdo.size:
             self._enter_fault(EMCY_PDO_LENGTH)
             return
-        if self.od[(od.RPDO_COMMUNICATION + n - 1, 2)] <= 240:
-            self._rpdo_latched[n] = data  # synchronous: applied at the next SYNC
+        if rpdo.synchronous:
+            self._rpdo_latched[n] = data  # applied at the next SYNC
         else:
-            self._apply_rpdo(objs, data)
+            self._apply_rpdo(rpdo, data)
 
-    def _apply_rpdo(self, objs: list[tuple[int, int, int]], data: bytes) -> None:
-        self.od.unpack_into(objs, data)
-        if any(i == 0x6040 for i, _, _ in objs):
-            self._apply_controlword(self.od[(0x6040, 0)])
+    def _apply_rpdo(self, rpdo: _Rpdo, data: bytes) -> None:
+        for entry, value in zip(rpdo.entries, struct.unpack(rpdo.fmt, data), strict=True):
+            if entry.high is not None:
+                value = min(entry.high, value)
+            if entry.low is not None:
+                value = max(entry.low, value)
+            entry.value = value
+        if rpdo.controlword is not None:
+            self._apply_controlword(int(rpdo.controlword.value))
 
     def on_heartbeat(self, producer: int, data: bytes) -> None:
         if not self.bus_off and len(data) == 1 and self._consumer_time(producer) is not None:
@@ -252,13 +290,15 @@ class SimulatedDrive:
         """One period of drive time: latched RPDOs, torque, plant, TPDOs, heartbeat."""
         self.t += dt
         operational = self.nmt_state == NmtState.OPERATIONAL and not self.bus_off
-        if sync and operational:
+        if sync and operational and self._rpdo_latched:
+            rpdos = self._pdos()[1]
             for n, data in sorted(self._rpdo_latched.items()):
-                self._apply_rpdo(self._mapping(od.RPDO_MAPPING, n), data)
+                if n in rpdos:
+                    self._apply_rpdo(rpdos[n], data)
             self._rpdo_latched.clear()
         torque = 0.0
-        if self.state in cia402.TORQUE_STATES and self.od[(0x6061, 0)] == od.MODE_CST:
-            permille = self.od[(0x6071, 0)]
+        if self.state in cia402.TORQUE_STATES and self._mode_display.value == od.MODE_CST:
+            permille = int(self._target_torque.value)
             torque = self.joint.motor_sign * permille * self.joint.rated_torque / 1000.0
         self.plant.step(torque, dt)
         self._update_inputs()
@@ -286,23 +326,42 @@ class SimulatedDrive:
                     del self._glitch[sensor]
                 else:
                     self._glitch[sensor] = (counts, cycles - 1)
-        self.od[(0x60E4, 1)] = max(-(2**31), min(2**31 - 1, motor))
-        self.od[(0x60E4, 2)] = output
+        self._sensor_1.value = max(-(2**31), min(2**31 - 1, motor))
+        self._sensor_2.value = output
         tq = round(j.motor_sign * p.torque_actual / j.rated_torque * 1000.0)
-        self.od[(0x6077, 0)] = max(-32768, min(32767, tq))
+        self._torque_actual.value = max(-32768, min(32767, tq))
 
     def _send_tpdos(self) -> None:
-        for n in range(1, od.PDO_COUNT + 1):
-            cob = self.od[(od.TPDO_COMMUNICATION + n - 1, 1)]
-            if cob & od.PDO_COB_ID_INVALID:
+        drop = self._drop
+        for tpdo in self._pdos()[0]:
+            if self._sync_count % tpdo.every:
                 continue
-            ttype = self.od[(od.TPDO_COMMUNICATION + n - 1, 2)]
-            if not 1 <= ttype <= 240 or self._sync_count % ttype:
+            if drop.get(tpdo.n, 0) > 0:
+                drop[tpdo.n] -= 1
                 continue
-            if self._drop.get(n, 0) > 0:
-                self._drop[n] -= 1
-                continue
-            self._send(cob & 0x7FF, self.od.pack(self._mapping(od.TPDO_MAPPING, n)))
+            self._send(tpdo.cob_id, struct.pack(tpdo.fmt, *[e.value for e in tpdo.entries]))
+
+    def _pdos(self) -> tuple[list[_Tpdo], dict[int, _Rpdo]]:
+        """The valid PDOs as configured, recomputed after any PDO parameter write."""
+        if self._pdo_cache is None:
+            e = self.od.entries
+            tpdos, rpdos = [], {}
+            for n in range(1, od.PDO_COUNT + 1):
+                cob = self.od[(od.TPDO_COMMUNICATION + n - 1, 1)]
+                ttype = self.od[(od.TPDO_COMMUNICATION + n - 1, 2)]
+                if not cob & od.PDO_COB_ID_INVALID and 1 <= ttype <= 240:
+                    objs = [e[(i, s)] for i, s, _ in self._mapping(od.TPDO_MAPPING, n)]
+                    tpdos.append(_Tpdo(n, cob & 0x7FF, ttype, _format(objs), objs))
+                cob = self.od[(od.RPDO_COMMUNICATION + n - 1, 1)]
+                if not cob & od.PDO_COB_ID_INVALID:
+                    keys = [(i, s) for i, s, _ in self._mapping(od.RPDO_MAPPING, n)]
+                    objs = [e[k] for k in keys]
+                    cw = e[(0x6040, 0)] if (0x6040, 0) in keys else None
+                    ttype = self.od[(od.RPDO_COMMUNICATION + n - 1, 2)]
+                    fmt = _format(objs)
+                    rpdos[n] = _Rpdo(fmt, struct.calcsize(fmt), objs, cw, ttype <= 240)
+            self._pdo_cache = (tpdos, rpdos)
+        return self._pdo_cache
 
     def _produce_heartbeat(self) -> None:
         period_ms = self.od[(0x1017, 0)]
@@ -407,6 +466,8 @@ class SimulatedDrive:
 
     def _write(self, index: int, sub: int, raw: bytes) -> None:
         value = self.od.decode_write(index, sub, raw)
+        if od.RPDO_COMMUNICATION <= index < od.TPDO_MAPPING + od.PDO_COUNT:
+            self._pdo_cache = None
         if od.RPDO_COMMUNICATION <= index < od.RPDO_COMMUNICATION + od.PDO_COUNT or (
             od.TPDO_COMMUNICATION <= index < od.TPDO_COMMUNICATION + od.PDO_COUNT
         ):
@@ -507,7 +568,7 @@ class SimulatedBus:
         return self.drives[key] if isinstance(key, str) else self.by_node[key]
 
     def _send(self, cob_id: int, data: bytes) -> None:
-        self.bus.send(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False))
+        self.bus.send(frame(cob_id, data))
 
     def _rebuild_dispatch(self) -> None:
         if not hasattr(self, "by_node"):

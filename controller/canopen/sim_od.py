@@ -168,23 +168,3 @@ class SimObjectDictionary:
         if bits != 8 * od.size_of(e.dtype):
             raise SdoAbort(ABORT_LENGTH)
         return index, subindex, bits
-
-    def pack(self, objs: list[tuple[int, int, int]]) -> bytes:
-        return b"".join(od.encode(self.entries[(i, s)].dtype, self[(i, s)]) for i, s, _ in objs)
-
-    def unpack_into(self, objs: list[tuple[int, int, int]], data: bytes) -> None:
-        offset = 0
-        for i, s, bits in objs:
-            e = self.entries[(i, s)]
-            n = bits // 8
-            value = od.decode(e.dtype, data[offset : offset + n])
-            if e.high is not None:
-                value = min(e.high, value)
-            if e.low is not None:
-                value = max(e.low, value)
-            e.value = value
-            offset += n
-
-
-def pdo_length(objs: list[tuple[int, int, int]]) -> int:
-    return sum(bits for _, _, bits in objs) // 8
