@@ -158,11 +158,13 @@ class ControlLoop:
         self.stats = LoopStats()
         self.cycles = 0
         self._tau_out = dict.fromkeys(self.joint_names, 0.0)
+        self._last_q = dict.fromkeys(self.joint_names, 0.0)
         self._outputs: dict[str, JointOutput] = {}
         self._changes: list[ParamChange] = []
         self._commands: queue.SimpleQueue[_Command] = queue.SimpleQueue()
         self._estop_request: str | None = None  # set from any thread, taken at cycle top
         self._active = False  # a thread or run_for() is cycling
+        self._cycling_thread: threading.Thread | None = None  # (on_cycle hooks run there)
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._brought_up = False
@@ -315,6 +317,7 @@ class ControlLoop:
         Disables the drives on any exception (the caller decides when to close)."""
         self.bring_up()
         n = round(duration / self.dt)
+        self._cycling_thread = threading.current_thread()
         self._active = True
         self._stopped = False
         try:
@@ -335,6 +338,7 @@ class ControlLoop:
 
     # ------------------------------------------------------------------ internals
     def _thread_main(self) -> None:
+        self._cycling_thread = threading.current_thread()
         try:
             self._paced(lambda k: not self._stop.is_set())
         except BaseException as exc:  # the loop must never die with torque applied
@@ -354,6 +358,7 @@ class ControlLoop:
         margin = 300_000  # ns before the deadline at which sleeping stops; adapts below
         next_t = clock() + period
         prev_start = 0
+        overrun = False
         k = 0
         while keep_going(k):
             late_thr = round(self._params.safety.late_threshold_s * 1e9)
@@ -369,7 +374,7 @@ class ControlLoop:
             start = clock()
             late_ns = start - next_t
             err_us = (start - prev_start - period) / 1000.0 if prev_start else 0.0
-            late = late_ns > late_thr
+            late = late_ns > late_thr or overrun
             self._period_err_us = err_us
             blocked = self._cycle(late=late)
             if on_cycle is not None:
@@ -379,11 +384,16 @@ class ControlLoop:
                 self.stats.add(err_us, late_ns / 1000.0, (end - start) / 1000.0, late)
             prev_start = start
             next_t += period
-            if blocked or end - next_t > 5 * period:
-                # a blocking command (enable: SDO traffic) or a stall: re-anchor rather
-                # than burst through the missed deadlines
+            overrun = False
+            if blocked:
+                # a blocking command (enable: SDO traffic): start a fresh schedule
                 next_t = clock() + period
                 prev_start = 0
+            elif end - next_t > period:
+                # overran by more than a whole period: skip the deadlines already missed
+                # instead of bursting through them; the next cycle counts as late
+                next_t += (end - next_t) // period * period
+                overrun = True
             k += 1
 
     def _take_estop(self) -> None:
@@ -418,15 +428,19 @@ class ControlLoop:
         nan = math.nan
         q: dict[str, float] = {}
         q_motor: dict[str, float] = {}
+        last_q = self._last_q
         for name in self.joint_names:
-            fb = feedback.get(name)
             if name in usable:
-                q[name] = fb.q
+                fb = feedback[name]
+                q[name] = last_q[name] = fb.q
                 q_motor[name] = fb.q_motor
             else:
-                q[name] = nan if fb is None else fb.q
+                # q_M = NaN makes the law idle (zero torque, estimator untouched); q keeps
+                # its last good value so that the estimates stay finite
+                q[name] = last_q[name]
                 q_motor[name] = nan
         outputs = self.law.step(q, q_motor)
+        safety.check_outputs(t, outputs)
         tau = {name: out.tau for name, out in outputs.items()}
         limit = self._params.control.torque_limit
         gated = safety.gate(t, tau, usable)
@@ -470,7 +484,7 @@ class ControlLoop:
     # ---- commands (run in the loop between two cycles) ----
     def _submit(self, kind: str, arg: Any, source: str) -> _Command:
         cmd = _Command(kind, arg, source)
-        if self._active:
+        if self._active and threading.current_thread() is not self._cycling_thread:
             self._commands.put(cmd)
             if not cmd.done.wait(APPLY_TIMEOUT_S):
                 raise TimeoutError(f"the control loop did not take the {kind} command")
@@ -503,7 +517,6 @@ class ControlLoop:
                 was = self.safety.mode
                 self.network.fault_reset()
                 self.safety.enable()
-                self._stopped = not self._active
                 self._log("enable", was, "running", cmd.source)
                 blocked = True
             elif cmd.kind == "record":

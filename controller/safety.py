@@ -10,7 +10,7 @@ Checks, per cycle:
   `stale_cycles` such cycles in a row are a fault
 - drive fault: an EMCY, a lost heartbeat, a bus error, the statusword's fault bit
 - encoder disagreement: |q - q_M| > encoder_disagreement (the backlash bounds it)
-- NaN (or infinity) anywhere: feedback or command
+- NaN (or infinity) anywhere: feedback, the law's estimates, the command
 - overrun streak: `overrun_streak` late cycles in a row
 - e-stop (mode `estop`)
 """
@@ -114,6 +114,8 @@ class SafetySupervisor:
             if kind == "drive" and getattr(ev, "kind", "") == "state":
                 continue  # state changes are reported; the statusword check below decides
             code = getattr(ev, "code", None)
+            if kind == "emcy" and code == 0:
+                continue  # EMCY 0x0000: "error reset / no error", sent after a fault reset
             code_txt = f" 0x{code:04X}" if isinstance(code, int) else ""
             who = joint or f"node {getattr(ev, 'node', '?')}"
             self.trip(t, kind, joint, f"{kind}: {who}{code_txt} {getattr(ev, 'message', '')}")
@@ -157,6 +159,14 @@ class SafetySupervisor:
         if self._late_streak >= p.overrun_streak:
             self.trip(t, "overrun", None, f"overrun: {self._late_streak} late cycles in a row")
         return usable
+
+    def check_outputs(self, t: float, outputs: dict[str, Any]) -> None:
+        """NaN anywhere in what the law computed (a poisoned estimator state shows up in
+        qhat, qpred, w or omega before it reaches the torque)."""
+        isfinite = math.isfinite
+        for name, o in outputs.items():
+            if not isfinite(o.qhat + o.qpred + o.p + o.w + o.omega + o.tau_t + o.tau_a + o.tau):
+                self.trip(t, "nan", name, f"NaN in the control law's output: {name}")
 
     def gate(self, t: float, torques: dict[str, float], usable: set[str]) -> dict[str, float]:
         """The torques that may go out: zero for everything once tripped."""
