@@ -181,8 +181,8 @@ class SimulatedDrive:
 
     def go_bus_off(self) -> None:
         """The controller leaves the bus: nothing sent or received; the drive faults."""
-        self._enter_fault(EMCY_BUS_OFF)  # its EMCY is queued, the bus is gone
         self.bus_off = True
+        self._enter_fault(EMCY_BUS_OFF)  # its EMCY is queued: the bus is gone
 
     def recover_bus(self) -> None:
         """Back on the bus: the queued EMCY goes out; the drive stays in Fault."""

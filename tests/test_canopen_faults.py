@@ -1,0 +1,315 @@
+"""CiA 402 through fault and fault reset, heartbeats on both sides, fault injection,
+malformed frames, and the disable paths — all observed on a virtual bus."""
+
+from __future__ import annotations
+
+import struct
+import uuid
+from collections.abc import Iterator
+
+import can
+import pytest
+
+from controller.canopen import cia402
+from controller.canopen.network import DriveError, DriveNetwork
+from controller.canopen.sim_drive import SimulatedBus
+from controller.config import GEAR_RATIO, Params
+
+
+class RigidLink:
+    """The simplest honest plant: motor and link rigidly geared, no play, no gravity."""
+
+    def __init__(self, q0: float = 0.0, inertia: float = 0.05) -> None:
+        self.output_angle = q0
+        self.motor_angle = q0 * GEAR_RATIO
+        self.velocity = 0.0
+        self.inertia = inertia
+        self.torque_actual = 0.0
+
+    def step(self, torque_motor_nm: float, dt: float) -> None:
+        self.torque_actual = torque_motor_nm
+        self.velocity += torque_motor_nm * GEAR_RATIO / self.inertia * dt
+        self.output_angle += self.velocity * dt
+        self.motor_angle = self.output_angle * GEAR_RATIO
+
+
+def frames(sniffer: can.BusABC) -> list[tuple[int, bytes]]:
+    out = []
+    while (msg := sniffer.recv(timeout=0.0)) is not None:
+        out.append((msg.arbitration_id, bytes(msg.data)))
+    return out
+
+
+def rpdo_controlwords(log: list[tuple[int, bytes]], cob: int = 0x201) -> list[int]:
+    return [struct.unpack("<Hh", data)[0] for c, data in log if c == cob]
+
+
+def statuswords(log: list[tuple[int, bytes]], cob: int = 0x281) -> list[int]:
+    return [struct.unpack("<Hh", data)[0] for c, data in log if c == cob]
+
+
+def dedupe(values: list[int]) -> list[int]:
+    return [v for i, v in enumerate(values) if i == 0 or values[i - 1] != v]
+
+
+@pytest.fixture
+def rig() -> Iterator[tuple[SimulatedBus, DriveNetwork, can.BusABC, dict[str, RigidLink]]]:
+    channel = f"test-{uuid.uuid4()}"
+    plants = {"hip_right": RigidLink(0.1), "hip_left": RigidLink(-0.1)}
+    sim = SimulatedBus(Params(), channel=channel, plants=plants)
+    sniffer = can.Bus(interface="virtual", channel=channel)
+    net = sim.master_network()
+    yield sim, net, sniffer, plants
+    net.close()
+    sniffer.shutdown()
+    sim.close()
+
+
+def test_enable_walks_the_state_machine(rig) -> None:
+    sim, net, sniffer, _ = rig
+    net.bring_up()
+    log = frames(sniffer)
+    # alignment cycles with disable voltage, then shutdown, switch on, enable operation
+    assert dedupe(rpdo_controlwords(log)) == [0x0000, 0x0006, 0x0007, 0x000F]
+    assert dedupe(statuswords(log)) == [0x0240, 0x0221, 0x0233, 0x1237]
+    assert sim.drive("hip_right").state == cia402.OPERATION_ENABLED
+
+
+def test_emcy_fault_and_fault_reset(rig) -> None:
+    sim, net, sniffer, plants = rig
+    net.bring_up()
+    for _ in range(3):
+        net.cycle({"hip_right": 0.1, "hip_left": 0.1})
+    assert plants["hip_right"].torque_actual == pytest.approx(0.1)
+    net.events()
+    frames(sniffer)
+
+    sim.drive("hip_right").raise_emcy(0x2310)
+    fb1 = net.cycle({"hip_right": 0.1, "hip_left": 0.1})
+    fb2 = net.cycle({"hip_right": 0.1, "hip_left": 0.1})
+    log = frames(sniffer)
+    assert (0x081, bytes([0x10, 0x23, 0x03, 0, 0, 0, 0, 0])) in log  # code, register
+    assert fb1["hip_right"].state == cia402.FAULT_REACTION_ACTIVE
+    assert fb1["hip_right"].statusword == 0x021F
+    assert fb2["hip_right"].state == cia402.FAULT and fb2["hip_right"].statusword == 0x0208
+    # the drive applies no torque from the fault on; the master sends zero as well
+    assert plants["hip_right"].torque_actual == 0.0
+    assert fb2["hip_right"].torque_actual == 0.0
+    assert [struct.unpack("<Hh", d)[1] for c, d in log if c == 0x201][-1] == 0
+    assert plants["hip_left"].torque_actual == pytest.approx(0.1)  # the other leg runs on
+    events = net.events()
+    emcy = [e for e in events if e.kind == "emcy"]
+    assert len(emcy) == 1 and emcy[0].node == 1 and emcy[0].code == 0x2310
+    assert "overcurrent error" in emcy[0].message and "current" in emcy[0].message
+    assert any(e.kind == "state" and "-> Fault" in e.message for e in events)
+
+    net.fault_reset()
+    log = frames(sniffer)
+    assert dedupe(rpdo_controlwords(log)) == [0x0000, 0x0080, 0x0006, 0x0007, 0x000F]
+    assert dedupe(statuswords(log)) == [0x0208, 0x0240, 0x0221, 0x0233, 0x1237]
+    assert (0x081, bytes(8)) in log  # EMCY "error reset"
+    assert any(e.kind == "emcy" and e.code == 0 for e in net.events())
+    fb = net.cycle({"hip_right": 0.05})
+    assert fb["hip_right"].state == cia402.OPERATION_ENABLED
+    assert plants["hip_right"].torque_actual == pytest.approx(0.05)
+
+
+def test_persistent_fault_is_not_cleared(rig) -> None:
+    sim, net, _, plants = rig
+    net.bring_up()
+    sim.drive(2).raise_emcy(0x4210, persistent=True)
+    net.cycle({})
+    net.cycle({})
+    with pytest.raises(DriveError, match=r"node 2: hip_left: fault reset did not clear"):
+        net.fault_reset()
+    assert plants["hip_left"].torque_actual == 0.0
+    sim.drive(2).clear_persistent_fault()
+    net.fault_reset()
+    assert net.state_of("hip_left") == cia402.OPERATION_ENABLED
+
+
+def test_drive_disables_itself_when_the_host_heartbeat_stops(rig) -> None:
+    sim, net, sniffer, plants = rig
+    net.bring_up()
+    for _ in range(50):
+        net.cycle({"hip_right": 0.1})
+    assert plants["hip_right"].torque_actual == pytest.approx(0.1)
+    frames(sniffer)
+    # the host stops entirely: no SYNC, no heartbeat; time passes for the drives
+    sim.advance(0.2)
+    assert plants["hip_right"].torque_actual == pytest.approx(0.1)  # within 0x1016 time
+    sim.advance(0.2)
+    log = frames(sniffer)
+    assert (0x081, bytes([0x30, 0x81, 0x11, 0, 0, 0, 0, 0])) in log  # 0x8130, comm. error
+    assert (0x082, bytes([0x30, 0x81, 0x11, 0, 0, 0, 0, 0])) in log
+    assert plants["hip_right"].torque_actual == 0.0
+    assert sim.drive(1).state == cia402.FAULT
+    fb = net.cycle({"hip_right": 0.1})
+    assert fb["hip_right"].state == cia402.FAULT
+    assert [e.code for e in net.events() if e.kind == "emcy"] == [0x8130, 0x8130]
+
+
+def test_consumer_heartbeat_arms_on_the_first_heartbeat() -> None:
+    """CiA 301: a drive does not time out a host it has never heard."""
+    channel = f"test-{uuid.uuid4()}"
+    with SimulatedBus(Params(), channel=channel, plants={"hip_right": RigidLink(),
+                      "hip_left": RigidLink()}) as sim:  # fmt: skip
+        d = sim.drive(1)
+        d.od[(0x1016, 1)] = (127 << 16) | 300
+        sim.advance(1.0)
+        assert d.state == cia402.SWITCH_ON_DISABLED and d.error_code == 0
+        d.on_heartbeat(127, b"\x05")
+        sim.advance(0.31)
+        assert d.state == cia402.FAULT and d.error_code == 0x8130
+
+
+def test_master_detects_a_lost_drive_heartbeat(rig) -> None:
+    sim, net, _, _ = rig
+    net.bring_up()
+    net.events()
+    sim.drive(2).stop_heartbeat()
+    lost_at = None
+    for i in range(1, 600):
+        fb = net.cycle({})
+        events = net.events()
+        if any(e.kind == "heartbeat_lost" for e in events):
+            assert [e.node for e in events if e.kind == "heartbeat_lost"] == [2]
+            lost_at = i
+            break
+        assert fb["hip_left"] is not None and fb["hip_left"].fresh  # PDOs still flow
+    # last beat at most 100 ms before the stop; timeout 3 x 100 ms
+    assert lost_at is not None and 200 < lost_at <= 400
+    for _ in range(500):
+        net.cycle({})
+    assert not [e for e in net.events() if e.kind == "heartbeat_lost"]  # reported once
+    sim.drive(2).resume_heartbeat()
+    for _ in range(150):
+        net.cycle({})
+    assert any(e.kind == "state" and "heartbeat back" in e.message for e in net.events())
+
+
+def test_dropped_tpdos(rig) -> None:
+    sim, net, _, _ = rig
+    net.bring_up()
+    sim.drive(1).drop_tpdos(cycles=2)
+    assert net.cycle({})["hip_right"] is None
+    assert net.cycle({})["hip_right"] is None
+    fb = net.cycle({})
+    assert fb["hip_right"] is not None and fb["hip_right"].fresh
+    sim.drive(1).drop_tpdos(cycles=1, pdo=2)
+    partial = net.cycle({})["hip_right"]
+    assert partial is not None and not partial.fresh  # new encoders, old statusword
+
+
+def test_encoder_glitch(rig) -> None:
+    sim, net, _, _plants = rig
+    net.bring_up()
+    before = net.cycle({})["hip_left"]
+    sim.drive("hip_left").glitch_encoder(2, 1000, cycles=1)
+    glitched = net.cycle({})["hip_left"]
+    after = net.cycle({})["hip_left"]
+    step = 1000 * 2 * 3.141592653589793 / 16384
+    assert glitched.q - before.q == pytest.approx(step, abs=1e-3)
+    assert glitched.q_motor == pytest.approx(before.q_motor, abs=1e-3)
+    assert after.q == pytest.approx(before.q, abs=1e-3)
+    sim.drive("hip_left").glitch_encoder(1, -4096 * 10, cycles=1)  # 10 motor revolutions
+    m = net.cycle({})["hip_left"]
+    assert m.q_motor - before.q_motor == pytest.approx(-10 * 2 * 3.141592653589793 / GEAR_RATIO)
+    with pytest.raises(ValueError, match="sensor is 1"):
+        sim.drive(1).glitch_encoder(3, 1)
+
+
+def test_bus_off(rig) -> None:
+    sim, net, sniffer, plants = rig
+    net.bring_up()
+    net.cycle({"hip_right": 0.1})
+    net.events()
+    frames(sniffer)
+    sim.drive(1).go_bus_off()
+    lost = False
+    for _ in range(450):
+        fb = net.cycle({"hip_right": 0.1})
+        assert fb["hip_right"] is None and fb["hip_left"] is not None
+        lost |= any(e.kind == "heartbeat_lost" and e.node == 1 for e in net.events())
+    assert lost
+    assert plants["hip_right"].torque_actual == 0.0  # the drive faulted itself
+    assert not [f for f in frames(sniffer) if f[0] in (0x181, 0x281, 0x701, 0x081)]
+    sim.drive(1).recover_bus()
+    fb = net.cycle({})
+    assert any(e.kind == "emcy" and e.code == 0x81FD for e in net.events())
+    assert fb["hip_right"].state == cia402.FAULT
+    net.fault_reset()
+    assert net.state_of("hip_right") == cia402.OPERATION_ENABLED
+
+
+def test_malformed_frames_change_nothing(rig) -> None:
+    sim, net, _sniffer, _ = rig
+    net.bring_up()
+    good = net.cycle({})
+    net.events()
+    rogue = can.Bus(interface="virtual", channel=sim.channel)
+    try:
+        rogue.send(can.Message(arbitration_id=0x181, data=b"\x01\x02\x03", is_extended_id=False))
+        rogue.send(can.Message(arbitration_id=0x082, data=b"\x10\x23", is_extended_id=False))
+        rogue.send(can.Message(arbitration_id=0x702, data=b"", is_extended_id=False))
+        fb = net.cycle({})
+        events = net.events()
+        kinds = [(e.node, e.kind) for e in events]
+        assert kinds == [(1, "bus"), (2, "bus"), (2, "bus")]
+        assert "TPDO1 (0x181) has 3 bytes, expected 8; ignored" in events[0].message
+        assert "malformed EMCY" in events[1].message
+        assert fb["hip_right"].q == pytest.approx(good["hip_right"].q, abs=1e-3)
+        assert fb["hip_right"].state == cia402.OPERATION_ENABLED
+        # an RPDO of the wrong length: the drive reports a PDO length error and faults
+        rogue.send(can.Message(arbitration_id=0x202, data=b"\x0f\x00", is_extended_id=False))
+        sim.pump()
+        net.cycle({})
+        fb = net.cycle({})
+        assert fb["hip_left"].state == cia402.FAULT
+        assert [e.code for e in net.events() if e.kind == "emcy"] == [0x8210]
+    finally:
+        rogue.shutdown()
+
+
+def test_disable_all_and_close(rig) -> None:
+    sim, net, sniffer, plants = rig
+    net.bring_up()
+    net.cycle({"hip_right": 0.2, "hip_left": -0.2})
+    frames(sniffer)
+    net.disable_all()
+    net.disable_all()  # twice is fine
+    log = frames(sniffer)
+    assert log[:3] == [
+        (0x201, struct.pack("<Hh", 0x0006, 0)),
+        (0x202, struct.pack("<Hh", 0x0006, 0)),
+        (0x080, b""),
+    ]
+    assert (0x201, struct.pack("<Hh", 0x0000, 0)) in log
+    assert sim.drive(1).state == cia402.SWITCH_ON_DISABLED
+    assert sim.drive(2).state == cia402.SWITCH_ON_DISABLED
+    net.cycle({"hip_right": 0.2})  # cycling on does not re-enable
+    assert plants["hip_right"].torque_actual == 0.0
+    assert sim.drive(1).state == cia402.SWITCH_ON_DISABLED
+    net.close()
+    log = frames(sniffer)
+    # the drives stop watching the host, and return to pre-operational
+    assert (0x601, bytes([0x23, 0x16, 0x10, 0x01, 0, 0, 0, 0])) in log
+    assert (0x000, bytes([0x80, 0x00])) in log
+    sim.advance(1.0)
+    assert sim.drive(1).state == cia402.SWITCH_ON_DISABLED  # no heartbeat fault
+    net.close()
+    net.bus.shutdown()
+    net.disable_all()  # after the bus is gone: still no exception
+
+
+def test_context_manager_disables_on_exception() -> None:
+    channel = f"test-{uuid.uuid4()}"
+    plants = {"hip_right": RigidLink(), "hip_left": RigidLink()}
+    with SimulatedBus(Params(), channel=channel, plants=plants) as sim:
+        with pytest.raises(RuntimeError), sim.master_network() as net:
+            net.bring_up()
+            net.cycle({"hip_right": 0.1})
+            raise RuntimeError("the loop crashed")
+        assert sim.drive(1).state == cia402.SWITCH_ON_DISABLED
+        net.cycle({"hip_right": 0.1})
+        assert plants["hip_right"].torque_actual == 0.0
