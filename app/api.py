@@ -1,0 +1,611 @@
+"""The HTTP API (SPEC section 6) and the clinic service behind it and the dashboard.
+
+`Clinic` is the one validated path from a clinician's action to the controller and the
+database: the API routes below and the viser dashboard's callbacks both call it, with
+their own `source` ("api", "gui") for the audit log. Routes stay thin: parse the body
+into a model from app/models.py, call Clinic, return a model; errors are HTTP statuses
+with a message (422 bad values, 404 unknown ids, 409 conflicts, 401 missing token).
+
+The controller handle and the store are injected (`Depends`), so a test builds the app
+around a real ControlLoop on the simulator and a store on a temporary directory.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import importlib
+import json
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Body, Depends, FastAPI, Request, WebSocket, status
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse, RedirectResponse
+from fastapi.staticfiles import StaticFiles
+from starlette.websockets import WebSocketDisconnect
+
+from app import models
+from app.models import Leg, ParamsPatch, patch_dict, tunable_params
+from app.security import require_token, websocket_allowed
+from app.storage import Conflict, NotFound, Store
+from app.summary import summarize_file
+from controller.config import LEGS, ConfigError, Params, apply_patch
+from controller.interface import ControlInterface
+from controller.recording import sidecar_path
+
+log = logging.getLogger("exoassist.api")
+STATIC_DIR = Path(__file__).resolve().parent.parent / "static"
+try:
+    from importlib.metadata import version as _pkg_version
+
+    VERSION = _pkg_version("exoassist")
+except Exception:  # pragma: no cover - running from a source tree without metadata
+    VERSION = "0.0.0"
+
+
+ESTOP_CONFIRM_S = 0.5  # how long an e-stop call waits to see the loop take it
+
+
+class Busy(RuntimeError):
+    """The action conflicts with what is going on (a recording already runs, ...)."""
+
+
+def finite(obj: Any) -> Any:
+    """The same structure with NaN/infinity as None: JSON has no NaN."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: finite(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [finite(v) for v in obj]
+    return obj
+
+
+class Clinic:
+    """Controller commands, subjects, presets, recordings and the audit log."""
+
+    def __init__(self, control: ControlInterface, store: Store) -> None:
+        self.control = control
+        self.store = store
+        self._lock = threading.RLock()
+        self._recording: models.Recording | None = None
+        self._changes_seen = 0
+        self._listeners: list[Callable[[], None]] = []
+        self._stop = threading.Event()
+        self._pump: threading.Thread | None = None
+        self._workers: list[threading.Thread] = []
+
+    # ---- lifecycle -------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Start copying the controller's change log into the database (every 0.2 s)."""
+        if self._pump is None:
+            self._pump = threading.Thread(target=self._pump_loop, name="audit", daemon=True)
+            self._pump.start()
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._pump is not None:
+            self._pump.join(timeout=2)
+            self._pump = None
+        if self.recording is not None:
+            try:
+                self.stop_recording(source="shutdown")
+            except Exception:  # the controller may already be gone
+                log.exception("stopping the recording at shutdown")
+        for w in self._workers:
+            w.join(timeout=30)
+        self.flush_changes()
+
+    def _pump_loop(self) -> None:
+        while not self._stop.wait(0.2):
+            try:
+                self.flush_changes()
+            except Exception:
+                log.exception("audit log")
+
+    def flush_changes(self) -> int:
+        with self._lock:
+            changes = self.control.changes()
+            new = changes[self._changes_seen :]
+            self._changes_seen = len(changes)
+            rec = self._recording
+        return self.store.add_changes(new, None if rec is None else rec.id)
+
+    def on_change(self, listener: Callable[[], None]) -> None:
+        """Call `listener` after subjects, presets or recordings changed (the GUI)."""
+        self._listeners.append(listener)
+
+    def _notify(self) -> None:
+        for listener in self._listeners:
+            try:
+                listener()
+            except Exception:
+                log.exception("listener")
+
+    # ---- control ---------------------------------------------------------------------
+
+    def params(self) -> Params:
+        return self.control.params()
+
+    def update_params(self, patch: dict[str, Any], source: str) -> Params:
+        return self.control.update_params(patch, source)
+
+    def set_assist(self, leg: str, enabled: bool, source: str) -> None:
+        if leg not in LEGS:
+            raise NotFound(f"leg {leg!r} not found (legs: {', '.join(LEGS)})")
+        self.control.set_assist(leg, enabled, source)
+
+    def reset_oscillators(self, source: str) -> None:
+        self.control.reset_oscillators(source)
+
+    def estop(self, source: str) -> None:
+        """E-stop, and return once the loop has taken it (its next cycle)."""
+        self.control.estop(source)
+        deadline = time.monotonic() + ESTOP_CONFIRM_S
+        while self.control.snapshot()["mode"] != "estop" and time.monotonic() < deadline:
+            time.sleep(0.0005)
+
+    def enable(self, source: str) -> None:
+        self.control.enable(source)
+
+    def state(self) -> dict[str, Any]:
+        return finite(self.control.snapshot())
+
+    # ---- subjects and presets --------------------------------------------------------
+
+    def create_subject(self, body: models.SubjectCreate) -> models.Subject:
+        subject = self.store.create_subject(body.name, body.notes)
+        self._notify()
+        return subject
+
+    def create_preset(
+        self, subject_id: int, name: str, notes: str = "", patch: dict[str, Any] | None = None
+    ) -> models.Preset:
+        """A preset of the parameters in effect, with `patch` merged in if given."""
+        base = self.control.params()
+        params = apply_patch(base, patch) if patch else base
+        preset = self.store.create_preset(subject_id, name, tunable_params(params), notes)
+        self._notify()
+        return preset
+
+    def import_preset(self, subject_id: int, text: str, name: str | None) -> models.Preset:
+        preset = self.store.import_preset_toml(subject_id, text, name)
+        self._notify()
+        return preset
+
+    def delete_preset(self, preset_id: int) -> None:
+        self.store.delete_preset(preset_id)
+        self._notify()
+
+    def apply_preset(self, preset_id: int, source: str | None = None) -> Params:
+        preset = self.store.get_preset(preset_id)
+        return self.control.update_params(preset.params, source or f"preset:{preset_id}")
+
+    # ---- recordings ------------------------------------------------------------------
+
+    @property
+    def recording(self) -> models.Recording | None:
+        return self._recording
+
+    def start_recording(self, body: models.RecordingStart, source: str) -> models.Recording:
+        with self._lock:
+            if self._recording is not None:
+                raise Busy(f"recording {self._recording.id} is running: stop it first")
+            subject = None if body.subject_id is None else self.store.get_subject(body.subject_id)
+            preset = None if body.preset_id is None else self.store.get_preset(body.preset_id)
+            if preset is not None and subject is not None and preset.subject_id != subject.id:
+                raise ConfigError(f"preset {preset.id} belongs to subject {preset.subject_id}")
+            trial = self.store.create_trial(body.subject_id, body.preset_id, body.notes)
+            csv_path = self.store.recordings_dir / f"trial-{trial.id:04d}.csv"
+            meta = {
+                "recording_id": trial.id,
+                "subject": None if subject is None else subject.model_dump(mode="json"),
+                "preset": None if preset is None else preset.model_dump(mode="json"),
+                "notes": body.notes,
+                "source": source,
+            }
+            try:
+                self.control.start_recording(csv_path, meta)
+            except Exception as exc:
+                self.store.delete_trial_row(trial.id)
+                raise Busy(f"the recorder refused to start: {exc}") from exc
+            trial = self.store.set_trial_files(
+                trial.id, models.RecordingFiles(csv=str(csv_path), json_sidecar=_sidecar(csv_path))
+            )
+            self._recording = trial
+        self._notify()
+        return trial
+
+    def stop_recording(self, rec_id: int | None = None, source: str = "api") -> models.Recording:
+        with self._lock:
+            current = self._recording
+            if current is None or (rec_id is not None and rec_id != current.id):
+                if rec_id is not None:
+                    self.store.get_trial(rec_id)  # 404 for an unknown id
+                raise Busy("no such recording is running")
+            path = self.control.stop_recording()
+            self._recording = None
+        csv_path = Path(path) if path is not None else Path(current.files.csv or "")
+        files = models.RecordingFiles(csv=str(csv_path), json_sidecar=_sidecar(csv_path))
+        summary = None
+        try:
+            summary = summarize_file(csv_path, files.json_sidecar)
+        except (OSError, ValueError) as exc:
+            log.warning("summary of %s: %s", csv_path, exc)
+        files.mcap = _export_mcap(csv_path, files.json_sidecar)
+        trial = self.store.finish_trial(current.id, files, summary)
+        self.flush_changes()
+        worker = threading.Thread(
+            target=self._draw_report, args=(trial.id, csv_path), name="report", daemon=True
+        )
+        self._workers.append(worker)
+        worker.start()
+        self._notify()
+        return trial
+
+    def _draw_report(self, rec_id: int, csv_path: Path) -> None:
+        """The report figure (app/report.py) in the background; the trials page polls."""
+        png = csv_path.with_suffix(".png")
+        try:
+            report = importlib.import_module("app.report")
+        except ImportError:
+            log.warning("no report figure: app.report is not available")
+            return
+        try:
+            report.draw_report(csv_path, png)
+        except Exception:
+            log.exception("report figure of recording %s", rec_id)
+            return
+        trial = self.store.get_trial(rec_id)
+        files = trial.files.model_copy(update={"report_png": str(png)})
+        self.store.set_trial_files(rec_id, files)
+        self._notify()
+
+    def get_recording(self, rec_id: int) -> models.Recording:
+        return _with_urls(self.store.get_trial(rec_id))
+
+    def list_recordings(self) -> list[models.Recording]:
+        return [_with_urls(t) for t in self.store.list_trials()]
+
+
+def _sidecar(csv_path: Path) -> str | None:
+    side = sidecar_path(csv_path)
+    return str(side) if side.exists() else None
+
+
+def _export_mcap(csv_path: Path, sidecar: str | None) -> str | None:
+    out = csv_path.with_suffix(".mcap")
+    try:
+        mcap_export = importlib.import_module("controller.mcap_export")
+    except ImportError:
+        log.warning("no MCAP export: controller.mcap_export is not available")
+        return None
+    try:
+        mcap_export.export_mcap(csv_path, out, sidecar)
+    except Exception:
+        log.exception("MCAP export of %s", csv_path)
+        return None
+    return str(out) if out.exists() else None
+
+
+_DOWNLOADS = {
+    "csv": ("data.csv", "text/csv"),
+    "json_sidecar": ("meta.json", "application/json"),
+    "mcap": ("data.mcap", "application/octet-stream"),
+    "report_png": ("report.png", "image/png"),
+}
+
+
+def _with_urls(trial: models.Recording) -> models.Recording:
+    urls = {
+        kind: f"/api/recordings/{trial.id}/{name}"
+        for kind, (name, _) in _DOWNLOADS.items()
+        if getattr(trial.files, kind)
+    }
+    return trial.model_copy(update={"urls": urls})
+
+
+# ---- dependencies -------------------------------------------------------------------
+
+
+def get_clinic(request: Request) -> Clinic:
+    return request.app.state.clinic  # type: ignore[no-any-return]
+
+
+ClinicDep = Annotated[Clinic, Depends(get_clinic)]
+SOURCE = "api"
+
+
+# ---- routes -------------------------------------------------------------------------
+
+control_routes = APIRouter(prefix="/api", tags=["control"], dependencies=[Depends(require_token)])
+people_routes = APIRouter(
+    prefix="/api", tags=["subjects and presets"], dependencies=[Depends(require_token)]
+)
+trial_routes = APIRouter(prefix="/api", tags=["recordings"], dependencies=[Depends(require_token)])
+
+
+@control_routes.get("/health", response_model=models.Health)
+def health(clinic: ClinicDep, request: Request) -> models.Health:
+    params = clinic.params()
+    return models.Health(
+        version=VERSION,
+        mode=clinic.state()["mode"],
+        hardware=params.hardware.kind,
+        rate_hz=params.control.rate_hz,
+        gui_url=request.app.state.gui_url,
+        auth_required=request.app.state.token is not None,
+    )
+
+
+@control_routes.get("/state", response_model=models.State)
+def get_state(clinic: ClinicDep) -> dict[str, Any]:
+    return clinic.state()
+
+
+@control_routes.get("/params", response_model=Params)
+def get_params(clinic: ClinicDep) -> Params:
+    return clinic.params()
+
+
+@control_routes.patch("/params", response_model=Params)
+def patch_params(clinic: ClinicDep, patch: ParamsPatch) -> Params:  # type: ignore[valid-type]
+    return clinic.update_params(patch_dict(patch), SOURCE)
+
+
+@control_routes.put("/legs/{leg}/assist", response_model=models.Ack)
+def put_assist(clinic: ClinicDep, leg: Leg, body: models.AssistRequest) -> models.Ack:
+    clinic.set_assist(leg, body.enabled, SOURCE)
+    return _ack(clinic, f"assistance {leg} {'on' if body.enabled else 'off'}")
+
+
+@control_routes.post("/oscillators/reset", response_model=models.Ack)
+def post_reset(clinic: ClinicDep) -> models.Ack:
+    clinic.reset_oscillators(SOURCE)
+    return _ack(clinic, "oscillators reset")
+
+
+@control_routes.post("/estop", response_model=models.Ack)
+def post_estop(clinic: ClinicDep) -> models.Ack:
+    clinic.estop(SOURCE)
+    return _ack(clinic, "emergency stop: zero torque, assistance off")
+
+
+@control_routes.post("/enable", response_model=models.Ack)
+def post_enable(clinic: ClinicDep) -> models.Ack:
+    clinic.enable(SOURCE)
+    return _ack(clinic, "enabled")
+
+
+@control_routes.get("/changes", response_model=list[models.ChangeOut])
+def get_changes(
+    clinic: ClinicDep, limit: int = 200, recording_id: int | None = None
+) -> list[dict[str, Any]]:
+    clinic.flush_changes()
+    return clinic.store.list_changes(max(1, min(limit, 10000)), recording_id)
+
+
+def _ack(clinic: Clinic, detail: str) -> models.Ack:
+    return models.Ack(mode=clinic.state()["mode"], detail=detail)
+
+
+@people_routes.get("/subjects", response_model=list[models.Subject])
+def list_subjects(clinic: ClinicDep) -> list[models.Subject]:
+    return clinic.store.list_subjects()
+
+
+@people_routes.post("/subjects", response_model=models.Subject, status_code=201)
+def create_subject(clinic: ClinicDep, body: models.SubjectCreate) -> models.Subject:
+    return clinic.create_subject(body)
+
+
+@people_routes.get("/subjects/{subject_id}/presets", response_model=list[models.Preset])
+def list_presets(clinic: ClinicDep, subject_id: int) -> list[models.Preset]:
+    return clinic.store.list_presets(subject_id)
+
+
+@people_routes.post("/subjects/{subject_id}/presets", response_model=models.Preset, status_code=201)
+def create_preset(clinic: ClinicDep, subject_id: int, body: models.PresetCreate) -> models.Preset:
+    patch = None if body.params is None else patch_dict(body.params)
+    return clinic.create_preset(subject_id, body.name, body.notes, patch)
+
+
+@people_routes.post(
+    "/subjects/{subject_id}/presets/import", response_model=models.Preset, status_code=201
+)
+def import_preset(
+    clinic: ClinicDep,
+    subject_id: int,
+    toml_text: Annotated[str, Body(media_type="application/toml")],
+    name: str | None = None,
+) -> models.Preset:
+    """A preset from a TOML file as written by GET /api/presets/{id}/preset.toml."""
+    return clinic.import_preset(subject_id, toml_text, name)
+
+
+@people_routes.get("/presets/{preset_id}", response_model=models.Preset)
+def get_preset(clinic: ClinicDep, preset_id: int) -> models.Preset:
+    return clinic.store.get_preset(preset_id)
+
+
+@people_routes.get("/presets/{preset_id}/preset.toml", response_class=PlainTextResponse)
+def export_preset(clinic: ClinicDep, preset_id: int) -> PlainTextResponse:
+    text = clinic.store.export_preset_toml(preset_id)
+    return PlainTextResponse(
+        text,
+        media_type="application/toml",
+        headers={"Content-Disposition": f'attachment; filename="preset-{preset_id}.toml"'},
+    )
+
+
+@people_routes.delete("/presets/{preset_id}", status_code=204)
+def delete_preset(clinic: ClinicDep, preset_id: int) -> None:
+    clinic.delete_preset(preset_id)
+
+
+@people_routes.post("/presets/{preset_id}/apply", response_model=Params)
+def apply_preset(clinic: ClinicDep, preset_id: int) -> Params:
+    return clinic.apply_preset(preset_id)
+
+
+@trial_routes.post("/recordings", response_model=models.Recording, status_code=201)
+def start_recording(
+    clinic: ClinicDep, body: models.RecordingStart | None = None
+) -> models.Recording:
+    trial = clinic.start_recording(body or models.RecordingStart(), SOURCE)
+    return _with_urls(trial)
+
+
+@trial_routes.post("/recordings/{rec_id}/stop", response_model=models.Recording)
+def stop_recording(clinic: ClinicDep, rec_id: int) -> models.Recording:
+    return _with_urls(clinic.stop_recording(rec_id, SOURCE))
+
+
+@trial_routes.get("/recordings", response_model=list[models.Recording])
+def list_recordings(clinic: ClinicDep) -> list[models.Recording]:
+    return clinic.list_recordings()
+
+
+@trial_routes.get("/recordings/{rec_id}", response_model=models.Recording)
+def get_recording(clinic: ClinicDep, rec_id: int) -> models.Recording:
+    return clinic.get_recording(rec_id)
+
+
+def _download(clinic: Clinic, rec_id: int, kind: str) -> FileResponse:
+    trial = clinic.store.get_trial(rec_id)
+    path = getattr(trial.files, kind)
+    name, media = _DOWNLOADS[kind]
+    if not path or not Path(path).exists():
+        pending = kind == "report_png" and trial.status == "done"
+        raise NotFound(
+            f"recording {rec_id}: the {name} is "
+            + ("being drawn, try again shortly" if pending else "not available")
+        )
+    return FileResponse(path, media_type=media, filename=f"trial-{rec_id:04d}-{name}")
+
+
+@trial_routes.get("/recordings/{rec_id}/data.csv", response_class=FileResponse)
+def download_csv(clinic: ClinicDep, rec_id: int) -> FileResponse:
+    return _download(clinic, rec_id, "csv")
+
+
+@trial_routes.get("/recordings/{rec_id}/meta.json", response_class=FileResponse)
+def download_sidecar(clinic: ClinicDep, rec_id: int) -> FileResponse:
+    return _download(clinic, rec_id, "json_sidecar")
+
+
+@trial_routes.get("/recordings/{rec_id}/data.mcap", response_class=FileResponse)
+def download_mcap(clinic: ClinicDep, rec_id: int) -> FileResponse:
+    return _download(clinic, rec_id, "mcap")
+
+
+@trial_routes.get("/recordings/{rec_id}/report.png", response_class=FileResponse)
+def download_report(clinic: ClinicDep, rec_id: int) -> FileResponse:
+    return _download(clinic, rec_id, "report_png")
+
+
+# ---- telemetry stream ---------------------------------------------------------------
+
+STREAM_HZ = 50.0
+
+
+async def stream(ws: WebSocket, every: int = 10) -> None:
+    """Telemetry at STREAM_HZ: each message carries the cycles since the last one
+    (every `every`-th of them, and always the newest), the mode and the faults."""
+    if not websocket_allowed(ws):
+        await ws.close(code=status.WS_1008_POLICY_VIOLATION, reason="token required")
+        return
+    await ws.accept()
+    clinic: Clinic = ws.app.state.clinic
+    every = max(1, min(every, 1000))
+    _, seq = clinic.control.telemetry(1 << 62)  # start from now
+    period = 1.0 / STREAM_HZ
+    next_t = time.monotonic()
+    try:
+        while True:
+            frames, seq = clinic.control.telemetry(seq)
+            picked = frames[-1::-every][::-1] if frames else []
+            snap = clinic.control.snapshot()
+            msg = {
+                "seq": seq,
+                "wall": time.time(),
+                "mode": snap.get("mode"),
+                "faults": snap.get("faults", []),
+                "frames": picked,
+            }
+            await ws.send_text(json.dumps(finite(msg), separators=(",", ":")))
+            next_t += period
+            await asyncio.sleep(max(0.0, next_t - time.monotonic()))
+            if time.monotonic() - next_t > 1.0:  # fell far behind: don't try to catch up
+                next_t = time.monotonic()
+    except (WebSocketDisconnect, RuntimeError, ConnectionError):
+        return
+
+
+# ---- the application ----------------------------------------------------------------
+
+
+def _error(code: int, message: str) -> JSONResponse:
+    return JSONResponse({"detail": message}, status_code=code)
+
+
+def create_app(
+    control: ControlInterface,
+    store: Store,
+    *,
+    token: str | None = None,
+    gui_url: str | None = None,
+    clinic: Clinic | None = None,
+) -> FastAPI:
+    """The FastAPI app around a running controller and a store (both owned by the caller)."""
+    app = FastAPI(
+        title="exoassist",
+        version=VERSION,
+        summary="Control and clinician API of the exoassist hip exoskeleton (SI units).",
+    )
+    app.state.clinic = clinic or Clinic(control, store)
+    app.state.token = token
+    app.state.gui_url = gui_url
+    app.include_router(control_routes)
+    app.include_router(people_routes)
+    app.include_router(trial_routes)
+    app.add_api_websocket_route("/api/stream", stream)
+
+    @app.exception_handler(ConfigError)
+    def _config_error(_: Request, exc: ConfigError) -> JSONResponse:
+        return _error(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc))
+
+    @app.exception_handler(NotFound)
+    def _not_found(_: Request, exc: NotFound) -> JSONResponse:
+        return _error(status.HTTP_404_NOT_FOUND, str(exc))
+
+    @app.exception_handler(Conflict)
+    def _conflict(_: Request, exc: Conflict) -> JSONResponse:
+        return _error(status.HTTP_409_CONFLICT, str(exc))
+
+    @app.exception_handler(Busy)
+    def _busy(_: Request, exc: Busy) -> JSONResponse:
+        return _error(status.HTTP_409_CONFLICT, str(exc))
+
+    @app.exception_handler(RequestValidationError)
+    def _invalid(_: Request, exc: RequestValidationError) -> JSONResponse:
+        parts = []
+        for err in exc.errors():
+            loc = ".".join(str(x) for x in err.get("loc", ()) if x != "body")
+            parts.append(f"{loc}: {err.get('msg')}" if loc else str(err.get("msg")))
+        body = {"detail": "; ".join(parts), "errors": finite(jsonable_encoder(exc.errors()))}
+        return JSONResponse(body, status_code=status.HTTP_422_UNPROCESSABLE_CONTENT)
+
+    @app.get("/", include_in_schema=False)
+    def index() -> RedirectResponse:
+        return RedirectResponse("/static/index.html")
+
+    app.mount("/static", StaticFiles(directory=STATIC_DIR, html=True), name="static")
+    return app

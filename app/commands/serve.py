@@ -1,0 +1,136 @@
+"""`exoassist serve`: the control loop, the HTTP API and the live dashboard in one process.
+
+The control loop runs in its own thread (simulator by default, real drives with
+`--hardware can`); uvicorn serves the API and the pages in the main thread; viser serves
+the dashboard from its own thread. Ctrl-C or SIGTERM stop uvicorn, then the dashboard,
+then the loop, which sends zero torque and disables the drives; the same happens if any
+part of the web side fails (the `finally` below), so the web side never leaves torque
+applied. On real drives the heartbeat consumer (hardware.heartbeat_ms) also disables
+them if this process dies outright.
+
+Everything binds to 127.0.0.1 unless told otherwise: `--host` for the API (then a token
+is required, see app/security.py) and, separately, `--gui-host` for viser, which has no
+authentication of its own (docs/dashboard.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import threading
+import time
+from pathlib import Path
+
+from controller.config import Params
+
+DEFAULT_SCENARIO = "speed-change"
+SCENARIO_PERIOD_S = 90.0  # the simulated user repeats the scenario every this many s
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--host", default="127.0.0.1", help="API address (default loopback)")
+    parser.add_argument("--port", type=int, default=8000, help="API port (0: any free port)")
+    parser.add_argument("--gui-port", type=int, default=8080, help="dashboard (viser) port")
+    parser.add_argument(
+        "--gui-host",
+        default="127.0.0.1",
+        help="dashboard address; viser has no authentication: open it deliberately",
+    )
+    parser.add_argument("--no-gui", action="store_true", help="serve the API alone (headless)")
+    parser.add_argument(
+        "--data-dir", default=None, help="subjects, presets, trials (default: user data dir)"
+    )
+    parser.add_argument(
+        "--token",
+        default=None,
+        help="bearer token for state-changing API calls (or EXOASSIST_TOKEN); "
+        "required when --host is not loopback",
+    )
+    parser.add_argument(
+        "--scenario",
+        default=DEFAULT_SCENARIO,
+        help=f"simulated user's gait, repeated (default {DEFAULT_SCENARIO})",
+    )
+    parser.add_argument("--log-level", default="warning", help="uvicorn/viser log level")
+
+
+def _data_dir(arg: str | None) -> Path:
+    if arg:
+        return Path(arg).expanduser()
+    import platformdirs
+
+    return Path(platformdirs.user_data_dir("exoassist", appauthor=False))
+
+
+def run(args: argparse.Namespace, params: Params) -> int:
+    import uvicorn
+
+    from app.api import Clinic, create_app
+    from app.security import is_loopback, resolve_token
+    from app.storage import Store
+    from controller.hardware import build_controller
+
+    logging.basicConfig(level=args.log_level.upper(), format="%(name)s: %(message)s")
+    try:
+        token = resolve_token(args.host, args.token)
+    except ValueError as exc:
+        print(f"exoassist serve: error: {exc}", file=sys.stderr)
+        return 2
+    if not args.no_gui and not is_loopback(args.gui_host):
+        print(
+            f"exoassist serve: WARNING: the dashboard is open on {args.gui_host}:"
+            f"{args.gui_port} without authentication: anyone who reaches it can change the "
+            "assistance. Use a trusted network only (docs/dashboard.md).",
+            file=sys.stderr,
+        )
+
+    store = Store(_data_dir(args.data_dir))
+    loop, _hardware = build_controller(
+        params, scenario=args.scenario, duration=SCENARIO_PERIOD_S, repeat=True
+    )
+    clinic = Clinic(loop, store)
+    dashboard = None
+    try:
+        loop.start()
+        clinic.start()
+        gui_url = None
+        if not args.no_gui:
+            from app.dashboard import Dashboard
+
+            dashboard = Dashboard(clinic, args.gui_host, args.gui_port)
+            dashboard.start()
+            gui_url = dashboard.url
+        app = create_app(loop, store, token=token, gui_url=gui_url, clinic=clinic)
+        config = uvicorn.Config(
+            app, host=args.host, port=args.port, log_level=args.log_level, access_log=False
+        )
+        server = uvicorn.Server(config)
+        threading.Thread(
+            target=_announce, args=(server, args.host, gui_url, store), daemon=True
+        ).start()
+        server.run()  # until Ctrl-C / SIGTERM
+    finally:
+        if dashboard is not None:
+            dashboard.stop()
+        clinic.close()  # stops a running recording, flushes the audit log
+        loop.close()  # zero torque, drives disabled, hardware released
+        store.close()
+    print("exoassist serve: stopped, drives disabled", flush=True)
+    return 0
+
+
+def _announce(server: object, host: str, gui_url: str | None, store: object) -> None:
+    """Print where to open everything once uvicorn listens (the port may have been 0)."""
+    while not getattr(server, "started", False):
+        if getattr(server, "should_exit", False):
+            return
+        time.sleep(0.05)
+    port = server.servers[0].sockets[0].getsockname()[1]  # type: ignore[attr-defined]
+    shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
+    print(f"exoassist serve: API      http://{shown}:{port}/api  (docs /docs)", flush=True)
+    print(f"exoassist serve: pages    http://{shown}:{port}/", flush=True)
+    if gui_url:
+        print(f"exoassist serve: dashboard {gui_url}", flush=True)
+    print(f"exoassist serve: data     {store.data_dir}", flush=True)  # type: ignore[attr-defined]
+    print("exoassist serve: ready (Ctrl-C to stop)", flush=True)

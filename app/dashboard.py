@@ -1,0 +1,647 @@
+"""The live clinician dashboard (viser): plots, sliders, toggles, presets, recording.
+
+Built like viser's examples: one function per panel, top to bottom, each adding its GUI
+elements and short callbacks. Every callback calls `Clinic` (app/api.py), the same
+validated path as the HTTP API, with source "gui"; a refused value is reported to the
+browser that sent it and the control snaps back to the value in effect.
+
+All handles live on `server.gui`, so every connected browser sees the same state. One
+update thread, UPDATE_HZ times a second, reads the controller (telemetry since the last
+tick, parameters, mode) and pushes plots, the 3D legs and any change made elsewhere
+(the API, another browser, a preset) back into the controls.
+
+Layout for a 1920x1080 screen: the control panel docked left, the plots of both legs in
+two panels docked right (one column per leg), the 3D legs in the middle.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import viser
+import viser.uplot as uplot
+
+from app.api import Busy, Clinic
+from app.models import RecordingStart, Summary
+from app.storage import Conflict, NotFound
+from controller.config import LEGS, ConfigError, Params
+
+log = logging.getLogger("exoassist.dashboard")
+
+SOURCE = "gui"
+UPDATE_HZ = 25.0
+WINDOW_S = 6.0  # seconds of history in the plots
+PLOT_HZ = 50.0  # plot samples per second (decimated from the control rate)
+LEG_COLOR = {"right": (214, 69, 65), "left": (47, 110, 186)}
+THIGH_M = 0.42
+HIP_HALF_WIDTH_M = 0.12
+NO_SUBJECT = "(no subject)"
+NO_PRESET = "(no preset)"
+DEG = math.degrees(1.0)
+TOUCH_GRACE_S = 0.5
+PANEL_WIDTH_PX = 520  # two of these plus the 400 px control panel leave ~480 px of 3D view
+PLOT_HEIGHT_PX = 150  # five plots and their legends fill a 1080 px screen
+
+
+@dataclass
+class _Control:
+    """A GUI input bound to one parameter: `to_gui` and `from_gui` convert units."""
+
+    handle: Any
+    section: str
+    key: str
+    to_gui: Callable[[Any], Any] = lambda v: v
+    from_gui: Callable[[Any], Any] = lambda v: v
+
+
+@dataclass
+class _History:
+    """Decimated telemetry for the plots: a fixed window of columns."""
+
+    columns: list[str]
+    size: int
+    data: np.ndarray = field(init=False)
+    count: int = 0
+
+    def __post_init__(self) -> None:
+        self.data = np.full((self.size, len(self.columns)), np.nan)
+
+    def extend(self, rows: list[list[float]]) -> None:
+        if not rows:
+            return
+        block = np.asarray(rows[-self.size :], dtype=float)
+        k = len(block)
+        self.data = np.roll(self.data, -k, axis=0)
+        self.data[-k:] = block
+        self.count += k
+
+    def col(self, name: str) -> np.ndarray:
+        return self.data[:, self.columns.index(name)]
+
+
+class Dashboard:
+    """The viser server with the clinician GUI; start() builds it, stop() ends it."""
+
+    def __init__(self, clinic: Clinic, host: str = "127.0.0.1", port: int = 8080) -> None:
+        self.clinic = clinic
+        self.host = host
+        self.port = port
+        self.server: viser.ViserServer | None = None
+        self._controls: list[_Control] = []
+        self._assist: dict[str, Any] = {}
+        self._plots: dict[str, dict[str, Any]] = {}
+        self._legs3d: dict[str, Any] = {}
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._seq = 0
+        self._decimate = 1
+        self._history: _History | None = None
+        self._last_state_text = ""
+        self._session_dirty = threading.Event()
+        self._subject_ids: dict[str, int] = {}
+        self._preset_ids: dict[str, int] = {}
+        self.ticks = 0  # update-thread iterations (tests and the bench read it)
+
+    # ---- lifecycle -------------------------------------------------------------------
+
+    def start(self) -> None:
+        self.server = viser.ViserServer(host=self.host, port=self.port, verbose=False)
+        self.port = self.server.get_port()
+        params = self.clinic.params()
+        self._history = self._make_history(params)
+        self._build(params)
+        self.clinic.on_change(self._session_dirty.set)
+        self._thread = threading.Thread(target=self._run, name="dashboard", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+        if self.server is not None:
+            self.server.stop()
+
+    @property
+    def url(self) -> str:
+        return f"http://{self.host}:{self.port}"
+
+    # ---- building the GUI: one function per panel -------------------------------------
+
+    def _build(self, params: Params) -> None:
+        assert self.server is not None
+        gui = self.server.gui
+        gui.configure_theme(
+            titlebar_content=None, control_width="large", dark_mode=False, show_logo=False
+        )
+        gui.main_panel.dock_left()
+        gui.main_panel.set_width(400)
+        self._status_panel(gui)
+        with gui.add_folder("Control", expand_by_default=True):
+            self._controls_panel(gui, params)
+        with gui.add_folder("Subject and preset", expand_by_default=True):
+            self._session_panel(gui)
+        with gui.add_folder("Recording", expand_by_default=True):
+            self._recording_panel(gui)
+        for leg in LEGS:
+            self._plots_panel(gui, leg, params)
+        self._scene_panel(self.server.scene)
+        self.server.on_client_connect(_frame_the_legs)
+
+    def _status_panel(self, gui: viser.GuiApi) -> None:
+        """Fault banner, mode, loop timing, emergency stop (button and Esc) and enable."""
+        self._banner = gui.add_html("", visible=False)
+        self._status = gui.add_markdown("starting …")
+        estop = gui.add_button(
+            "EMERGENCY STOP  (Esc)",
+            color="red",
+            icon=viser.Icon.HAND_STOP,
+            hint="zero torque now, assistance off; Esc anywhere on the dashboard",
+        )
+        enable = gui.add_button("Enable drives", color="green", icon=viser.Icon.PLAYER_PLAY)
+        hotkey = gui.add_command("Emergency stop", hotkey="escape", icon=viser.Icon.HAND_STOP)
+
+        estop.on_click(lambda event: self._act(event, lambda: self.clinic.estop(SOURCE)))
+        hotkey.on_trigger(lambda event: self._act(event, lambda: self.clinic.estop(SOURCE)))
+        enable.on_click(lambda event: self._act(event, lambda: self.clinic.enable(SOURCE)))
+
+    def _controls_panel(self, gui: viser.GuiApi, params: Params) -> None:
+        """Gains in the clinician's units (degrees, ms); advanced gains in a folder."""
+        a, t, o, c = params.assistance, params.transparency, params.oscillator, params.control
+        transparency = gui.add_checkbox("Transparency on", t.enabled)
+        self._bind(transparency, "transparency", "enabled")
+        for leg in LEGS:
+            box = gui.add_checkbox(f"Assistance {leg} leg", bool(getattr(a, leg)))
+            box.on_update(lambda event, leg=leg: self._set_assist(event, leg))
+            self._assist[leg] = box
+        self._bind(gui.add_slider("K_T (Nm/rad)", 0.0, 200.0, 0.5, t.k_t), "transparency", "k_t")
+        self._bind(gui.add_slider("K_A (Nm/rad)", 0.0, 10.0, 0.05, a.k_a), "assistance", "k_a")
+        self._bind(
+            gui.add_slider("Δt horizon (ms)", 0.0, 500.0, 5.0, a.horizon * 1000.0),
+            "assistance",
+            "horizon",
+            lambda v: v * 1000.0,
+            lambda v: v / 1000.0,
+        )
+        self._bind(
+            gui.add_slider("p_max (deg)", 0.1, 28.6, 0.1, a.p_max * DEG),
+            "assistance",
+            "p_max",
+            lambda v: v * DEG,
+            lambda v: v / DEG,
+        )
+        reset = gui.add_button("Reset oscillators", icon=viser.Icon.REFRESH)
+        reset.on_click(
+            lambda event: self._act(event, lambda: self.clinic.reset_oscillators(SOURCE))
+        )
+        with gui.add_folder("Advanced gains", expand_by_default=False):
+            self._bind(
+                gui.add_slider("ε width (deg)", 0.1, 11.4, 0.1, a.epsilon * DEG),
+                "assistance",
+                "epsilon",
+                lambda v: v * DEG,
+                lambda v: v / DEG,
+            )
+            self._bind(
+                gui.add_slider("Torque limit (Nm)", 0.005, 1.0, 0.005, c.torque_limit),
+                "control",
+                "torque_limit",
+            )
+            self._bind(
+                gui.add_number("k_φ (1/(rad s))", o.k_phi, min=0.0, max=1000.0, step=0.5),
+                "oscillator",
+                "k_phi",
+            )
+            self._bind(
+                gui.add_number("k_ω (1/(rad s²))", o.k_omega, min=0.0, max=1000.0, step=0.5),
+                "oscillator",
+                "k_omega",
+            )
+            self._bind(
+                gui.add_number("k_α (1/s)", o.k_alpha, min=0.0, max=200.0, step=0.05),
+                "oscillator",
+                "k_alpha",
+            )
+            self._bind(
+                gui.add_number("ω min (rad/s)", o.omega_min, min=0.1, max=30.0, step=0.1),
+                "oscillator",
+                "omega_min",
+            )
+            self._bind(
+                gui.add_number("ω max (rad/s)", o.omega_max, min=0.1, max=30.0, step=0.1),
+                "oscillator",
+                "omega_max",
+            )
+            self._bind(
+                gui.add_dropdown("Variant", ("robust", "paper"), initial_value=o.variant),
+                "oscillator",
+                "variant",
+            )
+
+    def _session_panel(self, gui: viser.GuiApi) -> None:
+        """Subject and preset: pick, add a subject, save the gains as a preset, load one."""
+        self._subject = gui.add_dropdown("Subject", (NO_SUBJECT,))
+        self._new_subject = gui.add_text("New subject", "", hint="name, then Add subject")
+        add_subject = gui.add_button("Add subject", icon=viser.Icon.USER_PLUS)
+        self._preset = gui.add_dropdown("Preset", (NO_PRESET,))
+        load = gui.add_button("Load preset", icon=viser.Icon.DOWNLOAD)
+        self._preset_name = gui.add_text("Preset name", "", hint="name, then Save preset")
+        save = gui.add_button("Save preset", icon=viser.Icon.DEVICE_FLOPPY)
+
+        self._subject.on_update(lambda event: self._refresh_presets())
+        add_subject.on_click(lambda event: self._act(event, self._add_subject))
+        save.on_click(lambda event: self._act(event, self._save_preset))
+        load.on_click(lambda event: self._act(event, self._load_preset))
+        self._refresh_subjects()
+
+    def _recording_panel(self, gui: viser.GuiApi) -> None:
+        """Start/stop a trial (for the selected subject and preset) and its summary."""
+        self._rec_notes = gui.add_text("Trial notes", "")
+        self._rec_button = gui.add_button("Start recording", color="blue", icon=viser.Icon.CIRCLE)
+        self._rec_status = gui.add_markdown("Not recording.")
+        self._summary = gui.add_markdown("")
+        self._rec_button.on_click(lambda event: self._act(event, self._toggle_recording))
+
+    def _plots_panel(self, gui: viser.GuiApi, leg: str, params: Params) -> None:
+        """One docked column per leg: angles, torques, weight, ω and the α coefficients."""
+        panel = gui.add_panel()
+        panel.dock_right()
+        panel.set_width(PANEL_WIDTH_PX)
+        limit = params.control.torque_limit
+        empty = np.zeros(2)
+        color = "rgb({},{},{})".format(*LEG_COLOR[leg])
+
+        def chart(title: str, names: list[tuple[str, str]], y_range=None) -> Any:
+            lines = [uplot.Series(label=label, stroke=stroke, width=1.5) for label, stroke in names]
+            series = (uplot.Series(label="t (s)"), *lines)
+            scales = {"x": uplot.Scale(time=False, auto=True)}
+            if y_range is not None:
+                scales["y"] = uplot.Scale(auto=False, range=y_range)
+            return gui.add_uplot(
+                data=(empty,) * (len(names) + 1),
+                series=series,
+                title=title,
+                scales=scales,
+                height=PLOT_HEIGHT_PX,
+                legend=uplot.Legend(show=True),
+            )
+
+        n = params.oscillator.n
+        alpha_colors = ["#222", "#e8590c", "#2f9e44", "#1971c2", "#9c36b5", "#f08c00", "#0c8599"]
+        with panel.add_tab(f"{leg.capitalize()} leg", icon=viser.Icon.CHART_LINE):
+            self._plots[leg] = {
+                "angles": chart(
+                    f"{leg} hip angle (deg)",
+                    [("q", color), ("qhat", "#555"), ("qpred", "#2f9e44")],
+                ),
+                "torques": chart(
+                    f"{leg} torque (Nm, motor side)",
+                    [
+                        ("tau_T", "#868e96"),
+                        ("tau_A", "#2f9e44"),
+                        ("tau", color),
+                        ("+limit", "#000"),
+                        ("-limit", "#000"),
+                    ],
+                    (-1.15 * limit, 1.15 * limit),
+                ),
+                "weight": chart(
+                    f"{leg} w_A and assistance",
+                    [("w_A", color), ("assist on", "#2f9e44")],
+                    (-0.05, 1.1),
+                ),
+                "omega": chart(f"{leg} ω (rad/s)", [("ω", color)]),
+                "alpha": chart(
+                    f"{leg} α coefficients (deg)",
+                    [(f"α{i}", alpha_colors[i % len(alpha_colors)]) for i in range(n + 1)],
+                ),
+            }
+
+    def _scene_panel(self, scene: viser.SceneApi) -> None:
+        """Pelvis and two thighs that swing with the measured hip angles."""
+        scene.set_up_direction("+z")
+        scene.add_grid("/floor", width=2.0, height=2.0, cell_size=0.1, position=(0, 0, -0.9))
+        scene.add_box("/pelvis", color=(120, 120, 120), dimensions=(0.16, 0.3, 0.1))
+        for leg in LEGS:
+            y = -HIP_HALF_WIDTH_M if leg == "right" else HIP_HALF_WIDTH_M
+            hip = scene.add_frame(f"/hip_{leg}", show_axes=False, position=(0.0, y, -0.02))
+            scene.add_box(
+                f"/hip_{leg}/thigh",
+                color=LEG_COLOR[leg],
+                dimensions=(0.09, 0.09, THIGH_M),
+                position=(0.0, 0.0, -THIGH_M / 2),
+            )
+            scene.add_box(
+                f"/hip_{leg}/shank",
+                color=(200, 200, 200),
+                dimensions=(0.07, 0.07, 0.42),
+                position=(0.0, 0.0, -THIGH_M - 0.21),
+            )
+            self._legs3d[leg] = hip
+
+    # ---- callbacks: short, all through Clinic ----------------------------------------
+
+    def _act(self, event: Any, action: Callable[[], Any]) -> None:
+        """Run a GUI action; tell the browser that clicked what went wrong, if anything."""
+        try:
+            action()
+        except (ConfigError, NotFound, Conflict, Busy, TimeoutError) as exc:
+            self._notify(event, "Not applied", str(exc), "red")
+
+    @staticmethod
+    def _notify(event: Any, title: str, body: str, color: str) -> None:
+        client = getattr(event, "client", None)
+        if client is not None:
+            client.add_notification(title, body, color=color, auto_close_seconds=6.0)
+
+    def _bind(
+        self,
+        handle: Any,
+        section: str,
+        key: str,
+        to_gui: Callable[[Any], Any] = lambda v: v,
+        from_gui: Callable[[Any], Any] = lambda v: v,
+    ) -> None:
+        control = _Control(handle, section, key, to_gui, from_gui)
+        self._controls.append(control)
+        handle.on_update(lambda event: self._set_param(event, control))
+
+    def _set_param(self, event: Any, control: _Control) -> None:
+        if event.client is None:  # the update thread mirroring a change: nothing to do
+            return
+        value = control.from_gui(control.handle.value)
+        try:
+            self.clinic.update_params({control.section: {control.key: value}}, SOURCE)
+        except (ConfigError, TimeoutError) as exc:
+            self._notify(event, f"{control.section}.{control.key} not applied", str(exc), "red")
+            current = getattr(getattr(self.clinic.params(), control.section), control.key)
+            control.handle.value = control.to_gui(current)
+
+    def _set_assist(self, event: Any, leg: str) -> None:
+        if event.client is None:
+            return
+        box = self._assist[leg]
+        try:
+            self.clinic.set_assist(leg, bool(box.value), SOURCE)
+        except (ConfigError, NotFound, TimeoutError) as exc:
+            self._notify(event, "Assistance not changed", str(exc), "red")
+            box.value = bool(getattr(self.clinic.params().assistance, leg))
+
+    def _add_subject(self) -> None:
+        from app.models import SubjectCreate
+
+        name = self._new_subject.value.strip()
+        if not name:
+            raise ConfigError("type the subject's name first")
+        subject = self.clinic.create_subject(SubjectCreate(name=name))
+        self._new_subject.value = ""
+        self._refresh_subjects(select=subject.id)
+
+    def _save_preset(self) -> None:
+        sid = self._subject_ids.get(self._subject.value)
+        if sid is None:
+            raise ConfigError("choose or add a subject first")
+        name = self._preset_name.value.strip()
+        if not name:
+            raise ConfigError("type a name for the preset first")
+        preset = self.clinic.create_preset(sid, name)
+        self._preset_name.value = ""
+        self._refresh_presets(select=preset.id)
+
+    def _load_preset(self) -> None:
+        pid = self._preset_ids.get(self._preset.value)
+        if pid is None:
+            raise ConfigError("choose a preset first")
+        self.clinic.apply_preset(pid, source=f"{SOURCE}:preset:{pid}")
+
+    def _toggle_recording(self) -> None:
+        current = self.clinic.recording
+        if current is not None:
+            self.clinic.stop_recording(current.id, SOURCE)
+            return
+        body = RecordingStart(
+            subject_id=self._subject_ids.get(self._subject.value),
+            preset_id=self._preset_ids.get(self._preset.value),
+            notes=self._rec_notes.value,
+        )
+        self.clinic.start_recording(body, SOURCE)
+
+    # ---- the update thread -----------------------------------------------------------
+
+    def _make_history(self, params: Params) -> _History:
+        self._decimate = max(1, round(params.control.rate_hz / PLOT_HZ))
+        n = params.oscillator.n
+        cols = ["t"]
+        for leg in LEGS:
+            cols += [f"{s}_{leg}" for s in ("q", "qhat", "qpred", "tau_t", "tau_a", "tau", "w")]
+            cols += [f"omega_{leg}", f"assist_{leg}"]
+            cols += [f"alpha{i}_{leg}" for i in range(n + 1)]
+        return _History(cols, round(WINDOW_S * PLOT_HZ))
+
+    def _run(self) -> None:
+        period = 1.0 / UPDATE_HZ
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            try:
+                self._tick()
+            except Exception:
+                log.exception("dashboard update")
+            self.ticks += 1
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay < -1.0:
+                next_t = time.monotonic()
+            self._stop.wait(max(0.0, delay))
+
+    def _tick(self) -> None:
+        assert self.server is not None and self._history is not None
+        frames, self._seq = self.clinic.control.telemetry(self._seq)
+        hist = self._history
+        d = self._decimate
+        rows = [
+            [f.get(c, math.nan) for c in hist.columns] for f in frames if f.get("seq", 0) % d == 0
+        ]
+        hist.extend(rows)
+        params = self.clinic.params()
+        state = self.clinic.state()
+        with self.server.atomic():
+            self._update_status(state)
+            self._mirror_params(params)
+            if rows:
+                self._update_plots(params)
+                self._update_scene(frames[-1])
+            self._update_recording()
+        if self._session_dirty.is_set():
+            self._session_dirty.clear()
+            self._refresh_subjects()
+
+    def _update_status(self, state: dict[str, Any]) -> None:
+        mode = state.get("mode", "?")
+        faults = state.get("faults") or []
+        loop = state.get("loop") or {}
+        err = loop.get("period_error_us") or {}
+        p99 = err.get("p99")
+        text = (
+            f"**Mode: {mode.upper()}** · t = {state.get('t', 0.0):.1f} s  \n"
+            f"loop {loop.get('rate_hz', 0):.0f} Hz · late cycles {loop.get('late_cycles', 0)}"
+            + (f" · p99 period error {p99:.0f} µs" if p99 is not None else "")
+        )
+        if text != self._last_state_text:
+            self._status.content = text
+            self._last_state_text = text
+        if mode in ("fault", "estop"):
+            what = "EMERGENCY STOP" if mode == "estop" else "FAULT"
+            reasons = "; ".join(str(f) for f in faults) or "no details"
+            html = (
+                '<div style="background:#c92a2a;color:#fff;padding:10px 12px;border-radius:6px;'
+                f'font-weight:600;font-size:15px">{what}: zero torque, assistance off.<br>'
+                f'<span style="font-weight:400">{_escape(reasons)}</span><br>'
+                '<span style="font-weight:400">Press “Enable drives” once it is safe.</span></div>'
+            )
+            if self._banner.content != html:
+                self._banner.content = html
+            self._banner.visible = True
+        else:
+            self._banner.visible = False
+
+    def _mirror_params(self, params: Params) -> None:
+        """Make the controls show what is in effect (changed by the API, a preset, ...).
+
+        A control a browser touched in the last TOUCH_GRACE_S is left alone: its change
+        may still be on its way to the loop (callbacks run in viser's thread pool).
+        """
+        now = time.time()
+        for c in self._controls:
+            if now - c.handle.update_timestamp < TOUCH_GRACE_S:
+                continue
+            value = c.to_gui(getattr(getattr(params, c.section), c.key))
+            current = c.handle.value
+            if isinstance(value, float) and isinstance(current, float):
+                if math.isclose(value, current, rel_tol=1e-9, abs_tol=1e-9):
+                    continue
+            elif value == current:
+                continue
+            c.handle.value = value
+        for leg, box in self._assist.items():
+            on = bool(getattr(params.assistance, leg))
+            if box.value != on and now - box.update_timestamp >= TOUCH_GRACE_S:
+                box.value = on
+
+    def _update_plots(self, params: Params) -> None:
+        hist = self._history
+        assert hist is not None
+        t = hist.col("t")
+        ok = np.isfinite(t)
+        t = t[ok]
+        limit = params.control.torque_limit
+        for leg, plots in self._plots.items():
+
+            def c(name: str, scale: float = 1.0, leg: str = leg) -> np.ndarray:
+                return hist.col(f"{name}_{leg}")[ok] * scale
+
+            lim = np.full_like(t, limit)
+            plots["angles"].data = (t, c("q", DEG), c("qhat", DEG), c("qpred", DEG))
+            plots["torques"].data = (t, c("tau_t"), c("tau_a"), c("tau"), lim, -lim)
+            plots["weight"].data = (t, c("w"), c("assist"))
+            plots["omega"].data = (t, c("omega"))
+            n = params.oscillator.n
+            plots["alpha"].data = (t, *(c(f"alpha{i}", DEG) for i in range(n + 1)))
+
+    def _update_scene(self, frame: dict[str, Any]) -> None:
+        for leg, hip in self._legs3d.items():
+            q = frame.get(f"q_{leg}", 0.0)
+            if not math.isfinite(q):
+                continue
+            # flexion (q > 0) swings the knee forward (+x): a rotation of -q about +y
+            hip.wxyz = (math.cos(-q / 2), 0.0, math.sin(-q / 2), 0.0)
+
+    def _update_recording(self) -> None:
+        rec = self.clinic.recording
+        if rec is not None:
+            label, color = "Stop recording", "red"
+            elapsed = time.time() - rec.started_at.timestamp()
+            status = f"● **Recording trial {rec.id}** · {elapsed:.0f} s"
+        else:
+            label, color = "Start recording", "blue"
+            status = "Not recording."
+        if self._rec_button.label != label:
+            self._rec_button.label = label
+            self._rec_button.color = color
+        if self._rec_status.content != status:
+            self._rec_status.content = status
+
+    def _refresh_subjects(self, select: int | None = None) -> None:
+        subjects = self.clinic.store.list_subjects()
+        self._subject_ids = {f"{s.name} (#{s.id})": s.id for s in subjects}
+        options = (NO_SUBJECT, *self._subject_ids)
+        current = self._subject.value
+        if select is not None:
+            current = next(k for k, v in self._subject_ids.items() if v == select)
+        if tuple(self._subject.options) != options:
+            self._subject.options = options
+        self._subject.value = current if current in options else NO_SUBJECT
+        self._refresh_presets()
+        trials = self.clinic.store.list_trials()
+        done = [t for t in trials if t.summary is not None]
+        if done:
+            self._summary.content = summary_markdown(done[0].id, done[0].summary)
+
+    def _refresh_presets(self, select: int | None = None) -> None:
+        sid = self._subject_ids.get(self._subject.value)
+        presets = [] if sid is None else self.clinic.store.list_presets(sid)
+        self._preset_ids = {f"{p.name} (#{p.id})": p.id for p in presets}
+        options = (NO_PRESET, *self._preset_ids)
+        current = self._preset.value
+        if select is not None:
+            current = next(k for k, v in self._preset_ids.items() if v == select)
+        if tuple(self._preset.options) != options:
+            self._preset.options = options
+        self._preset.value = current if current in options else NO_PRESET
+
+
+def _frame_the_legs(client: viser.ClientHandle) -> None:
+    """Start every browser with the camera in front of and beside the legs."""
+    client.camera.position = (1.3, -1.5, 0.1)
+    client.camera.look_at = (0.0, 0.0, -0.45)
+    client.camera.up_direction = (0.0, 0.0, 1.0)
+
+
+def summary_markdown(rec_id: int, s: Summary | None) -> str:
+    """The session summary as a small table (also what the trials page shows)."""
+    if s is None:
+        return ""
+
+    def f(x: float | None, fmt: str = "{:.1f}") -> str:
+        return "–" if x is None else fmt.format(x)
+
+    lines = [
+        f"**Session summary, trial {rec_id}**",
+        "",
+        f"Walking {f(s.walking_time_s)} s of {f(s.duration_s)} s · {s.strides} strides · "
+        f"cadence {f(s.cadence_steps_per_min)} steps/min",
+        "",
+        "| | right | left |",
+        "|---|---|---|",
+    ]
+    legs = s.legs
+    r, left = legs.get("right"), legs.get("left")
+    lines.append(
+        f"| hip ROM (deg) | {f(r.rom_deg if r else None)} | {f(left.rom_deg if left else None)} |"
+    )
+    lines.append(
+        f"| assistance active (s) | {f(r.assist_active_s if r else None)} | "
+        f"{f(left.assist_active_s if left else None)} |"
+    )
+    lines.append("")
+    lines.append(f"ROM symmetry index {f(s.rom_symmetry_index_pct)} % · faults: {len(s.faults)}")
+    return "\n".join(lines)
+
+
+def _escape(text: str) -> str:
+    return text.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")

@@ -1,0 +1,117 @@
+// Shared helpers of the exoassist pages: the API client, the status strip, messages.
+"use strict";
+
+const TOKEN_KEY = "exoassist-token";
+
+// fetch the API; JSON in and out. On 401 (server bound beyond loopback) ask once for the
+// token, keep it in this browser, retry. Throws Error(message) on any other failure.
+async function api(method, path, body, retried) {
+  const headers = {};
+  const token = localStorage.getItem(TOKEN_KEY);
+  if (token) headers["Authorization"] = "Bearer " + token;
+  let payload;
+  if (body !== undefined) {
+    if (typeof body === "string") {
+      headers["Content-Type"] = "application/toml";
+      payload = body;
+    } else {
+      headers["Content-Type"] = "application/json";
+      payload = JSON.stringify(body);
+    }
+  }
+  const res = await fetch(path, { method, headers, body: payload });
+  if (res.status === 401 && !retried) {
+    const t = prompt("This exoassist server needs its API token:");
+    if (t) { localStorage.setItem(TOKEN_KEY, t.trim()); return api(method, path, body, true); }
+  }
+  if (res.status === 204) return null;
+  const isJson = (res.headers.get("content-type") || "").includes("json");
+  const data = isJson ? await res.json() : await res.text();
+  if (!res.ok) {
+    const detail = isJson && data && data.detail ? data.detail : String(data);
+    throw new Error(`${res.status}: ${detail}`);
+  }
+  return data;
+}
+
+function say(text, kind) {
+  const el = document.getElementById("message");
+  if (!el) return;
+  el.textContent = text || "";
+  el.className = kind || "info";
+}
+
+// run an action, report its error on the page instead of losing it
+async function attempt(action, okText) {
+  try {
+    const out = await action();
+    if (okText) say(okText, "info");
+    return out;
+  } catch (err) {
+    say(err.message, "error");
+    return undefined;
+  }
+}
+
+function el(tag, attrs, ...children) {
+  const node = document.createElement(tag);
+  for (const [k, v] of Object.entries(attrs || {})) {
+    if (k === "onclick") node.addEventListener("click", v);
+    else if (k === "class") node.className = v;
+    else node.setAttribute(k, v);
+  }
+  for (const c of children) node.append(c instanceof Node ? c : document.createTextNode(String(c ?? "")));
+  return node;
+}
+
+function fmt(x, digits = 1) {
+  return x === null || x === undefined || Number.isNaN(x) ? "–" : Number(x).toFixed(digits);
+}
+
+function when(iso) {
+  return iso ? new Date(iso).toLocaleString() : "–";
+}
+
+// The status strip every page has: mode, emergency stop (also the Esc key), enable.
+function statusStrip() {
+  const mode = document.getElementById("mode");
+  async function refresh() {
+    try {
+      const s = await api("GET", "/api/state");
+      mode.textContent = s.mode.toUpperCase();
+      mode.className = s.mode;
+      mode.title = (s.faults || []).join("; ");
+    } catch (err) {
+      mode.textContent = "OFFLINE";
+      mode.className = "fault";
+    }
+  }
+  const estop = () => attempt(() => api("POST", "/api/estop"), "Emergency stop: zero torque, assistance off").then(refresh);
+  document.getElementById("estop").addEventListener("click", estop);
+  document.getElementById("enable").addEventListener("click",
+    () => attempt(() => api("POST", "/api/enable"), "Drives enabled").then(refresh));
+  document.addEventListener("keydown", (ev) => { if (ev.key === "Escape") estop(); });
+  refresh();
+  setInterval(refresh, 1000);
+}
+
+function summaryTable(s) {
+  const legs = s.legs || {};
+  const r = legs.right || {}, l = legs.left || {};
+  const t = el("table", { class: "kv" });
+  const row = (k, ...v) => t.append(el("tr", {}, el("td", {}, k), ...v.map((x) => el("td", {}, x))));
+  row("", "right", "left");
+  row("Walking time", `${fmt(s.walking_time_s)} s of ${fmt(s.duration_s)} s`, "");
+  row("Strides", String(s.strides), "");
+  row("Cadence (from ω)", `${fmt(s.cadence_steps_per_min)} steps/min`, `stride ${fmt(s.stride_time_s, 2)} s`);
+  row("Hip range of motion", `${fmt(r.rom_deg)}°`, `${fmt(l.rom_deg)}°`);
+  row("Peak flexion / extension", `${fmt(r.peak_flexion_deg)}° / ${fmt(r.peak_extension_deg)}°`,
+      `${fmt(l.peak_flexion_deg)}° / ${fmt(l.peak_extension_deg)}°`);
+  row("ROM symmetry index", `${fmt(s.rom_symmetry_index_pct)} %`, "0 % = symmetric");
+  row("Assistance on", `${fmt(r.assist_enabled_s)} s`, `${fmt(l.assist_enabled_s)} s`);
+  row("Assistance active (w_A > 0.5)", `${fmt(r.assist_active_s)} s`, `${fmt(l.assist_active_s)} s`);
+  row("Peak |torque|", `${fmt(s.max_abs_tau, 3)} Nm`, "");
+  row("Faults", String((s.faults || []).length),
+      (s.faults || []).map((f) => f.message || f.reason || f.key || JSON.stringify(f)).join("; "));
+  return t;
+}

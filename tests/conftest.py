@@ -1,0 +1,137 @@
+"""Shared fixtures: a real ControlLoop on the simulator, a store, and `exoassist serve`.
+
+Everything here is the product itself (no stand-ins): `sim_loop` is the ControlLoop in
+thread mode on the simulated EPOS4 drives over python-can's virtual bus, `serve` starts
+the real `exoassist serve` in a subprocess on free ports with a temporary data dir.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pytest
+
+from controller.config import Params, apply_patch
+
+ROOT = Path(__file__).resolve().parent.parent
+
+# 500 Hz and a generous overrun streak: the test machine is shared, and a tripped
+# overrun fault would switch assistance off under the tests' feet. The timing bar
+# itself is measured by bench/, not by tests.
+TEST_PATCH = {"control": {"rate_hz": 500.0}, "safety": {"overrun_streak": 2000}}
+TEST_SET = ["control.rate_hz=500.0", "safety.overrun_streak=2000"]
+
+
+@pytest.fixture
+def sim_params() -> Params:
+    return apply_patch(Params(), TEST_PATCH)
+
+
+@pytest.fixture
+def sim_loop(sim_params: Params) -> Iterator[object]:
+    """A started ControlLoop on the simulator (the user walks); closed afterwards."""
+    from controller.hardware import build_controller
+
+    loop, _ = build_controller(sim_params, scenario="walk", duration=60.0, repeat=True)
+    loop.start()
+    try:
+        yield loop
+    finally:
+        loop.close()
+
+
+def wait_for(predicate: Callable[[], object], timeout: float = 10.0, step: float = 0.02):
+    """Poll until predicate() is truthy; returns its value or fails the test."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out after {timeout} s waiting for {predicate}")
+        time.sleep(step)
+
+
+@dataclass
+class ServeProcess:
+    """`exoassist serve` in a subprocess: its URLs and everything it printed."""
+
+    proc: subprocess.Popen[str]
+    data_dir: Path
+    api: str = ""
+    gui: str | None = None
+    lines: list[str] = field(default_factory=list)
+
+    def stop(self, sig: int = signal.SIGINT, timeout: float = 20.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        return self.proc.returncode
+
+    @property
+    def output(self) -> str:
+        return "\n".join(self.lines)
+
+
+def start_serve(data_dir: Path, *args: str, timeout: float = 60.0) -> ServeProcess:
+    """Start `exoassist serve` on free ports; returns once it prints "ready"."""
+    cmd = [sys.executable, "-m", "app.cli", "serve", "--port", "0", "--data-dir", str(data_dir)]
+    for s in TEST_SET:
+        cmd += ["--set", s]
+    cmd += list(args)
+    if "--no-gui" not in args and "--gui-port" not in args:
+        cmd += ["--gui-port", "0"]
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
+    env.pop("EXOASSIST_TOKEN", None)
+    proc = subprocess.Popen(
+        cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
+    server = ServeProcess(proc, data_dir)
+    ready = threading.Event()
+
+    def reader() -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            line = line.rstrip("\n")
+            server.lines.append(line)
+            if m := re.search(r"API\s+(http://\S+)/api", line):
+                server.api = m.group(1)
+            if m := re.search(r"dashboard\s+(http://\S+)", line):
+                server.gui = m.group(1)
+            if "ready" in line:
+                ready.set()
+        ready.set()
+
+    threading.Thread(target=reader, daemon=True).start()
+    if not ready.wait(timeout) or not server.api:
+        server.stop(signal.SIGKILL)
+        raise RuntimeError("exoassist serve did not start:\n" + server.output)
+    return server
+
+
+@pytest.fixture
+def serve(tmp_path: Path) -> Iterator[Callable[..., ServeProcess]]:
+    """Factory: serve(*extra_args) starts a server; all are stopped at teardown."""
+    started: list[ServeProcess] = []
+
+    def factory(*args: str, data_dir: Path | None = None) -> ServeProcess:
+        s = start_serve(data_dir or tmp_path / "data", *args)
+        started.append(s)
+        return s
+
+    yield factory
+    for s in started:
+        s.stop()
