@@ -1,0 +1,309 @@
+"""Export a recording (CSV + sidecar) as MCAP for Foxglove and PlotJuggler (SPEC section 5).
+
+Layout of the file (profile "", JSON messages described by JSON Schema):
+
+- `/leg/right`, `/leg/left` (schema `exoassist.LegCycle`): one message per control
+  cycle with `timestamp` {sec, nsec} (wall clock), `t` (the CSV's controller time) and the
+  recording's signals without the leg suffix: `q`, `q_motor`, `qhat`, `qpred`, `p`, `w`,
+  `omega`, `alpha` (array alpha0 … alphaN), `tau_t`, `tau_a`, `tau`, `assist` (bool).
+  Non-finite values (a NaN from lost feedback) are written as null.
+- `/events` (schema `exoassist.Event`): parameter changes (`kind` "change", `key`,
+  `old`, `new`, `source`) and faults (`kind` "fault", `fault` = the fault kind,
+  `message`) from the sidecar, at their controller time.
+- metadata records `recording` (subject, start time, software version, format,
+  complete, source CSV) and `config` (one entry per section, JSON text).
+
+Log and publish times (ns) are the recording's start (sidecar `start_wall`, else the
+CSV's modification time minus its duration) plus `t - t_first`, t_first being the first
+row's t; events use the same clock. Chunks are zstd-compressed.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from mcap.writer import CompressionType, Writer
+
+from controller.recording import FILE_MODE, leg_signals, read_recording, software_version
+
+LEG_TOPIC = "/leg/{leg}"
+EVENTS_TOPIC = "/events"
+
+
+def _number(description: str) -> dict[str, Any]:
+    return {"type": ["number", "null"], "description": description}
+
+
+def leg_schema(n: int) -> dict[str, Any]:
+    """JSON Schema of one leg's message for N oscillators."""
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": "exoassist.LegCycle",
+        "type": "object",
+        "properties": {
+            "timestamp": {
+                "type": "object",
+                "title": "time",
+                "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}},
+            },
+            "t": _number("controller time, s (the CSV's t)"),
+            "q": _number("hip angle, gear output (absolute encoder), rad"),
+            "q_motor": _number("motor angle / gear ratio, rad"),
+            "qhat": _number("oscillator estimate of q, rad"),
+            "qpred": _number("estimate one horizon ahead, rad"),
+            "p": _number("q - qhat, rad"),
+            "w": _number("assistance weight w_A, 0..1"),
+            "omega": _number("learned fundamental frequency, rad/s"),
+            "alpha": {
+                "type": "array",
+                "items": {"type": ["number", "null"]},
+                "minItems": n + 1,
+                "maxItems": n + 1,
+                "description": "alpha0 (offset) … alphaN (harmonic amplitudes), rad",
+            },
+            "tau_t": _number("transparency torque, Nm motor side"),
+            "tau_a": _number("assistance torque K_A (qpred - qhat), Nm motor side"),
+            "tau": _number("commanded torque (saturated), Nm motor side"),
+            "assist": {"type": "boolean", "description": "assistance toggle of the leg"},
+        },
+    }
+
+
+EVENT_SCHEMA: dict[str, Any] = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "exoassist.Event",
+    "type": "object",
+    "properties": {
+        "timestamp": {
+            "type": "object",
+            "title": "time",
+            "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}},
+        },
+        "t": {"type": "number", "description": "controller time, s"},
+        "kind": {"type": "string", "enum": ["change", "fault"]},
+        "key": {"type": "string", "description": "changed parameter or command"},
+        "old": {"description": "value before the change"},
+        "new": {"description": "value after the change"},
+        "source": {"type": "string", "description": "api, gui, cli, preset:<id>, …"},
+        "fault": {"type": "string", "description": "fault kind"},
+        "message": {"type": "string"},
+    },
+}
+
+
+def _message_template(n: int) -> str:
+    """printf template of one leg message: the hot path writes ~10^5 of them."""
+    scalars = ["q", "q_motor", "qhat", "qpred", "p", "w", "omega"]
+    tail = ["tau_t", "tau_a", "tau"]
+    body = ",".join(f'"{k}":%r' for k in scalars)
+    alpha = ",".join(["%r"] * (n + 1))
+    body2 = ",".join(f'"{k}":%r' for k in tail)
+    return (
+        '{"timestamp":{"sec":%d,"nsec":%d},"t":%r,'
+        + body
+        + ',"alpha":['
+        + alpha
+        + "],"
+        + body2
+        + ',"assist":%s}'
+    )
+
+
+def _clean(x: float) -> float | None:
+    return x if math.isfinite(x) else None
+
+
+def _start_ns(csv_path: Path, meta: dict[str, Any], t: np.ndarray) -> int:
+    start = meta.get("start_wall")
+    if isinstance(start, (int, float)) and math.isfinite(start) and start > 0:
+        return round(start * 1e9)
+    duration = float(t[-1] - t[0]) if len(t) else 0.0
+    return round((csv_path.stat().st_mtime - duration) * 1e9)
+
+
+def _stamp(ns: int) -> dict[str, int]:
+    return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
+
+
+def export_mcap(csv_path: str | Path, out_path: str | Path) -> Path:
+    """Write `out_path` (.mcap) from the recording at `csv_path`; atomic (temp + rename).
+
+    Raises RecordingError (a ValueError) for an unreadable recording, ValueError for an
+    unusable output path."""
+    csv_path, out_path = Path(csv_path), Path(out_path)
+    if out_path.suffix.lower() != ".mcap":
+        raise ValueError(f"{out_path}: an MCAP file must end in .mcap")
+    if not out_path.parent.is_dir():
+        raise ValueError(f"{out_path}: folder {out_path.parent} does not exist")
+    data, meta = read_recording(csv_path)
+    n = int(meta["n"])
+    legs = list(meta["legs"])
+    t = data["t"]
+    t_first = float(t[0]) if len(t) else 0.0
+    # wall clock of the first row minus t_first: wall(t) = origin + t, in integer ns
+    origin_ns = _start_ns(csv_path, meta, t) - round(t_first * 1e9)
+    rel_ns = np.rint(t * 1e9).astype(np.int64)
+    fd, tmp = tempfile.mkstemp(prefix=f".{out_path.name}.", suffix=".tmp", dir=out_path.parent)
+    try:
+        os.fchmod(fd, FILE_MODE)
+        with os.fdopen(fd, "wb") as f:
+            _write(f, data, meta, csv_path, n, legs, origin_ns, rel_ns)
+        os.replace(tmp, out_path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+    return out_path
+
+
+def _write(
+    f: Any,
+    data: dict[str, np.ndarray],
+    meta: dict[str, Any],
+    csv_path: Path,
+    n: int,
+    legs: list[str],
+    t0_ns: int,
+    rel_ns: np.ndarray,
+) -> None:
+    w = Writer(f, compression=CompressionType.ZSTD)
+    w.start(profile="", library=f"exoassist {software_version()}")
+    leg_sid = w.register_schema(
+        "exoassist.LegCycle", "jsonschema", json.dumps(leg_schema(n)).encode()
+    )
+    ev_sid = w.register_schema("exoassist.Event", "jsonschema", json.dumps(EVENT_SCHEMA).encode())
+    channels = {
+        leg: w.register_channel(LEG_TOPIC.format(leg=leg), "json", leg_sid, {"leg": leg})
+        for leg in legs
+    }
+    ev_ch = w.register_channel(EVENTS_TOPIC, "json", ev_sid, {})
+    template = _message_template(n)
+    names = [*leg_signals(n)]
+    t = data["t"]
+    abs_ns = (rel_ns + t0_ns).tolist()
+    t_list = t.tolist()
+    per_leg = {}
+    for leg in legs:
+        cols = [data[f"{name}_{leg}"] for name in names]
+        block = np.column_stack(cols)
+        finite = np.isfinite(block).all(axis=1)
+        per_leg[leg] = (block.tolist(), finite.tolist())
+    events = _events(meta)
+    ei = 0
+    for k, ns in enumerate(abs_ns):
+        while ei < len(events) and events[ei][0] <= t_list[k]:
+            _add_event(w, ev_ch, events[ei][1], t0_ns)
+            ei += 1
+        sec, nsec = divmod(ns, 1_000_000_000)
+        for leg in legs:
+            rows, finite = per_leg[leg]
+            row = rows[k]
+            if finite[k]:
+                text = template % (sec, nsec, t_list[k], *row[:-1], "true" if row[-1] else "false")
+            else:
+                text = _slow_message(sec, nsec, t_list[k], row, n)
+            w.add_message(
+                channels[leg], log_time=ns, data=text.encode(), publish_time=ns, sequence=k
+            )
+    for _, ev in events[ei:]:
+        _add_event(w, ev_ch, ev, t0_ns)
+    w.add_metadata(
+        "recording",
+        {
+            "format": str(meta.get("format", "")),
+            "subject": str(meta.get("subject") or ""),
+            "start_time": str(meta.get("start_time") or ""),
+            "software_version": str(meta.get("software_version") or ""),
+            "complete": str(meta.get("complete")),
+            "source_csv": csv_path.name,
+        },
+    )
+    config = meta.get("config")
+    if isinstance(config, dict):
+        w.add_metadata("config", {str(k): json.dumps(v) for k, v in config.items()})
+    w.finish()
+
+
+def _slow_message(sec: int, nsec: int, t: float, row: list[float], n: int) -> str:
+    vals = [_clean(x) for x in row]
+    keys_head = ["q", "q_motor", "qhat", "qpred", "p", "w", "omega"]
+    msg: dict[str, Any] = {"timestamp": {"sec": sec, "nsec": nsec}, "t": _clean(t)}
+    msg.update(zip(keys_head, vals[:7], strict=True))
+    msg["alpha"] = vals[7 : 8 + n]
+    msg.update(zip(["tau_t", "tau_a", "tau"], vals[8 + n : 11 + n], strict=True))
+    msg["assist"] = bool(row[-1]) if math.isfinite(row[-1]) else False
+    return json.dumps(msg, allow_nan=False)
+
+
+def _events(meta: dict[str, Any]) -> list[tuple[float, dict[str, Any]]]:
+    out: list[tuple[float, dict[str, Any]]] = []
+    for c in meta.get("changes") or []:
+        if isinstance(c, dict) and isinstance(c.get("t"), (int, float)):
+            out.append(
+                (
+                    float(c["t"]),
+                    {
+                        "t": float(c["t"]),
+                        "kind": "change",
+                        "key": str(c.get("key", "")),
+                        "old": c.get("old"),
+                        "new": c.get("new"),
+                        "source": str(c.get("source", "")),
+                    },
+                )
+            )
+    for fl in meta.get("faults") or []:
+        if isinstance(fl, dict) and isinstance(fl.get("t"), (int, float)):
+            out.append(
+                (
+                    float(fl["t"]),
+                    {
+                        "t": float(fl["t"]),
+                        "kind": "fault",
+                        "fault": str(fl.get("kind", "")),
+                        "message": str(fl.get("message", "")),
+                    },
+                )
+            )
+    out.sort(key=lambda e: e[0])
+    return out
+
+
+def _add_event(w: Writer, channel: int, ev: dict[str, Any], t0_ns: int) -> None:
+    ns = t0_ns + round(ev["t"] * 1e9)
+    body = {"timestamp": _stamp(ns), **ev}
+    w.add_message(
+        channel, log_time=ns, data=json.dumps(body, default=str).encode(), publish_time=ns
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m controller.mcap_export REC.csv OUT.mcap`"""
+    import argparse
+    import sys
+
+    ap = argparse.ArgumentParser(prog="python -m controller.mcap_export", description=__doc__)
+    ap.add_argument("recording", metavar="REC.csv")
+    ap.add_argument("out", metavar="OUT.mcap")
+    args = ap.parse_args(argv)
+    try:
+        path = export_mcap(args.recording, args.out)
+    except ValueError as exc:
+        print(f"mcap export: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"mcap export: error: cannot write: {exc}", file=sys.stderr)
+        return 1
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

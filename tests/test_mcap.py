@@ -1,0 +1,111 @@
+"""MCAP export: read back with mcap's own reader and compare with the recording."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from controller.config import Params
+from controller.law import ControlLaw
+from controller.mcap_export import export_mcap, main
+from controller.recording import RecordingError, RecordingWriter, leg_signals, read_recording
+
+
+@pytest.fixture()
+def recording(tmp_path):
+    params = Params()
+    law = ControlLaw(params)
+    path = tmp_path / "trial.csv"
+    t_offset = 12.5  # the loop's clock had been running before the recording started
+    with RecordingWriter(path, params.oscillator.n, ["right", "left"],
+                         {"config": params, "subject": "S03"}) as rec:  # fmt: skip
+        for k in range(600):
+            t = t_offset + k * 0.001
+            q = {"hip_right": 0.3 * math.sin(5.0 * t), "hip_left": 0.3 * math.cos(5.0 * t)}
+            if k == 300:
+                q["hip_left"] = math.nan  # lost feedback: recorded as NaN
+            out = law.step(q, {n: v - 0.002 for n, v in q.items()})
+            rec.append(t, {"right": out["hip_right"], "left": out["hip_left"]})
+            if k == 100:
+                rec.log_change(t, "assistance.k_a", 0.7, 0.9, "gui")
+            if k == 400:
+                rec.log_fault(t, "stale_feedback", "hip_left: no feedback for 3 cycles")
+    return path
+
+
+def _read(path):
+    with path.open("rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        messages = [
+            (ch.topic, sch, msg.log_time, json.loads(msg.data))
+            for sch, ch, msg in reader.iter_messages(log_time_order=True)
+        ]
+        metadata = {m.name: m.metadata for m in reader.iter_metadata()}
+    return summary, messages, metadata
+
+
+def test_export_reads_back_with_the_mcap_reader(tmp_path, recording):
+    out = export_mcap(recording, tmp_path / "trial.mcap")
+    data, meta = read_recording(recording)
+    summary, messages, metadata = _read(out)
+    topics = {c.topic: c for c in summary.channels.values()}
+    assert set(topics) == {"/leg/right", "/leg/left", "/events"}
+    assert all(c.message_encoding == "json" for c in topics.values())
+    for sch in summary.schemas.values():
+        assert sch.encoding == "jsonschema"
+        schema = json.loads(sch.data)
+        assert schema["type"] == "object" and "properties" in schema
+    counts = {c.topic: summary.statistics.channel_message_counts.get(cid, 0)
+              for cid, c in summary.channels.items()}  # fmt: skip
+    assert counts == {"/leg/right": 600, "/leg/left": 600, "/events": 2}
+
+    start_ns = round(meta["start_wall"] * 1e9)
+    t = data["t"]
+    for leg in ("right", "left"):
+        msgs = [(lt, m) for topic, _, lt, m in messages if topic == f"/leg/{leg}"]
+        assert len(msgs) == 600
+        log_times = np.array([lt for lt, _ in msgs])
+        expected_ns = start_ns + np.rint((t - t[0]) * 1e9)
+        assert np.max(np.abs(log_times - expected_ns)) <= 2  # ns
+        assert all(m["timestamp"]["sec"] * 10**9 + m["timestamp"]["nsec"] == lt for lt, m in msgs)
+        for name in leg_signals(4):
+            if name.startswith("alpha"):
+                got = np.array([m["alpha"][int(name[5:])] for _, m in msgs], dtype=float)
+            elif name == "assist":
+                got = np.array([m["assist"] for _, m in msgs], dtype=float)
+            else:
+                got = np.array([np.nan if m[name] is None else m[name] for _, m in msgs])
+            ref = data[f"{name}_{leg}"]
+            assert np.array_equal(got, ref, equal_nan=True), (leg, name)
+        assert np.array_equal([m["t"] for _, m in msgs], t)
+    nan_msg = [m for topic, _, _, m in messages if topic == "/leg/left"][300]
+    assert nan_msg["q"] is None and nan_msg["tau"] == 0.0
+
+    events = [m for topic, _, _, m in messages if topic == "/events"]
+    assert events[0] | {"timestamp": None} == {
+        "timestamp": None, "t": t[100], "kind": "change", "key": "assistance.k_a",
+        "old": 0.7, "new": 0.9, "source": "gui",
+    }  # fmt: skip
+    assert events[1]["kind"] == "fault" and events[1]["fault"] == "stale_feedback"
+    assert events[1]["t"] == t[400]
+    assert metadata["recording"]["subject"] == "S03"
+    assert json.loads(metadata["config"]["assistance"])["k_a"] == 0.7
+
+
+def test_bad_input_leaves_no_file(tmp_path, recording, capsys):
+    plain = tmp_path / "angles.csv"
+    plain.write_text("t,q_right\n0,0.1\n")
+    with pytest.raises(ValueError, match=r"must end in \.mcap"):
+        export_mcap(recording, tmp_path / "x.json")
+    with pytest.raises(RecordingError, match="not a recording header"):
+        export_mcap(plain, tmp_path / "x.mcap")
+    assert main([str(tmp_path / "missing.csv"), str(tmp_path / "x.mcap")]) == 2
+    assert "file not found" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        ["angles.csv", "trial.csv", "trial.meta.json"]
+    )
