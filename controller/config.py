@@ -59,13 +59,15 @@ class OscillatorParams(_Section):
     amplitude_max: float = Field(1.2, gt=0.0, le=5.0, description="robust: |α_i| bound, rad")
     init_offset: bool = Field(True, description="robust: α_0 starts at the first sample of q")
     gate_standing: bool = Field(True, description="robust: freeze learning, fade out assistance")
-    standing_rms: float = Field(
-        0.03,
+    standing_speed: float = Field(
+        0.15,
         gt=0.0,
-        le=0.5,
-        description="robust: RMS of q about its mean below which the user stands, rad",
+        le=5.0,
+        description="robust: joint speed above which the user moves, rad/s",
     )
-    activity_tau: float = Field(0.4, gt=0.0, le=5.0, description="robust: walking detector, s")
+    activity_tau: float = Field(
+        0.3, gt=0.0, le=5.0, description="robust: still for this long => standing, s"
+    )
     gate_tau: float = Field(0.15, gt=0.0, le=5.0, description="robust: gate fade time constant, s")
     filter_p: bool = Field(True, description="robust: w_A from a low-passed |p|")
     p_filter_tau: float = Field(0.3, gt=0.0, le=5.0, description="robust: |p| filter, s")
@@ -74,10 +76,13 @@ class OscillatorParams(_Section):
     )
     lock_guard: bool = Field(True, description="robust: undo a lock to half the stride frequency")
     lock_ratio: float = Field(
-        1.5, gt=1.0, le=10.0, description="robust: α_2 > lock_ratio * α_1 means a half lock"
+        1.5, gt=1.0, le=10.0, description="robust: α_j > lock_ratio * α_1 means a lock to ω/j"
     )
     lock_min_amplitude: float = Field(
-        0.05, ge=0.0, le=1.0, description="robust: ... and α_2 above this, rad"
+        0.05, ge=0.0, le=1.0, description="robust: ... and α_j above this, rad"
+    )
+    restart_on_stop: bool = Field(
+        True, description="robust: clean restart (last locked ω) when the user stops"
     )
 
     @model_validator(mode="after")

@@ -21,9 +21,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from controller.config import OscillatorParams
-from controller.oscillators import TWO_PI, PoolParams
+from controller.oscillators import LOCKED_FRACTION, SPEED_FILTER_TAU, TWO_PI, PoolParams
 
-_FLAGS = ("clamp", "init_offset", "gate", "filter_p", "positive")
+_FLAGS = ("clamp", "init_offset", "gate", "filter_p", "positive", "restart")
 _NUMBERS = (
     "k_phi",
     "k_omega",
@@ -34,7 +34,7 @@ _NUMBERS = (
     "amplitude_max",
     "lock_ratio",
     "lock_min_amplitude",
-    "standing_rms",
+    "standing_speed",
     "activity_tau",
     "gate_tau",
     "p_filter_tau",
@@ -84,12 +84,9 @@ class BatchPool:
         self.mask = (cols[None, :] < params.n[:, None]).astype(float)  # (B, N)
         self.harmonic = (cols + 1).astype(float)  # i = 1..N
         nb = params.numbers
-        self.a_act = dt / nb["activity_tau"]
+        self.a_speed = dt / SPEED_FILTER_TAU
         self.a_gate = dt / nb["gate_tau"]
         self.a_filt = dt / nb["p_filter_tau"]
-        # re-seat source column for the lock guard: oscillator 2i -> i, if 2i <= n
-        self.reseat_src = np.minimum(2 * (cols + 1) - 1, self.n_max - 1)
-        self.reseat_ok = (2 * (cols[None, :] + 1)) <= params.n[:, None]  # (B, N)
         self.reset()
 
     def reset(self) -> None:
@@ -101,9 +98,10 @@ class BatchPool:
         self.phi = np.zeros((b, self.n_max))
         self.alpha = np.zeros((b, self.n_max + 1))
         self.omega = omega
+        self.omega_locked = omega.copy()
         self.p_filt = np.ones(b)
-        self.q_mean = np.zeros(b)
-        self.activity = np.zeros(b)
+        self.q_lp = np.zeros(b)
+        self.still = np.full(b, np.inf)
         self.walking = np.zeros(b, dtype=bool)
         self.gate = np.zeros(b) if self.bp.flags["gate"] else np.ones(b)
         self.started = False
@@ -119,7 +117,7 @@ class BatchPool:
         n = self.n_max
         if not self.started:
             self.started = True
-            self.q_mean = q.astype(float).copy()
+            self.q_lp = q.astype(float).copy()
             if fl["init_offset"]:
                 self.alpha[:, 0] = q
 
@@ -136,13 +134,12 @@ class BatchPool:
             qpred = qpred + a * np.sin(phi[:, k] + (k + 1) * w_h)
         p = q - qhat
 
+        was_walking = self.walking
         if fl["gate"]:
-            dev = q - self.q_mean
-            self.q_mean = self.q_mean + self.a_act * dev
-            self.activity = self.activity + self.a_act * (dev * dev - self.activity)
-            rms = np.sqrt(self.activity)
-            sr = nb["standing_rms"]
-            self.walking = np.where(self.walking, rms > 0.7 * sr, rms > sr)
+            speed = (q - self.q_lp) / SPEED_FILTER_TAU
+            self.q_lp = self.q_lp + self.a_speed * (q - self.q_lp)
+            self.still = np.where(np.abs(speed) > nb["standing_speed"], 0.0, self.still + dt)
+            self.walking = self.still < nb["activity_tau"]
             self.gate = self.gate + self.a_gate * (self.walking.astype(float) - self.gate)
             g = self.gate
         else:
@@ -169,28 +166,55 @@ class BatchPool:
             neg = alpha[:, 1:] < 0.0
             alpha[:, 1:] = np.where(neg, -alpha[:, 1:], alpha[:, 1:])
             phi = np.where(neg, phi + math.pi, phi)
-        if n >= 2:
-            lock = (
-                self.bp.lock_guard
-                & (alpha[:, 2] > nb["lock_ratio"] * alpha[:, 1])
-                & (alpha[:, 2] > nb["lock_min_amplitude"])
-                & (2.0 * omega <= nb["omega_max"])
-            )
-            if lock.any():
-                omega = np.where(lock, 2.0 * omega, omega)
-                src_phi = phi[:, self.reseat_src]
-                src_alpha = alpha[:, 1:][:, self.reseat_src]
-                base = src_phi[:, :1]  # the new fundamental: the old oscillator 2
-                re_phi = np.where(self.reseat_ok, src_phi, self.harmonic[None, :] * base)
-                re_alpha = np.where(self.reseat_ok, src_alpha, 0.0)
-                phi = np.where(lock[:, None], re_phi, phi)
-                alpha[:, 1:] = np.where(lock[:, None], re_alpha, alpha[:, 1:])
-                self.relocks += lock
+        if n >= 2 and self.bp.lock_guard.any():
+            phi, omega = self._lock_guard(phi, alpha, omega)
         if fl["clamp"]:
             omega = np.minimum(np.maximum(omega, nb["omega_min"]), nb["omega_max"])
             amax = nb["amplitude_max"][:, None]
             alpha[:, 1:] = np.minimum(np.maximum(alpha[:, 1:], -amax), amax)
             phi = np.where(np.abs(phi) > TWO_PI, np.fmod(phi, TWO_PI), phi)
+        if fl["restart"]:
+            locked = self.walking & (g > 0.9) & (p_w < LOCKED_FRACTION * alpha[:, 1])
+            self.omega_locked = np.where(locked, omega, self.omega_locked)
+            stop = ~locked & was_walking & ~self.walking
+            omega = np.where(stop, self.omega_locked, omega)
+            phi = np.where(stop[:, None], 0.0, phi)
+            alpha[:, 1:] = np.where(stop[:, None], 0.0, alpha[:, 1:])
         self.phi = phi
         self.omega = omega
         return qhat, qpred, p, p_w, g
+
+    def _lock_guard(
+        self, phi: np.ndarray, alpha: np.ndarray, omega: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Re-seat rows whose oscillator j >= 2 outweighs the first (see oscillators.py)."""
+        nb = self.bp.numbers
+        n_row = self.bp.n
+        j = np.arange(2, self.n_max + 1)  # candidate harmonics, columns 2..N of alpha
+        amp = alpha[:, 2:]
+        cond = (
+            (amp > (nb["lock_ratio"] * alpha[:, 1])[:, None])
+            & (amp > nb["lock_min_amplitude"][:, None])
+            & (j[None, :] * omega[:, None] <= nb["omega_max"][:, None])
+            & (j[None, :] <= n_row[:, None])
+            & self.bp.lock_guard[:, None]
+        )
+        lock = cond.any(axis=1)
+        if not lock.any():
+            return phi, omega
+        # the first largest amplitude among the candidates, as the scalar loop picks it
+        jl = j[np.argmax(np.where(cond, amp, -np.inf), axis=1)]  # (B,)
+        jl = np.where(lock, jl, 1)
+        omega = np.where(lock, jl * omega, omega)
+        src = jl[:, None] * self.harmonic[None, :].astype(np.int64)  # oscillator j*i
+        ok = src <= n_row[:, None]
+        idx = np.minimum(src - 1, self.n_max - 1)
+        src_phi = np.take_along_axis(phi, idx, axis=1)
+        src_alpha = np.take_along_axis(alpha[:, 1:], idx, axis=1)
+        base = src_phi[:, :1]  # the new fundamental: the old oscillator j
+        re_phi = np.where(ok, src_phi, self.harmonic[None, :] * base)
+        re_alpha = np.where(ok, src_alpha, 0.0)
+        phi = np.where(lock[:, None], re_phi, phi)
+        alpha[:, 1:] = np.where(lock[:, None], re_alpha, alpha[:, 1:])
+        self.relocks += lock
+        return phi, omega

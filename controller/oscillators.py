@@ -19,17 +19,28 @@ Variants (oscillator.variant):
   clamp_omega        omega kept in [omega_min, omega_max]; |alpha_i| <= amplitude_max
                      (i >= 1); phases wrapped to (-2π, 2π)
   init_offset        alpha_0 starts at the first sample (no strides spent on posture)
-  gate_standing      a walking detector (RMS of q about its slow mean) drives a gate g in
-                     [0, 1]; the learning of ω, phases and amplitudes is scaled by g (ω
-                     does not drift to 0 while the user stands) and w_A is multiplied by g
+  gate_standing      a walking detector drives a gate g in [0, 1]: the user walks as soon
+                     as the joint speed (derivative of q low-passed at SPEED_FILTER_TAU)
+                     exceeds standing_speed, and stands once it has stayed below it for
+                     activity_tau s (hip speed is near zero only briefly at the turning
+                     points of a stride); g follows with gate_tau. The learning of ω,
+                     phases and amplitudes is scaled by g (ω does not drift to 0 while the
+                     user stands) and w_A is multiplied by g
   filter_p           w_A from a low-passed |p| (p crosses zero twice a stride, so w_A from
                      the raw |p| flickers)
   positive_amplitude alpha_i < 0 is stored as -alpha_i with phi_i + π (the same qhat); the
                      phase and frequency rules assume alpha_i > 0 and push the wrong way
                      otherwise, which made the first strides after a reset slow
-  lock_guard         if the second oscillator carries clearly more amplitude than the
-                     first (lock_ratio), the pool has locked to half the stride frequency:
-                     ω is doubled and oscillator 2i takes over as oscillator i
+  lock_guard         if oscillator j >= 2 carries clearly more amplitude than the first
+                     (lock_ratio), the pool has locked to 1/j of the stride frequency
+                     (hip gait is dominated by its fundamental): ω is multiplied by j and
+                     oscillator j*i takes over as oscillator i (the largest such j wins)
+  restart_on_stop    when the walking detector sees the user stop, the pool returns to
+                     its initial conditions (α_i = 0, φ_i = 0), except that ω becomes the
+                     last ω seen while the pool was locked (filtered |p| below
+                     LOCKED_FRACTION of α_1); the next start is then a clean start from
+                     the user's own stride frequency, and while standing qhat = α_0 ≈ q,
+                     so tau_A is zero (needs gate_standing)
 
 Order of one robust sample (the batch form follows it exactly): start-up, estimate,
 walking detector and gate, |p| filter, Euler step, positive amplitudes, lock guard,
@@ -45,6 +56,8 @@ from typing import NamedTuple
 from controller.config import OscillatorParams
 
 TWO_PI = 2.0 * math.pi
+SPEED_FILTER_TAU = 0.03  # s: low-pass of q whose derivative is the walking detector's speed
+LOCKED_FRACTION = 0.1  # restart_on_stop: the pool counts as locked while |p|_f < 0.1 α_1
 
 
 @dataclass
@@ -55,12 +68,13 @@ class PoolState:
     omega: float
     alpha: list[float]  # alpha[0] is the offset, alpha[1..N] the harmonic amplitudes
     p_filt: float = 1.0  # low-passed |p| (robust); starts large: no assistance at reset
-    q_mean: float = 0.0  # slow mean of q (walking detector)
-    activity: float = 0.0  # low-passed (q - q_mean)^2
+    q_lp: float = 0.0  # q low-passed at SPEED_FILTER_TAU (walking detector)
+    still: float = math.inf  # s since the joint speed last exceeded standing_speed
     walking: bool = False
     gate: float = 0.0  # 0 standing .. 1 walking (robust); 1 in the paper variant
     started: bool = False
     relocks: int = 0  # how often the lock guard re-seated the pool
+    omega_locked: float = 0.0  # the last ω seen while locked (restart_on_stop)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -84,9 +98,10 @@ class PoolParams:
     filter_p: bool
     positive: bool
     lock_guard: bool
+    restart: bool
     lock_ratio: float
     lock_min_amplitude: float
-    standing_rms: float
+    standing_speed: float
     activity_tau: float
     gate_tau: float
     p_filter_tau: float
@@ -109,9 +124,10 @@ class PoolParams:
             filter_p=robust and p.filter_p,
             positive=robust and p.positive_amplitude,
             lock_guard=robust and p.lock_guard and p.n >= 2,
+            restart=robust and p.restart_on_stop and p.gate_standing,
             lock_ratio=p.lock_ratio,
             lock_min_amplitude=p.lock_min_amplitude,
-            standing_rms=p.standing_rms,
+            standing_speed=p.standing_speed,
             activity_tau=p.activity_tau,
             gate_tau=p.gate_tau,
             p_filter_tau=p.p_filter_tau,
@@ -131,7 +147,9 @@ def initial_state(pp: PoolParams) -> PoolState:
     if pp.clamp:
         omega = min(max(omega, pp.omega_min), pp.omega_max)
     gate = 0.0 if pp.gate else 1.0
-    return PoolState(phi=[0.0] * pp.n, omega=omega, alpha=[0.0] * (pp.n + 1), gate=gate)
+    return PoolState(
+        phi=[0.0] * pp.n, omega=omega, alpha=[0.0] * (pp.n + 1), gate=gate, omega_locked=omega
+    )
 
 
 class OscillatorPool:
@@ -175,7 +193,7 @@ class OscillatorPool:
         cos = math.cos
         if not s.started:
             s.started = True
-            s.q_mean = q
+            s.q_lp = q
             if pp.init_offset:
                 s.alpha[0] = q
 
@@ -198,17 +216,12 @@ class OscillatorPool:
 
         # --- robust: walking detector, gate and filtered |p| (paper: g = 1, raw |p|) ---
         g = 1.0
+        was_walking = s.walking
         if pp.gate:
-            a_tau = dt / pp.activity_tau
-            dev = q - s.q_mean
-            s.q_mean += a_tau * dev
-            s.activity += a_tau * (dev * dev - s.activity)
-            rms = math.sqrt(s.activity)
-            # hysteresis so that the gate does not chatter at the threshold
-            if s.walking:
-                s.walking = rms > 0.7 * pp.standing_rms
-            else:
-                s.walking = rms > pp.standing_rms
+            speed = (q - s.q_lp) / SPEED_FILTER_TAU  # d/dt of the low-passed q
+            s.q_lp += dt / SPEED_FILTER_TAU * (q - s.q_lp)
+            s.still = 0.0 if abs(speed) > pp.standing_speed else s.still + dt
+            s.walking = s.still < pp.activity_tau
             s.gate += dt / pp.gate_tau * ((1.0 if s.walking else 0.0) - s.gate)
             g = s.gate
         abs_p = abs(p)
@@ -237,23 +250,26 @@ class OscillatorPool:
                 if alpha[k + 1] < 0.0:
                     alpha[k + 1] = -alpha[k + 1]
                     phi[k] += math.pi
-        if (
-            pp.lock_guard
-            and alpha[2] > pp.lock_ratio * alpha[1]
-            and alpha[2] > pp.lock_min_amplitude
-            and 2.0 * omega <= pp.omega_max
-        ):
-            # oscillator 2i carries harmonic i of the true stride: re-seat
-            omega = 2.0 * omega
-            for k in range(n):
-                j = 2 * (k + 1)
-                if j <= n:
-                    phi[k] = phi[j - 1]
-                    alpha[k + 1] = alpha[j]
-                else:
-                    phi[k] = (k + 1) * phi[0]
-                    alpha[k + 1] = 0.0
-            s.relocks += 1
+        if pp.lock_guard:
+            j_lock = 0
+            a_lock = pp.lock_ratio * alpha[1]
+            for j in range(2, n + 1):
+                a = alpha[j]
+                if a > a_lock and a > pp.lock_min_amplitude and j * omega <= pp.omega_max:
+                    j_lock = j
+                    a_lock = a
+            if j_lock:
+                # oscillator j*i carries harmonic i of the true stride: re-seat
+                omega = j_lock * omega
+                for k in range(n):
+                    src = j_lock * (k + 1)
+                    if src <= n:
+                        phi[k] = phi[src - 1]
+                        alpha[k + 1] = alpha[src]
+                    else:
+                        phi[k] = (k + 1) * phi[0]
+                        alpha[k + 1] = 0.0
+                s.relocks += 1
         if pp.clamp:
             omega = min(max(omega, pp.omega_min), pp.omega_max)
             amax = pp.amplitude_max
@@ -267,5 +283,13 @@ class OscillatorPool:
                 ph = phi[k]
                 if ph > TWO_PI or ph < -TWO_PI:
                     phi[k] = math.fmod(ph, TWO_PI)
+        if pp.restart:
+            if s.walking and g > 0.9 and p_w < LOCKED_FRACTION * alpha[1]:
+                s.omega_locked = omega
+            elif was_walking and not s.walking:  # the user stopped
+                omega = s.omega_locked
+                for k in range(n):
+                    phi[k] = 0.0
+                    alpha[k + 1] = 0.0
         s.omega = omega
         return Estimate(qhat, qpred, p, p_w, g)
