@@ -24,6 +24,7 @@ lets time pass without SYNC (a host that stopped altogether).
 from __future__ import annotations
 
 import math
+import queue
 import struct
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -127,6 +128,7 @@ class SimulatedDrive:
         self.nmt_state = NmtState.PRE_OPERATIONAL
         self.state = cia402.SWITCH_ON_DISABLED
         self.previous_controlword = 0
+        self._settled: tuple[str, int] | None = None
         self.t = 0.0
         self.error_code = 0
         self.fault_persists = False
@@ -217,6 +219,8 @@ class SimulatedDrive:
         self._update_statusword()
 
     def _apply_controlword(self, cw: int) -> None:
+        if (self.state, cw) == self._settled:
+            return  # the same command on the state it produced: nothing changes
         new = cia402.next_state(self.state, cw, self.previous_controlword)
         if self.state == cia402.FAULT and new != cia402.FAULT:
             if self.fault_persists or self.bus_off:
@@ -228,6 +232,7 @@ class SimulatedDrive:
                 self._send(od.emcy_cob_id(self.node), build_emcy(0, 0))  # error reset
         self.state = new
         self.previous_controlword = cw
+        self._settled = (new, cw)
         self._update_statusword()
 
     def _update_statusword(self) -> None:
@@ -321,7 +326,7 @@ class SimulatedDrive:
                 if sensor == 1:
                     motor += counts
                 else:
-                    output += counts
+                    output = (output + counts) % j.output_counts_per_rev
                 if cycles <= 1:
                     del self._glitch[sensor]
                 else:
@@ -541,6 +546,7 @@ class SimulatedBus:
         self.params = params
         self.channel = channel if channel is not None else params.hardware.can.channel
         self.bus = can.Bus(interface="virtual", channel=self.channel)
+        self._queue: queue.Queue[can.Message] = self.bus.queue  # type: ignore[attr-defined]
         self._master_buses: list[can.BusABC] = []
         period = 1.0 / params.control.rate_hz
         plants = dict(plants or {})
@@ -586,8 +592,8 @@ class SimulatedBus:
             return
         self._pumping = True
         try:
-            recv, dispatch = self.bus.recv, self._dispatch
-            while (msg := recv(timeout=0.0)) is not None:
+            recv, dispatch = self._recv_nowait, self._dispatch
+            while (msg := recv()) is not None:
                 self.frames_received += 1
                 if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
                     continue
@@ -611,6 +617,14 @@ class SimulatedBus:
                         dispatch = self._dispatch  # a write may have moved an RPDO
         finally:
             self._pumping = False
+
+    def _recv_nowait(self) -> can.Message | None:
+        # The slave side reads its VirtualBus queue directly: BusABC.recv's timeout and
+        # filter machinery costs more than the rest of a frame here (bench_can.py).
+        try:
+            return self._queue.get_nowait()
+        except queue.Empty:
+            return None
 
     def advance(self, seconds: float) -> None:
         """Let drive time pass without SYNC (plants step with what they apply)."""
