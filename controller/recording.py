@@ -344,6 +344,8 @@ class RecordingWriter:
         self._closed = False
         self._stop = threading.Event()
         self._last_t: float | None = None
+        self._size = 0  # bytes of whole lines in the CSV
+        self.error: str | None = None  # the first failed background flush, if any
         if atomic:
             self._csv_target = self.path
             fd, tmp = tempfile.mkstemp(
@@ -516,15 +518,26 @@ class RecordingWriter:
         while not self._stop.wait(self.flush_interval):
             try:
                 self.flush()
-            except OSError as exc:  # disk full, ...: keep the loop alive, say why once
-                self.meta.setdefault("errors", []).append(f"flush failed: {exc}")
-                return
+            except OSError as exc:  # disk full, ...: the control loop must not notice
+                if self.error is None:
+                    self.error = f"recording {self.path}: write failed: {exc}"
+                    with self._meta_lock:
+                        self.meta.setdefault("errors", []).append(self.error)
 
     def _write(self, data: bytes) -> None:
+        """Append whole lines; on failure cut the file back so it never holds half a row
+        (the block is lost, the file stays readable and later blocks can follow)."""
         view = memoryview(data)
-        while view:
-            written = os.write(self._fd, view)
-            view = view[written:]
+        try:
+            while view:
+                written = os.write(self._fd, view)
+                view = view[written:]
+        except OSError:
+            with contextlib.suppress(OSError):
+                os.ftruncate(self._fd, self._size)
+                os.lseek(self._fd, self._size, os.SEEK_SET)
+            raise
+        self._size += len(data)
 
     def _meta_copy(self) -> dict[str, Any]:
         with self._meta_lock:

@@ -242,3 +242,41 @@ def test_reader_rejects_bad_files_and_drops_partial_last_line(tmp_path):
     with pytest.raises(RecordingError, match="file not found"):
         read_recording(tmp_path / "missing.csv")
     os.remove(p)
+
+
+def test_failed_write_leaves_whole_lines_only(tmp_path):
+    """A write that fails half way (here: the file size limit, like a full disk) is cut
+    back, so the CSV stays readable and later rows can still follow."""
+    path = tmp_path / "full.csv"
+    child = textwrap.dedent(
+        f"""
+        import json, resource, signal, sys
+        sys.path.insert(0, {str(ROOT)!r})
+        from controller.law import JointOutput
+        from controller.recording import RecordingWriter
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        rec = RecordingWriter({str(path)!r}, 1, ["right"])
+        o = JointOutput(0.1, 0.1, 0.09, 0.11, 0.01, 0.5, 5.3, (0.0, 0.2), 0.0, 0.1, 0.05, True)
+        for k in range(100):
+            rec.append(k * 0.001, {{"right": o}})
+        rec.flush()
+        size = {str(path)!r}
+        import os
+        limit = os.path.getsize(size) + 5000  # room for part of the next block only
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+        for k in range(100, 300):
+            rec.append(k * 0.001, {{"right": o}})
+        try:
+            rec.flush()
+            print(json.dumps({{"failed": False}}))
+        except OSError as exc:
+            print(json.dumps({{"failed": True, "rows": rec.rows, "errno": exc.errno}}))
+        """
+    )
+    res = subprocess.run([sys.executable, "-c", child], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    report = json.loads(res.stdout)
+    assert report["failed"] is True and report["rows"] == 100
+    assert path.read_bytes().endswith(b"\n")
+    data, meta = read_recording(path)
+    assert len(data["t"]) == 100 and meta["complete"] is False
