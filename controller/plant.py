@@ -51,6 +51,7 @@ class JointPlant:
         self.torque_actual = 0.0  # Nm motor side, after the motor's limit
         self.interaction_torque = 0.0  # Nm output side, human on the link (step mean)
         self.contact_torque = 0.0  # Nm output side, gear on the link (step mean)
+        self.human_work = 0.0  # J done by the human on the link since start (< 0: assisted)
         # A held motor shaft (brake / non-backdrivable drive): the `pendulum-stiff` case.
         self.motor_locked = False
         self._mgl = sim.link_mass * sim.gravity * sim.com_distance
@@ -87,7 +88,7 @@ class JointPlant:
         q, w = self.output_angle, self.output_velocity
         th, wm = self.motor_angle, self.motor_velocity
         sin, tanh = math.sin, math.tanh
-        sum_h = sum_c = 0.0
+        sum_h = sum_c = sum_p = 0.0
         s = 0.0
         for _ in range(n_sub):
             delta = th / n - q
@@ -103,6 +104,7 @@ class JointPlant:
                 if tau_c * e < 0.0:  # separating: a contact does not pull
                     tau_c = 0.0
             tau_h = k_h * (q_ref + dq_ref * s - q) + d_h * (dq_ref - w)
+            sum_p += tau_h * w
             w += h * (tau_c + tau_h - mgl * sin(q - q_com) - c_l * w) / j_l
             q += h * w
             if locked:
@@ -121,4 +123,5 @@ class JointPlant:
         self.motor_angle, self.motor_velocity = th, wm
         self.interaction_torque = sum_h / n_sub
         self.contact_torque = sum_c / n_sub
+        self.human_work += sum_p * h
         self.t += dt

@@ -189,5 +189,13 @@ class SimulatedExoskeleton:
     def interaction(self) -> dict[str, float]:
         return interaction_by_leg(self.joints)
 
+    def human_work(self) -> dict[str, float]:
+        """Work the user has done on each hip link since start (J; < 0: assisted)."""
+        return {
+            sj.joint.side: sj.plant.human_work
+            for sj in self.joints.values()
+            if sj.joint.role == "hip"
+        }
+
     def close(self) -> None:
         self.bus.close()

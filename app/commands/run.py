@@ -164,6 +164,12 @@ def run(args: argparse.Namespace, params: Params) -> int:
                 signal.signal(signal.SIGTERM, old_term)
 
     metrics = compute_metrics(loop, collector.columns())
+    if _hw.sim is not None and loop.cycles:
+        # mean power the device delivers to the user (W): < 0 when the user drags it
+        # along (passive), ~0 when transparent, > 0 when the assistance does work
+        seconds = loop.cycles * loop.dt
+        work = _hw.sim.human_work()
+        metrics["assist_power_w"] = {leg: -w / seconds for leg, w in work.items()}
     metrics["scenario"] = args.scenario
     metrics["drive"] = args.drive
     metrics["interrupted"] = interrupted
