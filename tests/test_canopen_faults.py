@@ -313,3 +313,49 @@ def test_context_manager_disables_on_exception() -> None:
         assert sim.drive(1).state == cia402.SWITCH_ON_DISABLED
         net.cycle({"hip_right": 0.1})
         assert plants["hip_right"].torque_actual == 0.0
+
+
+def test_nmt_stop_is_reported_and_stops_the_pdos(rig) -> None:
+    sim, net, _, plants = rig
+    net.bring_up()
+    net.cycle({"hip_left": 0.1})
+    assert plants["hip_left"].torque_actual == pytest.approx(0.1)
+    net.events()
+    rogue = can.Bus(interface="virtual", channel=sim.channel)
+    try:
+        rogue.send(can.Message(arbitration_id=0x000, data=b"\x02\x02", is_extended_id=False))
+        events = []
+        for _ in range(150):
+            fb = net.cycle({"hip_left": 0.1})
+            events += net.events()
+        assert fb["hip_left"] is None and fb["hip_right"] is not None
+        assert plants["hip_left"].torque_actual == 0.0  # no PDOs, no torque
+        assert any(e.node == 2 and "NMT operational -> stopped" in e.message for e in events)
+    finally:
+        rogue.shutdown()
+
+
+def test_four_joints_with_one_absent_and_the_default_plant() -> None:
+    joints = [
+        {"name": "hip_right", "side": "right", "role": "hip", "node_id": 1},
+        {"name": "hip_left", "side": "left", "role": "hip", "node_id": 2},
+        {"name": "knee_right", "side": "right", "role": "knee", "node_id": 3},
+        {"name": "knee_left", "side": "left", "role": "knee", "node_id": 4, "present": False},
+    ]
+    params = Params.model_validate({"hardware": {"joints": joints}})
+    with SimulatedBus(params, channel=f"test-{uuid.uuid4()}") as sim:
+        assert sorted(sim.drives) == ["hip_left", "hip_right", "knee_right"]
+        from controller.plant import JointPlant
+
+        assert isinstance(sim.drive("knee_right").plant, JointPlant)
+        with sim.master_network() as net:
+            net.bring_up()
+            for _ in range(200):
+                fb = net.cycle({})
+            assert sorted(fb) == ["hip_left", "hip_right", "knee_right"]
+            for name, f in fb.items():
+                plant = sim.drive(name).plant
+                assert f is not None and f.fresh and f.state == cia402.OPERATION_ENABLED
+                assert f.q == pytest.approx(plant.output_angle, abs=2 * 3.1416 / 16384)
+                # aligned at bring-up: q_M - q stays within the play (+ quantisation)
+                assert abs(f.q_motor - f.q) <= 2 * params.sim.backlash + 1e-3

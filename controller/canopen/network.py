@@ -27,7 +27,7 @@ import can
 from controller.canopen import cia402, od
 from controller.canopen.emcy import EmcyFormatError, parse_emcy
 from controller.canopen.frames import frame
-from controller.canopen.nmt import NmtCommand, NmtState
+from controller.canopen.nmt import NmtCommand, NmtState, nmt_state_name
 from controller.canopen.sdo import SdoClient, SdoError
 from controller.canopen.units import (
     interpolation_period,
@@ -226,6 +226,13 @@ class DriveNetwork:
             self._event(drive.node, "state", f"{drive.joint.name}: drive rebooted (boot-up)")
         if drive.heartbeat_lost:
             self._event(drive.node, "state", f"{drive.joint.name}: heartbeat back")
+        if drive.nmt_state not in (None, state, NmtState.BOOT_UP) and state != NmtState.BOOT_UP:
+            self._event(
+                drive.node,
+                "state",
+                f"{drive.joint.name}: NMT {nmt_state_name(drive.nmt_state)} -> "
+                f"{nmt_state_name(state)}",
+            )
         drive.heartbeat_lost = False
         drive.nmt_state = state
         drive.last_heartbeat = self.time
@@ -375,6 +382,7 @@ class DriveNetwork:
                 for d in self.drives:
                     if d.last_heartbeat is None:
                         d.last_heartbeat = self.time  # a drive that never beats is lost too
+                    d.nmt_state = NmtState.OPERATIONAL  # started: any other state is news
                 faulted = [d for d in self.drives if d.state in _FAULT_STATES]
                 for d in faulted:
                     self._event(d.node, "state", f"{d.joint.name}: in {d.state} at bring-up; "
