@@ -53,6 +53,7 @@ FLAG_SIGNALS = frozenset({"assist"})
 DECIMALS = 9
 FILE_MODE = 0o644  # mkstemp's 0600 would hide recordings from the other lab accounts
 _BLOCK_ROWS = 2048  # rows formatted per numpy pass (keeps the temporaries in cache)
+_YIELD_ROWS = 64  # background flush: rows converted between two GIL hand-overs
 
 
 class RecordingError(ValueError):
@@ -560,14 +561,21 @@ class RecordingWriter:
             return 0
         popleft = q.popleft
         items = [popleft() for _ in range(count)]
-        nan_alpha = (math.nan,) * (self.n + 1)
+        n1 = self.n + 1
+        nan_alpha = (math.nan,) * n1
+        # From the background thread, hand the GIL back to the control thread every
+        # _YIELD_ROWS rows: this pure-Python part would otherwise hold it for up to the
+        # interpreter's switch interval at a time.
+        background = threading.current_thread() is self._thread
         rows = []
-        for t, outs in items:
+        for k, (t, outs) in enumerate(items):
             row: tuple[Any, ...] = (t,)
             for o in outs:
-                alpha = o.alpha if len(o.alpha) == self.n + 1 else nan_alpha
+                alpha = o.alpha if len(o.alpha) == n1 else nan_alpha
                 row += _HEAD(o) + tuple(alpha) + _TAIL(o)
             rows.append(row)
+            if background and k % _YIELD_ROWS == _YIELD_ROWS - 1:
+                time.sleep(0)
         self._write_rows(np.array(rows, dtype=np.float64))
         return count
 
