@@ -1,0 +1,67 @@
+"""`exoassist run` in-process: exit codes, recording and metrics files."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from app.cli import main
+from controller.config import Params
+from controller.gait import stride_frequency
+from controller.recording import columns, read_recording
+
+
+def test_walk_20s_writes_recording_and_metrics(tmp_path, capsys) -> None:
+    rec, met = tmp_path / "walk.csv", tmp_path / "walk.json"
+    rc = main(["run", "--scenario", "walk", "--duration", "20", "--record", str(rec),
+               "--metrics", str(met)])  # fmt: skip
+    assert rc == 0
+    data, meta = read_recording(rec)
+    params = Params()
+    assert list(data) == columns(params.oscillator.n)
+    assert len(data["t"]) == 20000
+    assert np.allclose(np.diff(data["t"]), 1e-3)
+    assert meta["complete"] and meta["scenario"] == "walk" and meta["faults"] == []
+    m = json.loads(met.read_text())
+    assert set(m) >= {"legs", "max_abs_tau", "interaction_rms", "loop", "faults"}
+    assert m["faults"] == []
+    assert m["loop"]["cycles"] == 20000 and m["loop"]["rate_hz"] == 1000.0
+    assert set(m["loop"]["period_error_us"]) == {"p50", "p99", "max"}
+    assert 0.0 < m["max_abs_tau"] <= params.control.torque_limit
+    assert m["max_abs_tau"] == pytest.approx(
+        max(np.abs(data["tau_right"]).max(), np.abs(data["tau_left"]).max()), abs=1e-9
+    )
+    assert m["interaction_rms"] > 0.0
+    omega_true = 2 * math.pi * stride_frequency(1.0)  # walk: 1.0 m/s after 0.5 s standing
+    for leg in ("right", "left"):
+        lm = m["legs"][leg]
+        assert set(lm) == {"onset_s", "rms_est_deg", "rms_pred_deg", "omega_final"}
+        assert lm["onset_s"] is not None and 0.5 < lm["onset_s"] < 15.0
+        assert lm["omega_final"] == pytest.approx(omega_true, rel=0.1)
+        assert lm["omega_final"] == pytest.approx(data[f"omega_{leg}"][-1], rel=1e-6)
+    assert '"scenario": "walk"' in capsys.readouterr().out
+
+
+def test_a_fault_exits_non_zero_and_is_reported(tmp_path) -> None:
+    # an encoder-disagreement bound inside the ±0.5° play trips once the leg moves
+    met = tmp_path / "m.json"
+    rc = main(["run", "--scenario", "walk", "--duration", "3", "--metrics", str(met),
+               "--set", "safety.encoder_disagreement=0.001"])  # fmt: skip
+    assert rc == 1
+    m = json.loads(met.read_text())
+    assert m["faults"] and m["faults"][0]["kind"] == "encoder"
+    assert "encoder disagreement" in m["faults"][0]["reason"]
+
+
+def test_bad_arguments_are_refused(tmp_path, capsys) -> None:
+    assert main(["run", "--duration", "-1"]) == 2
+    assert "--duration" in capsys.readouterr().err
+    assert main(["run", "--duration", "1", "--scenario", "moonwalk"]) == 2
+    missing = tmp_path / "nope" / "r.csv"
+    assert main(["run", "--duration", "1", "--record", str(missing)]) == 2
+    assert "folder does not exist" in capsys.readouterr().err
+    assert not missing.parent.exists()
+    assert main(["run", "--duration", "1", "--set", "sim.link_mass=-2"]) == 2
