@@ -172,13 +172,15 @@ class SimParams(_Section):
     )
     gear_damping: float = Field(8.0, ge=0.0, description="contact damping, Nm s/rad output side")
     friction_smoothing: float = Field(
-        2.0, gt=0.0, description="motor speed over which coulomb friction builds up, rad/s"
+        0.1, gt=0.0, description="motor speed over which coulomb friction builds up, rad/s"
     )
     backlash: float = Field(math.radians(0.5), ge=0.0, le=0.1, description="± half-play, rad")
     motor_inertia: float = Field(9.3e-6, gt=0.0, description="rotor + gear input, kg m^2")
     gear_efficiency: float = Field(0.75, gt=0.0, le=1.0)
     friction_coulomb: float = Field(0.004, ge=0.0, description="motor side, Nm")
-    friction_viscous: float = Field(1.0e-5, ge=0.0, description="motor side, Nm s/rad")
+    # rotor bearings + the gearhead's grease drag at its input (what damps the rotor
+    # inside the play; with much less the sampled P law rattles it across the play)
+    friction_viscous: float = Field(5.0e-5, ge=0.0, description="motor side, Nm s/rad")
     motor_torque_limit: float = Field(0.5, gt=0.0, description="motor side peak torque, Nm")
     human_stiffness: float = Field(200.0, ge=0.0, description="human-leg coupling, Nm/rad")
     human_damping: float = Field(4.0, ge=0.0, description="human-leg coupling, Nm s/rad")
