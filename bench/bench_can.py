@@ -38,20 +38,35 @@ from controller.config import Params
 from controller.plant import JointPlant
 
 
-def raw_path(params: Params, cycles: int) -> float:
+class Clock:
+    """CPU time of this process (what a cycle costs, whatever else the machine runs)
+    and wall time, per call, in µs."""
+
+    def __enter__(self) -> Clock:
+        self.cpu0, self.wall0 = time.process_time(), time.perf_counter()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.cpu = time.process_time() - self.cpu0
+        self.wall = time.perf_counter() - self.wall0
+
+    def per(self, n: int) -> tuple[float, float]:
+        return self.cpu / n * 1e6, self.wall / n * 1e6
+
+
+def raw_path(params: Params, cycles: int) -> tuple[float, float]:
     with SimulatedBus(params, channel=f"bench-{uuid.uuid4()}") as sim:
         net = sim.master_network()
         net.bring_up()
         torques = {"hip_right": 0.01, "hip_left": -0.01}
         for _ in range(500):
             net.cycle(torques)
-        t0 = time.perf_counter()
-        for _ in range(cycles):
-            fb = net.cycle(torques)
-        elapsed = time.perf_counter() - t0
+        with Clock() as clock:
+            for _ in range(cycles):
+                fb = net.cycle(torques)
         assert all(f is not None and f.fresh for f in fb.values())
         net.close()
-    return elapsed / cycles * 1e6
+    return clock.per(cycles)
 
 
 def _remote_od() -> ObjectDictionary:
@@ -81,7 +96,7 @@ def _remote_od() -> ObjectDictionary:
     return d
 
 
-def canopen_path(params: Params, cycles: int) -> float:
+def canopen_path(params: Params, cycles: int) -> tuple[float, float]:
     channel = f"bench-{uuid.uuid4()}"
     with SimulatedBus(params, channel=channel) as sim:
         # configure and enable the drives with the project's master, then hand over
@@ -136,27 +151,27 @@ def canopen_path(params: Params, cycles: int) -> float:
 
         for i in range(500):
             one(i)
-        t0 = time.perf_counter()
-        for i in range(cycles):
-            one(i)
-        elapsed = time.perf_counter() - t0
+        with Clock() as clock:
+            for i in range(cycles):
+                one(i)
         state = nodes[0].tpdo[2]["Statusword"].raw
         assert state & 0x6F == 0x27, f"drive left Operation enabled: 0x{state:04X}"
         network.disconnect()
-    return elapsed / cycles * 1e6
+    return clock.per(cycles)
 
 
-def plants_only(params: Params, cycles: int) -> float:
+def plants_only(params: Params, cycles: int) -> tuple[float, float]:
     plants = [JointPlant(params.sim) for _ in params.hardware.joints]
     dt_s = 1.0 / params.control.rate_hz
-    t0 = time.perf_counter()
-    for _ in range(cycles):
-        for p in plants:
-            p.step(0.01, dt_s)
-    return (time.perf_counter() - t0) / cycles * 1e6
+    with Clock() as clock:
+        for _ in range(cycles):
+            for p in plants:
+                p.step(0.01, dt_s)
+    return clock.per(cycles)
 
 
 def frame_copy(n: int) -> tuple[float, float]:
+    """CPU µs per send + recv of an 8-byte frame: can.Message, Frame."""
     channel = f"bench-{uuid.uuid4()}"
     a = can.Bus(interface="virtual", channel=channel)
     b = can.Bus(interface="virtual", channel=channel)
@@ -165,11 +180,11 @@ def frame_copy(n: int) -> tuple[float, float]:
         lambda: can.Message(arbitration_id=0x181, data=b"12345678", is_extended_id=False),
         lambda: frame(0x181, b"12345678"),
     ):
-        t0 = time.perf_counter()
-        for _ in range(n):
-            a.send(make())
-            b.recv(timeout=0.0)
-        out.append((time.perf_counter() - t0) / n * 1e6)
+        with Clock() as clock:
+            for _ in range(n):
+                a.send(make())
+                b.recv(timeout=0.0)
+        out.append(clock.per(n)[0])
     a.shutdown()
     b.shutdown()
     return out[0], out[1]
@@ -231,13 +246,22 @@ def main() -> int:
     raw = raw_path(params, args.cycles)
     lib = canopen_path(params, args.cycles)
     plant = plants_only(params, args.cycles)
-    print(f"exchange for {len(params.hardware.joints)} joints, {args.cycles} cycles each:")
-    print(f"  raw path (DriveNetwork.cycle + simulated drives + plants): {raw:.1f} µs/cycle")
-    print(f"  canopen library PDO path (same drives and plants):        {lib:.1f} µs/cycle")
-    print(f"  ratio canopen / raw: {lib / raw:.2f}")
-    print(f"  plants alone: {plant:.1f} µs/cycle -> exchange itself {raw - plant:.1f} µs")
-    secs = 60_000 * raw / 1e6
-    print(f"  60 s at 1 kHz: {secs:.2f} s of exchange ({60 / secs:.1f}x real time, no law)")
+    n = len(params.hardware.joints)
+    print(f"exchange for {n} joints, {args.cycles} cycles each, µs/cycle (CPU / wall):")
+    print(
+        f"  raw path (DriveNetwork.cycle + simulated drives + plants): "
+        f"{raw[0]:6.1f} / {raw[1]:6.1f}"
+    )
+    print(
+        f"  canopen library PDO path (same drives and plants):        {lib[0]:6.1f} / {lib[1]:6.1f}"
+    )
+    print(f"  ratio canopen / raw: {lib[0] / raw[0]:.2f} (CPU), {lib[1] / raw[1]:.2f} (wall)")
+    print(f"  plants alone: {plant[0]:.1f} -> exchange itself {raw[0] - plant[0]:.1f} µs CPU")
+    secs = 60_000 * raw[0] / 1e6
+    print(
+        f"  60 s at 1 kHz: {secs:.2f} s CPU of exchange + plants "
+        f"({60 / secs:.1f}x real time, without the law)"
+    )
     msg, fr = frame_copy(20000)
     print(f"virtual bus send+recv of one 8-byte frame: can.Message {msg:.2f} µs, Frame {fr:.2f} µs")
     bus_load(params)

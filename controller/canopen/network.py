@@ -50,6 +50,7 @@ RATED_TORQUE_TOLERANCE = 0.01
 STATE_TIMEOUT_S = 0.5  # per CiA 402 transition
 MAX_EVENTS = 1000
 _FAULT_STATES = (cia402.FAULT, cia402.FAULT_REACTION_ACTIVE)
+_HEARTBEAT_OPERATIONAL = bytes([NmtState.OPERATIONAL])
 
 
 class DriveError(Exception):
@@ -141,10 +142,7 @@ class DriveNetwork:
         }
         self._events: deque[DriveEvent] = deque(maxlen=MAX_EVENTS)
         self._lock = threading.RLock()
-        self._sync_msg = frame(od.SYNC_COB_ID)
-        self._heartbeat_msg = frame(
-            od.heartbeat_cob_id(self.host_node_id), bytes([NmtState.OPERATIONAL])
-        )
+        self._heartbeat_id = od.heartbeat_cob_id(self.host_node_id)
         self.time = 0.0  # network time: control periods since start (s)
         self._next_heartbeat = 0.0
         self.cycles = 0
@@ -283,9 +281,9 @@ class DriveNetwork:
             if self.time >= self._next_heartbeat:
                 self._next_heartbeat = self.time + self.heartbeat_period
                 with contextlib.suppress(can.CanError):
-                    self.bus.send(self._heartbeat_msg)
+                    self.bus.send(frame(self._heartbeat_id, _HEARTBEAT_OPERATIONAL))
             try:
-                self.bus.send(self._sync_msg)
+                self.bus.send(frame(od.SYNC_COB_ID))
             except can.CanError as exc:
                 self._event(0, "bus", f"SYNC send failed: {exc}")
             self._service()
