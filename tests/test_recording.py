@@ -14,6 +14,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
 
 from controller.config import Params
 from controller.law import ControlLaw, JointOutput
@@ -81,6 +84,27 @@ def test_format_rows_matches_python_fixed_point_text():
         "-12345.5,0",
         "inf,1",
     ]
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    arrays(
+        np.float64,
+        st.tuples(st.integers(1, 40), st.integers(1, 6)),
+        elements=st.floats(-1e5, 1e5) | st.sampled_from([math.nan, math.inf, -math.inf, -0.0]),
+    )
+)
+def test_format_rows_parses_back_to_within_half_a_unit(a):
+    text = format_rows(a, [False] * a.shape[1])
+    lines = text.decode().splitlines()
+    assert len(lines) == a.shape[0] and all(line.count(",") == a.shape[1] - 1 for line in lines)
+    back = np.array([[float(c) for c in line.split(",")] for line in lines]).reshape(a.shape)
+    small = np.isfinite(a) & (np.abs(a) < 9999.9999999995)
+    assert np.all(np.abs(back[small] - a[small]) <= 5.001e-10)
+    big = np.isfinite(a) & ~small
+    assert np.all(np.abs(back[big] - a[big]) <= 1e-8 * np.abs(a[big]))  # %.9g
+    assert np.array_equal(np.isnan(back), np.isnan(a))
+    assert np.array_equal(back[np.isinf(a)], a[np.isinf(a)])
 
 
 def _outputs(n_cycles: int, params: Params) -> list[tuple[float, dict[str, JointOutput]]]:
