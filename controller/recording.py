@@ -633,19 +633,23 @@ def load_numeric(
     try:
         data = np.loadtxt(lines, delimiter=",", usecols=idx, ndmin=2, dtype=np.float64)
     except ValueError as exc:
-        raise RecordingError(f"{path}: {_loadtxt_message(exc, header, lines)}") from None
+        raise RecordingError(f"{path}: {_loadtxt_message(exc, header, lines, idx)}") from None
     return {c: data[:, k] for k, c in enumerate(usecols)}
 
 
-def _loadtxt_message(exc: ValueError, header: Sequence[str], lines: list[bytes]) -> str:
-    """numpy's message, with the file's line number and column name where possible."""
+def _loadtxt_message(
+    exc: ValueError, header: Sequence[str], lines: list[bytes], idx: Sequence[int]
+) -> str:
+    """numpy's message, with the file's line number and column name where possible
+    (only the columns in use, `idx`, have to be numbers)."""
     text = str(exc)
     ncol = len(header)
     for k, line in enumerate(lines):
         cells = line.split(b",")
         if len(cells) != ncol:
             return f"line {k + 2}: {len(cells)} cells, the header has {ncol}"
-        for name, cell in zip(header, cells, strict=True):
+        for j in idx:
+            name, cell = header[j], cells[j]
             try:
                 float(cell)
             except ValueError:

@@ -107,6 +107,15 @@ def test_q_motor_columns_single_leg_and_rate_from_t(tmp_path, walk):
     assert meta["config"]["control"]["rate_hz"] == pytest.approx(500.0)
 
 
+def test_text_in_an_ignored_column_is_fine(tmp_path):
+    inp = tmp_path / "notes.csv"
+    inp.write_text("t,note,q_right\n" + "".join(f"{k / 1000},step {k},0.1\n" for k in range(50)))
+    out = tmp_path / "o.csv"
+    assert main(["replay", str(inp), "--out", str(out), "--quiet"]) == 0
+    data, _ = read_recording(out)
+    assert len(data["t"]) == 50 and np.all(data["q_right"] == 0.1)
+
+
 def test_jitter_within_tolerance_is_accepted(tmp_path):
     rng = np.random.default_rng(1)
     t = np.arange(2000) * 1e-3 + rng.uniform(-1e-4, 1e-4, 2000)  # ±10 % of a period
@@ -141,6 +150,8 @@ BAD_INPUTS = {
     "too slow": (HEADER + "0,0.1,0.2\n0.1,0.1,0.2\n0.2,0.1,0.2\n",
                  "sample rate 10 Hz is not usable"),
     "duplicate": ("t,q_right,q_right\n0,1,1\n0.001,1,1\n", "duplicate columns q_right"),
+    "text in q": ("t,note,q_right\n0,ok,0.1\n0.001,fine,abc\n",
+                  "line 3, column q_right: 'abc' is not a number"),
     "binary": ("t,q_right\n\x00\x01\x02,\xff\n", "is not a number"),
 }  # fmt: skip
 
