@@ -359,3 +359,30 @@ def test_four_joints_with_one_absent_and_the_default_plant() -> None:
                 assert f.q == pytest.approx(plant.output_angle, abs=2 * 3.1416 / 16384)
                 # aligned at bring-up: q_M - q stays within the play (+ quantisation)
                 assert abs(f.q_motor - f.q) <= 2 * params.sim.backlash + 1e-3
+
+
+def test_silent_drive_fails_bring_up_and_fault_reset(rig) -> None:
+    sim, net, _, plants = rig
+    sim.drive(2).drop_tpdos(cycles=1000)
+    with pytest.raises(DriveError, match=r"node 2: hip_left: no TPDOs after NMT start"):
+        net.bring_up()
+    assert sim.drive(1).state == cia402.SWITCH_ON_DISABLED  # left disabled
+    sim.drive(2).drop_tpdos(cycles=0)
+    net.bring_up()
+    sim.drive(2).go_bus_off()
+    net.cycle({})
+    net.cycle({})
+    with pytest.raises(DriveError, match=r"node 2: hip_left: no TPDOs while enabling"):
+        net.fault_reset()
+    assert plants["hip_right"].torque_actual == 0.0
+
+
+def test_torque_that_is_not_a_number_is_zero(rig) -> None:
+    _sim, net, sniffer, plants = rig
+    net.bring_up()
+    frames(sniffer)
+    net.cycle({"hip_right": float("nan"), "hip_left": None})  # type: ignore[dict-item]
+    log = dict(frames(sniffer))
+    assert log[0x201] == struct.pack("<Hh", 0x000F, 0)
+    assert log[0x202] == struct.pack("<Hh", 0x000F, 0)
+    assert plants["hip_right"].torque_actual == 0.0

@@ -452,20 +452,19 @@ class DriveNetwork:
         The incremental encoder counts from wherever the motor stood at power-up, so the
         first simultaneous sample of both encoders sets the motor offset.
         """
-        deadline = time.monotonic() + STATE_TIMEOUT_S
-        for _ in range(max(3, round(STATE_TIMEOUT_S / self.period))):
-            fb = self._zero_cycle()
-            if all(f is not None and f.fresh for f in fb.values()):
-                for d in self.drives:
-                    motor, output = d.counts  # type: ignore[misc]
+        for d in self.drives:
+            d.aligned = False
+        for _ in range(self._poll_cycles()):
+            self._zero_cycle()
+            for d in self.drives:
+                if not d.aligned and d.got1 and d.got2 and d.counts is not None:
+                    motor, output = d.counts
                     q = output_counts_to_rad(output, d.joint)
                     d.motor_offset = motor_counts_to_rad(motor, d.joint) - q
                     d.aligned = True
+            if all(d.aligned for d in self.drives):
                 return
-            if time.monotonic() > deadline:
-                break
-        missing = [d for d in self.drives if not (d.got1 and d.got2)]
-        d = missing[0] if missing else self.drives[0]
+        d = next(d for d in self.drives if not d.aligned)
         raise DriveError(d.node, f"{d.joint.name}: no TPDOs after NMT start")
 
     def _zero_cycle(self) -> dict[str, JointFeedback | None]:
@@ -474,16 +473,29 @@ class DriveNetwork:
             time.sleep(self.period)  # real drives: keep SYNC near its period
         return fb
 
+    def _poll_cycles(self) -> int:
+        """Cycles to wait for a drive's answer: up to STATE_TIMEOUT_S on real drives;
+        the synchronous simulator shows a transition at the next SYNC."""
+        if self.after_sync is not None:
+            return 10
+        return max(10, round(STATE_TIMEOUT_S / self.period))
+
     def _walk(self, drives: list[_Drive], target: str) -> None:
         """Controlword commands in zero-torque cycles until every drive is in `target`."""
-        deadline = time.monotonic() + STATE_TIMEOUT_S
-        n_max = max(8, round(STATE_TIMEOUT_S / self.period))
-        for _ in range(n_max):
+        limit = self._poll_cycles()
+        silent = dict.fromkeys((d.node for d in drives), 0)
+        for _ in range(4 * limit):
             fb = self._zero_cycle()
             done = True
             for d in drives:
                 f = fb[d.joint.name]
-                state = f.state if f is not None else d.state
+                silent[d.node] = 0 if f is not None else silent[d.node] + 1
+                if silent[d.node] > limit:
+                    raise DriveError(d.node, f"{d.joint.name}: no TPDOs while enabling")
+                if f is None:
+                    done = False  # a silent drive is never where we want it
+                    continue
+                state = f.state
                 if state == target:
                     continue
                 done = False
@@ -492,8 +504,6 @@ class DriveNetwork:
                 d.controlword = cia402.COMMAND_TOWARDS_ENABLED.get(state, cia402.CW_SHUTDOWN)
             if done:
                 return
-            if self.after_sync is None and time.monotonic() > deadline:
-                break
         d = next(d for d in drives if d.state != target)
         raise DriveError(d.node, f"{d.joint.name}: stuck in {d.state}, wanted {target}")
 
@@ -508,21 +518,32 @@ class DriveNetwork:
             self.enabled = True
 
     def fault_reset(self) -> None:
-        """Fault reset (rising edge of 0x6040 bit 7) on every drive in Fault, then enable."""
+        """Fault reset (rising edge of 0x6040 bit 7) on every drive in Fault, then
+        Operation enabled for all. Raises DriveError if a fault persists."""
         with self._lock:
             self.enabled = False
             faulted = [d for d in self.drives if d.state in _FAULT_STATES]
             for d in faulted:
-                d.controlword = cia402.CW_DISABLE_VOLTAGE
+                d.controlword = cia402.CW_DISABLE_VOLTAGE  # bit 7 low: the edge follows
             self._zero_cycle()
             for d in faulted:
                 d.controlword = cia402.CW_FAULT_RESET
-            fb = self._zero_cycle()
-            for d in faulted:
-                f = fb[d.joint.name]
-                if f is None or f.state in _FAULT_STATES:
-                    raise DriveError(d.node, f"{d.joint.name}: fault reset did not clear the fault")
-                d.controlword = cia402.CW_SHUTDOWN
+            pending = list(faulted)
+            for _ in range(self._poll_cycles()):
+                if not pending:
+                    break
+                fb = self._zero_cycle()
+                for d in list(pending):
+                    f = fb[d.joint.name]
+                    if f is not None and f.state not in _FAULT_STATES:
+                        d.controlword = cia402.CW_SHUTDOWN
+                        pending.remove(d)
+            if pending:
+                d = pending[0]
+                f_state = "no TPDOs" if d.got1 is False and d.got2 is False else d.state
+                raise DriveError(
+                    d.node, f"{d.joint.name}: fault reset did not clear the fault ({f_state})"
+                )
             self.enable()
 
     # --- shutdown ------------------------------------------------------------------

@@ -26,9 +26,9 @@ def wrap_angle(x: float) -> float:
 def torque_to_permille(tau: float, joint: JointParams, limit: float) -> int:
     """Nm (joint direction, motor side) -> 0x6071 per mille; saturated to ±limit first.
 
-    Anything not finite becomes zero torque.
+    Anything that is not a finite number becomes zero torque.
     """
-    if not math.isfinite(tau):
+    if not isinstance(tau, int | float) or not math.isfinite(tau):
         return 0
     tau = limit if tau > limit else -limit if tau < -limit else tau
     value = round(joint.motor_sign * tau / joint.rated_torque * 1000.0)
