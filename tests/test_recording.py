@@ -207,7 +207,7 @@ def test_streaming_recording_survives_sigkill(tmp_path):
         from controller.law import JointOutput
         from controller.recording import RecordingWriter
         rec = RecordingWriter({str(path)!r}, 1, ["right"], {{"subject": "k"}},
-                              background=True, flush_interval=0.2)
+                              background=True)
         t0 = time.monotonic()
         k = 0
         while True:
@@ -216,6 +216,7 @@ def test_streaming_recording_survives_sigkill(tmp_path):
             rec.append(t, {{"right": o}})
             k += 1
             if k == 50:
+                rec.log_change(t, "assistance.k_a", 0.7, 0.8, "test")
                 print("running", flush=True)
             time.sleep(0.001)
         """
@@ -233,6 +234,9 @@ def test_streaming_recording_survives_sigkill(tmp_path):
     assert proc.returncode == -signal.SIGKILL
     data, meta = read_recording(path)
     assert meta["complete"] is False and meta["subject"] == "k"
+    assert [(c["key"], c["new"], c["source"]) for c in meta["changes"]] == [
+        ("assistance.k_a", 0.8, "test")
+    ]
     t = data["t"]
     assert len(t) > 100
     assert t[-1] >= killed_after - 1.0  # at most a second lost
