@@ -168,6 +168,7 @@ class ControlLoop:
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._brought_up = False
+        self._disabled = False  # disable_all() since the last bring-up
         self._recorder: RecordingWriter | None = None
         self._faults_logged = 0
         self._recording_path: Path | None = None
@@ -201,8 +202,10 @@ class ControlLoop:
         self._estop_request = source
         if not self._active:
             self._take_estop()
-            with contextlib.suppress(Exception):
-                self.network.disable_all()
+            if self._brought_up:
+                with contextlib.suppress(Exception):
+                    self.network.disable_all()
+                self._disabled = True
 
     def enable(self, source: str) -> None:
         self._submit("enable", None, source)
@@ -269,9 +272,13 @@ class ControlLoop:
 
     # ------------------------------------------------------------------ lifecycle
     def bring_up(self) -> None:
+        """Bring the drives up (once), or re-enable them after a stop()."""
         if not self._brought_up:
             self.network.bring_up()
             self._brought_up = True
+        elif self._disabled:
+            self.network.fault_reset()  # clears what is left and walks to Operation enabled
+        self._disabled = False
 
     def start(self) -> None:
         """Bring the drives up and run the loop in its own thread."""
@@ -516,6 +523,7 @@ class ControlLoop:
             elif cmd.kind == "enable":
                 was = self.safety.mode
                 self.network.fault_reset()
+                self._disabled = False
                 self.safety.enable()
                 self._log("enable", was, "running", cmd.source)
                 blocked = True
@@ -584,6 +592,7 @@ class ControlLoop:
                 self.network.cycle(self._tau_out)
             with contextlib.suppress(Exception):
                 self.network.disable_all()
+            self._disabled = True
         with contextlib.suppress(Exception):
             self._close_recording()
         self._stopped = True

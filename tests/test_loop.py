@@ -188,3 +188,19 @@ def test_telemetry_ring_sequence_and_overwrite() -> None:
     assert ring.latest() == {"a": 6.0, "b": -6.0}
     with pytest.raises(ValueError):
         TelemetryRing(["a"], capacity=1)
+
+
+def test_restart_after_stop_re_enables_the_drives(make_loop) -> None:
+    loop, hw = make_loop()
+    loop.run_for(0.2)
+    loop.stop()
+    assert all(d.state != cia402.OPERATION_ENABLED for d in hw.sim.bus.drives.values())
+    loop.run_for(0.2)
+    assert loop.mode == "running", loop.safety.reasons()
+    assert all(d.state == cia402.OPERATION_ENABLED for d in hw.sim.bus.drives.values())
+    loop.estop("test")  # while nothing cycles: zero torque and the drives disabled at once
+    assert loop.mode == "estop"
+    assert all(d.state != cia402.OPERATION_ENABLED for d in hw.sim.bus.drives.values())
+    loop.enable("test")
+    loop.run_for(0.2)
+    assert loop.mode == "running", loop.safety.reasons()

@@ -4,6 +4,11 @@ from __future__ import annotations
 
 import json
 import math
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -65,3 +70,30 @@ def test_bad_arguments_are_refused(tmp_path, capsys) -> None:
     assert "folder does not exist" in capsys.readouterr().err
     assert not missing.parent.exists()
     assert main(["run", "--duration", "1", "--set", "sim.link_mass=-2"]) == 2
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_signal_stops_cleanly(tmp_path, sig) -> None:
+    rec, met = tmp_path / "r.csv", tmp_path / "m.json"
+    root = Path(__file__).resolve().parent.parent
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "app.cli", "run", "--duration", "60", "--realtime",
+         "--record", str(rec), "--metrics", str(met)],
+        cwd=root, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:  # wait until cycles are being recorded
+            if rec.exists() and rec.stat().st_size > 2000:
+                break
+            time.sleep(0.1)
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=20)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130, err
+    m = json.loads(met.read_text())
+    assert m["interrupted"] is True and 0 < m["loop"]["cycles"] < 60000
+    data, meta = read_recording(rec)
+    assert meta["complete"] is True  # closed on the way out, not cut off
+    assert len(data["t"]) > 0
