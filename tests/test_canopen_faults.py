@@ -361,7 +361,7 @@ def test_four_joints_with_one_absent_and_the_default_plant() -> None:
                 assert abs(f.q_motor - f.q) <= 2 * params.sim.backlash + 1e-3
 
 
-def test_silent_drive_fails_bring_up_and_fault_reset(rig) -> None:
+def test_silent_drive_fails_bring_up_and_is_reported_by_fault_reset(rig) -> None:
     sim, net, _, plants = rig
     sim.drive(2).drop_tpdos(cycles=1000)
     with pytest.raises(DriveError, match=r"node 2: hip_left: no TPDOs after NMT start"):
@@ -372,9 +372,16 @@ def test_silent_drive_fails_bring_up_and_fault_reset(rig) -> None:
     sim.drive(2).go_bus_off()
     net.cycle({})
     net.cycle({})
-    with pytest.raises(DriveError, match=r"node 2: hip_left: no TPDOs while enabling"):
-        net.fault_reset()
-    assert plants["hip_right"].torque_actual == 0.0
+    net.events()
+    net.fault_reset()  # the silent drive is reported, the other one enabled
+    events = net.events()
+    assert [(e.node, e.kind, e.message) for e in events if e.kind == "bus"] == [
+        (2, "bus", "hip_left: no TPDOs; not enabled")
+    ]
+    fb = net.cycle({"hip_right": 0.1, "hip_left": 0.1})
+    assert fb["hip_left"] is None and fb["hip_right"].state == cia402.OPERATION_ENABLED
+    assert plants["hip_right"].torque_actual == pytest.approx(0.1)
+    assert plants["hip_left"].torque_actual == 0.0
 
 
 def test_torque_that_is_not_a_number_is_zero(rig) -> None:

@@ -484,14 +484,18 @@ class DriveNetwork:
         """Controlword commands in zero-torque cycles until every drive is in `target`."""
         limit = self._poll_cycles()
         silent = dict.fromkeys((d.node for d in drives), 0)
+        drives = list(drives)
         for _ in range(4 * limit):
             fb = self._zero_cycle()
             done = True
-            for d in drives:
+            for d in list(drives):
                 f = fb[d.joint.name]
                 silent[d.node] = 0 if f is not None else silent[d.node] + 1
                 if silent[d.node] > limit:
-                    raise DriveError(d.node, f"{d.joint.name}: no TPDOs while enabling")
+                    # Nothing to enable: the loop's stale-feedback check owns this case.
+                    self._event(d.node, "bus", f"{d.joint.name}: no TPDOs; not enabled")
+                    drives.remove(d)
+                    continue
                 if f is None:
                     done = False  # a silent drive is never where we want it
                     continue
@@ -519,7 +523,9 @@ class DriveNetwork:
 
     def fault_reset(self) -> None:
         """Fault reset (rising edge of 0x6040 bit 7) on every drive in Fault, then
-        Operation enabled for all. Raises DriveError if a fault persists."""
+        Operation enabled for all. Raises DriveError if a drive answers and its fault
+        persists; a silent drive is reported as an event and left to the loop's
+        stale-feedback check."""
         with self._lock:
             self.enabled = False
             faulted = [d for d in self.drives if d.state in _FAULT_STATES]
@@ -538,12 +544,10 @@ class DriveNetwork:
                     if f is not None and f.state not in _FAULT_STATES:
                         d.controlword = cia402.CW_SHUTDOWN
                         pending.remove(d)
-            if pending:
-                d = pending[0]
-                f_state = "no TPDOs" if d.got1 is False and d.got2 is False else d.state
-                raise DriveError(
-                    d.node, f"{d.joint.name}: fault reset did not clear the fault ({f_state})"
-                )
+            for d in pending:
+                if d.got1 or d.got2:  # it answers, and still in Fault
+                    raise DriveError(d.node, f"{d.joint.name}: fault reset did not clear the fault")
+                self._event(d.node, "bus", f"{d.joint.name}: no TPDOs; fault not reset")
             self.enable()
 
     # --- shutdown ------------------------------------------------------------------
