@@ -20,17 +20,18 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal, TypeVar
+from typing import Literal
 
 import can
 
 from controller.canopen import cia402, od
+from controller.canopen.configuration import configure_drive
 from controller.canopen.emcy import EmcyFormatError, parse_emcy
+from controller.canopen.errors import DriveError
 from controller.canopen.frames import frame
 from controller.canopen.nmt import NmtCommand, NmtState, nmt_state_name
 from controller.canopen.sdo import SdoClient, SdoError
 from controller.canopen.units import (
-    interpolation_period,
     motor_counts_to_rad,
     output_counts_to_rad,
     permille_to_torque,
@@ -39,26 +40,14 @@ from controller.canopen.units import (
 from controller.config import JointParams, Params
 
 EventKind = Literal["emcy", "heartbeat_lost", "state", "bus"]
-T = TypeVar("T")
 
 # The consumers (the drive's 0x1016 for the host, ours for each drive's 0x1017) allow
 # this many heartbeat periods of silence: one lost frame is not a fault.
 HEARTBEAT_TOLERANCE = 3
-# Relative mismatch between 0x6076 on the drive and JointParams.rated_torque refused at
-# bring-up: the per-mille conversion of every torque depends on it.
-RATED_TORQUE_TOLERANCE = 0.01
 STATE_TIMEOUT_S = 0.5  # per CiA 402 transition
 MAX_EVENTS = 1000
 _FAULT_STATES = (cia402.FAULT, cia402.FAULT_REACTION_ACTIVE)
 _HEARTBEAT_OPERATIONAL = bytes([NmtState.OPERATIONAL])
-
-
-class DriveError(Exception):
-    """A drive could not be brought up or operated; the message names node and cause."""
-
-    def __init__(self, node: int, message: str) -> None:
-        super().__init__(f"node {node}: {message}")
-        self.node = node
 
 
 @dataclass(slots=True)
@@ -373,7 +362,15 @@ class DriveNetwork:
             try:
                 for d in self.drives:
                     self.nmt(NmtCommand.ENTER_PRE_OPERATIONAL, d.node)
-                    self._configure(d)
+                    configure_drive(
+                        self._sdo[d.node],
+                        d.joint,
+                        self.period,
+                        round(self.heartbeat_period * 1000),
+                        self.host_node_id,
+                        round(self.heartbeat_timeout * 1000),
+                    )
+                    d.controlword = cia402.CW_DISABLE_VOLTAGE
                 for d in self.drives:
                     self.nmt(NmtCommand.START, d.node)
                 self._align_encoders()
@@ -392,59 +389,6 @@ class DriveNetwork:
             except DriveError:
                 self.disable_all()
                 raise
-
-    def _configure(self, d: _Drive) -> None:
-        sdo = self._sdo[d.node]
-        j = d.joint
-
-        def step(what: str, fn: Callable[[], T]) -> T:
-            try:
-                return fn()
-            except SdoError as exc:
-                raise DriveError(d.node, f"{j.name}: {what}: {exc}") from exc
-
-        device_type = step("read device type", lambda: sdo.upload_int(od.DEVICE_TYPE))
-        if device_type & 0xFFFF != od.DEVICE_PROFILE_402:
-            raise DriveError(
-                d.node, f"{j.name}: 0x1000 device type 0x{device_type:08X} is not a CiA 402 drive"
-            )
-        vendor = step("read vendor id", lambda: sdo.upload_int(od.VENDOR_ID))
-        if vendor != od.VENDOR_ID_MAXON:
-            raise DriveError(
-                d.node, f"{j.name}: 0x1018:01 vendor 0x{vendor:08X} is not maxon (0x000000FB)"
-            )
-        modes = step("read supported modes", lambda: sdo.upload_int(od.SUPPORTED_DRIVE_MODES))
-        if not modes & od.SUPPORTED_MODE_CST_BIT:
-            raise DriveError(d.node, f"{j.name}: 0x6502 = 0x{modes:08X}: no cyclic sync. torque")
-        rated = step("read rated torque", lambda: sdo.upload_int(od.MOTOR_RATED_TORQUE))
-        rated_nm = rated * od.RATED_TORQUE_UNIT
-        if abs(rated_nm - j.rated_torque) > RATED_TORQUE_TOLERANCE * j.rated_torque:
-            raise DriveError(
-                d.node,
-                f"{j.name}: 0x6076 motor rated torque is {rated_nm:.4f} Nm on the drive, "
-                f"{j.rated_torque:.4f} Nm in the config (hardware.joints.rated_torque)",
-            )
-        value, index = interpolation_period(self.period)
-        hb_ms = round(self.heartbeat_period * 1000)
-        consumer = (self.host_node_id << 16) | round(self.heartbeat_timeout * 1000)
-        writes: list[tuple[od.Obj, int]] = [
-            (od.CONTROLWORD, cia402.CW_DISABLE_VOLTAGE),
-            (od.TARGET_TORQUE, 0),
-            (od.MODES_OF_OPERATION, od.MODE_CST),
-            (od.INTERPOLATION_TIME_PERIOD_VALUE, value),
-            (od.INTERPOLATION_TIME_INDEX, index),
-        ]
-        writes += _pdo_mapping_writes(d.node)
-        writes += [
-            (od.PRODUCER_HEARTBEAT_TIME, hb_ms),
-            (od.CONSUMER_HEARTBEAT_TIME_1, consumer),
-        ]
-        for obj, v in writes:
-            step(f"write {obj} = 0x{v:X}", lambda obj=obj, v=v: sdo.download(obj, v))  # type: ignore[misc]
-        mode = step("read mode display", lambda: sdo.upload_int(od.MODES_OF_OPERATION_DISPLAY))
-        if mode != od.MODE_CST:
-            raise DriveError(d.node, f"{j.name}: 0x6061 mode display is {mode}, expected 10 (CST)")
-        d.controlword = cia402.CW_DISABLE_VOLTAGE
 
     def _align_encoders(self) -> None:
         """Zero-torque cycles until every drive answered; then q_M := q (within the play).
@@ -601,37 +545,3 @@ class DriveNetwork:
 
     def state_of(self, name: str) -> str:
         return self.by_name[name].state
-
-
-def _pdo_mapping_writes(node: int) -> list[tuple[od.Obj, int]]:
-    """CiA 301 PDO (re)mapping: invalidate, clear, map, count, validate.
-
-    RPDO1 and TPDO1/TPDO2 are the project's layout; every other PDO is invalidated so
-    that nothing else loads the bus.
-    """
-    U8, U32 = od.U8, od.U32
-    writes: list[tuple[od.Obj, int]] = []
-    layouts = {
-        ("rpdo", 1): od.RPDO1_MAP,
-        ("tpdo", 1): od.TPDO1_MAP,
-        ("tpdo", 2): od.TPDO2_MAP,
-    }
-    for kind, comm, mapping in (("rpdo", od.RPDO_COMMUNICATION, od.RPDO_MAPPING),
-                                ("tpdo", od.TPDO_COMMUNICATION, od.TPDO_MAPPING)):  # fmt: skip
-        for n in range(1, od.PDO_COUNT + 1):
-            cob = od.rpdo_cob_id(n, node) if kind == "rpdo" else od.tpdo_cob_id(n, node)
-            cob_obj = od.Obj(comm + n - 1, 1, U32, f"{kind.upper()}{n} COB-ID")
-            writes.append((cob_obj, od.PDO_COB_ID_INVALID | cob))
-            entries = layouts.get((kind, n))
-            if entries is None:
-                continue
-            count = od.Obj(mapping + n - 1, 0, U8, f"{kind.upper()}{n} number of mapped objects")
-            writes.append((od.Obj(comm + n - 1, 2, U8, f"{kind.upper()}{n} transmission type"),
-                           od.TRANSMISSION_SYNC_EVERY))  # fmt: skip
-            writes.append((count, 0))
-            for i, obj in enumerate(entries, start=1):
-                entry = od.Obj(mapping + n - 1, i, U32, f"{kind.upper()}{n} mapped object {i}")
-                writes.append((entry, obj.mapping))
-            writes.append((count, len(entries)))
-            writes.append((cob_obj, cob))
-    return writes
