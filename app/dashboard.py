@@ -50,6 +50,23 @@ PANEL_WIDTH_PX = 520  # two of these plus the 400 px control panel leave ~480 px
 PLOT_HEIGHT_PX = 150  # five plots and their legends fill a 1080 px screen
 
 
+def to_deg(rad: float) -> float:
+    """rad -> degrees on screen (rounded so that the display stays short)."""
+    return round(math.degrees(rad), 3)
+
+
+def from_deg(deg: float) -> float:
+    return math.radians(deg)
+
+
+def to_ms(s: float) -> float:
+    return round(s * 1000.0, 3)
+
+
+def from_ms(ms: float) -> float:
+    return ms / 1000.0
+
+
 @dataclass
 class _Control:
     """A GUI input bound to one parameter: `to_gui` and `from_gui` convert units."""
@@ -149,8 +166,9 @@ class Dashboard:
             self._session_panel(gui)
         with gui.add_folder("Recording", expand_by_default=True):
             self._recording_panel(gui)
-        for leg in LEGS:
-            self._plots_panel(gui, leg, params)
+        panels = [self._plots_panel(gui, leg, params) for leg in LEGS]
+        for panel in panels:  # after docking both, so that each column gets its width
+            panel.set_width(PANEL_WIDTH_PX)
         self._scene_panel(self.server.scene)
         self.server.on_client_connect(_frame_the_legs)
 
@@ -183,18 +201,18 @@ class Dashboard:
         self._bind(gui.add_slider("K_T (Nm/rad)", 0.0, 200.0, 0.5, t.k_t), "transparency", "k_t")
         self._bind(gui.add_slider("K_A (Nm/rad)", 0.0, 10.0, 0.05, a.k_a), "assistance", "k_a")
         self._bind(
-            gui.add_slider("Δt horizon (ms)", 0.0, 500.0, 5.0, a.horizon * 1000.0),
+            gui.add_slider("Δt horizon (ms)", 0.0, 500.0, 5.0, to_ms(a.horizon)),
             "assistance",
             "horizon",
-            lambda v: v * 1000.0,
-            lambda v: v / 1000.0,
+            to_ms,
+            from_ms,
         )
         self._bind(
-            gui.add_slider("p_max (deg)", 0.1, 28.6, 0.1, a.p_max * DEG),
+            gui.add_slider("p_max (deg)", 0.1, 28.6, 0.1, to_deg(a.p_max)),
             "assistance",
             "p_max",
-            lambda v: v * DEG,
-            lambda v: v / DEG,
+            to_deg,
+            from_deg,
         )
         reset = gui.add_button("Reset oscillators", icon=viser.Icon.REFRESH)
         reset.on_click(
@@ -202,11 +220,11 @@ class Dashboard:
         )
         with gui.add_folder("Advanced gains", expand_by_default=False):
             self._bind(
-                gui.add_slider("ε width (deg)", 0.1, 11.4, 0.1, a.epsilon * DEG),
+                gui.add_slider("ε width (deg)", 0.1, 11.4, 0.1, to_deg(a.epsilon)),
                 "assistance",
                 "epsilon",
-                lambda v: v * DEG,
-                lambda v: v / DEG,
+                to_deg,
+                from_deg,
             )
             self._bind(
                 gui.add_slider("Torque limit (Nm)", 0.005, 1.0, 0.005, c.torque_limit),
@@ -268,11 +286,10 @@ class Dashboard:
         self._summary = gui.add_markdown("")
         self._rec_button.on_click(lambda event: self._act(event, self._toggle_recording))
 
-    def _plots_panel(self, gui: viser.GuiApi, leg: str, params: Params) -> None:
+    def _plots_panel(self, gui: viser.GuiApi, leg: str, params: Params) -> viser.PanelHandle:
         """One docked column per leg: angles, torques, weight, ω and the α coefficients."""
         panel = gui.add_panel()
         panel.dock_right()
-        panel.set_width(PANEL_WIDTH_PX)
         limit = params.control.torque_limit
         empty = np.zeros(2)
         color = "rgb({},{},{})".format(*LEG_COLOR[leg])
@@ -607,8 +624,8 @@ class Dashboard:
 
 def _frame_the_legs(client: viser.ClientHandle) -> None:
     """Start every browser with the camera in front of and beside the legs."""
-    client.camera.position = (1.3, -1.5, 0.1)
-    client.camera.look_at = (0.0, 0.0, -0.45)
+    client.camera.position = (1.9, -2.3, 0.3)
+    client.camera.look_at = (0.0, 0.0, -0.5)
     client.camera.up_direction = (0.0, 0.0, 1.0)
 
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import signal
 import sys
 import threading
 import time
@@ -109,7 +110,13 @@ def run(args: argparse.Namespace, params: Params) -> int:
         threading.Thread(
             target=_announce, args=(server, args.host, gui_url, store), daemon=True
         ).start()
+        # uvicorn handles Ctrl-C / SIGTERM itself, shuts down gracefully, then re-raises
+        # the signal with the handler it found: ours, so that we get here either way
+        # (the default SIGTERM handler would end the process before the finally below).
+        signal.signal(signal.SIGTERM, _terminate)
         server.run()  # until Ctrl-C / SIGTERM
+    except (KeyboardInterrupt, _Terminated):
+        pass
     finally:
         if dashboard is not None:
             dashboard.stop()
@@ -118,6 +125,14 @@ def run(args: argparse.Namespace, params: Params) -> int:
         store.close()
     print("exoassist serve: stopped, drives disabled", flush=True)
     return 0
+
+
+class _Terminated(Exception):
+    """SIGTERM arrived: leave through the same clean shutdown as Ctrl-C."""
+
+
+def _terminate(signum: int, frame: object) -> None:
+    raise _Terminated
 
 
 def _announce(server: object, host: str, gui_url: str | None, store: object) -> None:

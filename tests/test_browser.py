@@ -1,0 +1,179 @@
+"""A real browser (Debian's Chromium through Playwright) on `exoassist serve`.
+
+The dashboard: move the K_A slider, switch the left leg's assistance off, press the
+emergency stop (button and Esc), and read each effect back from the API; a change made
+through the API shows up in every open browser. The pages: add a subject, save a preset,
+record a trial and see its session summary.
+
+Set EXOASSIST_UPDATE_SCREENSHOT=1 to refresh docs/dashboard.png from this run.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import pytest
+
+from tests.conftest import ServeProcess, start_serve, wait_for
+
+pytestmark = pytest.mark.browser
+sync_api = pytest.importorskip("playwright.sync_api")
+
+CHROMIUM = "/usr/bin/chromium"
+ARGS = [
+    "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+    "--disable-background-networking", "--disable-component-update", "--disable-sync",
+]  # fmt: skip
+ROOT = Path(__file__).resolve().parent.parent
+TIMEOUT_MS = 60_000
+
+if not Path(CHROMIUM).exists():
+    pytest.skip("Debian's chromium is not installed (bash .ci/setup)", allow_module_level=True)
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServeProcess]:
+    s = start_serve(tmp_path_factory.mktemp("browser") / "data")
+    yield s
+    assert s.stop() == 0, s.output
+    assert "drives disabled" in s.output
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[object]:
+    with sync_api.sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
+        yield b
+        b.close()
+
+
+@pytest.fixture
+def api(server: ServeProcess) -> Iterator[httpx.Client]:
+    with httpx.Client(base_url=server.api, timeout=30) as c:
+        yield c
+
+
+def _open(browser, url: str):
+    page = browser.new_page(viewport={"width": 1920, "height": 1080})
+    page.set_default_timeout(TIMEOUT_MS)
+    page.goto(url)
+    return page
+
+
+def _control(page, label: str):
+    """The input a viser label belongs to (`<label for=id>`)."""
+    lab = page.locator("label", has_text=label).first
+    lab.wait_for()
+    return page.locator(f"[id='{lab.get_attribute('for')}']")
+
+
+def test_dashboard_controls_reach_the_controller(browser, server: ServeProcess, api, tmp_path):
+    assert server.gui, server.output
+    page = _open(browser, server.gui)
+    thumb = _control(page, "K_A (Nm/rad)").get_by_role("slider")
+    assert float(thumb.get_attribute("aria-valuenow")) == pytest.approx(0.7)
+
+    # move the K_A slider six steps of 0.05 Nm/rad
+    thumb.focus()
+    for _ in range(6):
+        thumb.press("ArrowRight")
+    wait_for(lambda: abs(api.get("/api/params").json()["assistance"]["k_a"] - 1.0) < 1e-9)
+    changes = api.get("/api/changes").json()
+    assert any(c["key"] == "assistance.k_a" and c["source"] == "gui" for c in changes)
+
+    # the left leg's assistance off
+    left = _control(page, "Assistance left leg")
+    assert left.is_checked()
+    left.uncheck()
+    wait_for(lambda: api.get("/api/params").json()["assistance"]["left"] is False)
+    wait_for(lambda: api.get("/api/state").json()["legs"]["left"]["assist"] is False)
+    assert api.get("/api/state").json()["legs"]["right"]["assist"] is True
+
+    # a change through the API shows in this browser and in a second one
+    assert api.patch("/api/params", json={"assistance": {"k_a": 2.0}}).status_code == 200
+    wait_for(lambda: thumb.get_attribute("aria-valuenow") == "2", timeout=20)
+    other = _open(browser, server.gui)
+    other_thumb = _control(other, "K_A (Nm/rad)").get_by_role("slider")
+    wait_for(lambda: other_thumb.get_attribute("aria-valuenow") == "2", timeout=20)
+    assert not _control(other, "Assistance left leg").is_checked()
+    other.close()
+
+    page.wait_for_timeout(3000)  # let the plots fill their window
+    notice = page.locator(".mantine-Notification-root", has_text="WebGL")  # headless only
+    if notice.count():
+        notice.locator("button").first.click()
+    shot = tmp_path / "dashboard.png"
+    page.screenshot(path=str(shot))
+    assert shot.stat().st_size > 50_000
+    if os.environ.get("EXOASSIST_UPDATE_SCREENSHOT"):
+        shutil.copy(shot, ROOT / "docs" / "dashboard.png")
+
+    # the emergency stop button
+    page.get_by_role("button", name="EMERGENCY STOP").click()
+    wait_for(lambda: api.get("/api/state").json()["mode"] == "estop")
+    state = api.get("/api/state").json()
+    assert all(state["legs"][leg]["tau"] == 0.0 for leg in ("right", "left"))
+    banner = page.get_by_text("EMERGENCY STOP: zero torque")
+    banner.wait_for()
+    wait_for(lambda: api.get("/api/params").json()["assistance"]["right"] is False)
+    assert any(c["key"] == "estop" and c["source"] == "gui" for c in api.get("/api/changes").json())
+
+    # enable from the dashboard, then the Esc hotkey stops again
+    page.get_by_role("button", name="Enable drives").click()
+    wait_for(lambda: api.get("/api/state").json()["mode"] == "running")
+    banner.wait_for(state="hidden")
+    page.locator("body").click(position={"x": 1000, "y": 500})  # focus the page, not an input
+    page.keyboard.press("Escape")
+    wait_for(lambda: api.get("/api/state").json()["mode"] == "estop")
+    assert api.post("/api/enable").status_code == 200
+    page.close()
+
+
+def test_pages_subjects_presets_trials(browser, server: ServeProcess, api):
+    page = _open(browser, server.api + "/")
+    frame = page.locator("iframe#dashboard")
+    frame.wait_for()
+    assert frame.get_attribute("src").rstrip("/") == server.gui.rstrip("/")
+
+    page.goto(server.api + "/static/subjects.html")
+    page.fill("#subject-name", "Grace")
+    page.fill("#subject-notes", "trial 1")
+    page.click("#add-subject button[type=submit]")
+    page.locator("#subjects td", has_text="Grace").wait_for()
+    subjects = api.get("/api/subjects").json()
+    grace = next(s for s in subjects if s["name"] == "Grace")
+    page.fill("#preset-name", "walk-1")
+    page.click("#save-preset button[type=submit]")
+    page.locator("#presets td", has_text="walk-1").wait_for()
+    presets = api.get(f"/api/subjects/{grace['id']}/presets").json()
+    assert [p["name"] for p in presets] == ["walk-1"]
+    k_a = api.get("/api/params").json()["assistance"]["k_a"]
+    assert presets[0]["params"]["assistance"]["k_a"] == k_a
+    # a refused value is reported on the page and nothing is stored
+    page.fill("#preset-name", "walk-1")
+    page.click("#save-preset button[type=submit]")
+    page.locator("#message.error", has_text="409").wait_for()
+    assert len(api.get(f"/api/subjects/{grace['id']}/presets").json()) == 1
+
+    page.goto(server.api + "/static/trials.html")
+    page.locator(f"#rec-subject option[value='{grace['id']}']").wait_for(state="attached")
+    page.select_option("#rec-subject", str(grace["id"]))
+    page.click("#rec-start")
+    rec = wait_for(lambda: [t for t in api.get("/api/recordings").json() if t["status"] ==
+                            "recording"])[0]  # fmt: skip
+    assert rec["subject_id"] == grace["id"]
+    page.wait_for_timeout(2500)
+    page.locator("#rec-stop").click()
+    page.get_by_text("Session summary").wait_for()
+    page.get_by_text("Walking time").wait_for()
+    done = api.get(f"/api/recordings/{rec['id']}").json()
+    assert done["status"] == "done" and done["summary"]["duration_s"] > 1.5
+    link = page.locator(".downloads a", has_text="CSV")
+    href = link.get_attribute("href")
+    csv = api.get(href)
+    assert csv.status_code == 200 and csv.text.startswith("t,q_right,")
+    page.close()

@@ -1,0 +1,116 @@
+"""Presets and recordings survive a kill of `exoassist serve` at any moment (SPEC 8)."""
+
+from __future__ import annotations
+
+import signal
+import sqlite3
+import threading
+from pathlib import Path
+
+import httpx
+import pytest
+
+from app.storage import DB_NAME, Store
+from app.summary import load_recording
+from tests.conftest import wait_for
+
+
+def test_sigkill_while_saving_presets_and_recording(serve, tmp_path: Path) -> None:
+    data = tmp_path / "data"
+    server = serve("--no-gui", data_dir=data)
+    api = httpx.Client(base_url=server.api, timeout=10)
+    sid = api.post("/api/subjects", json={"name": "Kim"}).json()["id"]
+    earlier = []
+    for k in range(5):
+        body = {"name": f"early-{k}", "params": {"assistance": {"k_a": 0.5 + 0.1 * k}}}
+        r = api.post(f"/api/subjects/{sid}/presets", json=body)
+        assert r.status_code == 201
+        earlier.append(r.json())
+    rec = api.post("/api/recordings", json={"subject_id": sid}).json()
+    t_start = api.get("/api/state").json()["t"]
+    wait_for(lambda: api.get("/api/state").json()["t"] > t_start + 3.0, timeout=30)
+
+    # keep saving presets as fast as the server takes them, and keep reading t
+    acknowledged: list[str] = []
+    last_t = [0.0]
+    stop = threading.Event()
+
+    def save_presets() -> None:
+        with httpx.Client(base_url=server.api, timeout=5) as c:
+            k = 0
+            while not stop.is_set():
+                name = f"late-{k}"
+                try:
+                    r = c.post(f"/api/subjects/{sid}/presets", json={"name": name})
+                except httpx.HTTPError:
+                    return
+                if r.status_code == 201:
+                    acknowledged.append(name)
+                k += 1
+
+    def read_t() -> None:
+        with httpx.Client(base_url=server.api, timeout=5) as c:
+            while not stop.is_set():
+                try:
+                    last_t[0] = c.get("/api/state").json()["t"]
+                except httpx.HTTPError:
+                    return
+
+    workers = [threading.Thread(target=save_presets), threading.Thread(target=read_t)]
+    for w in workers:
+        w.start()
+    wait_for(lambda: len(acknowledged) >= 10, timeout=30)
+    server.proc.send_signal(signal.SIGKILL)  # mid-request: presets and rows in flight
+    server.proc.wait()
+    stop.set()
+    for w in workers:
+        w.join()
+    api.close()
+
+    # the database opens, is consistent, and holds everything that was acknowledged
+    db = sqlite3.connect(data / DB_NAME)
+    assert db.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+    db.close()
+    store = Store(data)
+    presets = {p.name: p for p in store.list_presets(sid)}
+    for p in earlier:
+        assert presets[p["name"]].model_dump(mode="json") == p
+    assert set(acknowledged) <= set(presets)
+    trial = store.get_trial(rec["id"])
+    assert trial.status == "interrupted"  # marked as such when the store reopened
+    store.close()
+
+    # the recording is readable up to the kill, at most about a second lost
+    cols = load_recording(trial.files.csv)
+    t = cols["t"]
+    assert len(t) > 1000
+    assert t[-1] >= last_t[0] - 1.0, (t[-1], last_t[0])
+    assert (abs(cols["tau_right"]) <= 0.275 + 1e-12).all()
+
+    # a restarted server serves all of it
+    again = serve("--no-gui", data_dir=data)
+    with httpx.Client(base_url=again.api, timeout=10) as c:
+        names = {p["name"] for p in c.get(f"/api/subjects/{sid}/presets").json()}
+        assert {p["name"] for p in earlier} <= names
+        got = c.get(f"/api/recordings/{rec['id']}").json()
+        assert got["status"] == "interrupted"
+        csv = c.get(f"/api/recordings/{rec['id']}/data.csv")
+        assert csv.status_code == 200 and csv.text.startswith("t,")
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_sigterm_and_ctrl_c_shut_down_cleanly(serve, tmp_path: Path, sig: int) -> None:
+    data = tmp_path / "data"
+    server = serve("--no-gui", data_dir=data)
+    with httpx.Client(base_url=server.api, timeout=10) as api:
+        rec = api.post("/api/recordings", json={}).json()
+        t0 = api.get("/api/state").json()["t"]
+        wait_for(lambda: api.get("/api/state").json()["t"] > t0 + 1.0, timeout=30)
+    assert server.stop(sig) == 0, server.output
+    assert "drives disabled" in server.output
+    store = Store(data)
+    trial = store.get_trial(rec["id"])
+    assert trial.status == "done" and trial.summary is not None  # closed, not cut off
+    store.close()
+    t = load_recording(trial.files.csv)["t"]
+    assert t[-1] - t[0] >= 1.0
