@@ -277,3 +277,29 @@ def test_bring_up_errors_name_the_node(params) -> None:
     with pytest.raises(DriveError, match=r"node 5: .*read device type.*no answer"):
         lonely.bring_up()
     sim.close()
+
+
+def test_segmented_download_on_the_simulated_drive(rig) -> None:
+    sim, net, sniffer, _ = rig
+
+    def request(data: bytes) -> bytes:
+        net.bus.send(can.Message(arbitration_id=0x601, data=data, is_extended_id=False))
+        sim.pump()
+        answers = [d for cob, d in frames(sniffer) if cob == 0x581]
+        assert len(answers) == 1
+        return answers[0]
+
+    frames(sniffer)
+    # initiate (segmented, size 2) 0x1017, then one last segment with 2 bytes: 250 ms
+    assert request(bytes([0x21, 0x17, 0x10, 0x00, 2, 0, 0, 0])) == bytes(
+        [0x60, 0x17, 0x10, 0x00, 0, 0, 0, 0]
+    )
+    assert request(bytes([0x0B, 0xFA, 0x00, 0, 0, 0, 0, 0])) == bytes([0x20]) + bytes(7)
+    assert SdoClient(net.bus, 1, service=sim.pump).upload(od.PRODUCER_HEARTBEAT_TIME) == 250
+    frames(sniffer)
+    # a segment with the wrong toggle bit aborts the transfer, naming its object
+    request(bytes([0x21, 0x17, 0x10, 0x00, 2, 0, 0, 0]))
+    assert request(bytes([0x1B, 0x64, 0x00, 0, 0, 0, 0, 0])) == bytes(
+        [0x80, 0x17, 0x10, 0x00, 0x00, 0x00, 0x03, 0x05]
+    )
+    assert SdoClient(net.bus, 1, service=sim.pump).upload(od.PRODUCER_HEARTBEAT_TIME) == 250

@@ -36,23 +36,7 @@ from controller.canopen import cia402, od
 from controller.canopen.emcy import build_emcy, error_register_for
 from controller.canopen.frames import frame
 from controller.canopen.nmt import NmtCommand, NmtState
-from controller.canopen.sdo import (
-    CCS_DOWNLOAD_SEGMENT,
-    CCS_INITIATE_DOWNLOAD,
-    CCS_INITIATE_UPLOAD,
-    CCS_UPLOAD_SEGMENT,
-    CS_ABORT,
-    FLAG_EXPEDITED,
-    FLAG_SIZE,
-    SCS_DOWNLOAD_SEGMENT,
-    SCS_INITIATE_DOWNLOAD,
-    SCS_INITIATE_UPLOAD,
-    SCS_UPLOAD_SEGMENT,
-    TOGGLE,
-    abort_frame,
-)
 from controller.canopen.sim_od import (
-    ABORT_COMMAND,
     ABORT_DEVICE_STATE,
     ABORT_INCOMPATIBLE,
     ABORT_PDO_LENGTH,
@@ -60,6 +44,7 @@ from controller.canopen.sim_od import (
     SdoAbort,
     SimObjectDictionary,
 )
+from controller.canopen.sim_sdo import SdoServer
 from controller.canopen.units import rad_to_motor_counts, rad_to_output_counts
 from controller.config import JointParams, Params
 
@@ -137,8 +122,7 @@ class SimulatedDrive:
         self._sync_count = 0
         self._next_heartbeat = math.inf
         self._consumer_armed: dict[int, float] = {}  # producer node -> last heartbeat t
-        self._download: tuple[int, int, bytearray, int] | None = None
-        self._upload: tuple[bytes, int, int] | None = None
+        self.sdo_server = SdoServer(self.od, self._write)
         e = self.od.entries
         # hot objects, touched on every SYNC
         self._statusword, self._mode_display = e[(0x6041, 0)], e[(0x6061, 0)]
@@ -410,64 +394,9 @@ class SimulatedDrive:
     def on_sdo(self, data: bytes) -> None:
         if len(data) != 8 or self.bus_off:
             return  # not an SDO request (a real drive ignores it too), or off the bus
-        cs = data[0] >> 5
-        index, sub = struct.unpack_from("<HB", data, 1)
-        try:
-            answer = self._sdo_answer(cs, data, index, sub)
-        except SdoAbort as abort:
-            self._download = self._upload = None
-            answer = abort_frame(index, sub, abort.code)
+        answer = self.sdo_server.answer(data)
         if answer is not None:
             self._send(od.sdo_tx_cob_id(self.node), answer)
-
-    def _sdo_answer(self, cs: int, data: bytes, index: int, sub: int) -> bytes | None:
-        if cs == CCS_INITIATE_DOWNLOAD:
-            if data[0] & FLAG_EXPEDITED:
-                n = 4 - ((data[0] >> 2) & 0x3) if data[0] & FLAG_SIZE else 4
-                self._write(index, sub, data[4 : 4 + n])
-            else:
-                self.od.entry(index, sub)
-                self._download = (index, sub, bytearray(), 0)
-            return struct.pack("<BHB4x", SCS_INITIATE_DOWNLOAD << 5, index, sub)
-        if cs == CCS_DOWNLOAD_SEGMENT:
-            if self._download is None:
-                raise SdoAbort(ABORT_COMMAND)
-            index, sub, buf, toggle = self._download
-            if data[0] & TOGGLE != toggle:
-                raise SdoAbort(0x0503_0000)
-            buf += data[1 : 1 + 7 - ((data[0] >> 1) & 0x7)]
-            if data[0] & 0x01:
-                self._download = None
-                self._write(index, sub, bytes(buf))
-            else:
-                self._download = (index, sub, buf, toggle ^ TOGGLE)
-            return bytes([(SCS_DOWNLOAD_SEGMENT << 5) | toggle]) + bytes(7)
-        if cs == CCS_INITIATE_UPLOAD:
-            raw = self.od.read_bytes(index, sub)
-            if len(raw) <= 4:
-                cmd = (
-                    (SCS_INITIATE_UPLOAD << 5) | ((4 - len(raw)) << 2) | FLAG_EXPEDITED | FLAG_SIZE
-                )
-                return struct.pack("<BHB", cmd, index, sub) + raw.ljust(4, b"\x00")
-            self._upload = (raw, 0, 0)
-            return struct.pack(
-                "<BHBI", (SCS_INITIATE_UPLOAD << 5) | FLAG_SIZE, index, sub, len(raw)
-            )
-        if cs == CCS_UPLOAD_SEGMENT:
-            if self._upload is None:
-                raise SdoAbort(ABORT_COMMAND)
-            raw, pos, toggle = self._upload
-            if data[0] & TOGGLE != toggle:
-                raise SdoAbort(0x0503_0000)
-            chunk = raw[pos : pos + 7]
-            last = pos + 7 >= len(raw)
-            self._upload = None if last else (raw, pos + 7, toggle ^ TOGGLE)
-            cmd = (SCS_UPLOAD_SEGMENT << 5) | toggle | ((7 - len(chunk)) << 1) | int(last)
-            return bytes([cmd]) + chunk.ljust(7, b"\x00")
-        if cs == CS_ABORT:
-            self._download = self._upload = None
-            return None
-        raise SdoAbort(ABORT_COMMAND)
 
     def _write(self, index: int, sub: int, raw: bytes) -> None:
         value = self.od.decode_write(index, sub, raw)
