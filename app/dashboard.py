@@ -339,6 +339,7 @@ class Dashboard:
                     [(f"α{i}", alpha_colors[i % len(alpha_colors)]) for i in range(n + 1)],
                 ),
             }
+        return panel
 
     def _scene_panel(self, scene: viser.SceneApi) -> None:
         """Pelvis and two thighs that swing with the measured hip angles."""
