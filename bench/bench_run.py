@@ -7,7 +7,11 @@
    the same loop on the same plants without CAN (controller/sim.py PlantNetwork) as the
    baseline; the difference per cycle is what the drive layer costs.
 2. With --realtime at 1 kHz: |period error| p50/p99/max and late cycles against the
-   SPEC section 8 bar (p99 <= 200 us, <= 0.1 % of cycles more than 0.5 ms late).
+   SPEC section 8 bar (p99 <= 200 us, <= 0.1 % of cycles more than 0.5 ms late), with
+   the default scheduler and with --rt-priority 50 (SCHED_FIFO, if permitted); and as
+   the baseline in the same run, a bare pacing loop (the same sleep-then-spin on
+   absolute deadlines, the same busy time per cycle, no controller): what this machine
+   allows at all.
 
 Prints the machine load: on a shared 2-core machine the figures move with it.
 """
@@ -55,6 +59,57 @@ def _baseline(duration: float) -> float:
     return time.perf_counter() - t0
 
 
+def _bare_pacing(seconds: float, busy_us: float, priority: int | None) -> dict[str, float]:
+    """The loop's pacing with a busy-wait of `busy_us` as the only work."""
+    old = None
+    if priority and hasattr(os, "sched_setscheduler"):
+        old = (os.sched_getscheduler(0), os.sched_getparam(0))
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        except OSError:
+            old = None
+    clock = time.perf_counter_ns
+    period, margin, busy = 1_000_000, 300_000, round(busy_us * 1000)
+    n = round(seconds * 1000)
+    errs, late = [], 0
+    next_t, prev, overrun = clock() + period, 0, False
+    try:
+        for _ in range(n):
+            wake = next_t - margin
+            now = clock()
+            if wake > now:
+                time.sleep((wake - now) * 1e-9)
+                margin = max(100_000, min(800_000, max(margin - 2_000, clock() - wake + 80_000)))
+            while clock() < next_t:
+                pass
+            start = clock()
+            late += (start - next_t > 500_000) or overrun
+            if prev:
+                errs.append(abs(start - prev - period) / 1000.0)
+            prev = start
+            while clock() - start < busy:
+                pass
+            next_t += period
+            end = clock()
+            overrun = end - next_t > period
+            if overrun:
+                next_t += (end - next_t) // period * period
+    finally:
+        if old is not None:
+            os.sched_setscheduler(0, *old)
+    e = sorted(errs)
+    return {"p50": e[len(e) // 2], "p99": e[int(len(e) * 0.99)], "max": e[-1], "late": late,
+            "cycles": n}  # fmt: skip
+
+
+def _print_rt(label: str, cycles: int, pe: dict, late: int, extra: str = "") -> None:
+    pct = 100.0 * late / max(cycles, 1)
+    ok = pe["p99"] <= 200.0 and pct <= 0.1
+    print(f"  {label}: |period error| p50 {pe['p50']:.1f} us, p99 {pe['p99']:.1f} us, "
+          f"max {pe['max']:.0f} us; late {late}/{cycles} = {pct:.3f} % "
+          f"-> bar {'met' if ok else 'NOT met'}{extra}")  # fmt: skip
+
+
 def main_bench() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--duration", type=float, default=60.0)
@@ -81,24 +136,25 @@ def main_bench() -> None:
 
     if a.skip_rt:
         return
-    m, wall = _run_cli(["--scenario", "walk", "--duration", str(a.rt_duration), "--realtime"])
-    lp = m["loop"]
-    pe = lp["period_error_us"]
-    late_pct = 100.0 * lp["late_cycles"] / max(lp["cycles"], 1)
-    ok = pe["p99"] <= 200.0 and late_pct <= 0.1
-    print(f"run --scenario walk --duration {a.rt_duration:g} --realtime at {lp['rate_hz']:g} Hz:")
-    print(f"  {lp['cycles']} cycles in {wall:.2f} s wall")
-    print(f"  |period error| p50 {pe['p50']:.1f} us, p99 {pe['p99']:.1f} us, "
-          f"max {pe['max']:.1f} us (bar: p99 <= 200 us)")  # fmt: skip
-    print(f"  late cycles (> 0.5 ms): {lp['late_cycles']} = {late_pct:.3f} % (bar: <= 0.1 %), "
-          f"worst lateness {lp['max_late_us']:.0f} us")  # fmt: skip
-    cc = lp["cycle_cost_us"]
-    print(f"  cycle computation p50 {cc['p50']:.0f} us, p99 {cc['p99']:.0f} us, "
-          f"max {cc['max']:.0f} us")  # fmt: skip
-    print(
-        f"  SPEC section 8 timing bar: {'met' if ok else 'NOT met'}; "
-        f"load average after: {os.getloadavg()[0]:.2f}"
-    )
+    print(f"run --scenario walk --duration {a.rt_duration:g} --realtime at 1000 Hz "
+          "(bar: p99 |period error| <= 200 us, <= 0.1 % late > 0.5 ms):")  # fmt: skip
+    busy = 0.0
+    for label, extra_args in (
+        ("default scheduler", []),
+        ("--rt-priority 50", ["--rt-priority", "50"]),
+    ):
+        m, wall = _run_cli(
+            ["--scenario", "walk", "--duration", str(a.rt_duration), "--realtime", *extra_args]
+        )
+        lp = m["loop"]
+        busy = lp["cycle_cost_us"]["p50"]
+        _print_rt(f"{label:<18}", lp["cycles"], lp["period_error_us"], lp["late_cycles"],
+                  f"; scheduling {lp['scheduling']}, cycle cost p50 {busy:.0f} us, "
+                  f"p99 {lp['cycle_cost_us']['p99']:.0f} us")  # fmt: skip
+    for label, prio in (("bare pacing, default", None), ("bare pacing, FIFO 50", 50)):
+        b = _bare_pacing(a.rt_duration, busy, prio)
+        _print_rt(f"{label:<18}", b["cycles"], b, b["late"], f"; busy {busy:.0f} us/cycle")
+    print(f"  load average after: {os.getloadavg()[0]:.2f}")
 
 
 if __name__ == "__main__":

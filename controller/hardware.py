@@ -85,14 +85,18 @@ def open_hardware(
     return hw
 
 
-def build_controller(params: Params, **kwargs: Any) -> tuple[ControlLoop, Hardware]:
+def build_controller(
+    params: Params, *, rt_priority: int | None = None, **kwargs: Any
+) -> tuple[ControlLoop, Hardware]:
     """A ControlLoop on the configured hardware (not yet started: call start() or
-    run_for()); `loop.close()` stops it and releases the hardware."""
+    run_for()); `loop.close()` stops it and releases the hardware. kwargs go to
+    open_hardware (scenario, duration, drive_mode, repeat)."""
     hw = open_hardware(params, **kwargs)
     loop = ControlLoop(
         params,
         hw.network,
         interaction=hw.interaction if hw.sim is not None else None,
         on_close=hw.close,
+        rt_priority=rt_priority,
     )
     return loop, hw

@@ -25,11 +25,12 @@ from __future__ import annotations
 
 import contextlib
 import math
+import os
 import queue
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import replace
 from pathlib import Path
 from typing import Any, Protocol
@@ -137,11 +138,15 @@ class ControlLoop:
         interaction: Callable[[], dict[str, float]] | None = None,
         telemetry_capacity: int = 8192,
         on_close: Callable[[], None] | None = None,
+        rt_priority: int | None = None,
     ) -> None:
         self._params = params
         self.network = network
         self._interaction = interaction  # sim only: the human's cuff torque per leg
         self._on_close = on_close  # releases the hardware (bus, simulator)
+        # SCHED_FIFO priority (1..99) for the paced cycles; None: the default scheduler
+        self.rt_priority = rt_priority
+        self.rt_status = "off"  # "fifo N" once applied, or why it could not be
         self.dt = 1.0 / params.control.rate_hz
         self.joints = [j for j in params.hardware.joints if j.present]
         self.joint_names = [j.name for j in self.joints]
@@ -266,6 +271,7 @@ class ControlLoop:
             "late_cycles": self.stats.late_cycles,
             "period_error_us": err,
             "paced": self.stats.paced > 0,
+            "scheduling": self.rt_status,
             "max_late_us": self.stats.max_late_us,
             "cycle_cost_us": cost,
         }
@@ -358,6 +364,35 @@ class ControlLoop:
 
     def _paced(
         self, keep_going: Callable[[int], bool], on_cycle: Callable[[int], None] | None = None
+    ) -> None:
+        with self._realtime_scheduling():
+            self._paced_cycles(keep_going, on_cycle)
+
+    @contextlib.contextmanager
+    def _realtime_scheduling(self) -> Iterator[None]:
+        """SCHED_FIFO for the calling thread while it paces cycles (Linux, needs the
+        privilege: root or CAP_SYS_NICE); the previous policy is restored afterwards so
+        that run_for() does not leave the caller's thread real-time."""
+        prio = self.rt_priority
+        if not prio or not hasattr(os, "sched_setscheduler"):
+            yield
+            return
+        old_policy, old_param = os.sched_getscheduler(0), os.sched_getparam(0)
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+            self.rt_status = f"fifo {prio}"
+        except OSError as exc:
+            self.rt_status = f"not applied: {exc.strerror}"
+            yield
+            return
+        try:
+            yield
+        finally:
+            with contextlib.suppress(OSError):
+                os.sched_setscheduler(0, old_policy, old_param)
+
+    def _paced_cycles(
+        self, keep_going: Callable[[int], bool], on_cycle: Callable[[int], None] | None
     ) -> None:
         period = round(1e9 / self._params.control.rate_hz)
         clock = time.perf_counter_ns

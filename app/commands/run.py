@@ -45,6 +45,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--record", type=Path, default=None, metavar="OUT.csv")
     parser.add_argument("--metrics", type=Path, default=None, metavar="OUT.json")
     parser.add_argument("--subject", default=None, help="subject name for the recording")
+    parser.add_argument(
+        "--rt-priority", type=int, default=None, metavar="1..99",
+        help="with --realtime: run the paced loop SCHED_FIFO at this priority (Linux, root)",
+    )  # fmt: skip
 
 
 class RunCollector:
@@ -126,8 +130,14 @@ def run(args: argparse.Namespace, params: Params) -> int:
 
     from controller.hardware import build_controller
 
+    if args.rt_priority is not None and not 1 <= args.rt_priority <= 99:
+        raise ConfigError("--rt-priority must be within 1..99")
     loop, _hw = build_controller(
-        params, scenario=args.scenario, duration=args.duration, drive_mode=args.drive
+        params,
+        scenario=args.scenario,
+        duration=args.duration,
+        drive_mode=args.drive,
+        rt_priority=args.rt_priority,
     )
     collector = RunCollector(loop)
     old_term = signal.getsignal(signal.SIGTERM)
