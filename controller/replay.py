@@ -27,8 +27,12 @@ from __future__ import annotations
 import contextlib
 import gc
 import math
+import multiprocessing as mp
 import os
+import threading
 from collections.abc import Mapping
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from operator import attrgetter
 from pathlib import Path
@@ -52,6 +56,7 @@ from controller.recording import (
 
 JITTER = 0.25  # allowed deviation of one step of t from the median step (fraction)
 RATE_MATCH = 0.005  # data rate within this fraction of control.rate_hz -> use the config's
+PARALLEL_MIN_SAMPLES = 20_000  # below this a worker process costs more than it saves
 
 
 class ReplayInputError(ValueError):
@@ -185,6 +190,51 @@ class ReplayResult:
     metrics: dict[str, Any]
 
 
+def _leg_signals(
+    params: Params, leg: str, q: np.ndarray, q_motor: np.ndarray
+) -> dict[str, np.ndarray]:
+    """One leg from its initial state (module level so that a worker process can run it)."""
+    return run_leg(JointLaw(params, leg, hip=True), q, q_motor)
+
+
+def _worker_allowed(samples: int, legs: int) -> bool:
+    """Replay the second leg in a forked process? Only where that is safe and pays off:
+    two legs, enough samples to amortise the fork (~20 ms), two usable cores, no other
+    thread in this process (forking a threaded process can deadlock the child), and
+    EXOASSIST_REPLAY_WORKERS not set to 0."""
+    if legs < 2 or samples < PARALLEL_MIN_SAMPLES:
+        return False
+    if os.environ.get("EXOASSIST_REPLAY_WORKERS", "1").strip() == "0":
+        return False
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cores = os.cpu_count() or 1
+    return cores >= 2 and threading.active_count() == 1 and "fork" in mp.get_all_start_methods()
+
+
+def _run_legs(prm: Params, inp: ReplayInput) -> dict[str, dict[str, np.ndarray]]:
+    """Every leg's signals. The legs are independent, so with two usable cores the last
+    leg runs in a forked worker while this process runs the others: the same code on the
+    same floats, so the result is identical to running them one after the other."""
+    legs = inp.legs
+    if not _worker_allowed(len(inp.t), len(legs)):
+        return {leg: _leg_signals(prm, leg, inp.q[leg], inp.q_motor[leg]) for leg in legs}
+    *here, there = legs
+    try:
+        pool = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("fork"))
+    except OSError:
+        return {leg: _leg_signals(prm, leg, inp.q[leg], inp.q_motor[leg]) for leg in legs}
+    with pool:
+        future = pool.submit(_leg_signals, prm, there, inp.q[there], inp.q_motor[there])
+        out = {leg: _leg_signals(prm, leg, inp.q[leg], inp.q_motor[leg]) for leg in here}
+        try:
+            out[there] = future.result()
+        except BrokenProcessPool:  # the worker died (out of memory, killed): do it here
+            out[there] = _leg_signals(prm, there, inp.q[there], inp.q_motor[there])
+    return {leg: out[leg] for leg in legs}
+
+
 def replay(inp: ReplayInput, params: Params) -> ReplayResult:
     """Run the law over the input (pure compute, no I/O)."""
     prm = params_for(inp, params)
@@ -193,9 +243,9 @@ def replay(inp: ReplayInput, params: Params) -> ReplayResult:
     n = len(inp.t)
     rate = prm.control.rate_hz
     t_reg = inp.t[0] + np.arange(n) / rate
+    signals = _run_legs(prm, inp)
     for leg in inp.legs:
-        law = JointLaw(prm, leg, hip=True)
-        sig = run_leg(law, inp.q[leg], inp.q_motor[leg])
+        sig = signals[leg]
         arrays.update({f"{name}_{leg}": v for name, v in sig.items()})
         legs_metrics[leg] = leg_metrics(
             t_reg, sig["q"], sig["qhat"], sig["qpred"], sig["w"], sig["omega"],

@@ -4,6 +4,11 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,6 +21,7 @@ from controller.metrics import leg_metrics
 from controller.recording import columns, format_rows, read_recording, sidecar_path
 
 TOL = 5.1e-10  # the CSV holds 9 decimals
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def _write_csv(path, cols: dict[str, np.ndarray]) -> None:
@@ -191,3 +197,40 @@ def test_bad_paths_exit_2_and_write_nothing(tmp_path, capsys):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["in.csv", "m.json", "o.csv",
                                                            "o.meta.json"]  # fmt: skip
     assert sidecar_path(out).exists()
+
+
+def test_second_leg_in_a_worker_process_gives_the_same_result():
+    """Long two-leg inputs replay the left leg in a forked worker: the same numbers.
+
+    Run in a fresh interpreter: the worker path is (by design) off in a process that has
+    other threads, which an earlier test of the suite may have left behind."""
+    if len(os.sched_getaffinity(0)) < 2:
+        pytest.skip("one usable core: the worker path is off by design")
+    code = textwrap.dedent(
+        f"""
+        import os, sys
+        sys.path.insert(0, {str(ROOT)!r})
+        import numpy as np
+        from controller import replay as rp
+        from controller.config import load_params
+        from controller.gait import scenario, synthesize
+        n = rp.PARALLEL_MIN_SAMPLES + 1000
+        assert rp._worker_allowed(n, 2), "the worker path should be used here"
+        walk = synthesize(scenario("walk", n / 1000.0, seed=9), 1000.0)
+        inp = rp.ReplayInput(t=walk.t, q=dict(walk.q), q_motor=dict(walk.q),
+                             q_motor_from={{"right": "q", "left": "q"}})
+        params = load_params()
+        parallel = rp.replay(inp, params)
+        os.environ["EXOASSIST_REPLAY_WORKERS"] = "0"
+        assert not rp._worker_allowed(n, 2)
+        sequential = rp.replay(inp, params)
+        assert parallel.arrays.keys() == sequential.arrays.keys()
+        for name, values in sequential.arrays.items():
+            assert np.array_equal(parallel.arrays[name], values), name
+        assert parallel.metrics == sequential.metrics
+        print("identical", len(sequential.arrays["t"]))
+        """
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == "identical 21000"
