@@ -15,6 +15,8 @@ Fault injection (per drive, between two cycles; each is visible to the master):
                                             the drive faults (0x81FD, EMCY on recovery)
     drive.stop_heartbeat() / resume_heartbeat()   only the 0x1017 heartbeat stops
 
+The SDO server is sim_sdo.SdoServer, the object dictionary sim_od.SimObjectDictionary.
+
 The drive's own protection: once it has heard the host's heartbeat (0x1016), a silence
 longer than the consumer time sends EMCY 0x8130 and faults (zero torque).
 Drive time advances with each SYNC by the 0x60C2 period; `SimulatedBus.advance()`
@@ -128,6 +130,7 @@ class SimulatedDrive:
         self._statusword, self._mode_display = e[(0x6041, 0)], e[(0x6061, 0)]
         self._target_torque, self._torque_actual = e[(0x6071, 0)], e[(0x6077, 0)]
         self._sensor_1, self._sensor_2 = e[(0x60E4, 1)], e[(0x60E4, 2)]
+        self._rated_torque = e[(0x6076, 0)]  # µNm: the drive scales by its own value
         self._pdo_cache: tuple[list[_Tpdo], dict[int, _Rpdo]] | None = None
         self._update_inputs()
         self._send(od.heartbeat_cob_id(self.node), bytes([NmtState.BOOT_UP]))
@@ -288,7 +291,8 @@ class SimulatedDrive:
         torque = 0.0
         if self.state in cia402.TORQUE_STATES and self._mode_display.value == od.MODE_CST:
             permille = int(self._target_torque.value)
-            torque = self.joint.motor_sign * permille * self.joint.rated_torque / 1000.0
+            rated = int(self._rated_torque.value) * od.RATED_TORQUE_UNIT
+            torque = self.joint.motor_sign * permille * rated / 1000.0
         self.plant.step(torque, dt)
         self._update_inputs()
         if sync and operational:
@@ -317,7 +321,8 @@ class SimulatedDrive:
                     self._glitch[sensor] = (counts, cycles - 1)
         self._sensor_1.value = max(-(2**31), min(2**31 - 1, motor))
         self._sensor_2.value = output
-        tq = round(j.motor_sign * p.torque_actual / j.rated_torque * 1000.0)
+        rated = int(self._rated_torque.value) * od.RATED_TORQUE_UNIT
+        tq = round(j.motor_sign * p.torque_actual / rated * 1000.0) if rated > 0 else 0
         self._torque_actual.value = max(-32768, min(32767, tq))
 
     def _send_tpdos(self) -> None:
