@@ -393,3 +393,26 @@ def test_torque_that_is_not_a_number_is_zero(rig) -> None:
     assert log[0x201] == struct.pack("<Hh", 0x000F, 0)
     assert log[0x202] == struct.pack("<Hh", 0x000F, 0)
     assert plants["hip_right"].torque_actual == 0.0
+
+
+def test_disable_during_enable_wins(rig) -> None:
+    """A signal handler's disable_all() in the middle of enabling aborts the enable."""
+    sim, net, _, plants = rig
+    net.bring_up()
+    net.disable_all()
+    calls = [0]
+
+    def pump_then_interrupt() -> None:
+        sim.pump()
+        calls[0] += 1
+        if calls[0] == 2:
+            net.disable_all()  # as a SIGINT handler would, on the same thread
+
+    net.after_sync = pump_then_interrupt
+    with pytest.raises(DriveError, match="disabled while enabling"):
+        net.fault_reset()
+    net.after_sync = sim.pump
+    for _ in range(3):
+        net.cycle({"hip_right": 0.1})
+    assert sim.drive(1).state == cia402.SWITCH_ON_DISABLED
+    assert plants["hip_right"].torque_actual == 0.0

@@ -46,6 +46,7 @@ EventKind = Literal["emcy", "heartbeat_lost", "state", "bus"]
 HEARTBEAT_TOLERANCE = 3
 STATE_TIMEOUT_S = 0.5  # per CiA 402 transition
 MAX_EVENTS = 1000
+DISABLE_LOCK_WAIT_S = 0.05
 _FAULT_STATES = (cia402.FAULT, cia402.FAULT_REACTION_ACTIVE)
 _HEARTBEAT_OPERATIONAL = bytes([NmtState.OPERATIONAL])
 
@@ -138,6 +139,7 @@ class DriveNetwork:
         self.late_tpdos = 0
         self.closed = False
         self.enabled = False
+        self._disable_requested = False  # set by disable_all(), aborts an enable
 
     # --- context manager -----------------------------------------------------------
     def __enter__(self) -> DriveNetwork:
@@ -359,6 +361,7 @@ class DriveNetwork:
         then left disabled (zero torque, controlword disable voltage).
         """
         with self._lock:
+            self._disable_requested = False
             try:
                 for d in self.drives:
                     self.nmt(NmtCommand.ENTER_PRE_OPERATIONAL, d.node)
@@ -430,6 +433,8 @@ class DriveNetwork:
         silent = dict.fromkeys((d.node for d in drives), 0)
         drives = list(drives)
         for _ in range(4 * limit):
+            if self._disable_requested:
+                raise DriveError(drives[0].node if drives else 0, "disabled while enabling")
             fb = self._zero_cycle()
             done = True
             for d in list(drives):
@@ -459,6 +464,7 @@ class DriveNetwork:
         """Walk every drive to Operation enabled (zero torque meanwhile)."""
         with self._lock:
             self.enabled = False
+            self._disable_requested = False
             for d in self.drives:
                 if d.state not in _FAULT_STATES:
                     d.controlword = cia402.COMMAND_TOWARDS_ENABLED.get(d.state, cia402.CW_SHUTDOWN)
@@ -472,6 +478,7 @@ class DriveNetwork:
         stale-feedback check."""
         with self._lock:
             self.enabled = False
+            self._disable_requested = False
             faulted = [d for d in self.drives if d.state in _FAULT_STATES]
             for d in faulted:
                 d.controlword = cia402.CW_DISABLE_VOLTAGE  # bit 7 low: the edge follows
@@ -498,18 +505,25 @@ class DriveNetwork:
     def disable_all(self) -> None:
         """Zero torque, then controlword shutdown and disable voltage, on every drive.
 
-        Safe to call twice, after close(), and from finally/atexit/signal handlers:
-        it never raises and never waits for an answer.
+        Safe to call twice, after close(), and from finally/atexit/signal handlers or
+        another thread: it never raises, never waits for an answer, and waits at most
+        DISABLE_LOCK_WAIT_S for a cycle or an enable in progress (which it aborts).
         """
-        with self._lock:
+        acquired = self._lock.acquire(timeout=DISABLE_LOCK_WAIT_S)
+        try:
+            self._disable_requested = True
             self.enabled = False
             for cw in (cia402.CW_SHUTDOWN, cia402.CW_DISABLE_VOLTAGE):
                 for d in self.drives:
                     d.controlword = cw
                     self._send_quietly(d.rpdo1_id, struct.pack(od.RPDO1_FORMAT, cw, 0))
                 self._send_quietly(od.SYNC_COB_ID, b"")
-                with contextlib.suppress(Exception):  # a shutdown path must not raise
-                    self._service()
+                if acquired:  # the simulator's pump is not for two threads at once
+                    with contextlib.suppress(Exception):  # a shutdown path must not raise
+                        self._service()
+        finally:
+            if acquired:
+                self._lock.release()
 
     def _send_quietly(self, arbitration_id: int, data: bytes) -> None:
         if self.closed:
