@@ -35,7 +35,7 @@ import os
 import tempfile
 import threading
 import time
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from operator import attrgetter
 from pathlib import Path
 from typing import Any
@@ -309,7 +309,6 @@ class RecordingWriter:
         self.n = int(n)
         self.columns = columns(self.n, legs)
         self.legs = [leg for leg in LEGS if leg in legs]
-        self.width = len(leg_signals(self.n))
         self.flags = np.array([c.rsplit("_", 1)[0] in FLAG_SIGNALS for c in self.columns])
         self.atomic = atomic
         self.flush_interval = float(flush_interval)
@@ -710,10 +709,6 @@ def read_recording(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, A
     return data, meta
 
 
-def rows_of(data: Mapping[str, np.ndarray]) -> int:
-    return len(data["t"]) if "t" in data else 0
-
-
 def leg_view(data: Mapping[str, np.ndarray], leg: str) -> dict[str, np.ndarray]:
     """The columns of one leg without the suffix (q, qhat, …, alpha: 2-D array, …)."""
     suffix = f"_{leg}"
@@ -723,9 +718,3 @@ def leg_view(data: Mapping[str, np.ndarray], leg: str) -> dict[str, np.ndarray]:
     )
     out["alpha"] = np.column_stack([out[k] for k in alphas]) if alphas else np.zeros((0, 0))
     return out
-
-
-def iter_changes(meta: Mapping[str, Any]) -> Iterable[dict[str, Any]]:
-    for c in meta.get("changes") or []:
-        if isinstance(c, dict):
-            yield c
