@@ -204,3 +204,21 @@ def test_restart_after_stop_re_enables_the_drives(make_loop) -> None:
     loop.enable("test")
     loop.run_for(0.2)
     assert loop.mode == "running", loop.safety.reasons()
+
+
+def test_knees_get_transparency_and_an_absent_hip_is_left_out(make_loop) -> None:
+    joints = Params().hardware.model_dump()["joints"]
+    joints[1]["present"] = False  # no left hip
+    joints.append({"name": "knee_right", "side": "right", "role": "knee", "node_id": 3})
+    loop, hw = make_loop({"hardware": {"joints": joints}})
+    loop.run_for(1.0)
+    assert loop.mode == "running", loop.safety.reasons()
+    assert sorted(hw.sim.bus.drives) == ["hip_right", "knee_right"]
+    assert loop.leg_order == ["right"] and set(loop.snapshot()["legs"]) == {"right"}
+    knee = loop.law.joints["knee_right"]
+    assert knee.pool is None  # transparency only
+    out = loop._outputs["knee_right"]
+    # the knee's command is K_T (q - q_M) on what its encoders reported
+    assert out.tau_t == 20.0 * (out.q - out.q_motor)
+    assert loop._tau_out["knee_right"] == out.tau == out.tau_t
+    assert abs(out.q - hw.sim.plant("knee_right").output_angle) < 1e-3
