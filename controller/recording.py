@@ -250,7 +250,7 @@ def json_text(data: Any) -> str:
     return json.dumps(_finite_json(json.loads(json.dumps(data, default=_json_default))), indent=2)
 
 
-def _write_temp(path: Path, text: str) -> Path:
+def write_temp(path: Path, text: str) -> Path:
     """`text` in a fsynced temporary file next to `path` (for os.replace)."""
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
@@ -270,7 +270,7 @@ def _write_temp(path: Path, text: str) -> Path:
 def write_json_atomic(path: str | Path, data: Any) -> Path:
     """Write JSON to a temporary file in the same folder, fsync, then os.replace."""
     path = Path(path)
-    tmp = _write_temp(path, json_text(data))
+    tmp = write_temp(path, json_text(data))
     try:
         os.replace(tmp, path)
     except BaseException:
@@ -461,7 +461,7 @@ class RecordingWriter:
                 else:
                     # both files complete under temporary names, then renamed: CSV last
                     # would leave a sidecar without data, so the sidecar goes last
-                    meta_tmp = _write_temp(self.meta_path, json_text(self._meta_copy()))
+                    meta_tmp = write_temp(self.meta_path, json_text(self._meta_copy()))
                     try:
                         os.replace(self._csv_tmp, self._csv_target)
                         self._csv_tmp = None

@@ -48,10 +48,11 @@ from controller.recording import (
     SIGNALS_TAIL,
     RecordingError,
     RecordingWriter,
+    json_text,
     load_numeric,
     read_header,
     sidecar_path,
-    write_json_atomic,
+    write_temp,
 )
 
 JITTER = 0.25  # allowed deviation of one step of t from the median step (fraction)
@@ -269,24 +270,28 @@ def write_outputs(
     metrics_path: str | Path | None,
     meta: Mapping[str, Any] | None = None,
 ) -> None:
-    """OUT.csv (+ OUT.meta.json) and the metrics JSON, all or nothing."""
+    """OUT.csv (+ OUT.meta.json) and the metrics JSON, all or nothing: everything is
+    written under temporary names first and renamed at the end, so on any error the
+    files that were there before are untouched and no new file appears."""
     out_path = Path(out_path)
+    mpath = Path(metrics_path) if metrics_path is not None else None
     body = {"config": result.params, "source": "replay", **(meta or {})}
     body["metrics"] = result.metrics
-    written: list[Path] = []
+    metrics_tmp = None
     try:
+        if mpath is not None:
+            metrics_tmp = write_temp(mpath, json_text(result.metrics))
         with RecordingWriter(
             out_path, result.params.oscillator.n, result.legs, body, atomic=True
         ) as rec:
             rec.write_block(result.arrays)
-        written += [out_path, sidecar_path(out_path)]
-        if metrics_path is not None:
-            write_json_atomic(metrics_path, result.metrics)
-    except BaseException:
-        for p in written:
+        if metrics_tmp is not None and mpath is not None:
+            os.replace(metrics_tmp, mpath)
+            metrics_tmp = None
+    finally:
+        if metrics_tmp is not None:
             with contextlib.suppress(OSError):
-                os.unlink(p)
-        raise
+                os.unlink(metrics_tmp)
 
 
 def check_outputs(in_path: Path, out_path: Path, metrics_path: Path | None) -> None:

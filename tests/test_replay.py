@@ -175,6 +175,19 @@ def test_bad_input_exits_2_with_a_message_and_writes_nothing(tmp_path, capsys, c
     assert sorted(p.name for p in tmp_path.iterdir()) == ["in.csv"]
 
 
+def test_bad_input_leaves_earlier_outputs_untouched(tmp_path, capsys):
+    inp = tmp_path / "in.csv"
+    inp.write_text(HEADER + "".join(GOOD[:2]) + "0.002,nan,0.2\n")
+    old = {"out.csv": "old recording\n", "out.meta.json": "{}\n", "out.json": "{}\n"}
+    for name, text in old.items():
+        (tmp_path / name).write_text(text)
+    argv = ["replay", str(inp), "--out", str(tmp_path / "out.csv"), "--metrics"]
+    assert main([*argv, str(tmp_path / "out.json")]) == 2
+    assert "is not finite" in capsys.readouterr().err
+    assert {name: (tmp_path / name).read_text() for name in old} == old
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([*old, "in.csv"])
+
+
 def test_bad_paths_exit_2_and_write_nothing(tmp_path, capsys):
     inp = tmp_path / "in.csv"
     inp.write_text(HEADER + "".join(GOOD))
