@@ -110,6 +110,9 @@ class CanParams(_Section):
     tpdo_timeout_periods: float = Field(
         0.8, gt=0.0, le=1.0, description="wait for the TPDOs answering a SYNC, control periods"
     )
+    trace: str = Field(
+        "", description="log the master's frames to this .blf/.asc/.log/.csv file; empty: off"
+    )
 
 
 class JointParams(_Section):
