@@ -120,12 +120,23 @@ def build_figure(data: dict[str, np.ndarray], meta: dict[str, Any], title: str =
     return fig
 
 
-def draw_report(recording_path: str | Path, out_path: str | Path) -> Path:
-    """Draw the recording at `recording_path` into `out_path` (.png, .pdf or .svg).
+def draw_report(
+    recording_path: str | Path,
+    out_path: str | Path,
+    start: float | None = None,
+    end: float | None = None,
+) -> Path:
+    """Draw the recording at `recording_path` into `out_path` (.png, .pdf or .svg),
+    optionally only the rows with start <= t <= end (the recording's t, s).
 
     Raises RecordingError for a file that is not a readable recording and ValueError for
-    an unusable output path; nothing is written then."""
+    an unusable output path or time window; nothing is written then."""
     recording_path, out_path = Path(recording_path), Path(out_path)
+    for name, v in (("start", start), ("end", end)):
+        if v is not None and not math.isfinite(v):
+            raise ValueError(f"{name} must be a finite time in s")
+    if start is not None and end is not None and not start < end:
+        raise ValueError(f"the window is empty: start {start:g} s is not before end {end:g} s")
     fmt = out_path.suffix.lower().lstrip(".")
     if fmt not in FORMATS:
         raise ValueError(f"{out_path}: the figure must end in .{', .'.join(FORMATS)}")
@@ -134,6 +145,17 @@ def draw_report(recording_path: str | Path, out_path: str | Path) -> Path:
     if out_path.resolve() == recording_path.resolve():
         raise ValueError(f"{out_path}: would overwrite the recording")
     data, meta = read_recording(recording_path)
+    if start is not None or end is not None:
+        t = data["t"]
+        keep = (t >= (-math.inf if start is None else start)) & (
+            t <= (math.inf if end is None else end)
+        )
+        if keep.sum() < 2 and len(t) >= 2:
+            raise ValueError(
+                f"{recording_path}: fewer than 2 rows between {start} and {end} s "
+                f"(the recording spans {t[0]:g} to {t[-1]:g} s)"
+            )
+        data = {k: v[keep] for k, v in data.items()}
     if len(data["t"]) < 2:
         raise RecordingError(f"{recording_path}: fewer than 2 rows, nothing to draw")
     fig = build_figure(data, meta, _title(recording_path, meta, len(data["t"]), data["t"]))

@@ -52,6 +52,13 @@ def test_report_writes_a_png_of_the_expected_size(tmp_path, recording, capsys):
     assert "right hip" in svg.read_text() and "left hip" in svg.read_text()
 
 
+def test_a_time_window_is_drawn(tmp_path, recording):
+    fig = tmp_path / "window.svg"
+    argv = ["report", str(recording), "--out", str(fig), "--start", "1.5", "--end", "3.5"]
+    assert main(argv) == 0
+    assert "2.0 s, 1001 cycles" in fig.read_text()  # the title counts the window's rows
+
+
 def test_single_leg_recording_is_drawn(tmp_path):
     path = tmp_path / "left.csv"
     n = 400
@@ -78,6 +85,15 @@ def test_bad_input_exits_2_and_writes_nothing(tmp_path, recording, capsys):
         ([str(one_row), "--out", str(tmp_path / "f.png")], "fewer than 2 rows"),
         ([str(recording), "--out", str(tmp_path / "f.jpg")], "must end in .png"),
         ([str(recording), "--out", str(tmp_path / "no" / "f.png")], "does not exist"),
+        (
+            [str(recording), "--out", str(tmp_path / "f.png"), "--start", "3", "--end", "2"],
+            "the window is empty",
+        ),
+        (
+            [str(recording), "--out", str(tmp_path / "f.png"), "--start", "60"],
+            "fewer than 2 rows between 60.0 and None s (the recording spans 0 to 4.998 s)",
+        ),
+        ([str(recording), "--out", str(tmp_path / "f.png"), "--start", "nan"], "finite"),
     ]
     for argv, message in cases:
         assert main(["report", *argv]) == 2, argv

@@ -12,13 +12,15 @@ from controller.config import Params
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("recording", metavar="REC.csv", help="a recording (SPEC section 5)")
     parser.add_argument("--out", required=True, metavar="FIG.png", help="figure (.png/.pdf/.svg)")
+    parser.add_argument("--start", type=float, default=None, metavar="S", help="from t = S (s)")
+    parser.add_argument("--end", type=float, default=None, metavar="S", help="up to t = S (s)")
 
 
 def run(args: argparse.Namespace, params: Params) -> int:
     from app.report import draw_report  # matplotlib only when drawing
 
     try:
-        path = draw_report(args.recording, args.out)
+        path = draw_report(args.recording, args.out, args.start, args.end)
     except ValueError as exc:  # RecordingError is a ValueError
         print(f"exoassist report: error: {exc}", file=sys.stderr)
         return 2
