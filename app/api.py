@@ -13,10 +13,11 @@ around a real ControlLoop on the simulator and a store on a temporary directory.
 from __future__ import annotations
 
 import asyncio
-import importlib
 import json
 import logging
 import math
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -239,34 +240,41 @@ class Clinic:
             summary = summarize_file(csv_path, files.json_sidecar)
         except (OSError, ValueError) as exc:
             log.warning("summary of %s: %s", csv_path, exc)
-        files.mcap = _export_mcap(csv_path, files.json_sidecar)
         trial = self.store.finish_trial(current.id, files, summary)
         self.flush_changes()
         worker = threading.Thread(
-            target=self._draw_report, args=(trial.id, csv_path), name="report", daemon=True
+            target=self._export, args=(trial.id, csv_path), name="export", daemon=True
         )
         self._workers.append(worker)
         worker.start()
         self._notify()
         return trial
 
-    def _draw_report(self, rec_id: int, csv_path: Path) -> None:
-        """The report figure (app/report.py) in the background; the trials page polls."""
-        png = csv_path.with_suffix(".png")
-        try:
-            report = importlib.import_module("app.report")
-        except ImportError:
-            log.warning("no report figure: app.report is not available")
-            return
-        try:
-            report.draw_report(csv_path, png)
-        except Exception:
-            log.exception("report figure of recording %s", rec_id)
-            return
-        trial = self.store.get_trial(rec_id)
-        files = trial.files.model_copy(update={"report_png": str(png)})
-        self.store.set_trial_files(rec_id, files)
-        self._notify()
+    def _export(self, rec_id: int, csv_path: Path) -> None:
+        """MCAP export and the report figure, in the background; the trials page polls.
+
+        Each runs in a child process at low priority: matplotlib and the MCAP writer
+        are CPU-heavy Python, and in this process they would hold the GIL against the
+        control thread.
+        """
+        for kind, out, code in (
+            ("mcap", csv_path.with_suffix(".mcap"), _MCAP_CODE),
+            ("report_png", csv_path.with_suffix(".png"), _REPORT_CODE),
+        ):
+            cmd = ["nice", "-n", "10", sys.executable, "-c", code, str(csv_path), str(out)]
+            try:
+                done = subprocess.run(
+                    cmd, capture_output=True, text=True, timeout=900, cwd=STATIC_DIR.parent
+                )
+            except (OSError, subprocess.TimeoutExpired) as exc:
+                log.warning("%s of recording %s: %s", kind, rec_id, exc)
+                continue
+            if done.returncode != 0 or not out.exists():
+                log.warning("%s of recording %s failed: %s", kind, rec_id, done.stderr[-2000:])
+                continue
+            trial = self.store.get_trial(rec_id)
+            self.store.set_trial_files(rec_id, trial.files.model_copy(update={kind: str(out)}))
+            self._notify()
 
     def get_recording(self, rec_id: int) -> models.Recording:
         return _with_urls(self.store.get_trial(rec_id))
@@ -280,19 +288,13 @@ def _sidecar(csv_path: Path) -> str | None:
     return str(side) if side.exists() else None
 
 
-def _export_mcap(csv_path: Path, sidecar: str | None) -> str | None:
-    out = csv_path.with_suffix(".mcap")
-    try:
-        mcap_export = importlib.import_module("controller.mcap_export")
-    except ImportError:
-        log.warning("no MCAP export: controller.mcap_export is not available")
-        return None
-    try:
-        mcap_export.export_mcap(csv_path, out, sidecar)
-    except Exception:
-        log.exception("MCAP export of %s", csv_path)
-        return None
-    return str(out) if out.exists() else None
+_MCAP_CODE = (
+    "import sys; from controller.mcap_export import export_mcap; "
+    "export_mcap(sys.argv[1], sys.argv[2])"
+)
+_REPORT_CODE = (
+    "import sys; from app.report import draw_report; draw_report(sys.argv[1], sys.argv[2])"
+)
 
 
 _DOWNLOADS = {

@@ -479,6 +479,10 @@ class Dashboard:
 
     def _tick(self) -> None:
         assert self.server is not None and self._history is not None
+        if not self.server.get_clients():
+            # nobody watching: skip the telemetry, send nothing, spare the loop
+            _, self._seq = self.clinic.control.telemetry(1 << 62)
+            return
         frames, self._seq = self.clinic.control.telemetry(self._seq)
         hist = self._history
         d = self._decimate

@@ -290,9 +290,12 @@ def test_recording_has_the_rows_and_columns_of_spec_5(client: TestClient, sim_lo
     got = client.get(f"/api/recordings/{rec['id']}").json()
     assert got["urls"]["csv"].endswith("/data.csv")
     assert [x["id"] for x in client.get("/api/recordings").json()] == [rec["id"]]
-    if importlib.util.find_spec("controller.mcap_export") is not None:
-        m = client.get(f"/api/recordings/{rec['id']}/data.mcap")
-        assert m.status_code == 200 and m.content[:5] == b"\x89MCAP"
+    if importlib.util.find_spec("controller.mcap_export") is not None:  # in the background
+        m = wait_for(
+            lambda: (r := client.get(f"/api/recordings/{rec['id']}/data.mcap")).status_code
+            == 200 and r, timeout=60,
+        )  # fmt: skip
+        assert m.content[:5] == b"\x89MCAP"
     if importlib.util.find_spec("app.report") is not None:
         png = wait_for(
             lambda: (r := client.get(f"/api/recordings/{rec['id']}/report.png")).status_code

@@ -172,6 +172,11 @@ def test_pages_subjects_presets_trials(browser, server: ServeProcess, api):
     page.get_by_text("Walking time").wait_for()
     done = api.get(f"/api/recordings/{rec['id']}").json()
     assert done["status"] == "done" and done["summary"]["duration_s"] > 1.5
+    # the report figure (app/report.py) appears once drawn: the page polls for it
+    img = page.locator(".figure img")
+    img.wait_for(timeout=90_000)
+    wait_for(lambda: img.evaluate("i => i.complete && i.naturalWidth") > 200, timeout=30)
+    page.locator(".downloads a", has_text="MCAP").wait_for()
     link = page.locator(".downloads a", has_text="CSV")
     href = link.get_attribute("href")
     csv = api.get(href)

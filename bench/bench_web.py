@@ -1,0 +1,277 @@
+"""What the web side costs the control loop (SPEC section 8 timing bar), in one run.
+
+The same process as `exoassist serve`: the ControlLoop thread at 1 kHz on the simulated
+drives (CAN `virtual` bus), then the API (uvicorn) and the viser dashboard. Phases:
+
+  loop only     the loop and its CAN simulation, nothing web
+  web, idle     API + dashboard running, nobody connected
+  3 clients     three headless Chromium pages on the dashboard and three /api/stream
+                clients (both in helper processes, as browsers would be)
+
+Per phase: p99 and max of |period error|, the share of cycles more than 0.5 ms late
+(SPEC 8: p99 <= 200 us, late <= 0.1 %), the CPU share of the web side's threads and of
+the control thread (percent of one core), and for the stream clients the telemetry
+latency from the control cycle that produced the newest frame to its arrival at the
+client (cycle time stamped in the loop, arrival in the client, same clock).
+
+Usage: .venv/bin/python bench/bench_web.py [--seconds 20] [--rate 1000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = [
+    "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+    "--disable-background-networking", "--disable-component-update", "--disable-sync",
+]  # fmt: skip
+BAR_P99_US = 200.0
+BAR_LATE_SHARE = 0.001
+TICKS = os.sysconf("SC_CLK_TCK")
+
+
+# ---- helpers that run in their own processes -------------------------------------------
+
+
+def browser_helper(url: str, pages: int, seconds: float) -> None:
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
+        opened = []
+        for _ in range(pages):
+            page = b.new_page(viewport={"width": 1920, "height": 1080})
+            page.goto(url)
+            page.locator("label", has_text="K_A (Nm/rad)").first.wait_for(timeout=60_000)
+            opened.append(page)
+        print("ready", flush=True)
+        opened[0].wait_for_timeout(seconds * 1000)
+        b.close()
+
+
+def stream_helper(url: str, clients: int, seconds: float) -> None:
+    import websockets
+
+    async def one(k: int, out: list) -> None:
+        async with websockets.connect(url, max_size=None) as ws:
+            end = time.time() + seconds
+            while time.time() < end:
+                msg = json.loads(await ws.recv())
+                now = time.time()
+                if msg["frames"]:
+                    out.append((msg["frames"][-1]["seq"], now))
+
+    async def main() -> list:
+        results: list[list] = [[] for _ in range(clients)]
+        print("ready", flush=True)
+        await asyncio.gather(*(one(k, results[k]) for k in range(clients)))
+        return results
+
+    results = asyncio.run(main())
+    print(json.dumps(results), flush=True)
+
+
+# ---- the bench ---------------------------------------------------------------------------
+
+
+def thread_cpu_s(tid: int) -> float:
+    try:
+        fields = Path(f"/proc/self/task/{tid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (FileNotFoundError, ProcessLookupError):
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / TICKS  # utime + stime
+
+
+def all_threads_cpu() -> dict[int, float]:
+    return {int(t): thread_cpu_s(int(t)) for t in os.listdir("/proc/self/task")}
+
+
+class CycleClock:
+    """Stamps each telemetry row (one per control cycle) with time.time(), by seq."""
+
+    def __init__(self, loop, capacity: int = 1 << 20) -> None:
+        self.wall = np.full(capacity, np.nan)
+        ring = loop.telemetry_ring
+        original = ring.write
+        wall = self.wall
+
+        def write(row):  # ~0.3 us per cycle
+            seq = original(row)
+            wall[seq % capacity] = time.time()
+            return seq
+
+        ring.write = write
+        self.capacity = capacity
+
+    def at(self, seq: int) -> float:
+        return float(self.wall[seq % self.capacity])
+
+
+def measure(loop, seconds: float, web_tids: set[int] | None, control_tid: int) -> dict:
+    ring = loop.telemetry_ring
+    col = ring.index["period_error_us"]
+    errs: list[np.ndarray] = []
+    _, seq, _ = ring.since(1 << 62)
+    late0, cyc0 = loop.stats.late_cycles, loop.cycles
+    cpu0 = all_threads_cpu()
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < seconds:
+        time.sleep(0.25)
+        rows, seq, _ = ring.since(seq)
+        errs.append(rows[:, col])
+    wall = time.monotonic() - t0
+    cpu1 = all_threads_cpu()
+    late, cycles = loop.stats.late_cycles - late0, loop.cycles - cyc0
+    e = np.abs(np.concatenate(errs))
+    e = e[np.isfinite(e)]
+
+    def share(tids) -> float:
+        return 100.0 * sum(cpu1.get(t, 0.0) - cpu0.get(t, 0.0) for t in tids) / wall
+
+    web = set(cpu1) - set(cpu0) if web_tids is None else web_tids | (set(cpu1) - set(cpu0))
+    return {
+        "cycles": cycles,
+        "p50_us": float(np.percentile(e, 50)),
+        "p99_us": float(np.percentile(e, 99)),
+        "max_us": float(e.max()),
+        "late_share": late / max(cycles, 1),
+        "late": late,
+        "web_cpu_pct": share(web) if web_tids is not None else 0.0,
+        "control_cpu_pct": share({control_tid}),
+        "process_cpu_pct": share(set(cpu1)),
+    }
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=20.0, help="per phase")
+    ap.add_argument("--rate", type=float, default=1000.0)
+    ap.add_argument("--clients", type=int, default=3)
+    ap.add_argument("--browser-helper", nargs=3, metavar=("URL", "N", "S"), help=argparse.SUPPRESS)
+    ap.add_argument("--stream-helper", nargs=3, metavar=("URL", "N", "S"), help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.browser_helper:
+        url, n, s = args.browser_helper
+        browser_helper(url, int(n), float(s))
+        return 0
+    if args.stream_helper:
+        url, n, s = args.stream_helper
+        stream_helper(url, int(n), float(s))
+        return 0
+
+    import tempfile
+
+    import uvicorn
+
+    from app.api import Clinic, create_app
+    from app.dashboard import Dashboard
+    from app.storage import Store
+    from controller.config import Params, apply_patch
+    from controller.hardware import build_controller
+
+    print(f"bench_web: {os.cpu_count()} cores, load average {os.getloadavg()} at start")
+    params = apply_patch(Params(), {"control": {"rate_hz": args.rate}})
+    loop, _ = build_controller(params, scenario="walk", duration=60.0, repeat=True)
+    clock = CycleClock(loop)
+    loop.start()
+    control_tid = loop._thread.native_id  # the control thread, for its CPU share
+    time.sleep(2.0)  # settle
+    results: dict[str, dict] = {}
+    results["loop only"] = measure(loop, args.seconds, None, control_tid)
+
+    controller_tids = set(all_threads_cpu())  # the loop, CAN notifiers, sim: not web
+    tmp = tempfile.TemporaryDirectory()
+    store = Store(tmp.name)
+    clinic = Clinic(loop, store)
+    clinic.start()
+    dashboard = Dashboard(clinic, "127.0.0.1", 0)
+    dashboard.start()
+    app = create_app(loop, store, gui_url=dashboard.url, clinic=clinic)
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=0, log_level="warning"))
+    web_thread = threading.Thread(target=server.run, daemon=True)
+    web_thread.start()
+    while not server.started:
+        time.sleep(0.05)
+    port = server.servers[0].sockets[0].getsockname()[1]
+    time.sleep(2.0)
+    web_tids = set(all_threads_cpu()) - controller_tids
+    results["web, idle"] = measure(loop, args.seconds, web_tids, control_tid)
+
+    me = [sys.executable, str(Path(__file__).resolve())]
+    helper_s = args.seconds + 90.0
+    browsers = subprocess.Popen(
+        [*me, "--browser-helper", dashboard.url, str(args.clients), str(helper_s)],
+        stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    assert browsers.stdout is not None
+    if browsers.stdout.readline().strip() != "ready":
+        print("bench_web: the browser pages did not come up", file=sys.stderr)
+        return 1
+    stream_url = f"ws://127.0.0.1:{port}/api/stream"
+    streams = subprocess.Popen(
+        [*me, "--stream-helper", stream_url, str(args.clients), str(args.seconds + 4.0)],
+        stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    assert streams.stdout is not None
+    streams.stdout.readline()
+    time.sleep(2.0)
+    web_tids = set(all_threads_cpu()) - controller_tids
+    label = f"{args.clients} clients"
+    results[label] = measure(loop, args.seconds, web_tids, control_tid)
+    samples = json.loads(streams.stdout.readline())
+    streams.wait()
+    browsers.terminate()
+    browsers.wait()
+
+    lat = np.array([recv - clock.at(seq) for client in samples for seq, recv in client])
+    lat = lat[np.isfinite(lat)] * 1000.0
+    msgs = sum(len(c) for c in samples)
+    rate_hz = msgs / len(samples) / (args.seconds + 4.0) if samples else 0.0
+
+    server.should_exit = True
+    web_thread.join(timeout=10)
+    dashboard.stop()
+    clinic.close()
+    loop.close()
+    store.close()
+    tmp.cleanup()
+
+    print(f"bench_web: control rate {args.rate:.0f} Hz, {args.seconds:.0f} s per phase")
+    print(f"{'phase':<12} {'cycles':>7} {'p50|err|':>9} {'p99|err|':>9} {'max|err|':>9} "
+          f"{'late>0.5ms':>11} {'web CPU':>8} {'ctrl CPU':>9} {'bar':>5}")  # fmt: skip
+    for name, r in results.items():
+        ok = r["p99_us"] <= BAR_P99_US and r["late_share"] <= BAR_LATE_SHARE
+        print(
+            f"{name:<12} {r['cycles']:>7d} {r['p50_us']:>7.1f}us {r['p99_us']:>7.1f}us "
+            f"{r['max_us']:>7.0f}us {100 * r['late_share']:>10.3f}% "
+            f"{r['web_cpu_pct']:>7.1f}% {r['control_cpu_pct']:>8.1f}% {'PASS' if ok else 'FAIL':>5}"
+        )
+    base = results["loop only"]["p99_us"]
+    idle, busy = results["web, idle"]["p99_us"] / base, results[label]["p99_us"] / base
+    print(f"p99 |period error| vs loop only: web idle {idle:.2f}x, {label} {busy:.2f}x")
+    if len(lat):
+        print(
+            f"telemetry latency, control cycle -> stream client ({len(samples)} clients, "
+            f"{rate_hz:.1f} msg/s each): p50 {np.percentile(lat, 50):.1f} ms, "
+            f"p99 {np.percentile(lat, 99):.1f} ms, max {lat.max():.1f} ms"
+        )
+    print(f"bench_web: dashboard update ticks {dashboard.ticks}; load average {os.getloadavg()}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
