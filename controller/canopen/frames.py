@@ -8,6 +8,7 @@ so its deep copy is itself. On every other interface it is just a can.Message.
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import can
@@ -23,3 +24,24 @@ class Frame(can.Message):
 def frame(cob_id: int, data: bytes | bytearray = b"") -> Frame:
     """A standard (11-bit) data frame, to be sent once."""
     return Frame(arbitration_id=cob_id, data=data, is_extended_id=False)
+
+
+class TracedBus:
+    """send/recv through to `bus`; every frame also goes to a python-can writer
+    (can.Logger: .blf, .asc, .log, .csv ...), for debugging on real hardware."""
+
+    def __init__(self, bus: can.BusABC, writer: can.Listener) -> None:
+        self.bus = bus
+        self.writer = writer
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        msg.is_rx = False
+        msg.timestamp = time.time()
+        self.writer.on_message_received(msg)
+        self.bus.send(msg, timeout)
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        msg = self.bus.recv(timeout)
+        if msg is not None:
+            self.writer.on_message_received(msg)
+        return msg

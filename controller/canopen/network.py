@@ -28,7 +28,7 @@ from controller.canopen import cia402, od
 from controller.canopen.configuration import configure_drive
 from controller.canopen.emcy import EmcyFormatError, parse_emcy
 from controller.canopen.errors import DriveError
-from controller.canopen.frames import frame
+from controller.canopen.frames import TracedBus, frame
 from controller.canopen.nmt import NmtCommand, NmtState, nmt_state_name
 from controller.canopen.sdo import SdoClient, SdoError
 from controller.canopen.units import (
@@ -102,6 +102,11 @@ class DriveNetwork:
         after_sync: Callable[[], None] | None = None,
     ) -> None:
         self.bus = bus
+        self.trace: can.Listener | None = None
+        if params.hardware.can.trace:
+            self.trace = can.Logger(params.hardware.can.trace)
+        # every frame goes through _io: the bus itself, or the bus plus the trace file
+        self._io = bus if self.trace is None else TracedBus(bus, self.trace)
         self.params = params
         self.after_sync = after_sync
         self.period = 1.0 / params.control.rate_hz
@@ -126,7 +131,11 @@ class DriveNetwork:
             self._dispatch[od.heartbeat_cob_id(d.node)] = (d, "heartbeat")
         self._sdo = {
             d.node: SdoClient(
-                bus, d.node, can_params.sdo_timeout_s, self._service, self._handle_frame
+                self._io,  # type: ignore[arg-type]
+                d.node,
+                can_params.sdo_timeout_s,
+                self._service,
+                self._handle_frame,
             )
             for d in self.drives
         }
@@ -166,7 +175,7 @@ class DriveNetwork:
 
     def _send(self, arbitration_id: int, data: bytes) -> bool:
         try:
-            self.bus.send(frame(arbitration_id, data))
+            self._io.send(frame(arbitration_id, data))
         except can.CanError as exc:
             self._event(0, "bus", f"send 0x{arbitration_id:03X} failed: {exc}")
             return False
@@ -229,7 +238,7 @@ class DriveNetwork:
     def _drain(self) -> None:
         while True:
             try:
-                msg = self.bus.recv(timeout=0.0)
+                msg = self._io.recv(timeout=0.0)
             except can.CanError as exc:
                 self._event(0, "bus", f"receive failed: {exc}")
                 return
@@ -272,9 +281,9 @@ class DriveNetwork:
             if self.time >= self._next_heartbeat:
                 self._next_heartbeat = self.time + self.heartbeat_period
                 with contextlib.suppress(can.CanError):
-                    self.bus.send(frame(self._heartbeat_id, _HEARTBEAT_OPERATIONAL))
+                    self._io.send(frame(self._heartbeat_id, _HEARTBEAT_OPERATIONAL))
             try:
-                self.bus.send(frame(od.SYNC_COB_ID))
+                self._io.send(frame(od.SYNC_COB_ID))
             except can.CanError as exc:
                 self._event(0, "bus", f"SYNC send failed: {exc}")
             self._service()
@@ -286,7 +295,7 @@ class DriveNetwork:
         pending = 2 * len(self.drives)
         synchronous = self.after_sync is not None
         deadline = time.monotonic() + self.tpdo_timeout
-        bus, dispatch = self.bus, self._dispatch
+        bus, dispatch = self._io, self._dispatch
         while pending > 0:
             timeout = 0.0 if synchronous else max(deadline - time.monotonic(), 0.0)
             try:
@@ -529,7 +538,7 @@ class DriveNetwork:
         if self.closed:
             return
         with contextlib.suppress(Exception):  # the bus may already be gone
-            self.bus.send(frame(arbitration_id, data))
+            self._io.send(frame(arbitration_id, data))
 
     def close(self) -> None:
         """Disable the drives, stop their host-heartbeat watch, return them to
@@ -552,6 +561,9 @@ class DriveNetwork:
             with contextlib.suppress(Exception):
                 self._service()
             self.closed = True
+            if self.trace is not None:
+                with contextlib.suppress(Exception):
+                    self.trace.stop()
 
     # --- introspection -------------------------------------------------------------
     def joint_names(self) -> list[str]:
