@@ -84,6 +84,17 @@ class OscillatorParams(_Section):
     restart_on_stop: bool = Field(
         True, description="robust: clean restart (last locked ω) when the user stops"
     )
+    scale_gains: bool = Field(
+        True, description="robust: gains per stride: k_phi, k_alpha x ω/ref, k_omega x (ω/ref)²"
+    )
+    gain_omega_ref: float = Field(
+        6.283, gt=0.0, le=30.0, description="robust: ω at which the gains apply as set, rad/s"
+    )
+    error_boost: bool = Field(True, description="robust: larger k_alpha while |p| is large")
+    boost_gain: float = Field(
+        1.0, ge=1.0, le=20.0, description="robust: k_alpha factor at |p|_f >= boost_p"
+    )
+    boost_p: float = Field(0.1, gt=0.0, le=1.0, description="robust: |p|_f of the full boost, rad")
 
     @model_validator(mode="after")
     def _bounds_ordered(self) -> OscillatorParams:

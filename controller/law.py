@@ -20,6 +20,8 @@ from dataclasses import dataclass
 from controller.config import Params
 from controller.oscillators import OscillatorPool
 
+MAX_ANGLE = 2.0 * math.pi  # rad: |q| beyond this is a sensor fault, not a hip angle
+
 
 def transparency_torque(q: float, q_motor: float, k_t: float) -> float:
     return k_t * (q - q_motor)
@@ -85,8 +87,9 @@ class JointLaw:
     def step(self, q: float, q_motor: float) -> JointOutput:
         prm = self.params
         limit = prm.control.torque_limit
-        if not (math.isfinite(q) and math.isfinite(q_motor)):
-            # Bad feedback: command nothing and keep the learned state unpoisoned.
+        if not (-MAX_ANGLE <= q <= MAX_ANGLE and -MAX_ANGLE <= q_motor <= MAX_ANGLE):
+            # Bad feedback (NaN, inf, beyond any joint's travel): command nothing and
+            # keep the learned state unpoisoned.
             return self._idle(q, q_motor)
         tau_t = (
             transparency_torque(q, q_motor, prm.transparency.k_t)
@@ -101,7 +104,15 @@ class JointLaw:
         s = self.pool.state
         omega = s.omega
         alpha = tuple(s.alpha)
-        est = self.pool.step(q, a.horizon)
+        try:
+            est = self.pool.step(q, a.horizon)
+        except (ValueError, OverflowError):  # math domain error of a diverged state
+            est = None
+        if est is None or not math.isfinite(est.qhat + est.qpred + est.p_weight):
+            # gains beyond what explicit Euler at this rate tolerates (k·dt ~ 1): the
+            # state diverged; start again from the initial conditions, no torque now
+            self.pool.reset()
+            return self._idle(q, q_motor)
         w = assistance_weight(est.p_weight, a.p_max, a.epsilon) * est.gate
         tau_a = assistance_torque(est.qpred, est.qhat, a.k_a)
         assist = self.assist_enabled

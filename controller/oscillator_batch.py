@@ -23,7 +23,7 @@ import numpy as np
 from controller.config import OscillatorParams
 from controller.oscillators import LOCKED_FRACTION, SPEED_FILTER_TAU, TWO_PI, PoolParams
 
-_FLAGS = ("clamp", "init_offset", "gate", "filter_p", "positive", "restart")
+_FLAGS = ("clamp", "init_offset", "gate", "filter_p", "positive", "restart", "scale", "boost")
 _NUMBERS = (
     "k_phi",
     "k_omega",
@@ -38,6 +38,9 @@ _NUMBERS = (
     "activity_tau",
     "gate_tau",
     "p_filter_tau",
+    "omega_ref",
+    "boost_gain",
+    "boost_p",
 )
 
 
@@ -151,15 +154,25 @@ class BatchPool:
         else:
             p_w = abs_p
 
-        kp = nb["k_phi"] * p * g
-        ka = nb["k_alpha"] * p
+        if fl["scale"]:
+            r = omega / nb["omega_ref"]
+            kp = nb["k_phi"] * r * p * g
+            ka = nb["k_alpha"] * r * p
+            ko = nb["k_omega"] * (r * r)
+        else:
+            kp = nb["k_phi"] * p * g
+            ka = nb["k_alpha"] * p
+            ko = nb["k_omega"]
+        if fl["boost"]:
+            bst = 1.0 + (nb["boost_gain"] - 1.0) * np.minimum(1.0, p_w / nb["boost_p"])
+            ka = ka * bst
         ka_i = ka * g
         cosines = np.cos(phi)
         cos1 = cosines[:, 0]
         new_phi = phi + dt * (self.harmonic[None, :] * omega[:, None] + kp[:, None] * cosines)
         alpha[:, 1:] = alpha[:, 1:] + (dt * ka_i)[:, None] * sines * self.mask
         alpha[:, 0] = alpha[:, 0] + dt * ka
-        omega = omega + dt * nb["k_omega"] * p * g * cos1
+        omega = omega + dt * ko * p * g * cos1
         phi = new_phi
 
         if fl["positive"]:

@@ -28,6 +28,16 @@ Variants (oscillator.variant):
                      user stands) and w_A is multiplied by g
   filter_p           w_A from a low-passed |p| (p crosses zero twice a stride, so w_A from
                      the raw |p| flickers)
+  scale_gains        the gains are per stride, not per second: k_phi and k_alpha are
+                     multiplied by r = ω/gain_omega_ref and k_omega by r² (the rule of thumb
+                     of SPEC section 9 with T a fixed number of strides); slow walking then
+                     does not adapt the amplitudes within a stride, fast walking locks in
+                     as few strides as slow walking
+  error_boost        while the filtered |p| is large, k_alpha is multiplied by
+                     b = 1 + (boost_gain - 1) * min(1, |p|_f / boost_p): the amplitudes are
+                     learnt fast after a start and gently once the pool is locked (the
+                     steady-state prediction is then set by the plain gain; boosting k_phi
+                     and k_omega as well was tried and made some starts unstable)
   positive_amplitude alpha_i < 0 is stored as -alpha_i with phi_i + π (the same qhat); the
                      phase and frequency rules assume alpha_i > 0 and push the wrong way
                      otherwise, which made the first strides after a reset slow
@@ -99,6 +109,11 @@ class PoolParams:
     positive: bool
     lock_guard: bool
     restart: bool
+    scale: bool
+    omega_ref: float
+    boost: bool
+    boost_gain: float
+    boost_p: float
     lock_ratio: float
     lock_min_amplitude: float
     standing_speed: float
@@ -125,6 +140,11 @@ class PoolParams:
             positive=robust and p.positive_amplitude,
             lock_guard=robust and p.lock_guard and p.n >= 2,
             restart=robust and p.restart_on_stop and p.gate_standing,
+            scale=robust and p.scale_gains,
+            omega_ref=p.gain_omega_ref,
+            boost=robust and p.error_boost,
+            boost_gain=p.boost_gain,
+            boost_p=p.boost_p,
             lock_ratio=p.lock_ratio,
             lock_min_amplitude=p.lock_min_amplitude,
             standing_speed=p.standing_speed,
@@ -232,8 +252,18 @@ class OscillatorPool:
             p_w = abs_p
 
         # --- explicit Euler, every derivative at the old state ---
-        kp = pp.k_phi * p * g
-        ka = pp.k_alpha * p
+        if pp.scale:
+            r = omega / pp.omega_ref
+            kp = pp.k_phi * r * p * g
+            ka = pp.k_alpha * r * p
+            ko = pp.k_omega * (r * r)
+        else:
+            kp = pp.k_phi * p * g
+            ka = pp.k_alpha * p
+            ko = pp.k_omega
+        if pp.boost:
+            b = 1.0 + (pp.boost_gain - 1.0) * min(1.0, p_w / pp.boost_p)
+            ka = ka * b
         ka_i = ka * g
         cos1 = cos(phi[0])
         for k in range(n):
@@ -242,7 +272,7 @@ class OscillatorPool:
             phi[k] = ph + dt * ((k + 1) * omega + kp * c)
             alpha[k + 1] += dt * ka_i * sines[k]
         alpha[0] += dt * ka
-        omega += dt * pp.k_omega * p * g * cos1
+        omega += dt * ko * p * g * cos1
 
         # --- robust additions on the new state ---
         if pp.positive:

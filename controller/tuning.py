@@ -49,18 +49,21 @@ LEGS = ("right", "left")
 
 # name -> (section, key, low, high, kind); kind "log" | "lin" | "int"
 SEARCH_SPACE: dict[str, tuple[str, str, float, float, str]] = {
-    "k_phi": ("oscillator", "k_phi", 5.0, 150.0, "log"),
-    "k_omega": ("oscillator", "k_omega", 5.0, 200.0, "log"),
-    "k_alpha": ("oscillator", "k_alpha", 0.5, 10.0, "log"),
+    "k_phi": ("oscillator", "k_phi", 10.0, 120.0, "log"),
+    "k_omega": ("oscillator", "k_omega", 10.0, 200.0, "log"),
+    "k_alpha": ("oscillator", "k_alpha", 0.5, 6.0, "log"),
     "n": ("oscillator", "n", 2, 6, "int"),
     "omega_init": ("oscillator", "omega_init", 4.0, 7.0, "lin"),
     "omega_min": ("oscillator", "omega_min", 1.9, 3.2, "lin"),
     "omega_max": ("oscillator", "omega_max", 7.5, 10.0, "lin"),
-    "p_filter_tau": ("oscillator", "p_filter_tau", 0.05, 0.5, "log"),
+    "p_filter_tau": ("oscillator", "p_filter_tau", 0.1, 0.5, "log"),
+    "boost_gain": ("oscillator", "boost_gain", 1.0, 5.0, "lin"),
+    "boost_p": ("oscillator", "boost_p", 0.03, 0.3, "log"),
+    "activity_tau": ("oscillator", "activity_tau", 0.12, 0.6, "log"),
+    "standing_speed": ("oscillator", "standing_speed", 0.08, 0.3, "log"),
+    "gate_tau": ("oscillator", "gate_tau", 0.05, 0.3, "log"),
     "p_max": ("assistance", "p_max", 0.03, 0.07, "lin"),
     "epsilon": ("assistance", "epsilon", 0.005, 0.02, "log"),
-    "activity_tau": ("oscillator", "activity_tau", 0.15, 0.6, "log"),
-    "standing_speed": ("oscillator", "standing_speed", 0.08, 0.3, "log"),
 }
 
 
@@ -190,10 +193,16 @@ def evaluate(
     candidates: Sequence[Params],
     suite: Sequence[Trial],
     rate_hz: float | None = None,
-    settle: float = 6.0,
+    settle: float | None = None,
 ) -> list[Figures]:
-    """Run every candidate on every trial and leg at once; figures per candidate."""
+    """Run every candidate on every trial and leg at once; figures per candidate.
+
+    Steady walking starts `settle` s (default min(6 s, 0.4 x the trial duration))
+    after the last change of speed or of the walking envelope.
+    """
     rate = rate_hz or candidates[0].control.rate_hz
+    if settle is None:
+        settle = min(6.0, 0.4 * suite[0].spec.duration)
     dt = 1.0 / rate
     tk = _tracks(suite, rate, settle)
     n_tl = tk.q.shape[0]
@@ -378,31 +387,34 @@ def search(
 ) -> list[Result]:
     """Random search then refinement around the best; every result, best first.
 
-    Generation 0: the start point plus random points (uniform in the search space, log
-    for gains). Later generations: Gaussian steps (in the unit cube, shrinking) around
-    the best eighth so far. `candidates` per generation.
+    Generation 0: the start point, half the candidates as small Gaussian steps around
+    it (σ = 0.08 of each range, in the unit cube; log scale for gains), the other half
+    uniform over the search space. Later generations: Gaussian steps (σ = 0.08/g)
+    around the best eighth so far. `candidates` per generation; deterministic for a
+    seed.
     """
     suite = list(suite) if suite is not None else default_suite()
     names = list(names) if names is not None else list(SEARCH_SPACE)
     rng = np.random.default_rng(seed)
     say = progress or (lambda msg: print(msg, file=sys.stderr, flush=True))
     results: list[Result] = []
+    start_values = values_of(start)
     for gen in range(generations):
         batch: list[tuple[Params, dict[str, float]]] = []
         if gen == 0:
-            batch.append((start, values_of(start)))
+            batch.append((start, start_values))
         elite = sorted(results, key=lambda r: r.figures.score)[: max(2, candidates // 8)]
-        sigma = 0.15 / (gen if gen else 1)
+        sigma = 0.08 / max(gen, 1)
         tries = 0
         while len(batch) < candidates and tries < 50 * candidates:
             tries += 1
-            if gen == 0:
+            if gen == 0 and len(batch) % 2 == 1:
                 vals = {nm: _from_unit(nm, rng.uniform()) for nm in names}
             else:
-                base = elite[int(rng.integers(len(elite)))].values
+                base = start_values if gen == 0 else elite[int(rng.integers(len(elite)))].values
                 vals = {nm: _from_unit(nm, _to_unit(nm, base[nm]) + rng.normal(0, sigma))
                         for nm in names}  # fmt: skip
-            full = values_of(start) | vals
+            full = start_values | vals
             p = _valid(start, full)
             if p is not None:
                 batch.append((p, full))
