@@ -310,11 +310,13 @@ def test_trace_file_with_python_can_writers(params, tmp_path, suffix) -> None:
     path = tmp_path / f"trace{suffix}"
     p = apply_patch(params, {"hardware": {"can": {"trace": str(path)}}})
     plants = {"hip_right": RigidLink(), "hip_left": RigidLink()}
-    with SimulatedBus(p, channel=f"test-{uuid.uuid4()}", plants=plants) as sim:
-        with sim.master_network() as net:
-            net.bring_up()
-            for _ in range(5):
-                net.cycle({"hip_right": 0.1})
+    with (
+        SimulatedBus(p, channel=f"test-{uuid.uuid4()}", plants=plants) as sim,
+        sim.master_network() as net,
+    ):
+        net.bring_up()
+        for _ in range(5):
+            net.cycle({"hip_right": 0.1})
     logged = [(m.arbitration_id, m.is_rx, bytes(m.data)) for m in can.LogReader(str(path))]
     assert (0x601, False, bytes([0x40, 0x00, 0x10, 0x00, 0, 0, 0, 0])) in logged
     assert (0x581, True, bytes([0x43, 0x00, 0x10, 0x00, 0x92, 0x01, 0x02, 0x00])) in logged
