@@ -247,3 +247,33 @@ def test_second_leg_in_a_worker_process_gives_the_same_result():
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
     assert res.stdout.strip() == "identical 21000"
+
+
+def test_replay_of_a_recording_reproduces_it(tmp_path, walk):
+    """A recording (as the loop writes it) is a valid input: replaying it with the same
+    config gives back its estimator and torque columns, to the CSV's rounding."""
+    from controller.law import ControlLaw
+    from controller.recording import RecordingWriter
+
+    params = load_params()
+    law = ControlLaw(params)
+    names = {j.side: j.name for j in params.hardware.joints if j.role == "hip"}
+    rec_path = tmp_path / "trial.csv"
+    k = slice(0, 5000)
+    with RecordingWriter(
+        rec_path, params.oscillator.n, ["right", "left"], {"config": params}
+    ) as rec:
+        for i, t in enumerate(walk.t[k]):
+            q = {names[leg]: round(float(walk.q[leg][i]), 9) for leg in ("right", "left")}
+            qm = {name: round(v - 0.003 * math.sin(7.0 * t), 9) for name, v in q.items()}
+            out = law.step(q, qm)
+            rec.append(float(t), {leg: out[names[leg]] for leg in ("right", "left")})
+    out_path = tmp_path / "again.csv"
+    assert main(["replay", str(rec_path), "--out", str(out_path), "--quiet"]) == 0
+    original, _ = read_recording(rec_path)
+    again, meta = read_recording(out_path)
+    assert meta["metrics"]["q_motor"] == {"right": "q_motor_right", "left": "q_motor_left"}
+    assert list(again) == list(original)
+    for name, values in original.items():
+        # the law saw the very numbers the CSV holds: only the 9-decimal text differs
+        assert np.max(np.abs(again[name] - values)) <= 2 * TOL, name
