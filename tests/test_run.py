@@ -97,3 +97,11 @@ def test_signal_stops_cleanly(tmp_path, sig) -> None:
     data, meta = read_recording(rec)
     assert meta["complete"] is True  # closed on the way out, not cut off
     assert len(data["t"]) > 0
+
+
+def test_drive_setup_failure_is_a_clear_error(capsys) -> None:
+    # a drive on the host's own node id cannot work: refused before anything is enabled
+    rc = main(["run", "--duration", "1", "--set", "hardware.can.host_node_id=2"])
+    assert rc == 1
+    err = capsys.readouterr().err
+    assert "exoassist run: error:" in err and "node 2" in err

@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from controller.canopen.errors import DriveError
 from controller.config import ConfigError, Params, apply_patch
 from controller.loop import ControlLoop
 from controller.metrics import leg_metrics
@@ -132,13 +133,17 @@ def run(args: argparse.Namespace, params: Params) -> int:
 
     if args.rt_priority is not None and not 1 <= args.rt_priority <= 99:
         raise ConfigError("--rt-priority must be within 1..99")
-    loop, _hw = build_controller(
-        params,
-        scenario=args.scenario,
-        duration=args.duration,
-        drive_mode=args.drive,
-        rt_priority=args.rt_priority,
-    )
+    try:
+        loop, _hw = build_controller(
+            params,
+            scenario=args.scenario,
+            duration=args.duration,
+            drive_mode=args.drive,
+            rt_priority=args.rt_priority,
+        )
+    except DriveError as exc:
+        print(f"exoassist run: error: {exc}", file=sys.stderr)
+        return 1
     collector = RunCollector(loop)
     old_term = signal.getsignal(signal.SIGTERM)
     in_main = _in_main_thread()
@@ -165,6 +170,10 @@ def run(args: argparse.Namespace, params: Params) -> int:
     except (KeyboardInterrupt, _Interrupted):
         interrupted = True
         collector.drain()
+    except DriveError as exc:  # bring-up failed: the drives were left disabled
+        print(f"exoassist run: error: {exc}", file=sys.stderr)
+        loop.close()
+        return 1
     finally:
         try:
             loop.stop_recording()
