@@ -416,3 +416,21 @@ def test_disable_during_enable_wins(rig) -> None:
         net.cycle({"hip_right": 0.1})
     assert sim.drive(1).state == cia402.SWITCH_ON_DISABLED
     assert plants["hip_right"].torque_actual == 0.0
+
+
+def test_a_dead_host_bus_is_reported_once(rig) -> None:
+    sim, net, _, plants = rig
+    net.bring_up()
+    net.cycle({"hip_right": 0.1})
+    net.events()
+    net.bus.shutdown()  # the host's CAN adapter is gone
+    for _ in range(5):
+        fb = net.cycle({"hip_right": 0.1})
+        assert fb == {"hip_right": None, "hip_left": None}
+    events = net.events()
+    assert [e.kind for e in events] == ["bus"]
+    assert "failed" in events[0].message
+    net.disable_all()  # still safe
+    sim.advance(0.4)  # the drives notice the silence and disable themselves
+    assert plants["hip_right"].torque_actual == 0.0
+    assert sim.drive(1).error_code == 0x8130

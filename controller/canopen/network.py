@@ -149,6 +149,7 @@ class DriveNetwork:
         self.closed = False
         self.enabled = False
         self._disable_requested = False  # set by disable_all(), aborts an enable
+        self._bus_failing = False
 
     # --- context manager -----------------------------------------------------------
     def __enter__(self) -> DriveNetwork:
@@ -168,6 +169,12 @@ class DriveNetwork:
     def _event(self, node: int, kind: EventKind, message: str, code: int | None = None) -> None:
         self._events.append(DriveEvent(node, kind, message, code))
 
+    def _bus_error(self, message: str) -> None:
+        """A failing bus fails every cycle: report it once, until a cycle gets through."""
+        if not self._bus_failing:
+            self._event(0, "bus", message)
+        self._bus_failing = True
+
     # --- frames --------------------------------------------------------------------
     def _service(self) -> None:
         if self.after_sync is not None:
@@ -177,7 +184,7 @@ class DriveNetwork:
         try:
             self._io.send(frame(arbitration_id, data))
         except can.CanError as exc:
-            self._event(0, "bus", f"send 0x{arbitration_id:03X} failed: {exc}")
+            self._bus_error(f"send 0x{arbitration_id:03X} failed: {exc}")
             return False
         return True
 
@@ -240,7 +247,7 @@ class DriveNetwork:
             try:
                 msg = self._io.recv(timeout=0.0)
             except can.CanError as exc:
-                self._event(0, "bus", f"receive failed: {exc}")
+                self._bus_error(f"receive failed: {exc}")
                 return
             if msg is None:
                 return
@@ -285,13 +292,15 @@ class DriveNetwork:
             try:
                 self._io.send(frame(od.SYNC_COB_ID))
             except can.CanError as exc:
-                self._event(0, "bus", f"SYNC send failed: {exc}")
+                self._bus_error(f"SYNC send failed: {exc}")
             self._service()
-            self._collect()
+            if self._collect():
+                self._bus_failing = False
             self._check_heartbeats()
             return {d.joint.name: self._feedback(d) for d in self.drives}
 
-    def _collect(self) -> None:
+    def _collect(self) -> bool:
+        """Read the TPDOs answering this SYNC; True if all of them came."""
         pending = 2 * len(self.drives)
         synchronous = self.after_sync is not None
         deadline = time.monotonic() + self.tpdo_timeout
@@ -301,10 +310,10 @@ class DriveNetwork:
             try:
                 msg = bus.recv(timeout=timeout)
             except can.CanError as exc:
-                self._event(0, "bus", f"receive failed: {exc}")
-                return
+                self._bus_error(f"receive failed: {exc}")
+                return False
             if msg is None:
-                return
+                return False
             entry = dispatch.get(msg.arbitration_id)
             if entry is None or entry[1] not in ("tpdo1", "tpdo2") or msg.is_remote_frame:
                 self._handle_frame(msg)
@@ -325,6 +334,7 @@ class DriveNetwork:
                 d.status = struct.unpack(od.TPDO2_FORMAT, data)
                 pending -= not d.got2
                 d.got2 = True
+        return True
 
     def _malformed(self, d: _Drive, n: int, msg: can.Message) -> None:
         expected = 8 if n == 1 else 4
