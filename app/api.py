@@ -596,6 +596,12 @@ def create_app(
     def _busy(_: Request, exc: Busy) -> JSONResponse:
         return _error(status.HTTP_409_CONFLICT, str(exc))
 
+    @app.exception_handler(TimeoutError)
+    def _timeout(_: Request, exc: TimeoutError) -> JSONResponse:
+        return _error(
+            status.HTTP_503_SERVICE_UNAVAILABLE, f"the control loop is not responding: {exc}"
+        )
+
     @app.exception_handler(RequestValidationError)
     def _invalid(_: Request, exc: RequestValidationError) -> JSONResponse:
         parts = []

@@ -122,6 +122,7 @@ class Dashboard:
         self._history: _History | None = None
         self._last_state_text = ""
         self._session_dirty = threading.Event()
+        self._session_lock = threading.RLock()  # GUI callbacks and the update thread
         self._subject_ids: dict[str, int] = {}
         self._preset_ids: dict[str, int] = {}
         self.ticks = 0  # update-thread iterations (tests and the bench read it)
@@ -599,6 +600,10 @@ class Dashboard:
             self._rec_status.content = status
 
     def _refresh_subjects(self, select: int | None = None) -> None:
+        with self._session_lock:
+            self._refresh_subjects_locked(select)
+
+    def _refresh_subjects_locked(self, select: int | None) -> None:
         subjects = self.clinic.store.list_subjects()
         self._subject_ids = {f"{s.name} (#{s.id})": s.id for s in subjects}
         options = (NO_SUBJECT, *self._subject_ids)
@@ -615,6 +620,10 @@ class Dashboard:
             self._summary.content = summary_markdown(done[0].id, done[0].summary)
 
     def _refresh_presets(self, select: int | None = None) -> None:
+        with self._session_lock:
+            self._refresh_presets_locked(select)
+
+    def _refresh_presets_locked(self, select: int | None) -> None:
         sid = self._subject_ids.get(self._subject.value)
         presets = [] if sid is None else self.clinic.store.list_presets(sid)
         self._preset_ids = {f"{p.name} (#{p.id})": p.id for p in presets}
@@ -628,8 +637,8 @@ class Dashboard:
 
 
 def _frame_the_legs(client: viser.ClientHandle) -> None:
-    """Start every browser with the camera in front of and beside the legs."""
-    client.camera.position = (1.9, -2.3, 0.3)
+    """Start every browser with the camera beside the legs (flexion swings across the view)."""
+    client.camera.position = (0.9, -2.4, 0.0)
     client.camera.look_at = (0.0, 0.0, -0.5)
     client.camera.up_direction = (0.0, 0.0, 1.0)
 

@@ -342,3 +342,21 @@ def test_token_guards_state_changes(sim_loop, store) -> None:
             ws.receive_json()
         with c.websocket_connect(f"/api/stream?token={token}") as ws:
             assert "frames" in ws.receive_json()
+
+
+def test_serve_refuses_an_open_bind_without_a_token(tmp_path: Path, monkeypatch, capsys) -> None:
+    from app.cli import main
+    from app.security import is_loopback, resolve_token
+
+    monkeypatch.delenv("EXOASSIST_TOKEN", raising=False)
+    rc = main(["serve", "--host", "0.0.0.0", "--no-gui", "--data-dir", str(tmp_path / "d")])
+    assert rc == 2
+    assert "needs a token" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()  # refused before anything started
+    assert is_loopback("127.0.0.1") and is_loopback("::1") and is_loopback("localhost")
+    assert not is_loopback("0.0.0.0") and not is_loopback("192.168.1.20")
+    assert resolve_token("127.0.0.1", None) is None
+    with pytest.raises(ValueError, match="16"):
+        resolve_token("0.0.0.0", "short")
+    monkeypatch.setenv("EXOASSIST_TOKEN", "x" * 20)
+    assert resolve_token("0.0.0.0", None) == "x" * 20
