@@ -44,8 +44,9 @@ from controller.recording import RecordingWriter, columns, leg_signals
 from controller.safety import SafetySupervisor
 from controller.telemetry import EXTRA_SIGNALS, TelemetryRing
 
-STATS_WINDOW = 65536  # cycles of period error kept for the percentiles (~65 s at 1 kHz)
+HIST_MAX_US = 20_000  # period error / cycle cost histograms: 1 µs bins up to 20 ms
 APPLY_TIMEOUT_S = 2.0  # how long update_params() waits for the loop to take a change
+SWITCH_INTERVAL_S = float(os.environ.get("EXOASSIST_SWITCH_INTERVAL", "0.0001"))
 
 
 class DriveNetworkLike(Protocol):
@@ -81,50 +82,60 @@ def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
-class LoopStats:
-    """Period error and lateness of a paced loop (all in ns internally)."""
+class _Histogram:
+    """Counts in 1 µs bins up to HIST_MAX_US (one overflow bin): percentiles over the
+    whole run in O(bins), and adding a sample costs one index."""
 
-    def __init__(self, window: int = STATS_WINDOW) -> None:
-        self._err = np.zeros(window)  # |period error|, µs
-        self._cost = np.zeros(window)  # cycle computation time, µs
-        self._n = 0
+    def __init__(self) -> None:
+        self.counts = np.zeros(HIST_MAX_US + 1, dtype=np.int64)
+        self.n = 0
+        self.max = 0.0
+
+    def add(self, us: float) -> None:
+        k = int(us)
+        self.counts[k if k < HIST_MAX_US else HIST_MAX_US] += 1
+        self.n += 1
+        if us > self.max:
+            self.max = us
+
+    def summary(self) -> dict[str, float]:
+        if self.n == 0:
+            return {"p50": 0.0, "p99": 0.0, "max": 0.0}
+        cum = np.cumsum(self.counts)
+        # the upper edge of the bin holding the q-quantile: never optimistic
+        p50, p99 = (float(np.searchsorted(cum, q * self.n) + 1) for q in (0.5, 0.99))
+        return {"p50": min(p50, self.max), "p99": min(p99, self.max), "max": self.max}
+
+
+class LoopStats:
+    """|Period error|, lateness and cycle cost of a paced loop, over the whole run."""
+
+    def __init__(self) -> None:
+        self._err = _Histogram()
+        self._cost = _Histogram()
         self.paced = 0  # cycles with a measured period
         self.late_cycles = 0
-        self.max_err_us = 0.0
         self.max_late_us = 0.0
         self._cache: tuple[int, dict[str, float], dict[str, float]] | None = None
 
     def add(self, period_err_us: float, late_us: float, cost_us: float, late: bool) -> None:
-        i = self._n % len(self._err)
-        a = abs(period_err_us)
-        self._err[i] = a
-        self._cost[i] = cost_us
-        self._n += 1
+        self._err.add(abs(period_err_us))
+        self._cost.add(cost_us)
         self.paced += 1
-        if a > self.max_err_us:
-            self.max_err_us = a
         if late_us > self.max_late_us:
             self.max_late_us = late_us
         if late:
             self.late_cycles += 1
 
     def percentiles(self) -> tuple[dict[str, float], dict[str, float]]:
-        """({p50, p99, max} of |period error|, same of the cycle cost), µs; cached so
-        that 30 Hz snapshots do not sort 65k numbers each time."""
-        n = min(self._n, len(self._err))
-        if self._cache is not None and self._n - self._cache[0] < 200:
-            return self._cache[1], self._cache[2]
-        if n == 0:
-            zero = {"p50": 0.0, "p99": 0.0, "max": 0.0}
-            return zero, dict(zero)
-        e = self._err[:n]
-        c = self._cost[:n]
-        p_e = np.percentile(e, [50, 99])
-        p_c = np.percentile(c, [50, 99])
-        err = {"p50": float(p_e[0]), "p99": float(p_e[1]), "max": float(self.max_err_us)}
-        cost = {"p50": float(p_c[0]), "p99": float(p_c[1]), "max": float(c.max())}
-        self._cache = (self._n, err, cost)
-        return err, cost
+        """({p50, p99, max} of |period error|, same of the cycle cost), µs; cached for
+        100 cycles so that many snapshots a second stay cheap."""
+        c = self._cache
+        if c is not None and self.paced - c[0] < 100:
+            return dict(c[1]), dict(c[2])
+        err, cost = self._err.summary(), self._cost.summary()
+        self._cache = (self.paced, err, cost)
+        return dict(err), dict(cost)
 
 
 class ControlLoop:
@@ -293,7 +304,7 @@ class ControlLoop:
         self.bring_up()
         # A woken control thread waits for the GIL up to the switch interval (5 ms by
         # default) while another thread computes: shorten it for the whole process.
-        sys.setswitchinterval(min(sys.getswitchinterval(), 0.0005))
+        sys.setswitchinterval(min(sys.getswitchinterval(), SWITCH_INTERVAL_S))
         self._stop.clear()
         self._active = True
         self._stopped = False
