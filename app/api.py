@@ -85,10 +85,27 @@ class Clinic:
     # ---- lifecycle -------------------------------------------------------------------
 
     def start(self) -> None:
-        """Start copying the controller's change log into the database (every 0.2 s)."""
+        """Start copying the controller's change log into the database (every 0.2 s),
+        and finish the trials a kill cut short (summary, MCAP, figure) in the background."""
         if self._pump is None:
             self._pump = threading.Thread(target=self._pump_loop, name="audit", daemon=True)
             self._pump.start()
+            worker = threading.Thread(target=self._recover, name="recover", daemon=True)
+            self._workers.append(worker)
+            worker.start()
+
+    def _recover(self) -> None:
+        for trial in self.store.list_trials():
+            if trial.status != "interrupted" or trial.summary is not None or not trial.files.csv:
+                continue
+            csv_path = Path(trial.files.csv)
+            try:
+                summary = summarize_file(csv_path, _sidecar(csv_path))
+            except (OSError, ValueError) as exc:
+                log.warning("summary of interrupted recording %s: %s", trial.id, exc)
+                continue
+            self.store.set_trial_summary(trial.id, summary)
+            self._export(trial.id, csv_path)
 
     def close(self) -> None:
         self._stop.set()

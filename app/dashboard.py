@@ -126,6 +126,7 @@ class Dashboard:
         self._subject_ids: dict[str, int] = {}
         self._preset_ids: dict[str, int] = {}
         self.ticks = 0  # update-thread iterations (tests and the bench read it)
+        self.busy_s = 0.0  # wall time spent in those iterations
 
     # ---- lifecycle -------------------------------------------------------------------
 
@@ -467,10 +468,12 @@ class Dashboard:
         period = 1.0 / UPDATE_HZ
         next_t = time.monotonic()
         while not self._stop.is_set():
+            start = time.perf_counter()
             try:
                 self._tick()
             except Exception:
                 log.exception("dashboard update")
+            self.busy_s += time.perf_counter() - start
             self.ticks += 1
             next_t += period
             delay = next_t - time.monotonic()

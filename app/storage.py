@@ -308,6 +308,16 @@ class Store:
                 raise NotFound(f"recording {trial_id} not found")
         return self.get_trial(trial_id)
 
+    def set_trial_summary(self, trial_id: int, summary: Summary) -> Recording:
+        """The summary of a trial that has none yet (one cut short by a kill)."""
+        with self._tx() as db:
+            cur = db.execute(
+                "UPDATE trials SET summary=? WHERE id=?", (summary.model_dump_json(), trial_id)
+            )
+            if cur.rowcount == 0:
+                raise NotFound(f"recording {trial_id} not found")
+        return self.get_trial(trial_id)
+
     def delete_trial_row(self, trial_id: int) -> None:
         """Undo create_trial when the recorder refused to start (nothing was written)."""
         with self._tx() as db:

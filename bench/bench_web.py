@@ -269,7 +269,11 @@ def main() -> int:
             f"{rate_hz:.1f} msg/s each): p50 {np.percentile(lat, 50):.1f} ms, "
             f"p99 {np.percentile(lat, 99):.1f} ms, max {lat.max():.1f} ms"
         )
-    print(f"bench_web: dashboard update ticks {dashboard.ticks}; load average {os.getloadavg()}")
+    per_tick = 1000.0 * dashboard.busy_s / max(dashboard.ticks, 1)
+    print(
+        f"bench_web: dashboard {dashboard.ticks} update ticks, {per_tick:.2f} ms wall each "
+        f"(idle ticks included); load average {os.getloadavg()} at the end"
+    )
     return 0
 
 

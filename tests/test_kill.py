@@ -94,6 +94,9 @@ def test_sigkill_while_saving_presets_and_recording(serve, tmp_path: Path) -> No
         assert {p["name"] for p in earlier} <= names
         got = c.get(f"/api/recordings/{rec['id']}").json()
         assert got["status"] == "interrupted"
+        # the restarted server summarises what the kill cut short
+        got = wait_for(lambda: c.get(f"/api/recordings/{rec['id']}").json()["summary"], 30)
+        assert got["duration_s"] == pytest.approx(t[-1] - t[0], abs=0.01)
         csv = c.get(f"/api/recordings/{rec['id']}/data.csv")
         assert csv.status_code == 200 and csv.text.startswith("t,")
 
