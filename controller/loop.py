@@ -163,6 +163,7 @@ class ControlLoop:
         self.joint_names = [j.name for j in self.joints]
         self.law = ControlLaw(params)
         self.legs = {j.side: j.name for j in self.joints if j.role == "hip"}  # side -> joint
+        self._pools = [(n, jl) for n, jl in self.law.joints.items() if jl.pool is not None]
         self.leg_order = [s for s in ("right", "left") if s in self.legs]
         self.safety = SafetySupervisor(
             params.safety, self.joint_names, {j.node_id: j.name for j in self.joints}
@@ -492,6 +493,12 @@ class ControlLoop:
                 # its last good value so that the estimates stay finite
                 q[name] = last_q[name]
                 q_motor[name] = nan
+        # NaN inside an estimator is a fault even though the law recovers from it on its
+        # own (it resets a diverged pool): checked before the step can hide it
+        for name, jl in self._pools:
+            st = jl.pool.state
+            if not math.isfinite(st.omega + sum(st.alpha) + sum(st.phi)):
+                safety.trip(t, "nan", name, f"NaN in the estimator state: {name}")
         outputs = self.law.step(q, q_motor)
         safety.check_outputs(t, outputs)
         tau = {name: out.tau for name, out in outputs.items()}
