@@ -134,7 +134,7 @@ class DriveNetwork:
                 self._io,  # type: ignore[arg-type]
                 d.node,
                 can_params.sdo_timeout_s,
-                self._service,
+                self._service if after_sync is not None else None,  # real drives: wait
                 self._handle_frame,
             )
             for d in self.drives
