@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import math
 import time
@@ -222,3 +223,51 @@ def test_knees_get_transparency_and_an_absent_hip_is_left_out(make_loop) -> None
     assert out.tau_t == 20.0 * (out.q - out.q_motor)
     assert loop._tau_out["knee_right"] == out.tau == out.tau_t
     assert abs(out.q - hw.sim.plant("knee_right").output_angle) < 1e-3
+
+
+def test_can_hardware_path_with_a_tool_on_the_same_virtual_bus() -> None:
+    # hardware.kind = can on python-can's virtual interface: the master opens the bus from
+    # the config, and simulated drives pumped by another thread stand in for the real
+    # ones (SPEC section 4: a tool in the same process shares the virtual bus)
+    import os
+    import threading
+
+    from controller.canopen.sim_drive import SimulatedBus
+    from controller.plant import JointPlant
+
+    channel = f"test-loop-can-{next(_channels)}"
+    params = apply_patch(
+        Params(),
+        {
+            "hardware": {"kind": "can", "can": {"interface": "virtual", "channel": channel}},
+            # this test is about the code path, not the timing of a shared machine
+            "safety": {"stale_cycles": 50, "overrun_streak": 10000},
+        },
+    )
+    plants = {j.name: JointPlant(params.sim, j.gear_ratio) for j in params.hardware.joints}
+    drives = SimulatedBus(params, channel, plants)
+    stop = threading.Event()
+
+    def pump() -> None:
+        with contextlib.suppress(OSError, AttributeError):  # prompt answers if permitted
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(40))
+        while not stop.is_set():
+            drives.pump()
+            time.sleep(0.00002)
+
+    thread = threading.Thread(target=pump, daemon=True)
+    thread.start()
+    loop, hw = build_controller(params, rt_priority=30)
+    try:
+        assert hw.sim is None and hw.bus is not None
+        loop.run_for(1.0, realtime=True)
+        assert loop.mode == "running", loop.safety.reasons()
+        assert all(d.state == cia402.OPERATION_ENABLED for d in drives.drives.values())
+        d = _rows(loop)
+        assert np.all(np.isfinite(d["q_right"])) and len(d["t"]) == 1000
+    finally:
+        loop.close()
+        stop.set()
+        thread.join()
+        drives.close()
+    assert all(d.state != cia402.OPERATION_ENABLED for d in drives.drives.values())
