@@ -23,6 +23,7 @@ periods the schedule is re-anchored instead of bursting to catch up.
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import math
 import os
@@ -311,10 +312,13 @@ class ControlLoop:
         self._stopped = False
         self._thread = threading.Thread(target=self._thread_main, name="control-loop")
         self._thread.daemon = True
+        # an interpreter that exits without stop() must not leave the drives enabled
+        atexit.register(self.stop)
         self._thread.start()
 
     def stop(self, timeout: float = 5.0) -> None:
         """Stop the thread, send zero torque, disable the drives."""
+        atexit.unregister(self.stop)
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout)
