@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import itertools
 import math
+import queue
 import time
 
 import numpy as np
@@ -43,12 +44,25 @@ def _rows(loop, since: int = 0) -> dict[str, np.ndarray]:
     return {c: rows[:, i] for i, c in enumerate(loop.telemetry_ring.columns)}
 
 
+class _StampedQueue(queue.SimpleQueue):
+    """The loop's command queue, noting the cycle count when each command went in."""
+
+    def __init__(self, loop) -> None:
+        self.loop = loop
+        self.stamps: list[int] = []
+
+    def put(self, item, block=True, timeout=None) -> None:
+        self.stamps.append(self.loop.cycles)
+        super().put(item, block, timeout)
+
+
 def test_param_change_is_in_effect_within_one_cycle(make_loop) -> None:
     loop, _ = make_loop()
+    stamped = _StampedQueue(loop)
+    loop._commands = stamped
     loop.start()
     try:
         time.sleep(0.5)
-        requested_at = loop.cycles
         new = loop.update_params({"transparency": {"k_t": 5.0}}, "test")
         assert new.transparency.k_t == 5.0 and loop.params().transparency.k_t == 5.0
         time.sleep(0.1)
@@ -57,7 +71,8 @@ def test_param_change_is_in_effect_within_one_cycle(make_loop) -> None:
     change = next(c for c in loop.changes() if c.key == "transparency.k_t")
     assert (change.old, change.new, change.source) == (20.0, 5.0, "test")
     applied_cycle = round(change.t / loop.dt)
-    assert requested_at <= applied_cycle <= requested_at + 2  # taken at the next cycle top
+    # queued while cycle n ran (or before it started): taken at the top of cycle n + 1
+    assert stamped.stamps[0] <= applied_cycle <= stamped.stamps[0] + 1
     d = _rows(loop)
     k = int(np.searchsorted(d["t"], change.t - 1e-9))
     assert d["t"][k] == pytest.approx(change.t)
