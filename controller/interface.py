@@ -36,10 +36,13 @@ class ControlInterface(Protocol):
     def update_params(self, patch: dict[str, Any], source: str) -> Params:
         """Validate and queue a nested patch; returns the new Params once the loop has
         applied it (within one cycle). Raises controller.config.ConfigError and changes
-        nothing on bad input."""
+        nothing on bad input; TimeoutError if the loop does not take it (stalled)."""
         ...
 
-    def set_assist(self, leg: str, enabled: bool, source: str) -> None: ...
+    def set_assist(self, leg: str, enabled: bool, source: str) -> None:
+        """The same as update_params({"assistance": {leg: enabled}}); ConfigError for an
+        unknown leg."""
+        ...
 
     def reset_oscillators(self, source: str) -> None: ...
 
@@ -48,20 +51,30 @@ class ControlInterface(Protocol):
         ...
 
     def enable(self, source: str) -> None:
-        """Clear faults/e-stop and (re-)enable the drives."""
+        """Clear faults/e-stop and (re-)enable the drives (fault reset). Raises (and the
+        faults stay) if a drive cannot be reset. Assistance stays off until set again."""
         ...
 
     def snapshot(self) -> dict[str, Any]:
-        """The GET /api/state body: t, mode, faults, legs (column names), loop."""
+        """The GET /api/state body: t, mode, faults (the latched reasons), legs (the
+        recording's column names without the leg suffix, assist a bool, plus
+        `interaction`: the simulated cuff torque), loop (rate_hz, cycles, late_cycles,
+        period_error_us {p50, p99, max}, ...), recording (path or None)."""
         ...
 
     def telemetry(self, since: int) -> tuple[list[dict[str, Any]], int]:
-        """Frames newer than sequence number `since` from the ring buffer, and the
-        sequence number to pass next time."""
+        """Frames newer than sequence number `since` from the ring buffer (at most the
+        newest 2048; each a dict of the recording's columns, the extra signals and
+        "seq"), and the sequence number to pass next time."""
         ...
 
     def changes(self) -> list[ParamChange]: ...
 
-    def start_recording(self, path: Path, meta: dict[str, Any]) -> None: ...
+    def start_recording(self, path: Path, meta: dict[str, Any]) -> None:
+        """Record every cycle to `path` (CSV) + sidecar; `meta` goes into the sidecar
+        (subject, notes, source, ...). A recording in progress is closed first."""
+        ...
 
-    def stop_recording(self) -> Path | None: ...
+    def stop_recording(self) -> Path | None:
+        """Close the recording; its path, or None if none was running."""
+        ...
