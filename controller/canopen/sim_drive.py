@@ -73,7 +73,7 @@ class _Tpdo:
     n: int
     cob_id: int
     every: int  # transmission type 1..240: every n-th SYNC
-    fmt: str
+    fmt: struct.Struct
     entries: list[Entry]
 
 
@@ -123,7 +123,8 @@ class SimulatedDrive:
         self._rpdo_latched: dict[int, bytes] = {}
         self._sync_count = 0
         self._next_heartbeat = math.inf
-        self._consumer_armed: dict[int, float] = {}  # producer node -> last heartbeat t
+        # producer node -> (time of its last heartbeat, 0x1016 timeout), once heard
+        self._consumer_armed: dict[int, tuple[float, float]] = {}
         self.sdo_server = SdoServer(self.od, self._write)
         e = self.od.entries
         # hot objects, touched on every SYNC
@@ -132,6 +133,8 @@ class SimulatedDrive:
         self._sensor_1, self._sensor_2 = e[(0x60E4, 1)], e[(0x60E4, 2)]
         self._rated_torque = e[(0x6076, 0)]  # µNm: the drive scales by its own value
         self._pdo_cache: tuple[list[_Tpdo], dict[int, _Rpdo]] | None = None
+        self._update_period()
+        self._update_scales()
         self._update_inputs()
         self._send(od.heartbeat_cob_id(self.node), bytes([NmtState.BOOT_UP]))
         self.on_cob_ids_changed()
@@ -140,10 +143,10 @@ class SimulatedDrive:
         if not self.bus_off:
             self._send_raw(cob_id, data)
 
-    @property
-    def period(self) -> float:
+    def _update_period(self) -> None:
+        """The SYNC period the drive expects: 0x60C2:01 x 10^0x60C2:02 s (or the default)."""
         value = self.od[(0x60C2, 1)]
-        return value * 10.0 ** self.od[(0x60C2, 2)] if value else self.default_period
+        self.period = value * 10.0 ** self.od[(0x60C2, 2)] if value else self.default_period
 
     # --- fault injection (public API) ------------------------------------------------
     def drop_tpdos(self, cycles: int = 1, pdo: int | None = None) -> None:
@@ -268,8 +271,11 @@ class SimulatedDrive:
             self._apply_controlword(int(rpdo.controlword.value))
 
     def on_heartbeat(self, producer: int, data: bytes) -> None:
-        if not self.bus_off and len(data) == 1 and self._consumer_time(producer) is not None:
-            self._consumer_armed[producer] = self.t
+        if self.bus_off or len(data) != 1:
+            return
+        timeout = self._consumer_time(producer)
+        if timeout is not None:
+            self._consumer_armed[producer] = (self.t, timeout)
 
     def _consumer_time(self, producer: int) -> float | None:
         for sub in (1, 2):
@@ -290,9 +296,7 @@ class SimulatedDrive:
             self._rpdo_latched.clear()
         torque = 0.0
         if self.state in cia402.TORQUE_STATES and self._mode_display.value == od.MODE_CST:
-            permille = int(self._target_torque.value)
-            rated = int(self._rated_torque.value) * od.RATED_TORQUE_UNIT
-            torque = self.joint.motor_sign * permille * rated / 1000.0
+            torque = self._target_torque.value * self._nm_per_permille
         self.plant.step(torque, dt)
         self._update_inputs()
         if sync and operational:
@@ -303,6 +307,12 @@ class SimulatedDrive:
             self._update_statusword()
         self._produce_heartbeat()
         self._check_consumer()
+
+    def _update_scales(self) -> None:
+        """Per-mille <-> Nm of the drive's own 0x6076 (µNm), in the joint direction."""
+        rated = self._rated_torque.value * od.RATED_TORQUE_UNIT
+        self._nm_per_permille = self.joint.motor_sign * rated / 1000.0
+        self._permille_per_nm = 1.0 / self._nm_per_permille if rated > 0 else 0.0
 
     def _update_inputs(self) -> None:
         j, p = self.joint, self.plant
@@ -321,8 +331,7 @@ class SimulatedDrive:
                     self._glitch[sensor] = (counts, cycles - 1)
         self._sensor_1.value = max(-(2**31), min(2**31 - 1, motor))
         self._sensor_2.value = output
-        rated = int(self._rated_torque.value) * od.RATED_TORQUE_UNIT
-        tq = round(j.motor_sign * p.torque_actual / rated * 1000.0) if rated > 0 else 0
+        tq = round(p.torque_actual * self._permille_per_nm)
         self._torque_actual.value = max(-32768, min(32767, tq))
 
     def _send_tpdos(self) -> None:
@@ -333,7 +342,7 @@ class SimulatedDrive:
             if drop.get(tpdo.n, 0) > 0:
                 drop[tpdo.n] -= 1
                 continue
-            self._send(tpdo.cob_id, struct.pack(tpdo.fmt, *[e.value for e in tpdo.entries]))
+            self._send(tpdo.cob_id, tpdo.fmt.pack(*[e.value for e in tpdo.entries]))
 
     def _pdos(self) -> tuple[list[_Tpdo], dict[int, _Rpdo]]:
         """The valid PDOs as configured, recomputed after any PDO parameter write."""
@@ -345,7 +354,7 @@ class SimulatedDrive:
                 ttype = self.od[(od.TPDO_COMMUNICATION + n - 1, 2)]
                 if not cob & od.PDO_COB_ID_INVALID and 1 <= ttype <= 240:
                     objs = [e[(i, s)] for i, s, _ in self._mapping(od.TPDO_MAPPING, n)]
-                    tpdos.append(_Tpdo(n, cob & 0x7FF, ttype, _format(objs), objs))
+                    tpdos.append(_Tpdo(n, cob & 0x7FF, ttype, struct.Struct(_format(objs)), objs))
                 cob = self.od[(od.RPDO_COMMUNICATION + n - 1, 1)]
                 if not cob & od.PDO_COB_ID_INVALID:
                     keys = [(i, s) for i, s, _ in self._mapping(od.RPDO_MAPPING, n)]
@@ -358,23 +367,16 @@ class SimulatedDrive:
         return self._pdo_cache
 
     def _produce_heartbeat(self) -> None:
-        period_ms = self.od[(0x1017, 0)]
-        if not period_ms:
-            self._next_heartbeat = math.inf
-            return
-        if self._next_heartbeat == math.inf:
-            self._next_heartbeat = self.t + period_ms / 1000.0
-        if self.t + 1e-9 >= self._next_heartbeat:
-            self._next_heartbeat += period_ms / 1000.0
+        if self.t + 1e-9 >= self._next_heartbeat:  # inf while 0x1017 is 0
+            self._next_heartbeat += self.od[(0x1017, 0)] / 1000.0
             if not self.heartbeat_stopped:
                 self._send(od.heartbeat_cob_id(self.node), bytes([self.nmt_state]))
 
     def _check_consumer(self) -> None:
-        for producer, last in list(self._consumer_armed.items()):
-            timeout = self._consumer_time(producer)
-            if timeout is None:
-                del self._consumer_armed[producer]
-            elif self.t - last > timeout + 1e-9:
+        if not self._consumer_armed:
+            return
+        for producer, (last, timeout) in list(self._consumer_armed.items()):
+            if self.t - last > timeout + 1e-9:
                 del self._consumer_armed[producer]  # re-armed by the next heartbeat
                 self._enter_fault(EMCY_HEARTBEAT)
 
@@ -430,8 +432,12 @@ class SimulatedDrive:
                 self.od[(0x1003, i)] = 0
         elif index == 0x1016:
             self._consumer_armed.clear()  # re-armed by the next heartbeat
+        elif index == 0x60C2:
+            self._update_period()
+        elif (index, sub) == (0x6076, 0):
+            self._update_scales()
         elif (index, sub) == (0x1017, 0):
-            self._next_heartbeat = math.inf
+            self._next_heartbeat = self.t + value / 1000.0 if value else math.inf
         elif index in range(od.RPDO_COMMUNICATION, od.RPDO_COMMUNICATION + od.PDO_COUNT):
             self.on_cob_ids_changed()
 
