@@ -36,7 +36,7 @@ from controller.config import LEGS, ConfigError, Params
 log = logging.getLogger("exoassist.dashboard")
 
 SOURCE = "gui"
-UPDATE_HZ = 25.0
+UPDATE_HZ = 20.0  # plots and controls; the 3D legs every other tick
 WINDOW_S = 6.0  # seconds of history in the plots
 PLOT_HZ = 50.0  # plot samples per second (decimated from the control rate)
 LEG_COLOR = {"right": (214, 69, 65), "left": (47, 110, 186)}
@@ -501,7 +501,8 @@ class Dashboard:
             self._mirror_params(params)
             if rows:
                 self._update_plots(params)
-                self._update_scene(frames[-1])
+                if self.ticks % 2 == 0:  # 10 Hz is smooth enough and spares the renderers
+                    self._update_scene(frames[-1])
             self._update_recording()
         if self._session_dirty.is_set():
             self._session_dirty.clear()

@@ -9,8 +9,9 @@ drives (CAN `virtual` bus), then the API (uvicorn) and the viser dashboard. Phas
                 clients (both in helper processes, as browsers would be)
 
 Per phase: p99 and max of |period error|, the share of cycles more than 0.5 ms late
-(SPEC 8: p99 <= 200 us, late <= 0.1 %), the CPU share of the web side's threads and of
-the control thread (percent of one core), and for the stream clients the telemetry
+(SPEC 8: p99 <= 200 us, late <= 0.1 %), the CPU share of the web side's threads, of
+the control thread and of the client processes (Chromium with its renderers, the stream
+clients), in percent of one core, and for the stream clients the telemetry
 latency from the control cycle that produced the newest frame to its arrival at the
 client (cycle time stamped in the loop, arrival in the client, same clock).
 
@@ -121,13 +122,40 @@ class CycleClock:
         return float(self.wall[seq % self.capacity])
 
 
-def measure(loop, seconds: float, web_tids: set[int] | None, control_tid: int) -> dict:
+def tree_cpu_s(root_pid: int) -> float:
+    """CPU seconds of a process and all its descendants (the browsers' processes)."""
+    parent: dict[int, int] = {}
+    cpu: dict[int, float] = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            fields = Path(f"/proc/{entry}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        pid = int(entry)
+        parent[pid] = int(fields[1])
+        cpu[pid] = (int(fields[11]) + int(fields[12])) / TICKS
+    total = 0.0
+    for pid in cpu:
+        p = pid
+        while p > 1 and p != root_pid:
+            p = parent.get(p, 0)
+        if p == root_pid:
+            total += cpu[pid]
+    return total
+
+
+def measure(
+    loop, seconds: float, web_tids: set[int] | None, control_tid: int, helpers: tuple = ()
+) -> dict:
     ring = loop.telemetry_ring
     col = ring.index["period_error_us"]
     errs: list[np.ndarray] = []
     _, seq, _ = ring.since(1 << 62)
     late0, cyc0 = loop.stats.late_cycles, loop.cycles
     cpu0 = all_threads_cpu()
+    helpers0 = sum(tree_cpu_s(pid) for pid in helpers)
     t0 = time.monotonic()
     while time.monotonic() - t0 < seconds:
         time.sleep(0.25)
@@ -135,6 +163,9 @@ def measure(loop, seconds: float, web_tids: set[int] | None, control_tid: int) -
         errs.append(rows[:, col])
     wall = time.monotonic() - t0
     cpu1 = all_threads_cpu()
+    helpers_pct = (
+        100.0 * (sum(tree_cpu_s(pid) for pid in helpers) - helpers0) / (time.monotonic() - t0)
+    )
     late, cycles = loop.stats.late_cycles - late0, loop.cycles - cyc0
     e = np.abs(np.concatenate(errs))
     e = e[np.isfinite(e)]
@@ -153,6 +184,7 @@ def measure(loop, seconds: float, web_tids: set[int] | None, control_tid: int) -
         "web_cpu_pct": share(web) if web_tids is not None else 0.0,
         "control_cpu_pct": share({control_tid}),
         "process_cpu_pct": share(set(cpu1)),
+        "clients_cpu_pct": helpers_pct,
     }
 
 
@@ -231,7 +263,8 @@ def main() -> int:
     time.sleep(2.0)
     web_tids = set(all_threads_cpu()) - controller_tids
     label = f"{args.clients} clients"
-    results[label] = measure(loop, args.seconds, web_tids, control_tid)
+    helpers = (browsers.pid, streams.pid)
+    results[label] = measure(loop, args.seconds, web_tids, control_tid, helpers)
     samples = json.loads(streams.stdout.readline())
     streams.wait()
     browsers.terminate()
@@ -251,14 +284,19 @@ def main() -> int:
     tmp.cleanup()
 
     print(f"bench_web: control rate {args.rate:.0f} Hz, {args.seconds:.0f} s per phase")
-    print(f"{'phase':<12} {'cycles':>7} {'p50|err|':>9} {'p99|err|':>9} {'max|err|':>9} "
-          f"{'late>0.5ms':>11} {'web CPU':>8} {'ctrl CPU':>9} {'bar':>5}")  # fmt: skip
+    head = ("phase", "cycles", "p50|err|", "p99|err|", "max|err|", "late>0.5ms", "web CPU",
+            "ctrl CPU", "clients", "bar")  # fmt: skip
+    widths = (-12, 7, 9, 9, 9, 11, 8, 9, 8, 5)
+    print(
+        " ".join(f"{h:<{-w}}" if w < 0 else f"{h:>{w}}" for h, w in zip(head, widths, strict=True))
+    )
     for name, r in results.items():
         ok = r["p99_us"] <= BAR_P99_US and r["late_share"] <= BAR_LATE_SHARE
         print(
             f"{name:<12} {r['cycles']:>7d} {r['p50_us']:>7.1f}us {r['p99_us']:>7.1f}us "
             f"{r['max_us']:>7.0f}us {100 * r['late_share']:>10.3f}% "
-            f"{r['web_cpu_pct']:>7.1f}% {r['control_cpu_pct']:>8.1f}% {'PASS' if ok else 'FAIL':>5}"
+            f"{r['web_cpu_pct']:>7.1f}% {r['control_cpu_pct']:>8.1f}% "
+            f"{r['clients_cpu_pct']:>7.1f}% {'PASS' if ok else 'FAIL':>5}"
         )
     base = results["loop only"]["p99_us"]
     idle, busy = results["web, idle"]["p99_us"] / base, results[label]["p99_us"] / base
