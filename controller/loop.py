@@ -254,11 +254,27 @@ class ControlLoop:
         return list(self._changes)
 
     def start_recording(self, path: Path, meta: dict[str, Any]) -> None:
-        self._submit("record", (Path(path), dict(meta)), str(meta.get("source", "api")))
+        # The files are opened (and later closed, with their fsyncs) here in the caller's
+        # thread; the loop only swaps the writer in between two cycles.
+        params = self._params
+        body = {"config": params.model_dump(mode="json"), **meta}
+        writer = RecordingWriter(
+            Path(path), self.n_osc, self.leg_order, body, background=True, flush_interval=0.5
+        )
+        try:
+            old = self._submit("record", (writer, params), str(meta.get("source", "api"))).arg
+        except BaseException:
+            writer.abort()
+            raise
+        if old is not None:
+            old.close()
 
     def stop_recording(self) -> Path | None:
-        cmd = self._submit("unrecord", None, "api")
-        return cmd.arg
+        rec = self._submit("unrecord", None, "api").arg
+        if rec is None:
+            return None
+        rec.close()
+        return rec.path
 
     # ------------------------------------------------------------------ state
     @property
@@ -585,9 +601,14 @@ class ControlLoop:
                 self._log("enable", was, "running", cmd.source)
                 blocked = True
             elif cmd.kind == "record":
-                self._open_recording(*cmd.arg)
+                writer, params = cmd.arg
+                if params is not self._params:  # changed while the files were opened
+                    writer.meta["config"] = self._params.model_dump(mode="json")
+                cmd.arg = self._detach_recorder()
+                self._recorder = writer
+                self._recording_path = writer.path
             elif cmd.kind == "unrecord":
-                cmd.arg = self._close_recording()
+                cmd.arg = self._detach_recorder()
         except BaseException as exc:
             cmd.error = exc
         finally:
@@ -625,21 +646,17 @@ class ControlLoop:
         self._faults_logged = len(self.safety.history)
 
     # ---- recording ----
-    def _open_recording(self, path: Path, meta: dict[str, Any]) -> None:
-        self._close_recording()
-        body = {"config": self._params.model_dump(mode="json"), **meta}
-        self._recorder = RecordingWriter(
-            path, self.n_osc, self.leg_order, body, background=True, flush_interval=0.5
-        )
-        self._recording_path = path
-
-    def _close_recording(self) -> Path | None:
-        rec, path = self._recorder, self._recording_path
+    def _detach_recorder(self) -> RecordingWriter | None:
+        """Stop writing rows; the caller closes what it gets back."""
+        rec = self._recorder
         self._recorder = None
         self._recording_path = None
+        return rec
+
+    def _close_recording(self) -> None:
+        rec = self._detach_recorder()
         if rec is not None:
             rec.close()
-        return path
 
     def _shutdown(self) -> None:
         """Zero torque out, drives disabled, recording closed; safe to call twice."""
