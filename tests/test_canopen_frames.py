@@ -323,3 +323,10 @@ def test_trace_file_with_python_can_writers(params, tmp_path, suffix) -> None:
     assert (0x201, False, struct.pack("<Hh", 0x000F, 200)) in logged
     assert sum(1 for cob, rx, _ in logged if cob == 0x080 and not rx) >= 5
     assert sum(1 for cob, rx, _ in logged if cob == 0x181 and rx) >= 5
+
+
+def test_bring_up_on_a_closed_bus_is_a_drive_error(rig) -> None:
+    _sim, net, _, _ = rig
+    net.bus.shutdown()
+    with pytest.raises(DriveError, match=r"node 1: hip_right: read device type: .*CAN bus"):
+        net.bring_up()

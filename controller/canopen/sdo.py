@@ -95,6 +95,12 @@ class SdoClient:
         self._tx_id = sdo_tx_cob_id(node)
 
     def _request(self, data: bytes, what: str) -> bytes:
+        try:
+            return self._exchange(data, what)
+        except can.CanError as exc:
+            raise SdoError(self.node, what, f"CAN bus: {exc}") from exc
+
+    def _exchange(self, data: bytes, what: str) -> bytes:
         # Whatever is queued now cannot answer this request: hand it on or drop it.
         while (old := self.bus.recv(timeout=0.0)) is not None:
             if old.arbitration_id != self._tx_id and self.on_other_frame is not None:
