@@ -434,3 +434,31 @@ def test_a_dead_host_bus_is_reported_once(rig) -> None:
     sim.advance(0.4)  # the drives notice the silence and disable themselves
     assert plants["hip_right"].torque_actual == 0.0
     assert sim.drive(1).error_code == 0x8130
+
+
+def test_a_rebooted_drive_is_configured_again_by_fault_reset(rig) -> None:
+    sim, net, sniffer, plants = rig
+    net.bring_up()
+    for _ in range(200):
+        net.cycle({"hip_left": 0.05})  # the link moves: the motor counts grow
+    net.events()
+    before = net.cycle({})["hip_left"]
+    rogue = can.Bus(interface="virtual", channel=sim.channel)
+    try:
+        rogue.send(can.Message(arbitration_id=0x000, data=b"\x81\x02", is_extended_id=False))
+    finally:
+        rogue.shutdown()
+    fb = net.cycle({"hip_left": 0.05})
+    assert fb["hip_left"] is None  # pre-operational after the reboot: no PDOs
+    assert any(e.node == 2 and "rebooted" in e.message for e in net.events())
+    assert sim.drive(2).od[(0x1016, 1)] == 0  # its configuration is gone
+    frames(sniffer)
+    net.fault_reset()
+    log = frames(sniffer)
+    assert any(cob == 0x602 for cob, _ in log) and not any(cob == 0x601 for cob, _ in log)
+    after = net.cycle({})["hip_left"]
+    assert after is not None and after.state == cia402.OPERATION_ENABLED
+    assert after.q == pytest.approx(plants["hip_left"].output_angle, abs=1e-3)
+    # the incremental encoder restarted at zero; the new alignment puts q_M back on q
+    assert after.q_motor == pytest.approx(after.q, abs=1e-3)
+    assert abs(after.q - before.q) > 0.01

@@ -383,23 +383,8 @@ class DriveNetwork:
             self._disable_requested = False
             try:
                 for d in self.drives:
-                    self.nmt(NmtCommand.ENTER_PRE_OPERATIONAL, d.node)
-                    configure_drive(
-                        self._sdo[d.node],
-                        d.joint,
-                        self.period,
-                        round(self.heartbeat_period * 1000),
-                        self.host_node_id,
-                        round(self.heartbeat_timeout * 1000),
-                    )
-                    d.controlword = cia402.CW_DISABLE_VOLTAGE
-                for d in self.drives:
-                    self.nmt(NmtCommand.START, d.node)
-                self._align_encoders()
-                for d in self.drives:
-                    if d.last_heartbeat is None:
-                        d.last_heartbeat = self.time  # a drive that never beats is lost too
-                    d.nmt_state = NmtState.OPERATIONAL  # started: any other state is news
+                    d.aligned = False
+                self._configure_and_start(self.drives)
                 faulted = [d for d in self.drives if d.state in _FAULT_STATES]
                 for d in faulted:
                     self._event(d.node, "state", f"{d.joint.name}: in {d.state} at bring-up; "
@@ -412,25 +397,44 @@ class DriveNetwork:
                 self.disable_all()
                 raise
 
-    def _align_encoders(self) -> None:
-        """Zero-torque cycles until every drive answered; then q_M := q (within the play).
+    def _configure_and_start(self, drives: list[_Drive]) -> None:
+        """SDO configuration in pre-operational, NMT start, encoder alignment."""
+        for d in drives:
+            self.nmt(NmtCommand.ENTER_PRE_OPERATIONAL, d.node)
+            configure_drive(
+                self._sdo[d.node],
+                d.joint,
+                self.period,
+                round(self.heartbeat_period * 1000),
+                self.host_node_id,
+                round(self.heartbeat_timeout * 1000),
+            )
+            d.controlword = cia402.CW_DISABLE_VOLTAGE
+        for d in drives:
+            self.nmt(NmtCommand.START, d.node)
+        self._align_encoders(drives)
+        for d in drives:
+            if d.last_heartbeat is None:
+                d.last_heartbeat = self.time  # a drive that never beats is lost too
+            d.nmt_state = NmtState.OPERATIONAL  # started: any other state is news
+
+    def _align_encoders(self, drives: list[_Drive]) -> None:
+        """Zero-torque cycles until each drive answered; then q_M := q (within the play).
 
         The incremental encoder counts from wherever the motor stood at power-up, so the
         first simultaneous sample of both encoders sets the motor offset.
         """
-        for d in self.drives:
-            d.aligned = False
         for _ in range(self._poll_cycles()):
             self._zero_cycle()
-            for d in self.drives:
+            for d in drives:
                 if not d.aligned and d.got1 and d.got2 and d.counts is not None:
                     motor, output = d.counts
                     q = output_counts_to_rad(output, d.joint)
                     d.motor_offset = motor_counts_to_rad(motor, d.joint) - q
                     d.aligned = True
-            if all(d.aligned for d in self.drives):
+            if all(d.aligned for d in drives):
                 return
-        d = next(d for d in self.drives if not d.aligned)
+        d = next(d for d in drives if not d.aligned)
         raise DriveError(d.node, f"{d.joint.name}: no TPDOs after NMT start")
 
     def _zero_cycle(self) -> dict[str, JointFeedback | None]:
@@ -492,12 +496,16 @@ class DriveNetwork:
 
     def fault_reset(self) -> None:
         """Fault reset (rising edge of 0x6040 bit 7) on every drive in Fault, then
-        Operation enabled for all. Raises DriveError if a drive answers and its fault
-        persists; a silent drive is reported as an event and left to the loop's
-        stale-feedback check."""
+        Operation enabled for all; a drive that rebooted is configured again first.
+        Raises DriveError if a drive answers and its fault persists; a silent drive is
+        reported as an event and left to the loop's stale-feedback check."""
         with self._lock:
             self.enabled = False
             self._disable_requested = False
+            rebooted = [d for d in self.drives if not d.aligned]
+            if rebooted:
+                # a drive that rebooted lost its configuration and its encoder zero
+                self._configure_and_start(rebooted)
             faulted = [d for d in self.drives if d.state in _FAULT_STATES]
             for d in faulted:
                 d.controlword = cia402.CW_DISABLE_VOLTAGE  # bit 7 low: the edge follows
