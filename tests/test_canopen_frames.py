@@ -330,3 +330,21 @@ def test_bring_up_on_a_closed_bus_is_a_drive_error(rig) -> None:
     net.bus.shutdown()
     with pytest.raises(DriveError, match=r"node 1: hip_right: read device type: .*CAN bus"):
         net.bring_up()
+
+
+def test_the_simulated_exchange_is_deterministic(params) -> None:
+    def run() -> list[tuple]:
+        with SimulatedBus(params, channel=f"test-{uuid.uuid4()}") as sim:  # JointPlant
+            net = sim.master_network()
+            net.bring_up()
+            out = []
+            for i in range(300):
+                tau = 0.2 * math.sin(i / 20.0)
+                fb = net.cycle({"hip_right": tau, "hip_left": -tau})
+                out.append(tuple((f.q, f.q_motor, f.torque_actual) for f in fb.values()))
+            net.close()
+            return out
+
+    first, second = run(), run()
+    assert first == second
+    assert len({row[0][0] for row in first}) > 10  # and the joints did move
