@@ -6,7 +6,8 @@ synchronously (SDO, NMT, RPDO, heartbeats) and, on SYNC, steps each drive's plan
 period and sends its TPDOs. The master calls it through `DriveNetwork(after_sync=...)`,
 so its code path is the one used with real drives, and a headless run is deterministic.
 
-Fault injection (per drive, between two cycles; each is visible to the master):
+Fault injection (per drive, from any thread; effective at the drive's next SYNC, each
+visible to the master in that cycle's feedback or events):
 
     drive.drop_tpdos(cycles=1, pdo=None)    TPDOs missing -> JointFeedback None / not fresh
     drive.raise_emcy(code=0x2310)           EMCY frame, Fault reaction active -> Fault
@@ -28,6 +29,7 @@ from __future__ import annotations
 import math
 import queue
 import struct
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
@@ -106,6 +108,7 @@ class SimulatedDrive:
         self._drop: dict[int, int] = {1: 0, 2: 0}
         self._glitch: dict[int, tuple[int, int]] = {}
         self._pending_emcy: list[bytes] = []
+        self._injections: deque[Callable[[], None]] = deque()  # thread-safe append/popleft
         self.power_on()
 
     # --- life cycle ----------------------------------------------------------------
@@ -149,45 +152,63 @@ class SimulatedDrive:
         self.period = value * 10.0 ** self.od[(0x60C2, 2)] if value else self.default_period
 
     # --- fault injection (public API) ------------------------------------------------
+    # Each call takes effect at the start of the drive's next period (SYNC or advance),
+    # in the thread that pumps the bus: safe from a test thread while the loop runs.
     def drop_tpdos(self, cycles: int = 1, pdo: int | None = None) -> None:
         """Send no TPDO1 and/or TPDO2 (pdo=None: both) on the next `cycles` SYNCs."""
-        for n in (1, 2) if pdo is None else (pdo,):
-            self._drop[n] = cycles
+        if pdo not in (None, 1, 2):
+            raise ValueError("pdo is 1, 2 or None (both)")
+        self._injections.append(lambda: self._drop.update(dict.fromkeys(
+            (1, 2) if pdo is None else (pdo,), cycles)))  # fmt: skip
 
     def raise_emcy(self, code: int = 0x2310, persistent: bool = False) -> None:
         """An internal error: EMCY `code`, Fault reaction active, then Fault.
 
         persistent=True: the cause stays, so a fault reset does not clear it.
         """
-        self.fault_persists = persistent
-        self._enter_fault(code)
+        if not 0 < code <= 0xFFFF:
+            raise ValueError("an EMCY error code is 0x0001..0xFFFF")
+
+        def fault() -> None:
+            self.fault_persists = persistent
+            self._enter_fault(code)
+
+        self._injections.append(fault)
 
     def clear_persistent_fault(self) -> None:
-        self.fault_persists = False
+        self._injections.append(lambda: setattr(self, "fault_persists", False))
 
     def glitch_encoder(self, sensor: int, counts: int, cycles: int = 1) -> None:
         """Add `counts` to 0x60E4:0<sensor> (1 motor, 2 output) for `cycles` SYNCs."""
         if sensor not in (1, 2):
             raise ValueError("sensor is 1 (motor, 0x60E4:01) or 2 (output, 0x60E4:02)")
-        self._glitch[sensor] = (counts, cycles)
+        self._injections.append(lambda: self._glitch.__setitem__(sensor, (counts, cycles)))
 
     def go_bus_off(self) -> None:
         """The controller leaves the bus: nothing sent or received; the drive faults."""
-        self.bus_off = True
-        self._enter_fault(EMCY_BUS_OFF)  # its EMCY is queued: the bus is gone
+
+        def off() -> None:
+            self.bus_off = True
+            self._enter_fault(EMCY_BUS_OFF)  # its EMCY is queued: the bus is gone
+
+        self._injections.append(off)
 
     def recover_bus(self) -> None:
         """Back on the bus: the queued EMCY goes out; the drive stays in Fault."""
-        self.bus_off = False
-        for data in self._pending_emcy:
-            self._send(od.emcy_cob_id(self.node), data)
-        self._pending_emcy.clear()
+
+        def back() -> None:
+            self.bus_off = False
+            for data in self._pending_emcy:
+                self._send(od.emcy_cob_id(self.node), data)
+            self._pending_emcy.clear()
+
+        self._injections.append(back)
 
     def stop_heartbeat(self) -> None:
-        self.heartbeat_stopped = True
+        self._injections.append(lambda: setattr(self, "heartbeat_stopped", True))
 
     def resume_heartbeat(self) -> None:
-        self.heartbeat_stopped = False
+        self._injections.append(lambda: setattr(self, "heartbeat_stopped", False))
 
     # --- faults ----------------------------------------------------------------------
     def _enter_fault(self, code: int) -> None:
@@ -286,6 +307,8 @@ class SimulatedDrive:
 
     def tick(self, dt: float, sync: bool) -> None:
         """One period of drive time: latched RPDOs, torque, plant, TPDOs, heartbeat."""
+        while self._injections:
+            self._injections.popleft()()
         self.t += dt
         operational = self.nmt_state == NmtState.OPERATIONAL and not self.bus_off
         if sync and operational and self._rpdo_latched:
@@ -540,8 +563,8 @@ class SimulatedBus:
                 cob, data = msg.arbitration_id, bytes(msg.data)
                 if cob == od.SYNC_COB_ID:
                     for d in self.by_node.values():
-                        # a bus-off drive hears no SYNC, but its time passes all the same
-                        d.tick(d.period, sync=not d.bus_off)
+                        # a bus-off drive hears no SYNC (tick() knows), but its time passes
+                        d.tick(d.period, sync=True)
                 elif cob == od.NMT_COB_ID:
                     if len(data) == 2:
                         for d in self.by_node.values():
