@@ -462,3 +462,31 @@ def test_a_rebooted_drive_is_configured_again_by_fault_reset(rig) -> None:
     # the incremental encoder restarted at zero; the new alignment puts q_M back on q
     assert after.q_motor == pytest.approx(after.q, abs=1e-3)
     assert abs(after.q - before.q) > 0.01
+
+
+def test_injection_from_another_thread_while_cycling(rig) -> None:
+    import threading
+
+    sim, net, _, plants = rig
+    net.bring_up()
+    seen: list[str] = []
+    started = threading.Event()
+
+    def loop() -> None:
+        for i in range(3000):
+            fb = net.cycle({"hip_right": 0.05})
+            seen.append(fb["hip_right"].state)
+            if i == 10:
+                started.set()
+
+    worker = threading.Thread(target=loop)
+    worker.start()
+    started.wait(5.0)
+    sim.drive(1).raise_emcy(0x7320)  # position sensor error, from this thread
+    worker.join(30.0)
+    assert not worker.is_alive()
+    assert seen[-1] == cia402.FAULT
+    first_fault = seen.index(cia402.FAULT_REACTION_ACTIVE)
+    assert all(s == cia402.FAULT for s in seen[first_fault + 1 :])  # no flapping back
+    assert plants["hip_right"].torque_actual == 0.0
+    assert [e.code for e in net.events() if e.kind == "emcy"] == [0x7320]
