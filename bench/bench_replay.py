@@ -14,6 +14,7 @@ import argparse
 import cProfile
 import os
 import pstats
+import resource
 import statistics
 import sys
 import tempfile
@@ -42,10 +43,24 @@ def write_input(path: Path, duration: float, rate: float) -> None:
     path.write_bytes(b"t,q_right,q_left\n" + text)
 
 
+def _children_cpu() -> float:
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return ru.ru_utime + ru.ru_stime
+
+
 def timed(fn, *args):
+    """(result, wall s); CPU s of this process in LAST_CPU[0] and of its reaped child
+    processes (the replay worker) in LAST_CPU[1]: both less sensitive to load."""
+    c0, k0 = time.process_time(), _children_cpu()
     t0 = time.perf_counter()
     out = fn(*args)
-    return out, time.perf_counter() - t0
+    wall = time.perf_counter() - t0
+    LAST_CPU[0] = time.process_time() - c0
+    LAST_CPU[1] = _children_cpu() - k0
+    return out, wall
+
+
+LAST_CPU = [0.0, 0.0]
 
 
 def main_bench() -> int:
@@ -63,60 +78,79 @@ def main_bench() -> int:
         out = tmp / "out.csv"
         met = tmp / "out.json"
         argv = ["replay", str(inp_path), "--out", str(out), "--metrics", str(met), "--quiet"]
-        runs = []
-        for _ in range(args.repeat):
-            rc, dt = timed(main, argv)
-            if rc != 0:
-                print(f"replay failed with exit code {rc}")
-                return 1
-            runs.append(dt)
-        best, med = min(runs), statistics.median(runs)
+        results = {}
+        for mode, env in (("two processes", "1"), ("one process", "0")):
+            os.environ["EXOASSIST_REPLAY_WORKERS"] = env
+            runs, cpus, kids = [], [], []
+            for _ in range(args.repeat):
+                rc, dt = timed(main, argv)
+                if rc != 0:
+                    print(f"replay failed with exit code {rc}")
+                    return 1
+                runs.append(dt)
+                cpus.append(LAST_CPU[0])
+                kids.append(LAST_CPU[1])
+            results[mode] = (min(runs), statistics.median(runs), min(cpus), min(kids))
+        os.environ.pop("EXOASSIST_REPLAY_WORKERS", None)
         rows = sum(1 for _ in out.open()) - 1
         print(
             f"exoassist replay, {args.duration:g} s two-leg recording at {args.rate:g} Hz "
-            f"({rows} rows, {out.stat().st_size / 1e6:.1f} MB out): best {best:.3f} s, "
-            f"median {med:.3f} s over {args.repeat} runs; real-time factor "
-            f"{args.duration / best:.0f}x; target < {TARGET_S} s: "
-            f"{'met' if best < TARGET_S else 'MISSED'}"
+            f"({rows} rows, {out.stat().st_size / 1e6:.1f} MB out), {args.repeat} runs each:"
         )
+        for mode, (best, med, cpu, kid) in results.items():
+            print(
+                f"  {mode:<14} best {best:.3f} s  median {med:.3f} s  real-time factor "
+                f"{args.duration / best:.0f}x  (CPU: this process {cpu:.3f} s, "
+                f"worker {kid:.3f} s)"
+            )
+        best = results["two processes"][0]
+        base = results["one process"][0]
+        print(
+            f"  ratio one process / two processes: {base / best:.2f}x; target < {TARGET_S} s: "
+            f"{'met' if best < TARGET_S else 'MISSED'} ({best:.3f} s)"
+        )
+        print("  (the worker is used only for two legs, >= 20000 samples, 2 usable cores;")
+        print("   on an idle 2-core machine the wall time is about max(process, worker) CPU)")
 
         # ---- breakdown with the same functions the command uses
         params = load_params()
-        inp, t_read = timed(read_input, inp_path)
+        inp, _ = timed(read_input, inp_path)
+        t_read = LAST_CPU[0]
         prm = params_for(inp, params)
-        t_law = {}
-        sigs = {}
+        t_law, t_leg, sigs = {}, {}, {}
         for leg in inp.legs:
             law = JointLaw(prm, leg)
             ql, qm = inp.q[leg].tolist(), inp.q_motor[leg].tolist()
             step = law.step
-            t0 = time.perf_counter()
+            c0 = time.process_time()
             outs = [step(a, b) for a, b in zip(ql, qm, strict=True)]
-            t_law[leg] = time.perf_counter() - t0
+            t_law[leg] = time.process_time() - c0
             del outs
             sigs[leg], _ = timed(run_leg, JointLaw(prm, leg), inp.q[leg], inp.q_motor[leg])
-        t_run_leg, t_total_compute = 0.0, 0.0
-        result, t_total_compute = timed(replay, inp, params)
-        t0 = time.perf_counter()
+            t_leg[leg] = LAST_CPU[0]
+        c0 = time.process_time()
         for leg in inp.legs:
             s = sigs[leg]
             leg_metrics(inp.t, s["q"], s["qhat"], s["qpred"], s["w"], s["omega"], 0.1)
-        t_metrics = time.perf_counter() - t0
-        t0 = time.perf_counter()
+        t_metrics = time.process_time() - c0
+        result = replay(inp, params)
+        c0 = time.process_time()
         with RecordingWriter(tmp / "w.csv", prm.oscillator.n, inp.legs, {}, atomic=True) as rec:
             rec.write_block(result.arrays)
-        t_write = time.perf_counter() - t0
-        law_s = sum(t_law.values())
-        t_run_leg = t_total_compute - t_metrics
+        t_write = time.process_time() - c0
         n = len(inp.t)
-        print("breakdown (s):")
-        print(f"  read + check input       {t_read:.3f}")
-        for leg, v in t_law.items():
-            print(f"  JointLaw.step, {leg:<5}     {v:.3f}  ({v / n * 1e6:.2f} us/sample)")
-        print(f"  collect outputs          {t_run_leg - law_s:.3f}  (run_leg minus the steps)")
-        print(f"  metrics                  {t_metrics:.3f}")
-        print(f"  format + write CSV       {t_write:.3f}")
-        print(f"  sum                      {t_read + t_total_compute + t_write:.3f}")
+        print("breakdown (process CPU s), each stage measured separately:")
+        print(f"  read + check input         {t_read:.3f}")
+        for leg in inp.legs:
+            v = t_law[leg]
+            print(f"  JointLaw.step, {leg:<5}       {v:.3f}  ({v / n * 1e6:.2f} us/sample)")
+            print(
+                f"  collect outputs, {leg:<5}     {t_leg[leg] - v:.3f}  (run_leg minus the steps)"
+            )
+        print(f"  metrics                    {t_metrics:.3f}")
+        print(f"  format + write CSV         {t_write:.3f}")
+        total = t_read + sum(t_leg.values()) + t_metrics + t_write
+        print(f"  sum                        {total:.3f}")
         if args.profile:
             prof = cProfile.Profile()
             prof.runcall(main, argv)
