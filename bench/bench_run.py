@@ -36,14 +36,14 @@ from controller.loop import ControlLoop
 from controller.sim import PlantNetwork, build_joints, interaction_by_leg
 
 
-def _run_cli(args: list[str]) -> tuple[dict, float]:
+def _run_cli(args: list[str], allow_fault: bool = False) -> tuple[dict, float]:
     with tempfile.TemporaryDirectory() as d:
         met = Path(d) / "m.json"
         t0 = time.perf_counter()
         with contextlib.redirect_stdout(io.StringIO()):
             rc = main(["run", *args, "--metrics", str(met)])
         wall = time.perf_counter() - t0
-        if rc != 0:
+        if rc != 0 and not (allow_fault and rc == 1 and met.exists()):
             raise SystemExit(f"exoassist run {' '.join(args)} exited {rc}")
         return json.loads(met.read_text()), wall
 
@@ -144,10 +144,14 @@ def main_bench() -> None:
         ("--rt-priority 50", ["--rt-priority", "50"]),
     ):
         m, wall = _run_cli(
-            ["--scenario", "walk", "--duration", str(a.rt_duration), "--realtime", *extra_args]
+            ["--scenario", "walk", "--duration", str(a.rt_duration), "--realtime", *extra_args],
+            allow_fault=True,  # an overrun streak is a fault: report it, do not stop
         )
         lp = m["loop"]
         busy = lp["cycle_cost_us"]["p50"]
+        if m["faults"]:
+            print(f"  {label}: FAULT {m['faults'][0]['reason']} at t = {m['faults'][0]['t']:.3f} s"
+                  " (zero torque from then on; the run went on)")  # fmt: skip
         _print_rt(f"{label:<18}", lp["cycles"], lp["period_error_us"], lp["late_cycles"],
                   f"; scheduling {lp['scheduling']}, cycle cost p50 {busy:.0f} us, "
                   f"p99 {lp['cycle_cost_us']['p99']:.0f} us")  # fmt: skip
