@@ -72,7 +72,10 @@ def configure_drive(
         (od.CONSUMER_HEARTBEAT_TIME_1, (host_node_id << 16) | host_timeout_ms),
     ]
     for obj, v in writes:
-        step(f"write {obj} = 0x{v & 0xFFFFFFFF:X}", lambda obj=obj, v=v: sdo.download(obj, v))  # type: ignore[misc]
+        try:
+            sdo.download(obj, v)
+        except SdoError as exc:
+            raise DriveError(node, f"{name}: write {obj} = 0x{v & 0xFFFFFFFF:X}: {exc}") from exc
     mode = step("read mode display", lambda: sdo.upload_int(od.MODES_OF_OPERATION_DISPLAY))
     if mode != od.MODE_CST:
         raise DriveError(node, f"{name}: 0x6061 mode display is {mode}, expected 10 (CST)")

@@ -9,7 +9,7 @@ so its deep copy is itself. On every other interface it is just a can.Message.
 from __future__ import annotations
 
 import time
-from typing import Any
+from typing import Any, Protocol
 
 import can
 
@@ -24,6 +24,14 @@ class Frame(can.Message):
 def frame(cob_id: int, data: bytes | bytearray = b"") -> Frame:
     """A standard (11-bit) data frame, to be sent once."""
     return Frame(arbitration_id=cob_id, data=data, is_extended_id=False)
+
+
+class FrameBus(Protocol):
+    """What the master needs of a bus: can.BusABC, or TracedBus around one."""
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None: ...
+
+    def recv(self, timeout: float | None = None) -> can.Message | None: ...
 
 
 class TracedBus:

@@ -28,7 +28,7 @@ from controller.canopen import cia402, od
 from controller.canopen.configuration import configure_drive
 from controller.canopen.emcy import EmcyFormatError, parse_emcy
 from controller.canopen.errors import DriveError
-from controller.canopen.frames import TracedBus, frame
+from controller.canopen.frames import FrameBus, TracedBus, frame
 from controller.canopen.nmt import NmtCommand, NmtState, nmt_state_name
 from controller.canopen.sdo import SdoClient, SdoError
 from controller.canopen.units import (
@@ -106,7 +106,7 @@ class DriveNetwork:
         if params.hardware.can.trace:
             self.trace = can.Logger(params.hardware.can.trace)
         # every frame goes through _io: the bus itself, or the bus plus the trace file
-        self._io = bus if self.trace is None else TracedBus(bus, self.trace)
+        self._io: FrameBus = bus if self.trace is None else TracedBus(bus, self.trace)
         self.params = params
         self.after_sync = after_sync
         self.period = 1.0 / params.control.rate_hz
@@ -131,7 +131,7 @@ class DriveNetwork:
             self._dispatch[od.heartbeat_cob_id(d.node)] = (d, "heartbeat")
         self._sdo = {
             d.node: SdoClient(
-                self._io,  # type: ignore[arg-type]
+                self._io,
                 d.node,
                 can_params.sdo_timeout_s,
                 self._service if after_sync is not None else None,  # real drives: wait

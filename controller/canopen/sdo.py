@@ -13,7 +13,7 @@ from collections.abc import Callable
 
 import can
 
-from controller.canopen.frames import frame
+from controller.canopen.frames import FrameBus, frame
 from controller.canopen.od import DataType, Obj, decode, encode, sdo_rx_cob_id, sdo_tx_cob_id
 
 # Command specifiers (byte 0, bits 5..7)
@@ -80,7 +80,7 @@ class SdoClient:
 
     def __init__(
         self,
-        bus: can.BusABC,
+        bus: FrameBus,
         node: int,
         timeout: float = 0.5,
         service: Callable[[], None] | None = None,
