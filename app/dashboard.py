@@ -367,12 +367,15 @@ class Dashboard:
 
     # ---- callbacks: short, all through Clinic ----------------------------------------
 
-    def _act(self, event: Any, action: Callable[[], Any]) -> None:
-        """Run a GUI action; tell the browser that clicked what went wrong, if anything."""
+    def _act(self, event: Any, action: Callable[[], str | None]) -> None:
+        """Run a GUI action; tell the browser that clicked what it did or what went wrong."""
         try:
-            action()
+            done = action()
         except (ConfigError, NotFound, Conflict, Busy, TimeoutError) as exc:
             self._notify(event, "Not applied", str(exc), "red")
+            return
+        if done:
+            self._notify(event, done, "", "green")
 
     @staticmethod
     def _notify(event: Any, title: str, body: str, color: str) -> None:
@@ -413,7 +416,7 @@ class Dashboard:
             self._notify(event, "Assistance not changed", str(exc), "red")
             box.value = bool(getattr(self.clinic.params().assistance, leg))
 
-    def _add_subject(self) -> None:
+    def _add_subject(self) -> str:
         from app.models import SubjectCreate
 
         name = self._new_subject.value.strip()
@@ -422,8 +425,9 @@ class Dashboard:
         subject = self.clinic.create_subject(SubjectCreate(name=name))
         self._new_subject.value = ""
         self._refresh_subjects(select=subject.id)
+        return f"Subject {subject.name} added"
 
-    def _save_preset(self) -> None:
+    def _save_preset(self) -> str:
         sid = self._subject_ids.get(self._subject.value)
         if sid is None:
             raise ConfigError("choose or add a subject first")
@@ -433,24 +437,27 @@ class Dashboard:
         preset = self.clinic.create_preset(sid, name)
         self._preset_name.value = ""
         self._refresh_presets(select=preset.id)
+        return f"Preset {preset.name} saved"
 
-    def _load_preset(self) -> None:
+    def _load_preset(self) -> str:
         pid = self._preset_ids.get(self._preset.value)
         if pid is None:
             raise ConfigError("choose a preset first")
         self.clinic.apply_preset(pid, source=f"{SOURCE}:preset:{pid}")
+        return f"Preset {self._preset.value} applied"
 
-    def _toggle_recording(self) -> None:
+    def _toggle_recording(self) -> str:
         current = self.clinic.recording
         if current is not None:
             self.clinic.stop_recording(current.id, SOURCE)
-            return
+            return f"Trial {current.id} recorded"
         body = RecordingStart(
             subject_id=self._subject_ids.get(self._subject.value),
             preset_id=self._preset_ids.get(self._preset.value),
             notes=self._rec_notes.value,
         )
-        self.clinic.start_recording(body, SOURCE)
+        trial = self.clinic.start_recording(body, SOURCE)
+        return f"Recording trial {trial.id}"
 
     # ---- the update thread -----------------------------------------------------------
 

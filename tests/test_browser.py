@@ -71,6 +71,13 @@ def _control(page, label: str):
     return page.locator(f"[id='{lab.get_attribute('for')}']")
 
 
+def _text_input(page, label: str):
+    """A viser text field: the input in the same row as its label."""
+    lab = page.locator("label", has_text=label).first
+    lab.wait_for()
+    return lab.locator("xpath=ancestor::div[contains(@class, 'mantine-Flex-root')][1]//input")
+
+
 def test_dashboard_controls_reach_the_controller(browser, server: ServeProcess, api, tmp_path):
     assert server.gui, server.output
     page = _open(browser, server.gui)
@@ -181,4 +188,36 @@ def test_pages_subjects_presets_trials(browser, server: ServeProcess, api):
     href = link.get_attribute("href")
     csv = api.get(href)
     assert csv.status_code == 200 and csv.text.startswith("t,q_right,")
+    page.close()
+
+
+def test_dashboard_subject_preset_recording(browser, server: ServeProcess, api):
+    page = _open(browser, server.gui)
+    _text_input(page, "New subject").fill("Hedy")
+    page.get_by_role("button", name="Add subject").click()
+    hedy = wait_for(lambda: [s for s in api.get("/api/subjects").json() if s["name"] == "Hedy"])[0]
+    page.get_by_text("Subject Hedy added").wait_for()
+
+    _text_input(page, "Preset name").fill("dash-1")
+    page.get_by_role("button", name="Save preset").click()
+    presets = wait_for(lambda: api.get(f"/api/subjects/{hedy['id']}/presets").json())
+    assert [p["name"] for p in presets] == ["dash-1"]
+    assert presets[0]["params"]["assistance"] == api.get("/api/params").json()["assistance"]
+
+    # change K_A through the API, then load the preset back from the dashboard
+    saved_k_a = presets[0]["params"]["assistance"]["k_a"]
+    api.patch("/api/params", json={"assistance": {"k_a": saved_k_a + 1.0}})
+    page.get_by_role("button", name="Load preset").click()
+    wait_for(lambda: api.get("/api/params").json()["assistance"]["k_a"] == saved_k_a)
+    sources = {c["source"] for c in api.get("/api/changes").json()}
+    assert f"gui:preset:{presets[0]['id']}" in sources
+
+    page.get_by_role("button", name="Start recording").click()
+    rec = wait_for(lambda: [t for t in api.get("/api/recordings").json() if t["status"] ==
+                            "recording"])[0]  # fmt: skip
+    assert rec["subject_id"] == hedy["id"] and rec["preset_id"] == presets[0]["id"]
+    page.wait_for_timeout(2000)
+    page.get_by_role("button", name="Stop recording").click()
+    wait_for(lambda: api.get(f"/api/recordings/{rec['id']}").json()["status"] == "done")
+    page.get_by_text(f"Session summary, trial {rec['id']}").wait_for()
     page.close()
