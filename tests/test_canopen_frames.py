@@ -284,7 +284,9 @@ def test_bring_up_errors_name_the_node(params) -> None:
         p,
         after_sync=sim.pump,
     )
-    with pytest.raises(DriveError, match=r"node 5: .*read device type.*no answer"):
+    with pytest.raises(
+        DriveError, match=r"node 5: hip_right: SDO read 0x1000:00 Device type: no answer"
+    ):
         lonely.bring_up()
     sim.close()
 
@@ -338,7 +340,9 @@ def test_trace_file_with_python_can_writers(params, tmp_path, suffix) -> None:
 def test_bring_up_on_a_closed_bus_is_a_drive_error(rig) -> None:
     _sim, net, _, _ = rig
     net.bus.shutdown()
-    with pytest.raises(DriveError, match=r"node 1: hip_right: read device type: .*CAN bus"):
+    with pytest.raises(
+        DriveError, match=r"node 1: hip_right: SDO read 0x1000:00 Device type: CAN bus"
+    ):
         net.bring_up()
 
 

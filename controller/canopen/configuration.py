@@ -7,6 +7,7 @@ directions. Run in NMT pre-operational (the EPOS4 refuses PDO changes otherwise)
 from __future__ import annotations
 
 from collections.abc import Callable
+from functools import partial
 from typing import TypeVar
 
 from controller.canopen import cia402, od
@@ -33,22 +34,22 @@ def configure_drive(
     """Check and configure one drive; DriveError names the step and the reason."""
     node, name = joint.node_id, joint.name
 
-    def step(what: str, fn: Callable[[], T]) -> T:
+    def step(fn: Callable[[], T]) -> T:
         try:
             return fn()
         except SdoError as exc:
-            raise DriveError(node, f"{name}: {what}: {exc}") from exc
+            raise DriveError(node, f"{name}: {exc.detail}") from exc
 
-    device_type = step("read device type", lambda: sdo.upload_int(od.DEVICE_TYPE))
+    device_type = step(lambda: sdo.upload_int(od.DEVICE_TYPE))
     if device_type & 0xFFFF != od.DEVICE_PROFILE_402:
         raise DriveError(node, f"{name}: 0x1000 device type 0x{device_type:08X} is not CiA 402")
-    vendor = step("read vendor id", lambda: sdo.upload_int(od.VENDOR_ID))
+    vendor = step(lambda: sdo.upload_int(od.VENDOR_ID))
     if vendor != od.VENDOR_ID_MAXON:
         raise DriveError(node, f"{name}: 0x1018:01 vendor 0x{vendor:08X} is not maxon (0xFB)")
-    modes = step("read supported modes", lambda: sdo.upload_int(od.SUPPORTED_DRIVE_MODES))
+    modes = step(lambda: sdo.upload_int(od.SUPPORTED_DRIVE_MODES))
     if not modes & od.SUPPORTED_MODE_CST_BIT:
         raise DriveError(node, f"{name}: 0x6502 = 0x{modes:08X}: no cyclic synchronous torque")
-    rated = step("read rated torque", lambda: sdo.upload_int(od.MOTOR_RATED_TORQUE))
+    rated = step(lambda: sdo.upload_int(od.MOTOR_RATED_TORQUE))
     rated_nm = rated * od.RATED_TORQUE_UNIT
     if abs(rated_nm - joint.rated_torque) > RATED_TORQUE_TOLERANCE * joint.rated_torque:
         raise DriveError(
@@ -72,11 +73,8 @@ def configure_drive(
         (od.CONSUMER_HEARTBEAT_TIME_1, (host_node_id << 16) | host_timeout_ms),
     ]
     for obj, v in writes:
-        try:
-            sdo.download(obj, v)
-        except SdoError as exc:
-            raise DriveError(node, f"{name}: write {obj} = 0x{v & 0xFFFFFFFF:X}: {exc}") from exc
-    mode = step("read mode display", lambda: sdo.upload_int(od.MODES_OF_OPERATION_DISPLAY))
+        step(partial(sdo.download, obj, v))
+    mode = step(lambda: sdo.upload_int(od.MODES_OF_OPERATION_DISPLAY))
     if mode != od.MODE_CST:
         raise DriveError(node, f"{name}: 0x6061 mode display is {mode}, expected 10 (CST)")
 

@@ -61,7 +61,8 @@ class SdoError(Exception):
     """An SDO transfer failed; the message names node, object and reason."""
 
     def __init__(self, node: int, obj: str, reason: str, abort_code: int | None = None):
-        super().__init__(f"node {node}: SDO {obj}: {reason}")
+        self.detail = f"SDO {obj}: {reason}"  # without the node, for callers that name it
+        super().__init__(f"node {node}: {self.detail}")
         self.node = node
         self.abort_code = abort_code
 
