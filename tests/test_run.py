@@ -105,3 +105,12 @@ def test_drive_setup_failure_is_a_clear_error(capsys) -> None:
     assert rc == 1
     err = capsys.readouterr().err
     assert "exoassist run: error:" in err and "node 2" in err
+
+
+@pytest.mark.parametrize("scenario", ["speed-change", "stop-go", "pendulum"])
+def test_other_scenarios_run_without_fault(tmp_path, scenario) -> None:
+    met = tmp_path / "m.json"
+    assert main(["run", "--scenario", scenario, "--duration", "5", "--metrics", str(met)]) == 0
+    m = json.loads(met.read_text())
+    assert m["faults"] == [] and m["loop"]["cycles"] == 5000 and m["scenario"] == scenario
+    assert m["interaction_rms"] > 0.0 and m["max_abs_tau"] <= Params().control.torque_limit
