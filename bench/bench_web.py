@@ -193,6 +193,7 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=20.0, help="per phase")
     ap.add_argument("--rate", type=float, default=1000.0)
     ap.add_argument("--clients", type=int, default=3)
+    ap.add_argument("--rt-priority", type=int, default=None, help="SCHED_FIFO for the loop")
     ap.add_argument("--browser-helper", nargs=3, metavar=("URL", "N", "S"), help=argparse.SUPPRESS)
     ap.add_argument("--stream-helper", nargs=3, metavar=("URL", "N", "S"), help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -217,7 +218,9 @@ def main() -> int:
 
     print(f"bench_web: {os.cpu_count()} cores, load average {os.getloadavg()} at start")
     params = apply_patch(Params(), {"control": {"rate_hz": args.rate}})
-    loop, _ = build_controller(params, scenario="walk", duration=60.0, repeat=True)
+    loop, _ = build_controller(
+        params, scenario="walk", duration=60.0, repeat=True, rt_priority=args.rt_priority
+    )
     clock = CycleClock(loop)
     loop.start()
     control_tid = loop._thread.native_id  # the control thread, for its CPU share
@@ -283,7 +286,8 @@ def main() -> int:
     store.close()
     tmp.cleanup()
 
-    print(f"bench_web: control rate {args.rate:.0f} Hz, {args.seconds:.0f} s per phase")
+    rt = getattr(loop, "rt_status", None) or "default scheduler"
+    print(f"bench_web: control rate {args.rate:.0f} Hz, {args.seconds:.0f} s per phase, {rt}")
     head = ("phase", "cycles", "p50|err|", "p99|err|", "max|err|", "late>0.5ms", "web CPU",
             "ctrl CPU", "clients", "bar")  # fmt: skip
     widths = (-12, 7, 9, 9, 9, 11, 8, 9, 8, 5)

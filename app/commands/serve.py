@@ -53,6 +53,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=DEFAULT_SCENARIO,
         help=f"simulated user's gait, repeated (default {DEFAULT_SCENARIO})",
     )
+    parser.add_argument(
+        "--rt-priority",
+        type=int,
+        default=None,
+        metavar="1..99",
+        help="run the control thread SCHED_FIFO at this priority (Linux, root/CAP_SYS_NICE)",
+    )
     parser.add_argument("--log-level", default="warning", help="uvicorn/viser log level")
 
 
@@ -87,8 +94,15 @@ def run(args: argparse.Namespace, params: Params) -> int:
         )
 
     store = Store(_data_dir(args.data_dir))
+    if args.rt_priority is not None and not 1 <= args.rt_priority <= 99:
+        print("exoassist serve: error: --rt-priority must be within 1..99", file=sys.stderr)
+        return 2
     loop, _hardware = build_controller(
-        params, scenario=args.scenario, duration=SCENARIO_PERIOD_S, repeat=True
+        params,
+        scenario=args.scenario,
+        duration=SCENARIO_PERIOD_S,
+        repeat=True,
+        rt_priority=args.rt_priority,
     )
     clinic = Clinic(loop, store)
     dashboard = None
