@@ -323,12 +323,14 @@ def test_trace_file_with_python_can_writers(params, tmp_path, suffix) -> None:
     p = apply_patch(params, {"hardware": {"can": {"trace": str(path)}}})
     plants = {"hip_right": RigidLink(), "hip_left": RigidLink()}
     with (
-        SimulatedBus(p, channel=f"test-{uuid.uuid4()}", plants=plants) as sim,
+        # a channel name ending in a large number: BLF cannot store it as a channel
+        SimulatedBus(p, channel=f"test-{uuid.uuid4()}-123456789", plants=plants) as sim,
         sim.master_network() as net,
     ):
         net.bring_up()
         for _ in range(5):
             net.cycle({"hip_right": 0.1})
+        assert net.trace_error is None  # the writer refused nothing it could not retry
     logged = [(m.arbitration_id, m.is_rx, bytes(m.data)) for m in can.LogReader(str(path))]
     assert (0x601, False, bytes([0x40, 0x00, 0x10, 0x00, 0, 0, 0, 0])) in logged
     assert (0x581, True, bytes([0x43, 0x00, 0x10, 0x00, 0x92, 0x01, 0x02, 0x00])) in logged

@@ -8,6 +8,7 @@ so its deep copy is itself. On every other interface it is just a can.Message.
 
 from __future__ import annotations
 
+import copy
 import time
 from typing import Any, Protocol
 
@@ -36,20 +37,40 @@ class FrameBus(Protocol):
 
 class TracedBus:
     """send/recv through to `bus`; every frame also goes to a python-can writer
-    (can.Logger: .blf, .asc, .log, .csv ...), for debugging on real hardware."""
+    (can.Logger: .blf, .asc, .log, .csv ...), for debugging on real hardware.
+
+    A trace must never break the control path: a frame the writer refuses is written
+    again without its channel (BLF wants a small channel number), and if that fails
+    too, tracing stops and `error` says why.
+    """
 
     def __init__(self, bus: can.BusABC, writer: can.Listener) -> None:
         self.bus = bus
-        self.writer = writer
+        self.writer: can.Listener | None = writer
+        self.error: str | None = None
+
+    def _write(self, msg: can.Message) -> None:
+        if self.writer is None:
+            return
+        try:
+            self.writer.on_message_received(msg)
+        except Exception:
+            try:
+                plain = copy.copy(msg)
+                plain.channel = None
+                self.writer.on_message_received(plain)
+            except Exception as exc:
+                self.error = f"trace stopped: {exc}"
+                self.writer = None
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         msg.is_rx = False
         msg.timestamp = time.time()
-        self.writer.on_message_received(msg)
+        self._write(msg)
         self.bus.send(msg, timeout)
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         msg = self.bus.recv(timeout)
         if msg is not None:
-            self.writer.on_message_received(msg)
+            self._write(msg)
         return msg

@@ -584,6 +584,11 @@ class DriveNetwork:
                     self.trace.stop()
 
     # --- introspection -------------------------------------------------------------
+    @property
+    def trace_error(self) -> str | None:
+        """Why the hardware.can.trace file stopped, if it did."""
+        return self._io.error if isinstance(self._io, TracedBus) else None
+
     def joint_names(self) -> list[str]:
         return [d.joint.name for d in self.drives]
 
