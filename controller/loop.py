@@ -139,6 +139,13 @@ class LoopStats:
         return dict(err), dict(cost)
 
 
+def telemetry_columns(params: Params) -> list[str]:
+    """The telemetry ring's columns for a config: the recording's, then EXTRA_SIGNALS."""
+    sides = {j.side for j in params.hardware.joints if j.present and j.role == "hip"}
+    legs = [s for s in ("right", "left") if s in sides]
+    return [*columns(params.oscillator.n, legs), *EXTRA_SIGNALS]
+
+
 class ControlLoop:
     """The soft real-time control loop with its safety supervisor (ControlInterface)."""
 
@@ -151,6 +158,7 @@ class ControlLoop:
         telemetry_capacity: int = 8192,
         on_close: Callable[[], None] | None = None,
         rt_priority: int | None = None,
+        telemetry_ring: TelemetryRing | None = None,
     ) -> None:
         self._params = params
         self.network = network
@@ -171,8 +179,10 @@ class ControlLoop:
         )
         self.n_osc = params.oscillator.n
         self.leg_cols = leg_signals(self.n_osc)
-        cols = columns(self.n_osc, self.leg_order)
-        self.telemetry_ring = TelemetryRing([*cols, *EXTRA_SIGNALS], telemetry_capacity)
+        cols = telemetry_columns(params)
+        if telemetry_ring is not None and telemetry_ring.columns != cols:
+            raise ValueError("telemetry ring: its columns do not match this configuration")
+        self.telemetry_ring = telemetry_ring or TelemetryRing(cols, telemetry_capacity)
         self.stats = LoopStats()
         self.cycles = 0
         self._tau_out = dict.fromkeys(self.joint_names, 0.0)
@@ -238,11 +248,13 @@ class ControlLoop:
                 d[c] = bool(v) if c == "assist" else v
             d["interaction"] = row[f"interaction_{leg}"] if row else 0.0
             legs[leg] = d
+        return {"t": row["t"] if row else 0.0, "legs": legs, **self.status()}
+
+    def status(self) -> dict[str, Any]:
+        """The snapshot's parts that do not come from the telemetry ring."""
         return {
-            "t": row["t"] if row else 0.0,
             "mode": self.mode,
             "faults": self.safety.reasons(),
-            "legs": legs,
             "loop": self.loop_stats(),
             "recording": str(self._recording_path) if self._recording_path else None,
         }

@@ -4,11 +4,13 @@ One row per control cycle: the recording's columns (controller/recording.py `col
 `t`, `q_right`, ..., `assist_left`), then EXTRA_SIGNALS. Rows are numbered by a sequence
 number that only grows, so a reader asks for "everything after n" and learns how much
 it missed if it fell more than `capacity` rows behind. The writer copies one list of
-floats per cycle under a lock; readers copy out under the same lock.
+floats per cycle under a lock; readers copy out under the same lock. SharedTelemetryRing
+is the same ring in shared memory, for a control loop in its own process.
 """
 
 from __future__ import annotations
 
+import contextlib
 import threading
 from typing import Any
 
@@ -74,3 +76,89 @@ class TelemetryRing:
             frame["seq"] = first + k
             out.append(frame)
         return out, end
+
+
+class SharedTelemetryRing(TelemetryRing):
+    """The same ring in shared memory: one writer process, readers in others.
+
+    No lock crosses the processes: the writer stores the row, then the sequence number
+    (in the segment's header); a reader copies the rows it wants and then re-reads the
+    sequence number, dropping the rows the writer may have overwritten meanwhile
+    (a seqlock). `create()` in the owner, `attach()` in the other process.
+    """
+
+    def __init__(self, columns: list[str], capacity: int, shm: Any, owner: bool) -> None:
+        self.columns = list(columns)
+        self.index = {c: i for i, c in enumerate(self.columns)}
+        self.capacity = capacity
+        self.shm = shm
+        self.owner = owner
+        self._header = np.ndarray((1,), dtype=np.int64, buffer=shm.buf, offset=0)
+        self._buf = np.ndarray(
+            (capacity, len(self.columns)), dtype=np.float64, buffer=shm.buf, offset=8
+        )
+
+    @classmethod
+    def create(cls, columns: list[str], capacity: int = 8192) -> SharedTelemetryRing:
+        from multiprocessing import shared_memory
+
+        if capacity < 2:
+            raise ValueError("telemetry ring: capacity must be at least 2")
+        size = 8 + 8 * capacity * len(columns)
+        ring = cls(columns, capacity, shared_memory.SharedMemory(create=True, size=size), True)
+        ring._header[0] = 0
+        ring._buf[:] = np.nan
+        return ring
+
+    @classmethod
+    def attach(cls, name: str, columns: list[str], capacity: int) -> SharedTelemetryRing:
+        from multiprocessing import shared_memory
+
+        # A child started by multiprocessing shares the owner's resource tracker, where
+        # this registers the name a second time (a set): nothing to undo here, and the
+        # owner's unlink() unregisters it.
+        return cls(columns, capacity, shared_memory.SharedMemory(name=name), False)
+
+    @property
+    def name(self) -> str:
+        return self.shm.name
+
+    @property
+    def seq(self) -> int:
+        return int(self._header[0])
+
+    def write(self, row: list[float]) -> int:
+        seq = int(self._header[0])
+        self._buf[seq % self.capacity] = row
+        self._header[0] = seq + 1
+        return seq + 1
+
+    def latest(self) -> dict[str, float] | None:
+        rows, _, _ = self.since(self.seq - 1)
+        if not len(rows):
+            return None
+        return dict(zip(self.columns, rows[-1].tolist(), strict=True))
+
+    def since(self, seq: int, limit: int | None = None) -> tuple[np.ndarray, int, int]:
+        end = int(self._header[0])
+        start = max(seq, end - self.capacity, 0)
+        if limit is not None:
+            start = max(start, end - limit)
+        idx = np.arange(start, end) % self.capacity
+        rows = self._buf[idx].copy()
+        after = int(self._header[0])
+        # row n lives in slot (n - 1) % capacity; the next write (row after + 1) may be
+        # under way: rows up to after + 1 - capacity may have been overwritten
+        first_safe = after + 2 - self.capacity  # the oldest row surely intact
+        drop = max(0, first_safe - (start + 1))
+        if drop:
+            rows = rows[drop:]
+        lost = max(0, max(end - self.capacity, first_safe - 1) - seq) if seq < end else 0
+        return rows, end, lost
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            self.shm.close()
+        if self.owner:
+            with contextlib.suppress(Exception):
+                self.shm.unlink()

@@ -1,0 +1,266 @@
+"""The control loop in its own process, behind the same ControlInterface (SPEC section 2).
+
+Python's GIL makes a control thread share the interpreter with the web side: a JSON
+encoding or a numpy call there holds it for hundreds of microseconds, and the 1 kHz
+loop misses deadlines (bench figures in docs/control-loop.md). `ControlProcess` runs
+the ControlLoop (and, in simulation, the virtual bus with the simulated drives) in a
+child process:
+
+- telemetry and the newest row: a SharedTelemetryRing in shared memory, read without
+  asking the child
+- everything else (parameter patches, commands, status, changes, recording): a request
+  over a pipe, answered by a small server thread in the child that calls the loop's
+  own thread-safe methods; errors (ConfigError, ...) come back and are raised here
+
+If the parent dies, the pipe closes and the child stops the loop: zero torque, drives
+disabled. The code above the interface does not change.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing as mp
+import os
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from controller.config import Params
+from controller.interface import ParamChange
+from controller.loop import telemetry_columns
+from controller.telemetry import SharedTelemetryRing
+
+REPLY_TIMEOUT_S = 5.0
+STATUS_MAX_AGE_S = 0.02
+START_TIMEOUT_S = 30.0
+
+# Methods the parent may call in the child (and nothing else).
+_CALLS = frozenset(
+    {
+        "params", "update_params", "set_assist", "reset_oscillators", "estop", "enable",
+        "status", "changes", "start_recording", "stop_recording", "faults",
+    }
+)  # fmt: skip
+
+
+class ControlProcessError(RuntimeError):
+    """The control process did not start or does not answer."""
+
+
+def _child_main(
+    params: Params,
+    hw_kwargs: dict[str, Any],
+    rt_priority: int | None,
+    shm_name: str,
+    capacity: int,
+    conn: Any,
+) -> None:
+    import signal
+
+    from controller.hardware import build_controller
+
+    def _terminate(signum: int, frame: object) -> None:
+        raise SystemExit(0)  # through the finally below: the drives get disabled
+
+    signal.signal(signal.SIGTERM, _terminate)
+    if rt_priority:
+        # Every thread of this process may hold the GIL the loop thread waits for: if a
+        # normal-priority one were preempted while holding it, the real-time loop would
+        # wait for it (priority inversion). So this thread, and the threads it starts
+        # (the recorder's flusher), run SCHED_FIFO just below the loop.
+        with contextlib.suppress(OSError, AttributeError):
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(max(1, rt_priority - 1)))
+    ring = SharedTelemetryRing.attach(shm_name, telemetry_columns(params), capacity)
+    try:
+        loop, _hw = build_controller(params, rt_priority=rt_priority, **hw_kwargs)
+    except BaseException as exc:
+        conn.send(("err", exc))
+        ring.close()
+        return
+    loop.telemetry_ring = ring
+    try:
+        loop.start()
+        conn.send(("ok", None))
+        while True:
+            try:
+                method, args = conn.recv()
+            except (EOFError, OSError):
+                break  # the parent is gone: stop, zero torque, drives disabled
+            if method == "close":
+                break
+            try:
+                if method == "faults":
+                    result = loop.faults
+                elif method in _CALLS:
+                    result = getattr(loop, method)(*args)
+                else:
+                    raise AttributeError(f"not a control call: {method}")
+                conn.send(("ok", result))
+            except BaseException as exc:  # sent back, raised in the parent
+                try:
+                    conn.send(("err", exc))
+                except Exception:
+                    conn.send(("err", RuntimeError(repr(exc))))
+    finally:
+        loop.close()
+        ring.close()
+        with contextlib.suppress(Exception):
+            conn.send(("ok", "closed"))
+
+
+class ControlProcess:
+    """ControlInterface for a ControlLoop running in a child process."""
+
+    def __init__(
+        self,
+        params: Params,
+        *,
+        rt_priority: int | None = None,
+        telemetry_capacity: int = 8192,
+        **hw_kwargs: Any,
+    ) -> None:
+        self._params = params
+        self._hw_kwargs = hw_kwargs
+        self._rt_priority = rt_priority
+        self._capacity = telemetry_capacity
+        self.telemetry_ring: SharedTelemetryRing | None = None
+        self._proc: Any = None
+        self._conn: Any = None
+        self._lock = threading.Lock()
+        self._status_cache: tuple[float, dict[str, Any]] | None = None
+        self.leg_cols: list[str] = []
+        self.leg_order = [
+            s for s in ("right", "left")
+            if any(j.side == s and j.role == "hip" and j.present for j in params.hardware.joints)
+        ]  # fmt: skip
+
+    # ---- lifecycle ----
+    def start(self) -> None:
+        if self._proc is not None:
+            return
+        from controller.recording import leg_signals
+
+        self.leg_cols = leg_signals(self._params.oscillator.n)
+        self.telemetry_ring = SharedTelemetryRing.create(
+            telemetry_columns(self._params), self._capacity
+        )
+        ctx = mp.get_context("spawn")  # a clean interpreter: no threads copied by fork
+        parent, child = ctx.Pipe()
+        self._proc = ctx.Process(
+            target=_child_main,
+            args=(self._params, self._hw_kwargs, self._rt_priority,
+                  self.telemetry_ring.name, self._capacity, child),
+            name="exoassist-control", daemon=True,
+        )  # fmt: skip
+        self._proc.start()
+        child.close()
+        self._conn = parent
+        try:
+            if not parent.poll(START_TIMEOUT_S):
+                raise ControlProcessError("the control process did not start")
+            status, value = parent.recv()
+        except (EOFError, OSError, ControlProcessError) as exc:
+            self.close()
+            raise ControlProcessError(f"the control process did not start: {exc!r}") from None
+        if status == "err":
+            self.close()
+            raise value
+
+    def close(self) -> None:
+        """Stop the loop in the child (zero torque, drives disabled) and end it."""
+        with self._lock:
+            if self._conn is not None:
+                with contextlib.suppress(Exception):
+                    self._conn.send(("close", ()))
+                    if self._conn.poll(REPLY_TIMEOUT_S):
+                        self._conn.recv()
+                with contextlib.suppress(Exception):
+                    self._conn.close()
+                self._conn = None
+            if self._proc is not None:
+                self._proc.join(REPLY_TIMEOUT_S)
+                if self._proc.is_alive():
+                    self._proc.terminate()
+                    self._proc.join(1.0)
+                self._proc = None
+        if self.telemetry_ring is not None:
+            self.telemetry_ring.close()
+
+    stop = close
+
+    def _call(self, method: str, *args: Any) -> Any:
+        with self._lock:
+            if self._conn is None:
+                raise ControlProcessError("the control process is not running")
+            try:
+                self._conn.send((method, args))
+                if not self._conn.poll(REPLY_TIMEOUT_S):
+                    raise ControlProcessError(f"the control process did not answer {method}")
+                status, value = self._conn.recv()
+            except (EOFError, OSError, BrokenPipeError) as exc:
+                raise ControlProcessError(f"the control process is gone: {exc}") from None
+        if status == "err":
+            raise value
+        return value
+
+    # ---- ControlInterface ----
+    def params(self) -> Params:
+        return self._call("params")
+
+    def update_params(self, patch: dict[str, Any], source: str) -> Params:
+        return self._call("update_params", patch, source)
+
+    def set_assist(self, leg: str, enabled: bool, source: str) -> None:
+        self._call("set_assist", leg, enabled, source)
+
+    def reset_oscillators(self, source: str) -> None:
+        self._call("reset_oscillators", source)
+
+    def estop(self, source: str) -> None:
+        self._call("estop", source)
+        self._status_cache = None
+
+    def enable(self, source: str) -> None:
+        self._call("enable", source)
+        self._status_cache = None
+
+    def _status(self) -> dict[str, Any]:
+        # several dashboards poll at 30-50 Hz each: ask the child at most every 20 ms
+        now = time.monotonic()
+        cached = self._status_cache
+        if cached is not None and now - cached[0] < STATUS_MAX_AGE_S:
+            return cached[1]
+        status = self._call("status")
+        self._status_cache = (now, status)
+        return status
+
+    def snapshot(self) -> dict[str, Any]:
+        assert self.telemetry_ring is not None, "start() first"
+        row = self.telemetry_ring.latest()
+        legs: dict[str, dict[str, Any]] = {}
+        for leg in self.leg_order:
+            d: dict[str, Any] = {}
+            for c in self.leg_cols:
+                v = row[f"{c}_{leg}"] if row else 0.0
+                d[c] = bool(v) if c == "assist" else v
+            d["interaction"] = row[f"interaction_{leg}"] if row else 0.0
+            legs[leg] = d
+        return {"t": row["t"] if row else 0.0, "legs": legs, **self._status()}
+
+    def telemetry(self, since: int) -> tuple[list[dict[str, Any]], int]:
+        assert self.telemetry_ring is not None, "start() first"
+        return self.telemetry_ring.frames(since, limit=2048)
+
+    def changes(self) -> list[ParamChange]:
+        return self._call("changes")
+
+    def start_recording(self, path: Path, meta: dict[str, Any]) -> None:
+        self._call("start_recording", Path(path), dict(meta))
+
+    def stop_recording(self) -> Path | None:
+        return self._call("stop_recording")
+
+    @property
+    def faults(self) -> list[dict[str, Any]]:
+        return self._call("faults")

@@ -1,0 +1,136 @@
+"""The control loop in its own process behind the same interface (controller/loop_process.py)."""
+
+from __future__ import annotations
+
+import itertools
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from controller.config import ConfigError, Params, apply_patch
+from controller.loop import telemetry_columns
+from controller.loop_process import ControlProcess
+from controller.recording import read_recording
+from controller.telemetry import SharedTelemetryRing
+
+_channels = itertools.count()
+
+
+def _params() -> Params:
+    channel = f"test-proc-{os.getpid()}-{next(_channels)}"
+    return apply_patch(Params(), {"hardware": {"can": {"channel": channel}}})
+
+
+def _wait_rows(cp: ControlProcess, n: int, timeout: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout
+    while cp.telemetry_ring.seq < n:
+        assert time.monotonic() < deadline, "no telemetry from the control process"
+        time.sleep(0.05)
+
+
+def test_shared_ring_between_owner_and_reader() -> None:
+    cols = ["a", "b"]
+    owner = SharedTelemetryRing.create(cols, capacity=4)
+    reader = SharedTelemetryRing.attach(owner.name, cols, 4)
+    try:
+        assert reader.latest() is None
+        for k in range(1, 7):
+            owner.write([k, -k])
+        rows, end, lost = reader.since(0)
+        assert end == 6
+        # the newest capacity - 1 rows are safe from an overwrite in progress
+        assert rows[:, 0].tolist() == [4, 5, 6] and lost == 3
+        assert reader.latest() == {"a": 6.0, "b": -6.0}
+        frames, seq = reader.frames(5)
+        assert frames == [{"a": 6.0, "b": -6.0, "seq": 6}] and seq == 6
+    finally:
+        reader.close()
+        owner.close()
+
+
+def test_control_process_serves_the_interface(tmp_path) -> None:
+    cp = ControlProcess(_params(), scenario="walk", duration=30.0)
+    cp.start()
+    try:
+        _wait_rows(cp, 1500)
+        snap = cp.snapshot()
+        assert snap["mode"] == "running" and snap["faults"] == []
+        assert set(snap["legs"]) == {"right", "left"}
+        assert isinstance(snap["legs"]["right"]["assist"], bool)
+        frames, seq = cp.telemetry(0)
+        assert frames and seq >= len(frames)
+        assert set(frames[0]) == {*telemetry_columns(cp._params), "seq"}
+
+        new = cp.update_params({"assistance": {"k_a": 0.5}}, "test")
+        assert new.assistance.k_a == 0.5 and cp.params().assistance.k_a == 0.5
+        with pytest.raises(ConfigError, match=r"assistance\.k_a"):
+            cp.update_params({"assistance": {"k_a": -1.0}}, "test")
+        assert cp.params().assistance.k_a == 0.5
+
+        path = tmp_path / "rec.csv"
+        cp.start_recording(path, {"subject": "S", "source": "test"})
+        time.sleep(0.5)
+        assert cp.stop_recording() == path
+        data, meta = read_recording(path)
+        assert len(data["t"]) > 100 and meta["subject"] == "S" and meta["complete"]
+
+        cp.estop("test")
+        seq0 = cp.telemetry_ring.seq
+        _wait_rows(cp, seq0 + 50)
+        assert cp.snapshot()["mode"] == "estop"
+        rows, _, _ = cp.telemetry_ring.since(seq0 + 1)
+        i_tau = [cp.telemetry_ring.index[f"tau_{leg}"] for leg in ("right", "left")]
+        assert len(rows) >= 49 and np.all(rows[:, i_tau] == 0.0)
+        cp.enable("test")
+        assert cp.snapshot()["mode"] == "running"
+        keys = [(c.key, c.source) for c in cp.changes()]
+        assert ("assistance.k_a", "test") in keys and ("estop", "test") in keys
+        assert cp.faults[0]["kind"] == "estop"
+    finally:
+        cp.close()
+    with pytest.raises(Exception, match="not running"):
+        cp.params()
+
+
+def test_parent_death_stops_the_control_process(tmp_path) -> None:
+    # a web process killed outright: the child notices the closed pipe and stops the loop
+    script = tmp_path / "parent.py"
+    script.write_text(
+        "import sys, time\n"
+        "from controller.config import Params, apply_patch\n"
+        "from controller.loop_process import ControlProcess\n"
+        "if __name__ == '__main__':\n"
+        "    p = apply_patch(Params(), {'hardware': {'can': {'channel': 'orphan'}}})\n"
+        "    cp = ControlProcess(p, scenario='stand', duration=30.0)\n"
+        "    cp.start()\n"
+        "    print(cp._proc.pid, flush=True)\n"
+        "    time.sleep(60)\n"
+    )
+    root = Path(__file__).resolve().parent.parent
+    env = {**os.environ, "PYTHONPATH": str(root)}
+    parent = subprocess.Popen(
+        [sys.executable, str(script)], cwd=root, env=env, stdout=subprocess.PIPE, text=True
+    )
+    try:
+        child_pid = int(parent.stdout.readline())
+        os.kill(child_pid, 0)  # alive
+        parent.send_signal(signal.SIGKILL)
+        parent.wait(10)
+        deadline = time.monotonic() + 15
+        while time.monotonic() < deadline:
+            try:
+                os.kill(child_pid, 0)
+            except ProcessLookupError:
+                break
+            time.sleep(0.1)
+        else:
+            os.kill(child_pid, signal.SIGKILL)
+            pytest.fail("the control process outlived its parent")
+    finally:
+        parent.kill()
