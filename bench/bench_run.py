@@ -13,6 +13,11 @@
    absolute deadlines, the same busy time per cycle, no controller): what this machine
    allows at all.
 
+3. The loop paced at 1 kHz (SCHED_FIFO 50) for `--clients-duration` s while three
+   synthetic dashboard clients read it the way /api/stream does (every 20 ms: new
+   telemetry, every 10th frame and a snapshot, JSON-encoded): the loop in a thread of
+   the same process (ControlLoop) vs in its own process (ControlProcess).
+
 Prints the machine load: on a shared 2-core machine the figures move with it.
 """
 
@@ -102,6 +107,55 @@ def _bare_pacing(seconds: float, busy_us: float, priority: int | None) -> dict[s
             "cycles": n}  # fmt: skip
 
 
+def _clients(ctl: object, seconds: float, n: int = 3) -> None:
+    import threading
+
+    stop = threading.Event()
+
+    def client() -> None:
+        _, seq = ctl.telemetry(1 << 62)  # type: ignore[attr-defined]
+        while not stop.is_set():
+            frames, seq = ctl.telemetry(seq)  # type: ignore[attr-defined]
+            snap = ctl.snapshot()  # type: ignore[attr-defined]
+            picked = frames[-1::-10][::-1]
+            json.dumps({"seq": seq, "mode": snap["mode"], "faults": snap["faults"],
+                        "loop": snap["loop"], "frames": picked})  # fmt: skip
+            time.sleep(0.02)
+
+    threads = [threading.Thread(target=client, daemon=True) for _ in range(n)]
+    for t in threads:
+        t.start()
+    time.sleep(seconds)
+    stop.set()
+    for t in threads:
+        t.join()
+
+
+def _with_clients(seconds: float) -> None:
+    from controller.hardware import build_controller
+    from controller.loop_process import ControlProcess
+
+    print(f"paced 1 kHz, SCHED_FIFO 50, 3 synthetic dashboard clients, {seconds:g} s:")
+    for label in ("thread (ControlLoop) ", "process (ControlProcess)"):
+        kw = {"scenario": "stop-go", "duration": 120.0, "repeat": True}
+        if label.startswith("thread"):
+            ctl, _ = build_controller(Params(), rt_priority=50, **kw)
+        else:
+            ctl = ControlProcess(Params(), rt_priority=50, **kw)
+        ctl.start()
+        try:
+            time.sleep(1.0)  # bring-up done, first strides
+            before = ctl.snapshot()["loop"]
+            _clients(ctl, seconds)
+            after = ctl.snapshot()["loop"]
+        finally:
+            ctl.close()
+        cycles = after["cycles"] - before["cycles"]
+        late = after["late_cycles"] - before["late_cycles"]
+        _print_rt(label, cycles, after["period_error_us"], late,
+                  f"; percentiles over the whole run, {after['scheduling']}")  # fmt: skip
+
+
 def _print_rt(label: str, cycles: int, pe: dict, late: int, extra: str = "") -> None:
     pct = 100.0 * late / max(cycles, 1)
     ok = pe["p99"] <= 200.0 and pct <= 0.1
@@ -115,6 +169,7 @@ def main_bench() -> None:
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--rt-duration", type=float, default=60.0)
     ap.add_argument("--skip-rt", action="store_true")
+    ap.add_argument("--clients-duration", type=float, default=20.0)
     a = ap.parse_args()
     print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f} at start")
 
@@ -158,6 +213,8 @@ def main_bench() -> None:
     for label, prio in (("bare pacing, default", None), ("bare pacing, FIFO 50", 50)):
         b = _bare_pacing(a.rt_duration, busy, prio)
         _print_rt(f"{label:<18}", b["cycles"], b, b["late"], f"; busy {busy:.0f} us/cycle")
+    print(f"  load average after: {os.getloadavg()[0]:.2f}")
+    _with_clients(a.clients_duration)
     print(f"  load average after: {os.getloadavg()[0]:.2f}")
 
 
