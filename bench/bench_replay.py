@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import cProfile
+import gc
 import os
 import pstats
 import resource
@@ -122,9 +123,11 @@ def main_bench() -> int:
             law = JointLaw(prm, leg)
             ql, qm = inp.q[leg].tolist(), inp.q_motor[leg].tolist()
             step = law.step
+            gc.disable()  # as run_leg does, so that the difference is the collection alone
             c0 = time.process_time()
             outs = [step(a, b) for a, b in zip(ql, qm, strict=True)]
             t_law[leg] = time.process_time() - c0
+            gc.enable()
             del outs
             sigs[leg], _ = timed(run_leg, JointLaw(prm, leg), inp.q[leg], inp.q_motor[leg])
             t_leg[leg] = LAST_CPU[0]
