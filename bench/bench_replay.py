@@ -147,9 +147,7 @@ def main_bench() -> int:
         for leg in inp.legs:
             v = t_law[leg]
             print(f"  JointLaw.step, {leg:<5}       {v:.3f}  ({v / n * 1e6:.2f} us/sample)")
-            print(
-                f"  collect outputs, {leg:<5}     {t_leg[leg] - v:.3f}  (run_leg minus the steps)"
-            )
+            print(f"  run_leg (steps + arrays), {leg:<5} {t_leg[leg]:.3f}  (separate run)")
         print(f"  metrics                    {t_metrics:.3f}")
         print(f"  format + write CSV         {t_write:.3f}")
         total = t_read + sum(t_leg.values()) + t_metrics + t_write
