@@ -39,19 +39,23 @@ class TransparencyParams(_Section):
 class AssistanceParams(_Section):
     k_a: float = Field(0.7, ge=0.0, le=10.0, description="K_A, Nm (motor side) per rad")
     horizon: float = Field(0.1, ge=0.0, le=0.5, description="prediction horizon Δt, s")
-    p_max: float = Field(0.05, gt=0.0, le=0.5, description="|p| below which w_A > 0.5, rad")
-    epsilon: float = Field(0.01, gt=0.0, le=0.2, description="width of the w_A transition, rad")
+    # p_max and epsilon: tuned with the oscillator (docs/oscillators.md)
+    p_max: float = Field(0.056, gt=0.0, le=0.5, description="|p| below which w_A > 0.5, rad")
+    epsilon: float = Field(0.009, gt=0.0, le=0.2, description="width of the w_A transition, rad")
     right: bool = True
     left: bool = True
 
 
 class OscillatorParams(_Section):
+    """The adaptive-oscillator pool; defaults from `exoassist tune` (docs/oscillators.md)."""
+
     variant: Literal["paper", "robust"] = "robust"
     n: int = Field(4, ge=1, le=8, description="number of oscillators (harmonics)")
-    k_phi: float = Field(30.0, ge=0.0, le=1000.0, description="phase coupling gain, 1/(rad s)")
-    k_omega: float = Field(30.0, ge=0.0, le=1000.0, description="frequency gain, 1/(rad s^2)")
-    k_alpha: float = Field(1.5, ge=0.0, le=200.0, description="amplitude gain, 1/s")
-    omega_init: float = Field(5.3, gt=0.0, le=30.0, description="initial ω, rad/s")
+    # with scale_gains (robust) the three gains apply at ω = gain_omega_ref
+    k_phi: float = Field(26.0, ge=0.0, le=1000.0, description="phase coupling gain, 1/(rad s)")
+    k_omega: float = Field(50.0, ge=0.0, le=1000.0, description="frequency gain, 1/(rad s^2)")
+    k_alpha: float = Field(1.4, ge=0.0, le=200.0, description="amplitude gain, 1/s")
+    omega_init: float = Field(4.9, gt=0.0, le=30.0, description="initial ω, rad/s")
     omega_min: float = Field(1.9, gt=0.0, le=30.0, description="lower ω bound (robust), rad/s")
     omega_max: float = Field(10.0, gt=0.0, le=30.0, description="upper ω bound (robust), rad/s")
     # --- robust additions; each one can be switched off (see docs/oscillators.md) ---
@@ -60,21 +64,25 @@ class OscillatorParams(_Section):
     init_offset: bool = Field(True, description="robust: α_0 starts at the first sample of q")
     gate_standing: bool = Field(True, description="robust: freeze learning, fade out assistance")
     standing_speed: float = Field(
-        0.15,
-        gt=0.0,
-        le=5.0,
-        description="robust: joint speed above which the user moves, rad/s",
+        0.14, gt=0.0, le=5.0, description="robust: joint speed above which the user moves, rad/s"
     )
     activity_tau: float = Field(
-        0.3, gt=0.0, le=5.0, description="robust: still for this long => standing, s"
+        0.27, gt=0.0, le=5.0, description="robust: still for this long => standing, s"
     )
-    gate_tau: float = Field(0.15, gt=0.0, le=5.0, description="robust: gate fade time constant, s")
+    gate_tau: float = Field(0.14, gt=0.0, le=5.0, description="robust: gate fade time constant, s")
+    stop_detect: bool = Field(
+        True, description="robust: standing at once when the leg is still but expected to move"
+    )
+    stop_tau: float = Field(0.05, gt=0.0, le=1.0, description="robust: ... for this long, s")
     filter_p: bool = Field(True, description="robust: w_A from a low-passed |p|")
-    p_filter_tau: float = Field(0.3, gt=0.0, le=5.0, description="robust: |p| filter, s")
+    p_filter_tau: float = Field(0.33, gt=0.0, le=5.0, description="robust: |p| filter (falling), s")
+    p_attack_tau: float = Field(
+        0.33, gt=0.0, le=5.0, description="robust: |p| filter while |p| rises, s"
+    )
     positive_amplitude: bool = Field(
         True, description="robust: keep α_i >= 0 by moving the sign into the phase"
     )
-    lock_guard: bool = Field(True, description="robust: undo a lock to half the stride frequency")
+    lock_guard: bool = Field(True, description="robust: undo a lock to a sub-harmonic ω/j")
     lock_ratio: float = Field(
         1.5, gt=1.0, le=10.0, description="robust: α_j > lock_ratio * α_1 means a lock to ω/j"
     )
@@ -92,9 +100,9 @@ class OscillatorParams(_Section):
     )
     error_boost: bool = Field(True, description="robust: larger k_alpha while |p| is large")
     boost_gain: float = Field(
-        1.0, ge=1.0, le=20.0, description="robust: k_alpha factor at |p|_f >= boost_p"
+        3.2, ge=1.0, le=20.0, description="robust: k_alpha factor at |p|_f >= boost_p"
     )
-    boost_p: float = Field(0.1, gt=0.0, le=1.0, description="robust: |p|_f of the full boost, rad")
+    boost_p: float = Field(0.25, gt=0.0, le=1.0, description="robust: |p|_f of the full boost, rad")
 
     @model_validator(mode="after")
     def _bounds_ordered(self) -> OscillatorParams:

@@ -21,9 +21,25 @@ from dataclasses import dataclass
 import numpy as np
 
 from controller.config import OscillatorParams
-from controller.oscillators import LOCKED_FRACTION, SPEED_FILTER_TAU, TWO_PI, PoolParams
+from controller.oscillators import (
+    LOCKED_FRACTION,
+    SPEED_FILTER_TAU,
+    STOP_SPEED_RATIO,
+    TWO_PI,
+    PoolParams,
+)
 
-_FLAGS = ("clamp", "init_offset", "gate", "filter_p", "positive", "restart", "scale", "boost")
+_FLAGS = (
+    "clamp",
+    "init_offset",
+    "gate",
+    "filter_p",
+    "positive",
+    "restart",
+    "scale",
+    "boost",
+    "stop_detect",
+)
 _NUMBERS = (
     "k_phi",
     "k_omega",
@@ -38,9 +54,11 @@ _NUMBERS = (
     "activity_tau",
     "gate_tau",
     "p_filter_tau",
+    "p_attack_tau",
     "omega_ref",
     "boost_gain",
     "boost_p",
+    "stop_tau",
 )
 
 
@@ -89,7 +107,6 @@ class BatchPool:
         nb = params.numbers
         self.a_speed = dt / SPEED_FILTER_TAU
         self.a_gate = dt / nb["gate_tau"]
-        self.a_filt = dt / nb["p_filter_tau"]
         self.reset()
 
     def reset(self) -> None:
@@ -105,6 +122,7 @@ class BatchPool:
         self.p_filt = np.ones(b)
         self.q_lp = np.zeros(b)
         self.still = np.full(b, np.inf)
+        self.mismatch = np.zeros(b)
         self.walking = np.zeros(b, dtype=bool)
         self.gate = np.zeros(b) if self.bp.flags["gate"] else np.ones(b)
         self.started = False
@@ -129,19 +147,32 @@ class BatchPool:
         omega = self.omega
         w_h = omega * horizon
         sines = np.sin(phi)
+        cosines = np.cos(phi)
         qhat = alpha[:, 0].copy()
         qpred = alpha[:, 0].copy()
+        vhat = np.zeros_like(qhat)
         for k in range(n):  # sequential sums: the scalar form's order, bit for bit
             a = alpha[:, k + 1]
             qhat = qhat + a * sines[:, k]
             qpred = qpred + a * np.sin(phi[:, k] + (k + 1) * w_h)
+            vhat = vhat + (k + 1) * a * cosines[:, k]
+        vhat = vhat * omega
         p = q - qhat
 
         was_walking = self.walking
         if fl["gate"]:
             speed = (q - self.q_lp) / SPEED_FILTER_TAU
             self.q_lp = self.q_lp + self.a_speed * (q - self.q_lp)
-            self.still = np.where(np.abs(speed) > nb["standing_speed"], 0.0, self.still + dt)
+            moving = np.abs(speed) > nb["standing_speed"]
+            self.still = np.where(moving, 0.0, self.still + dt)
+            if fl["stop_detect"]:
+                expect = np.abs(vhat) > STOP_SPEED_RATIO * nb["standing_speed"]
+                self.mismatch = np.where(~moving & expect, self.mismatch + dt, 0.0)
+                self.still = np.where(
+                    self.mismatch >= nb["stop_tau"],
+                    np.maximum(self.still, nb["activity_tau"]),
+                    self.still,
+                )
             self.walking = self.still < nb["activity_tau"]
             self.gate = self.gate + self.a_gate * (self.walking.astype(float) - self.gate)
             g = self.gate
@@ -149,7 +180,8 @@ class BatchPool:
             g = np.ones_like(p)
         abs_p = np.abs(p)
         if fl["filter_p"]:
-            self.p_filt = self.p_filt + self.a_filt * (abs_p - self.p_filt)
+            tau_f = np.where(abs_p > self.p_filt, nb["p_attack_tau"], nb["p_filter_tau"])
+            self.p_filt = self.p_filt + dt / tau_f * (abs_p - self.p_filt)
             p_w = self.p_filt
         else:
             p_w = abs_p
@@ -167,7 +199,6 @@ class BatchPool:
             bst = 1.0 + (nb["boost_gain"] - 1.0) * np.minimum(1.0, p_w / nb["boost_p"])
             ka = ka * bst
         ka_i = ka * g
-        cosines = np.cos(phi)
         cos1 = cosines[:, 0]
         new_phi = phi + dt * (self.harmonic[None, :] * omega[:, None] + kp[:, None] * cosines)
         alpha[:, 1:] = alpha[:, 1:] + (dt * ka_i)[:, None] * sines * self.mask

@@ -25,9 +25,15 @@ Variants (oscillator.variant):
                      activity_tau s (hip speed is near zero only briefly at the turning
                      points of a stride); g follows with gate_tau. The learning of ω,
                      phases and amplitudes is scaled by g (ω does not drift to 0 while the
-                     user stands) and w_A is multiplied by g
+                     user stands) and w_A is multiplied by g. With stop_detect, the user
+                     also stands as soon as the leg has been still for stop_tau while the
+                     pool expects it to move (|d qhat/dt| > STOP_SPEED_RATIO x
+                     standing_speed): a sudden stop is caught before the prediction,
+                     which keeps oscillating, pushes a standing leg
   filter_p           w_A from a low-passed |p| (p crosses zero twice a stride, so w_A from
-                     the raw |p| flickers)
+                     the raw |p| flickers); the filter rises with p_attack_tau and falls
+                     with p_filter_tau, so that assistance is withdrawn quickly when the
+                     pool loses track (a sudden stop) and granted only once it has held
   scale_gains        the gains are per stride, not per second: k_phi and k_alpha are
                      multiplied by r = ω/gain_omega_ref and k_omega by r² (the rule of thumb
                      of SPEC section 9 with T a fixed number of strides); slow walking then
@@ -46,7 +52,8 @@ Variants (oscillator.variant):
                      (hip gait is dominated by its fundamental): ω is multiplied by j and
                      oscillator j*i takes over as oscillator i (the largest such j wins)
   restart_on_stop    when the walking detector sees the user stop, the pool returns to
-                     its initial conditions (α_i = 0, φ_i = 0), except that ω becomes the
+                     its initial conditions (α_i = 0, φ_i = 0; α_0 keeps tracking q),
+                     except that ω becomes the
                      last ω seen while the pool was locked (filtered |p| below
                      LOCKED_FRACTION of α_1); the next start is then a clean start from
                      the user's own stride frequency, and while standing qhat = α_0 ≈ q,
@@ -67,6 +74,7 @@ from controller.config import OscillatorParams
 
 TWO_PI = 2.0 * math.pi
 SPEED_FILTER_TAU = 0.03  # s: low-pass of q whose derivative is the walking detector's speed
+STOP_SPEED_RATIO = 3.0  # stop_detect: expected speed above 3 x standing_speed, leg still
 LOCKED_FRACTION = 0.1  # restart_on_stop: the pool counts as locked while |p|_f < 0.1 α_1
 
 
@@ -80,6 +88,7 @@ class PoolState:
     p_filt: float = 1.0  # low-passed |p| (robust); starts large: no assistance at reset
     q_lp: float = 0.0  # q low-passed at SPEED_FILTER_TAU (walking detector)
     still: float = math.inf  # s since the joint speed last exceeded standing_speed
+    mismatch: float = 0.0  # s the leg has been still while the pool expected motion
     walking: bool = False
     gate: float = 0.0  # 0 standing .. 1 walking (robust); 1 in the paper variant
     started: bool = False
@@ -109,6 +118,8 @@ class PoolParams:
     positive: bool
     lock_guard: bool
     restart: bool
+    stop_detect: bool
+    stop_tau: float
     scale: bool
     omega_ref: float
     boost: bool
@@ -120,6 +131,7 @@ class PoolParams:
     activity_tau: float
     gate_tau: float
     p_filter_tau: float
+    p_attack_tau: float
 
     @classmethod
     def from_params(cls, p: OscillatorParams) -> PoolParams:
@@ -140,6 +152,8 @@ class PoolParams:
             positive=robust and p.positive_amplitude,
             lock_guard=robust and p.lock_guard and p.n >= 2,
             restart=robust and p.restart_on_stop and p.gate_standing,
+            stop_detect=robust and p.stop_detect,
+            stop_tau=p.stop_tau,
             scale=robust and p.scale_gains,
             omega_ref=p.gain_omega_ref,
             boost=robust and p.error_boost,
@@ -151,6 +165,7 @@ class PoolParams:
             activity_tau=p.activity_tau,
             gate_tau=p.gate_tau,
             p_filter_tau=p.p_filter_tau,
+            p_attack_tau=p.p_attack_tau,
         )
 
 
@@ -225,13 +240,19 @@ class OscillatorPool:
         qhat = alpha[0]
         qpred = alpha[0]
         sines = [0.0] * n
+        cosines = [0.0] * n
+        vhat = 0.0  # d(qhat)/dt at the learnt frequency: the speed the pool expects
         for k in range(n):
             ph = phi[k]
             sp = sin(ph)
+            c = cos(ph)
             sines[k] = sp
+            cosines[k] = c
             a = alpha[k + 1]
             qhat += a * sp
             qpred += a * sin(ph + (k + 1) * w_h)
+            vhat += (k + 1) * a * c
+        vhat *= omega
         p = q - qhat
 
         # --- robust: walking detector, gate and filtered |p| (paper: g = 1, raw |p|) ---
@@ -240,13 +261,23 @@ class OscillatorPool:
         if pp.gate:
             speed = (q - s.q_lp) / SPEED_FILTER_TAU  # d/dt of the low-passed q
             s.q_lp += dt / SPEED_FILTER_TAU * (q - s.q_lp)
-            s.still = 0.0 if abs(speed) > pp.standing_speed else s.still + dt
+            moving = abs(speed) > pp.standing_speed
+            s.still = 0.0 if moving else s.still + dt
+            if pp.stop_detect:
+                # the leg is still while the pool expects it to move fast: a stop
+                if not moving and abs(vhat) > STOP_SPEED_RATIO * pp.standing_speed:
+                    s.mismatch += dt
+                else:
+                    s.mismatch = 0.0
+                if s.mismatch >= pp.stop_tau:
+                    s.still = max(s.still, pp.activity_tau)
             s.walking = s.still < pp.activity_tau
             s.gate += dt / pp.gate_tau * ((1.0 if s.walking else 0.0) - s.gate)
             g = s.gate
         abs_p = abs(p)
         if pp.filter_p:
-            s.p_filt += dt / pp.p_filter_tau * (abs_p - s.p_filt)
+            tau_f = pp.p_attack_tau if abs_p > s.p_filt else pp.p_filter_tau
+            s.p_filt += dt / tau_f * (abs_p - s.p_filt)
             p_w = s.p_filt
         else:
             p_w = abs_p
@@ -265,11 +296,10 @@ class OscillatorPool:
             b = 1.0 + (pp.boost_gain - 1.0) * min(1.0, p_w / pp.boost_p)
             ka = ka * b
         ka_i = ka * g
-        cos1 = cos(phi[0])
+        cos1 = cosines[0]
         for k in range(n):
             ph = phi[k]
-            c = cos1 if k == 0 else cos(ph)
-            phi[k] = ph + dt * ((k + 1) * omega + kp * c)
+            phi[k] = ph + dt * ((k + 1) * omega + kp * cosines[k])
             alpha[k + 1] += dt * ka_i * sines[k]
         alpha[0] += dt * ka
         omega += dt * ko * p * g * cos1

@@ -1,7 +1,7 @@
 """The paper's tuning procedure as a tool: learning gains and bounds on synthetic gait.
 
 A *suite* of synthetic trials (controller/gait.py) covers what the assistance must cope
-with: starts at 0.4-1.8 m/s, speed steps up and down, a stop and a restart, an
+with: starts at 0.4-1.8 m/s, speed steps up and down, stops and a restart, an
 asymmetric gait, and starts from an initial ω at half and at twice the true stride
 frequency. Every candidate parameter set runs every trial on both legs, all at once:
 one BatchPool row per (candidate, trial, leg), time stepped in a Python loop, the
@@ -57,11 +57,13 @@ SEARCH_SPACE: dict[str, tuple[str, str, float, float, str]] = {
     "omega_min": ("oscillator", "omega_min", 1.9, 3.2, "lin"),
     "omega_max": ("oscillator", "omega_max", 7.5, 10.0, "lin"),
     "p_filter_tau": ("oscillator", "p_filter_tau", 0.1, 0.5, "log"),
+    "p_attack_tau": ("oscillator", "p_attack_tau", 0.02, 0.5, "log"),
     "boost_gain": ("oscillator", "boost_gain", 1.0, 5.0, "lin"),
     "boost_p": ("oscillator", "boost_p", 0.03, 0.3, "log"),
     "activity_tau": ("oscillator", "activity_tau", 0.12, 0.6, "log"),
     "standing_speed": ("oscillator", "standing_speed", 0.08, 0.3, "log"),
     "gate_tau": ("oscillator", "gate_tau", 0.05, 0.3, "log"),
+    "stop_tau": ("oscillator", "stop_tau", 0.04, 0.15, "log"),
     "p_max": ("assistance", "p_max", 0.03, 0.07, "lin"),
     "epsilon": ("assistance", "epsilon", 0.005, 0.02, "log"),
 }
@@ -97,6 +99,15 @@ def default_suite(duration: float = 20.0, seed: int = 0, quick: bool = False) ->
         seed=seed + 20,
     )
     trials.append(Trial("stop-go", spec, onset_after=0.5 + w1 + st))
+    spec = GaitSpec((Segment(0.5, 0.0), Segment(0.6 * walk, 1.4), Segment(0.4 * walk, 0.0)),
+                    seed=seed + 21)  # fmt: skip
+    trials.append(Trial("stop 1.4", spec))
+    if not quick:
+        spec = GaitSpec(
+            (Segment(0.5, 0.0), Segment(0.55 * walk, 0.8), Segment(0.45 * walk, 0.0)),
+            seed=seed + 22,
+        )
+        trials.append(Trial("stop 0.8", spec))
     if not quick:
         spec = GaitSpec((Segment(0.5, 0.0), Segment(walk, 0.9)), asymmetry=0.2, seed=seed + 30)
         trials.append(Trial("asymmetric", spec, onset_after=0.5))
