@@ -139,6 +139,31 @@ class LoopStats:
         return dict(err), dict(cost)
 
 
+@contextlib.contextmanager
+def fifo_scheduling(priority: int | None) -> Iterator[str]:
+    """The calling thread runs SCHED_FIFO at `priority` (1..99; None/0: unchanged) inside
+    the block, and with its previous policy after it. Linux, needs root or CAP_SYS_NICE;
+    yields "fifo N" or why it was not applied, and never raises for lack of permission.
+    Threads started inside the block inherit the policy."""
+    if not priority:
+        yield "off"
+        return
+    if not hasattr(os, "sched_setscheduler"):
+        yield "not applied: no sched_setscheduler on this system"
+        return
+    old_policy, old_param = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except OSError as exc:
+        yield f"not applied: {exc.strerror}"
+        return
+    try:
+        yield f"fifo {priority}"
+    finally:
+        with contextlib.suppress(OSError):
+            os.sched_setscheduler(0, old_policy, old_param)
+
+
 def telemetry_columns(params: Params) -> list[str]:
     """The telemetry ring's columns for a config: the recording's, then EXTRA_SIGNALS."""
     sides = {j.side for j in params.hardware.joints if j.present and j.role == "hip"}
@@ -414,26 +439,12 @@ class ControlLoop:
 
     @contextlib.contextmanager
     def _realtime_scheduling(self) -> Iterator[None]:
-        """SCHED_FIFO for the calling thread while it paces cycles (Linux, needs the
-        privilege: root or CAP_SYS_NICE); the previous policy is restored afterwards so
-        that run_for() does not leave the caller's thread real-time."""
-        prio = self.rt_priority
-        if not prio or not hasattr(os, "sched_setscheduler"):
+        """SCHED_FIFO for the calling thread while it paces cycles; the previous policy
+        is restored afterwards so that run_for() does not leave the caller real-time."""
+        with fifo_scheduling(self.rt_priority) as status:
+            if self.rt_priority:
+                self.rt_status = status
             yield
-            return
-        old_policy, old_param = os.sched_getscheduler(0), os.sched_getparam(0)
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
-            self.rt_status = f"fifo {prio}"
-        except OSError as exc:
-            self.rt_status = f"not applied: {exc.strerror}"
-            yield
-            return
-        try:
-            yield
-        finally:
-            with contextlib.suppress(OSError):
-                os.sched_setscheduler(0, old_policy, old_param)
 
     def _paced_cycles(
         self, keep_going: Callable[[int], bool], on_cycle: Callable[[int], None] | None

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing as mp
-import os
 import threading
 import time
 from pathlib import Path
@@ -28,7 +27,7 @@ from typing import Any
 
 from controller.config import Params
 from controller.interface import ParamChange
-from controller.loop import telemetry_columns
+from controller.loop import fifo_scheduling, telemetry_columns
 from controller.telemetry import SharedTelemetryRing
 
 REPLY_TIMEOUT_S = 5.0
@@ -68,9 +67,9 @@ def _child_main(
         # Every thread of this process may hold the GIL the loop thread waits for: if a
         # normal-priority one were preempted while holding it, the real-time loop would
         # wait for it (priority inversion). So this thread, and the threads it starts
-        # (the recorder's flusher), run SCHED_FIFO just below the loop.
-        with contextlib.suppress(OSError, AttributeError):
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(max(1, rt_priority - 1)))
+        # (the recorder's flusher), run SCHED_FIFO just below the loop (for good: the
+        # process ends with them).
+        fifo_scheduling(max(1, rt_priority - 1)).__enter__()
     ring = SharedTelemetryRing.attach(shm_name, telemetry_columns(params), capacity)
     try:
         loop, _hw = build_controller(params, rt_priority=rt_priority, **hw_kwargs)

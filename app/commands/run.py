@@ -16,6 +16,7 @@ and assist (docs/control-loop.md). Exit 0 on success, 1 if any fault occurred.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import signal
@@ -27,7 +28,7 @@ import numpy as np
 
 from controller.canopen.errors import DriveError
 from controller.config import ConfigError, Params, apply_patch
-from controller.loop import ControlLoop
+from controller.loop import ControlLoop, fifo_scheduling
 from controller.metrics import leg_metrics
 from controller.recording import write_json_atomic
 from controller.sim import DRIVE_MODES, SCENARIOS, drive_mode_patch
@@ -154,6 +155,12 @@ def run(args: argparse.Namespace, params: Params) -> int:
     if in_main:
         signal.signal(signal.SIGTERM, _on_term)
     interrupted = False
+    # With --rt-priority the whole run (and the recorder's flush thread started in it)
+    # is SCHED_FIFO just below the paced loop: a normal-priority thread preempted while
+    # holding the GIL would stall the loop (priority inversion).
+    background_prio = max(1, args.rt_priority - 1) if args.realtime and args.rt_priority else None
+    scheduling = contextlib.ExitStack()
+    scheduling.enter_context(fifo_scheduling(background_prio))
     try:
         loop.bring_up()
         if args.record is not None:
@@ -179,6 +186,7 @@ def run(args: argparse.Namespace, params: Params) -> int:
             loop.stop_recording()
         finally:
             loop.close()  # zero torque, drives disabled, bus released
+            scheduling.close()
             if in_main:
                 signal.signal(signal.SIGTERM, old_term)
 
