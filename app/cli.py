@@ -19,6 +19,7 @@ COMMANDS = {
     "replay": ("app.commands.replay", "feed recorded hip angles through the estimator"),
     "tune": ("app.commands.tune", "search learning gains on synthetic gait"),
     "report": ("app.commands.report", "draw a recording like the paper's figures"),
+    "export": ("app.commands.export", "export a recording as MCAP (Foxglove, PlotJuggler)"),
 }
 
 
@@ -46,7 +47,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] not in COMMANDS:
-        build_parser().parse_args(argv)  # prints usage / help and exits
+        try:
+            build_parser().parse_args(argv)  # prints usage or help
+        except SystemExit as exc:
+            return int(exc.code or 0)
         return 2
     name = argv[0]
     module = importlib.import_module(COMMANDS[name][0])
