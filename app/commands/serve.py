@@ -1,8 +1,11 @@
 """`exoassist serve`: the control loop, the HTTP API and the live dashboard in one process.
 
-The control loop runs in its own thread (simulator by default, real drives with
-`--hardware can`); uvicorn serves the API and the pages in the main thread; viser serves
-the dashboard from its own thread. Ctrl-C or SIGTERM stop uvicorn, then the dashboard,
+The control loop runs in its own process (`--loop process`, the default: SPEC section 2,
+figures in docs/dashboard.md) or as a thread of this one (`--loop thread`), on the
+simulator by default or real drives with `--hardware can`; uvicorn serves the API and
+the pages in the main thread; viser serves the dashboard from its own thread. If this
+process dies, the control process notices the closed pipe and stops (zero torque,
+drives disabled). Ctrl-C or SIGTERM stop uvicorn, then the dashboard,
 then the loop, which sends zero torque and disables the drives; the same happens if any
 part of the web side fails (the `finally` below), so the web side never leaves torque
 applied. On real drives the heartbeat consumer (hardware.heartbeat_ms) also disables
@@ -54,6 +57,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"simulated user's gait, repeated (default {DEFAULT_SCENARIO})",
     )
     parser.add_argument(
+        "--loop",
+        choices=("process", "thread"),
+        default="process",
+        help="run the control loop in its own process (default: the GIL of this one is "
+        "shared with the web side, see docs/dashboard.md) or as a thread of this one",
+    )
+    parser.add_argument(
         "--rt-priority",
         type=int,
         default=None,
@@ -97,13 +107,13 @@ def run(args: argparse.Namespace, params: Params) -> int:
     if args.rt_priority is not None and not 1 <= args.rt_priority <= 99:
         print("exoassist serve: error: --rt-priority must be within 1..99", file=sys.stderr)
         return 2
-    loop, _hardware = build_controller(
-        params,
-        scenario=args.scenario,
-        duration=SCENARIO_PERIOD_S,
-        repeat=True,
-        rt_priority=args.rt_priority,
-    )
+    hw = {"scenario": args.scenario, "duration": SCENARIO_PERIOD_S, "repeat": True}
+    if args.loop == "process":
+        from controller.loop_process import ControlProcess
+
+        loop = ControlProcess(params, rt_priority=args.rt_priority, **hw)
+    else:
+        loop, _hardware = build_controller(params, rt_priority=args.rt_priority, **hw)
     clinic = Clinic(loop, store)
     dashboard = None
     try:
