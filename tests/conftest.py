@@ -49,6 +49,19 @@ def sim_loop(sim_params: Params) -> Iterator[object]:
         loop.close()
 
 
+@pytest.fixture
+def sim_process(sim_params: Params) -> Iterator[object]:
+    """The same loop in its own process (controller/loop_process.py), as serve runs it."""
+    from controller.loop_process import ControlProcess
+
+    proc = ControlProcess(sim_params, scenario="walk", duration=60.0, repeat=True)
+    proc.start()
+    try:
+        yield proc
+    finally:
+        proc.close()
+
+
 def wait_for(predicate: Callable[[], object], timeout: float = 10.0, step: float = 0.02):
     """Poll until predicate() is truthy; returns its value or fails the test."""
     deadline = time.monotonic() + timeout

@@ -360,3 +360,25 @@ def test_serve_refuses_an_open_bind_without_a_token(tmp_path: Path, monkeypatch,
         resolve_token("0.0.0.0", "short")
     monkeypatch.setenv("EXOASSIST_TOKEN", "x" * 20)
     assert resolve_token("0.0.0.0", None) == "x" * 20
+
+
+def test_the_api_on_the_control_process(sim_process, store) -> None:
+    """serve's default: the loop in its own process behind the same interface."""
+    with TestClient(create_app(sim_process, store)) as c:
+        wait_for(lambda: c.get("/api/state").json()["t"] > 0.5)
+        r = c.patch("/api/params", json={"assistance": {"k_a": 3.0}})
+        assert r.status_code == 200 and c.get("/api/params").json()["assistance"]["k_a"] == 3.0
+        _, seq = sim_process.telemetry(1 << 62)
+        nxt = wait_for(lambda: sim_process.telemetry(seq)[0][:1])[0]
+        for leg in LEGS:
+            assert nxt[f"tau_a_{leg}"] == pytest.approx(
+                3.0 * (nxt[f"qpred_{leg}"] - nxt[f"qhat_{leg}"]), rel=1e-9, abs=1e-12
+            )
+        body = '{"assistance": {"k_a": NaN}}'
+        bad = c.patch("/api/params", content=body, headers={"content-type": "application/json"})
+        assert bad.status_code == 422
+        assert c.get("/api/params").json()["assistance"]["k_a"] == 3.0
+        assert c.post("/api/estop").json()["mode"] == "estop"
+        assert c.post("/api/enable").json()["mode"] == "running"
+        with c.websocket_connect("/api/stream") as ws:
+            assert ws.receive_json()["mode"] == "running"
