@@ -16,6 +16,11 @@ latency from the control cycle that produced the newest frame to its arrival at 
 client (cycle time stamped in the loop, arrival in the client, same clock).
 
 Usage: .venv/bin/python bench/bench_web.py [--seconds 20] [--rate 1000]
+       [--loop thread|process] [--rt-priority 50]
+
+With --loop process (serve's default) the loop runs in its own process
+(controller/loop_process.py); the cycle stamps for the latency then come from a watcher
+thread here that polls the shared ring every 0.5 ms.
 """
 
 from __future__ import annotations
@@ -122,6 +127,40 @@ class CycleClock:
         return float(self.wall[seq % self.capacity])
 
 
+class SeqWatcher:
+    """For a loop in another process: stamps each new telemetry row when this process
+    first sees it (polling every 0.5 ms, so the stamps are up to ~0.5 ms late)."""
+
+    def __init__(self, ring, capacity: int = 1 << 20) -> None:
+        self.wall = np.full(capacity, np.nan)
+        self.capacity = capacity
+        self._stop = threading.Event()
+        self._ring = ring
+        self.thread = threading.Thread(target=self._run, name="seq-watcher", daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        last = self._ring.seq
+        while not self._stop.is_set():
+            now, seq = time.time(), self._ring.seq
+            for k in range(last + 1, seq + 1):
+                self.wall[k % self.capacity] = now
+            last = seq
+            time.sleep(0.0005)
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def at(self, seq: int) -> float:
+        return float(self.wall[seq % self.capacity])
+
+
+def loop_counters(loop) -> tuple[int, int]:
+    """(late cycles, cycles) of a ControlLoop or a ControlProcess."""
+    stats = loop.snapshot()["loop"]
+    return int(stats["late_cycles"]), int(stats["cycles"])
+
+
 def tree_cpu_s(root_pid: int) -> float:
     """CPU seconds of a process and all its descendants (the browsers' processes)."""
     parent: dict[int, int] = {}
@@ -147,13 +186,19 @@ def tree_cpu_s(root_pid: int) -> float:
 
 
 def measure(
-    loop, seconds: float, web_tids: set[int] | None, control_tid: int, helpers: tuple = ()
+    loop,
+    seconds: float,
+    web_tids: set[int] | None,
+    control: tuple[str, int],
+    helpers: tuple = (),
 ) -> dict:
+    """One phase; `control` is ("thread", native id) or ("process", pid) of the loop."""
     ring = loop.telemetry_ring
     col = ring.index["period_error_us"]
     errs: list[np.ndarray] = []
     _, seq, _ = ring.since(1 << 62)
-    late0, cyc0 = loop.stats.late_cycles, loop.cycles
+    late0, cyc0 = loop_counters(loop)
+    ctrl0 = tree_cpu_s(control[1]) if control[0] == "process" else 0.0
     cpu0 = all_threads_cpu()
     helpers0 = sum(tree_cpu_s(pid) for pid in helpers)
     t0 = time.monotonic()
@@ -166,7 +211,10 @@ def measure(
     helpers_pct = (
         100.0 * (sum(tree_cpu_s(pid) for pid in helpers) - helpers0) / (time.monotonic() - t0)
     )
-    late, cycles = loop.stats.late_cycles - late0, loop.cycles - cyc0
+    late1, cyc1 = loop_counters(loop)
+    late, cycles = late1 - late0, cyc1 - cyc0
+    if control[0] == "process":
+        control_pct = 100.0 * (tree_cpu_s(control[1]) - ctrl0) / wall
     e = np.abs(np.concatenate(errs))
     e = e[np.isfinite(e)]
 
@@ -174,7 +222,10 @@ def measure(
         return 100.0 * sum(cpu1.get(t, 0.0) - cpu0.get(t, 0.0) for t in tids) / wall
 
     web = set(cpu1) - set(cpu0) if web_tids is None else web_tids | (set(cpu1) - set(cpu0))
+    names = {t.native_id: t.name for t in threading.enumerate()}
+    per_thread = sorted(((names.get(t, f"tid {t}"), share({t})) for t in web), key=lambda x: -x[1])
     return {
+        "per_thread": per_thread if web_tids is not None else [],
         "cycles": cycles,
         "p50_us": float(np.percentile(e, 50)),
         "p99_us": float(np.percentile(e, 99)),
@@ -182,7 +233,7 @@ def measure(
         "late_share": late / max(cycles, 1),
         "late": late,
         "web_cpu_pct": share(web) if web_tids is not None else 0.0,
-        "control_cpu_pct": share({control_tid}),
+        "control_cpu_pct": control_pct if control[0] == "process" else share({control[1]}),
         "process_cpu_pct": share(set(cpu1)),
         "clients_cpu_pct": helpers_pct,
     }
@@ -194,6 +245,9 @@ def main() -> int:
     ap.add_argument("--rate", type=float, default=1000.0)
     ap.add_argument("--clients", type=int, default=3)
     ap.add_argument("--rt-priority", type=int, default=None, help="SCHED_FIFO for the loop")
+    ap.add_argument(
+        "--loop", choices=("thread", "process"), default="thread", help="as serve --loop"
+    )
     ap.add_argument("--browser-helper", nargs=3, metavar=("URL", "N", "S"), help=argparse.SUPPRESS)
     ap.add_argument("--stream-helper", nargs=3, metavar=("URL", "N", "S"), help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -218,15 +272,22 @@ def main() -> int:
 
     print(f"bench_web: {os.cpu_count()} cores, load average {os.getloadavg()} at start")
     params = apply_patch(Params(), {"control": {"rate_hz": args.rate}})
-    loop, _ = build_controller(
-        params, scenario="walk", duration=60.0, repeat=True, rt_priority=args.rt_priority
-    )
-    clock = CycleClock(loop)
-    loop.start()
-    control_tid = loop._thread.native_id  # the control thread, for its CPU share
+    hw = {"scenario": "walk", "duration": 60.0, "repeat": True}
+    if args.loop == "process":
+        from controller.loop_process import ControlProcess
+
+        loop = ControlProcess(params, rt_priority=args.rt_priority, **hw)
+        loop.start()
+        clock = SeqWatcher(loop.telemetry_ring)
+        control = ("process", loop._proc.pid)  # the control process, for its CPU share
+    else:
+        loop, _ = build_controller(params, rt_priority=args.rt_priority, **hw)
+        clock = CycleClock(loop)
+        loop.start()
+        control = ("thread", loop._thread.native_id)  # the control thread
     time.sleep(2.0)  # settle
     results: dict[str, dict] = {}
-    results["loop only"] = measure(loop, args.seconds, None, control_tid)
+    results["loop only"] = measure(loop, args.seconds, None, control)
 
     controller_tids = set(all_threads_cpu())  # the loop, CAN notifiers, sim: not web
     tmp = tempfile.TemporaryDirectory()
@@ -244,7 +305,7 @@ def main() -> int:
     port = server.servers[0].sockets[0].getsockname()[1]
     time.sleep(2.0)
     web_tids = set(all_threads_cpu()) - controller_tids
-    results["web, idle"] = measure(loop, args.seconds, web_tids, control_tid)
+    results["web, idle"] = measure(loop, args.seconds, web_tids, control)
 
     me = [sys.executable, str(Path(__file__).resolve())]
     helper_s = args.seconds + 90.0
@@ -267,7 +328,7 @@ def main() -> int:
     web_tids = set(all_threads_cpu()) - controller_tids
     label = f"{args.clients} clients"
     helpers = (browsers.pid, streams.pid)
-    results[label] = measure(loop, args.seconds, web_tids, control_tid, helpers)
+    results[label] = measure(loop, args.seconds, web_tids, control, helpers)
     samples = json.loads(streams.stdout.readline())
     streams.wait()
     browsers.terminate()
@@ -282,12 +343,17 @@ def main() -> int:
     web_thread.join(timeout=10)
     dashboard.stop()
     clinic.close()
+    if isinstance(clock, SeqWatcher):
+        clock.stop()
     loop.close()
     store.close()
     tmp.cleanup()
 
-    rt = getattr(loop, "rt_status", None) or "default scheduler"
-    print(f"bench_web: control rate {args.rate:.0f} Hz, {args.seconds:.0f} s per phase, {rt}")
+    rt = f"SCHED_FIFO {args.rt_priority}" if args.rt_priority else "default scheduler"
+    print(
+        f"bench_web: control loop as a {args.loop}, {args.rate:.0f} Hz, {args.seconds:.0f} s "
+        f"per phase, {rt}"
+    )
     head = ("phase", "cycles", "p50|err|", "p99|err|", "max|err|", "late>0.5ms", "web CPU",
             "ctrl CPU", "clients", "bar")  # fmt: skip
     widths = (-12, 7, 9, 9, 9, 11, 8, 9, 8, 5)
@@ -302,6 +368,8 @@ def main() -> int:
             f"{r['web_cpu_pct']:>7.1f}% {r['control_cpu_pct']:>8.1f}% "
             f"{r['clients_cpu_pct']:>7.1f}% {'PASS' if ok else 'FAIL':>5}"
         )
+    top = ", ".join(f"{n} {p:.1f}%" for n, p in results[label]["per_thread"][:6] if p >= 0.1)
+    print(f"web side threads with {label}: {top}")
     base = results["loop only"]["p99_us"]
     idle, busy = results["web, idle"]["p99_us"] / base, results[label]["p99_us"] / base
     print(f"p99 |period error| vs loop only: web idle {idle:.2f}x, {label} {busy:.2f}x")
