@@ -172,7 +172,10 @@ class Dashboard:
         for panel in panels:  # after docking both, so that each column gets its width
             panel.set_width(PANEL_WIDTH_PX)
         self._scene_panel(self.server.scene)
-        self.server.on_client_connect(_frame_the_legs)
+        # every browser starts with the camera beside the legs: flexion swings across the view
+        self.server.initial_camera.position = (0.9, -2.4, 0.0)
+        self.server.initial_camera.look_at = (0.0, 0.0, -0.5)
+        self.server.initial_camera.up = (0.0, 0.0, 1.0)
 
     def _status_panel(self, gui: viser.GuiApi) -> None:
         """Fault banner, mode, loop timing, emergency stop (button and Esc) and enable."""
@@ -645,13 +648,6 @@ class Dashboard:
         if tuple(self._preset.options) != options:
             self._preset.options = options
         self._preset.value = current if current in options else NO_PRESET
-
-
-def _frame_the_legs(client: viser.ClientHandle) -> None:
-    """Start every browser with the camera beside the legs (flexion swings across the view)."""
-    client.camera.position = (0.9, -2.4, 0.0)
-    client.camera.look_at = (0.0, 0.0, -0.5)
-    client.camera.up_direction = (0.0, 0.0, 1.0)
 
 
 def summary_markdown(rec_id: int, s: Summary | None) -> str:
