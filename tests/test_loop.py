@@ -62,7 +62,9 @@ def test_param_change_is_in_effect_within_one_cycle(make_loop) -> None:
     loop._commands = stamped
     loop.start()
     try:
-        time.sleep(0.5)
+        deadline = time.monotonic() + 20
+        while loop.cycles < 500 and time.monotonic() < deadline:  # a loaded machine
+            time.sleep(0.05)
         new = loop.update_params({"transparency": {"k_t": 5.0}}, "test")
         assert new.transparency.k_t == 5.0 and loop.params().transparency.k_t == 5.0
         time.sleep(0.1)
@@ -82,7 +84,7 @@ def test_param_change_is_in_effect_within_one_cycle(make_loop) -> None:
     assert d["tau_t_right"][k] == pytest.approx(5.0 * gap[k], abs=1e-12)
     assert d["tau_t_right"][k - 1] == pytest.approx(20.0 * gap[k - 1], abs=1e-12)
     assert np.allclose(d["tau_t_right"][k:], 5.0 * gap[k:], atol=1e-12)
-    assert np.any(gap[k - 200 : k] != 0.0)
+    assert k >= 200 and np.any(gap[k - 200 : k] != 0.0)
 
 
 def test_bad_patch_changes_nothing(make_loop) -> None:
