@@ -23,6 +23,8 @@ import numpy as np
 from controller.config import OscillatorParams
 from controller.oscillators import (
     LOCKED_FRACTION,
+    LOCKED_OMEGA_TAU,
+    P_START,
     SPEED_FILTER_TAU,
     STOP_SPEED_RATIO,
     TWO_PI,
@@ -119,6 +121,7 @@ class BatchPool:
         self.alpha = np.zeros((b, self.n_max + 1))
         self.omega = omega
         self.omega_locked = omega.copy()
+        self.locked_once = np.zeros(b, dtype=bool)
         self.p_filt = np.ones(b)
         self.q_lp = np.zeros(b)
         self.still = np.full(b, np.inf)
@@ -174,6 +177,9 @@ class BatchPool:
                     self.still,
                 )
             self.walking = self.still < nb["activity_tau"]
+            self.p_filt = np.where(
+                self.walking & ~was_walking, np.maximum(self.p_filt, P_START), self.p_filt
+            )
             self.gate = self.gate + self.a_gate * (self.walking.astype(float) - self.gate)
             g = self.gate
         else:
@@ -219,9 +225,15 @@ class BatchPool:
             phi = np.where(np.abs(phi) > TWO_PI, np.fmod(phi, TWO_PI), phi)
         if fl["restart"]:
             locked = self.walking & (g > 0.9) & (p_w < LOCKED_FRACTION * alpha[:, 1])
-            self.omega_locked = np.where(locked, omega, self.omega_locked)
-            stop = ~locked & was_walking & ~self.walking
+            self.omega_locked = np.where(
+                locked,
+                self.omega_locked + dt / LOCKED_OMEGA_TAU * (omega - self.omega_locked),
+                self.omega_locked,
+            )
+            stop = ~locked & was_walking & ~self.walking & self.locked_once
+            self.locked_once = (self.locked_once | locked) & ~stop
             omega = np.where(stop, self.omega_locked, omega)
+            self.gate = np.where(stop, 0.0, self.gate)
             phi = np.where(stop[:, None], 0.0, phi)
             alpha[:, 1:] = np.where(stop[:, None], 0.0, alpha[:, 1:])
         self.phi = phi

@@ -29,7 +29,10 @@ Variants (oscillator.variant):
                      also stands as soon as the leg has been still for stop_tau while the
                      pool expects it to move (|d qhat/dt| > STOP_SPEED_RATIO x
                      standing_speed): a sudden stop is caught before the prediction,
-                     which keeps oscillating, pushes a standing leg
+                     which keeps oscillating, pushes a standing leg. At each start the
+                     filtered |p| is raised to P_START, so that a long stand (during
+                     which qhat = α_0 = q and |p|_f decays to 0) does not hand out
+                     assistance before the pool has tracked anything
   filter_p           w_A from a low-passed |p| (p crosses zero twice a stride, so w_A from
                      the raw |p| flickers); the filter rises with p_attack_tau and falls
                      with p_filter_tau, so that assistance is withdrawn quickly when the
@@ -52,12 +55,14 @@ Variants (oscillator.variant):
                      (hip gait is dominated by its fundamental): ω is multiplied by j and
                      oscillator j*i takes over as oscillator i (the largest such j wins)
   restart_on_stop    when the walking detector sees the user stop, the pool returns to
-                     its initial conditions (α_i = 0, φ_i = 0; α_0 keeps tracking q),
-                     except that ω becomes the
+                     its initial conditions (α_i = 0, φ_i = 0, g = 0; α_0 keeps tracking
+                     q), except that ω becomes the
                      last ω seen while the pool was locked (filtered |p| below
                      LOCKED_FRACTION of α_1); the next start is then a clean start from
                      the user's own stride frequency, and while standing qhat = α_0 ≈ q,
-                     so tau_A is zero (needs gate_standing)
+                     so tau_A is zero (needs gate_standing). A pool that has not locked
+                     since its last start is not restarted (a pause in the first strides
+                     is not a stop worth forgetting anything for)
 
 Order of one robust sample (the batch form follows it exactly): start-up, estimate,
 walking detector and gate, |p| filter, Euler step, positive amplitudes, lock guard,
@@ -76,6 +81,8 @@ TWO_PI = 2.0 * math.pi
 SPEED_FILTER_TAU = 0.03  # s: low-pass of q whose derivative is the walking detector's speed
 STOP_SPEED_RATIO = 3.0  # stop_detect: expected speed above 3 x standing_speed, leg still
 LOCKED_FRACTION = 0.1  # restart_on_stop: the pool counts as locked while |p|_f < 0.1 α_1
+P_START = 0.2  # rad: the filtered |p| at each start (gate_standing with filter_p)
+LOCKED_OMEGA_TAU = 1.0  # s: restart_on_stop remembers ω averaged over this while locked
 
 
 @dataclass
@@ -93,7 +100,8 @@ class PoolState:
     gate: float = 0.0  # 0 standing .. 1 walking (robust); 1 in the paper variant
     started: bool = False
     relocks: int = 0  # how often the lock guard re-seated the pool
-    omega_locked: float = 0.0  # the last ω seen while locked (restart_on_stop)
+    omega_locked: float = 0.0  # ω averaged while locked (restart_on_stop)
+    locked_once: bool = False  # locked since the last (re)start: a stop restarts the pool
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -272,6 +280,9 @@ class OscillatorPool:
                 if s.mismatch >= pp.stop_tau:
                     s.still = max(s.still, pp.activity_tau)
             s.walking = s.still < pp.activity_tau
+            if s.walking and not was_walking:
+                # a start: assistance is earned by tracking, however long the user stood
+                s.p_filt = max(s.p_filt, P_START)
             s.gate += dt / pp.gate_tau * ((1.0 if s.walking else 0.0) - s.gate)
             g = s.gate
         abs_p = abs(p)
@@ -345,9 +356,12 @@ class OscillatorPool:
                     phi[k] = math.fmod(ph, TWO_PI)
         if pp.restart:
             if s.walking and g > 0.9 and p_w < LOCKED_FRACTION * alpha[1]:
-                s.omega_locked = omega
-            elif was_walking and not s.walking:  # the user stopped
+                s.omega_locked += dt / LOCKED_OMEGA_TAU * (omega - s.omega_locked)
+                s.locked_once = True
+            elif was_walking and not s.walking and s.locked_once:  # the user stopped
+                s.locked_once = False
                 omega = s.omega_locked
+                s.gate = 0.0  # amplitudes are zero: nothing left to fade, stop learning
                 for k in range(n):
                     phi[k] = 0.0
                     alpha[k + 1] = 0.0
