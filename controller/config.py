@@ -208,7 +208,9 @@ class SimParams(_Section):
     human_damping: float = Field(4.0, ge=0.0, description="human-leg coupling, Nm s/rad")
     sensor_noise: float = Field(math.radians(0.02), ge=0.0, description="angle noise SD, rad")
     seed: int = 1
-    substeps: int = Field(4, ge=1, le=100, description="physics steps per control cycle")
+    # 2 at 1 kHz: the stiffest mode (gear contact, ~300 rad/s) at 0.15 rad per step; 4
+    # gives the same transparency figures within 1 %
+    substeps: int = Field(2, ge=1, le=100, description="physics steps per control cycle")
 
 
 class Params(_Section):
