@@ -24,6 +24,10 @@ import math
 from controller.config import GEAR_RATIO, SimParams
 from controller.human import Human
 
+# The stiffest mode (gear contact against link and rotor, ~300 rad/s) stays well inside
+# semi-implicit Euler's stability limit (omega * h < 2) with h <= 0.5 ms.
+MAX_SUBSTEP_S = 0.0005
+
 
 def eccentric_equilibrium(sim: SimParams) -> float:
     """Where the released link comes to rest without friction: q = com_angle (rad)."""
@@ -69,7 +73,8 @@ class JointPlant:
         tau_m = lim if tau_m > lim else -lim if tau_m < -lim else tau_m
         self.torque_actual = tau_m
 
-        n_sub = sim.substeps
+        # at least `substeps`, and never a step longer than MAX_SUBSTEP_S (slow rates)
+        n_sub = max(sim.substeps, math.ceil(dt / MAX_SUBSTEP_S - 1e-9))
         h = dt / n_sub
         n = self.gear_ratio
         b = sim.backlash

@@ -139,3 +139,16 @@ def test_walking_plant_tracks_gait_and_interaction_is_cuff_torque() -> None:
         )
         errs.append(plant.output_angle - human.target(t + DT)[0])
     assert max(abs(e) for e in errs) < math.radians(3.0)
+
+
+def test_slow_control_rates_stay_stable() -> None:
+    # at 50 Hz a 20 ms step would be far beyond the contact's stability limit: the
+    # plant subdivides it; the walk stays on the gait and the play bounds q - q_M
+    sim = SimParams(substeps=1)
+    spec = scenario("walk", 4.0)
+    human = Human.walking(sim, spec, "right", 50.0)
+    plant = JointPlant(sim, human=human, q0=human.target(0.0)[0])
+    for k in range(200):
+        plant.step(0.0, 0.02)
+        assert abs(plant.output_angle - human.target((k + 1) * 0.02)[0]) < math.radians(5)
+        assert abs(plant.motor_output_angle - plant.output_angle) < sim.backlash + 0.01
