@@ -95,17 +95,21 @@ class Clinic:
             worker.start()
 
     def _recover(self) -> None:
+        """Finish what a kill or a quick shutdown left undone: the summary of a trial cut
+        short, and MCAP/figure exports that were never recorded."""
         for trial in self.store.list_trials():
-            if trial.status != "interrupted" or trial.summary is not None or not trial.files.csv:
+            if trial.status == "recording" or not trial.files.csv:
                 continue
             csv_path = Path(trial.files.csv)
-            try:
-                summary = summarize_file(csv_path, _sidecar(csv_path))
-            except (OSError, ValueError) as exc:
-                log.warning("summary of interrupted recording %s: %s", trial.id, exc)
-                continue
-            self.store.set_trial_summary(trial.id, summary)
-            self._export(trial.id, csv_path)
+            if trial.summary is None:
+                try:
+                    summary = summarize_file(csv_path, _sidecar(csv_path))
+                except (OSError, ValueError) as exc:
+                    log.warning("summary of recording %s: %s", trial.id, exc)
+                    continue
+                self.store.set_trial_summary(trial.id, summary)
+            if trial.files.mcap is None or trial.files.report_png is None:
+                self._export(trial.id, csv_path)
 
     def close(self) -> None:
         self._stop.set()
@@ -117,8 +121,8 @@ class Clinic:
                 self.stop_recording(source="shutdown")
             except Exception:  # the controller may already be gone
                 log.exception("stopping the recording at shutdown")
-        for w in self._workers:
-            w.join(timeout=30)
+        for w in self._workers:  # exports still running finish in their own processes;
+            w.join(timeout=2.0)  # what they leave unrecorded, the next start picks up
         self.flush_changes()
 
     def _pump_loop(self) -> None:
@@ -278,6 +282,11 @@ class Clinic:
             ("mcap", csv_path.with_suffix(".mcap"), _MCAP_CODE),
             ("report_png", csv_path.with_suffix(".png"), _REPORT_CODE),
         ):
+            if out.exists() and out.stat().st_mtime >= csv_path.stat().st_mtime:
+                # written (atomically) by an export this process did not see finish
+                trial = self.store.get_trial(rec_id)
+                self.store.set_trial_files(rec_id, trial.files.model_copy(update={kind: str(out)}))
+                continue
             cmd = ["nice", "-n", "10", sys.executable, "-c", code, str(csv_path), str(out)]
             try:
                 done = subprocess.run(
@@ -533,6 +542,54 @@ def download_report(clinic: ClinicDep, rec_id: int) -> FileResponse:
 # ---- telemetry stream ---------------------------------------------------------------
 
 STREAM_HZ = 50.0
+SEND_TIMEOUT_S = 1.0  # a client that takes longer to take a message is dropped
+
+
+class StreamHub:
+    """One reader of the telemetry for all stream clients.
+
+    Every 1/STREAM_HZ s it takes the cycles since the last tick and the mode once,
+    formats one message per distinct `every` and sends it to each subscriber: the
+    cost for the control loop's process does not grow with the number of clients.
+    """
+
+    def __init__(self, control: ControlInterface) -> None:
+        self.control = control
+        self.subscribers: dict[WebSocket, int] = {}
+        self._task: asyncio.Task[None] | None = None
+
+    def subscribe(self, ws: WebSocket, every: int) -> None:
+        self.subscribers[ws] = every
+        if self._task is None or self._task.done():
+            self._task = asyncio.get_running_loop().create_task(self._run())
+
+    def unsubscribe(self, ws: WebSocket) -> None:
+        self.subscribers.pop(ws, None)
+
+    async def _run(self) -> None:
+        period = 1.0 / STREAM_HZ
+        _, seq = self.control.telemetry(1 << 62)  # start from now
+        next_t = time.monotonic()
+        while self.subscribers:
+            frames, seq = self.control.telemetry(seq)
+            snap = self.control.snapshot()
+            head = {"seq": seq, "wall": time.time(), "mode": snap.get("mode")}
+            head["faults"] = snap.get("faults", [])
+            texts: dict[int, str] = {}
+            for ws, every in list(self.subscribers.items()):
+                if every not in texts:
+                    picked = frames[-1::-every][::-1] if frames else []
+                    texts[every] = json.dumps(
+                        finite({**head, "frames": picked}), separators=(",", ":")
+                    )
+                try:
+                    await asyncio.wait_for(ws.send_text(texts[every]), SEND_TIMEOUT_S)
+                except (TimeoutError, WebSocketDisconnect, RuntimeError, ConnectionError):
+                    self.unsubscribe(ws)
+            next_t += period
+            await asyncio.sleep(max(0.0, next_t - time.monotonic()))
+            if time.monotonic() - next_t > 1.0:  # fell far behind: don't try to catch up
+                next_t = time.monotonic()
 
 
 async def stream(ws: WebSocket, every: int = 10) -> None:
@@ -542,30 +599,16 @@ async def stream(ws: WebSocket, every: int = 10) -> None:
         await ws.close(code=status.WS_1008_POLICY_VIOLATION, reason="token required")
         return
     await ws.accept()
-    clinic: Clinic = ws.app.state.clinic
-    every = max(1, min(every, 1000))
-    _, seq = clinic.control.telemetry(1 << 62)  # start from now
-    period = 1.0 / STREAM_HZ
-    next_t = time.monotonic()
+    hub: StreamHub = ws.app.state.stream_hub
+    hub.subscribe(ws, max(1, min(every, 1000)))
     try:
-        while True:
-            frames, seq = clinic.control.telemetry(seq)
-            picked = frames[-1::-every][::-1] if frames else []
-            snap = clinic.control.snapshot()
-            msg = {
-                "seq": seq,
-                "wall": time.time(),
-                "mode": snap.get("mode"),
-                "faults": snap.get("faults", []),
-                "frames": picked,
-            }
-            await ws.send_text(json.dumps(finite(msg), separators=(",", ":")))
-            next_t += period
-            await asyncio.sleep(max(0.0, next_t - time.monotonic()))
-            if time.monotonic() - next_t > 1.0:  # fell far behind: don't try to catch up
-                next_t = time.monotonic()
+        while True:  # nothing to read; this notices the client going away
+            if (await ws.receive())["type"] == "websocket.disconnect":
+                break
     except (WebSocketDisconnect, RuntimeError, ConnectionError):
-        return
+        pass
+    finally:
+        hub.unsubscribe(ws)
 
 
 # ---- the application ----------------------------------------------------------------
@@ -590,6 +633,7 @@ def create_app(
         summary="Control and clinician API of the exoassist hip exoskeleton (SI units).",
     )
     app.state.clinic = clinic or Clinic(control, store)
+    app.state.stream_hub = StreamHub(control)
     app.state.token = token
     app.state.gui_url = gui_url
     app.include_router(control_routes)

@@ -117,3 +117,11 @@ def test_sigterm_and_ctrl_c_shut_down_cleanly(serve, tmp_path: Path, sig: int) -
     store.close()
     t = load_recording(trial.files.csv)["t"]
     assert t[-1] - t[0] >= 1.0
+    # the exports the shutdown did not wait for are there after the next start
+    again = serve("--no-gui", data_dir=data)
+    with httpx.Client(base_url=again.api, timeout=10) as api:
+        got = wait_for(
+            lambda: (r := api.get(f"/api/recordings/{rec['id']}").json())["files"].get("mcap")
+            and r["files"].get("report_png") and r, timeout=90,
+        )  # fmt: skip
+        assert api.get(got["urls"]["report_png"]).content[:4] == b"\x89PNG"
