@@ -24,7 +24,9 @@ _channels = itertools.count()
 
 def _params() -> Params:
     channel = f"test-proc-{os.getpid()}-{next(_channels)}"
-    return apply_patch(Params(), {"hardware": {"can": {"channel": channel}}})
+    # about the interface, not the timing of a loaded machine: no overrun fault
+    patch = {"hardware": {"can": {"channel": channel}}, "safety": {"overrun_streak": 10000}}
+    return apply_patch(Params(), patch)
 
 
 def _wait_rows(cp: ControlProcess, n: int, timeout: float = 20.0) -> None:

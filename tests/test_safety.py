@@ -200,12 +200,15 @@ def test_nan_in_the_estimator(bench) -> None:
 
 def test_overrun_streak(bench) -> None:
     streak = 5
-    b = bench({"safety": {"overrun_streak": streak}})
+    # a 2 ms threshold and SCHED_FIFO (where permitted) keep a loaded machine from
+    # making a streak of its own; the stalls are far beyond it
+    b = bench({"safety": {"overrun_streak": streak, "late_threshold_s": 0.002}})
+    b.loop.rt_priority = 50
     b.run(WARMUP)  # headless warm-up, then paced cycles with a stalled computation
     first = len(b.torques)
 
     def stall() -> None:
-        time.sleep(0.003)  # far beyond the 0.5 ms late threshold
+        time.sleep(0.006)
 
     b.run(100, at={k: stall for k in range(20, 60)}, realtime=True)
     assert b.tripped_at is not None
