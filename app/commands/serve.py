@@ -51,9 +51,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="bearer token for state-changing API calls (or EXOASSIST_TOKEN); "
         "required when --host is not loopback",
     )
+    from controller.sim import SCENARIOS
+
     parser.add_argument(
         "--scenario",
         default=DEFAULT_SCENARIO,
+        choices=SCENARIOS,
         help=f"simulated user's gait, repeated (default {DEFAULT_SCENARIO})",
     )
     parser.add_argument(
@@ -103,10 +106,10 @@ def run(args: argparse.Namespace, params: Params) -> int:
             file=sys.stderr,
         )
 
-    store = Store(_data_dir(args.data_dir))
     if args.rt_priority is not None and not 1 <= args.rt_priority <= 99:
         print("exoassist serve: error: --rt-priority must be within 1..99", file=sys.stderr)
         return 2
+    store = Store(_data_dir(args.data_dir))
     hw = {"scenario": args.scenario, "duration": SCENARIO_PERIOD_S, "repeat": True}
     if args.loop == "process":
         from controller.loop_process import ControlProcess
