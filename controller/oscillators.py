@@ -35,8 +35,9 @@ Variants (oscillator.variant):
                      assistance before the pool has tracked anything
   filter_p           w_A from a low-passed |p| (p crosses zero twice a stride, so w_A from
                      the raw |p| flickers); the filter rises with p_attack_tau and falls
-                     with p_filter_tau, so that assistance is withdrawn quickly when the
-                     pool loses track (a sudden stop) and granted only once it has held
+                     with p_filter_tau (an attack shorter than the release withdraws
+                     assistance faster when the pool loses track; the tuned default is
+                     symmetric, see docs/oscillators.md)
   scale_gains        the gains are per stride, not per second: k_phi and k_alpha are
                      multiplied by r = ω/gain_omega_ref and k_omega by r² (the rule of thumb
                      of SPEC section 9 with T a fixed number of strides); slow walking then
@@ -56,9 +57,9 @@ Variants (oscillator.variant):
                      oscillator j*i takes over as oscillator i (the largest such j wins)
   restart_on_stop    when the walking detector sees the user stop, the pool returns to
                      its initial conditions (α_i = 0, φ_i = 0, g = 0; α_0 keeps tracking
-                     q), except that ω becomes the
-                     last ω seen while the pool was locked (filtered |p| below
-                     LOCKED_FRACTION of α_1); the next start is then a clean start from
+                     q), except that ω becomes the ω averaged (LOCKED_OMEGA_TAU) while the
+                     pool was locked (filtered |p| below LOCKED_FRACTION of α_1) in the
+                     last strides; the next start is then a clean start from
                      the user's own stride frequency, and while standing qhat = α_0 ≈ q,
                      so tau_A is zero (needs gate_standing). A pool that has not locked
                      since its last start is not restarted (a pause in the first strides
@@ -66,7 +67,7 @@ Variants (oscillator.variant):
 
 Order of one robust sample (the batch form follows it exactly): start-up, estimate,
 walking detector and gate, |p| filter, Euler step, positive amplitudes, lock guard,
-clamps and phase wrap.
+clamps and phase wrap, restart on stop.
 """
 
 from __future__ import annotations
