@@ -123,7 +123,13 @@ class Clinic:
                 log.exception("stopping the recording at shutdown")
         for w in self._workers:  # exports still running finish in their own processes;
             w.join(timeout=2.0)  # what they leave unrecorded, the next start picks up
-        self.flush_changes()
+        try:
+            self.flush_changes()
+        except Exception:  # a signal to the process group may have stopped the loop first
+            log.warning(
+                "audit log: the controller was gone at shutdown; changes of its "
+                "last 0.2 s may be missing (a recording's sidecar still has them)"
+            )
 
     def _pump_loop(self) -> None:
         while not self._stop.wait(0.2):

@@ -63,6 +63,9 @@ def _child_main(
         raise SystemExit(0)  # through the finally below: the drives get disabled
 
     signal.signal(signal.SIGTERM, _terminate)
+    # Ctrl-C in a terminal reaches the whole process group: the parent decides the
+    # shutdown order (recording, web side, then this loop), so the child ignores it.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     if rt_priority:
         # Every thread of this process may hold the GIL the loop thread waits for: if a
         # normal-priority one were preempted while holding it, the real-time loop would
@@ -74,16 +77,16 @@ def _child_main(
     try:
         loop, _hw = build_controller(params, rt_priority=rt_priority, **hw_kwargs)
     except BaseException as exc:
-        conn.send(("err", exc))
+        conn.send((0, "err", exc))
         ring.close()
         return
     loop.telemetry_ring = ring
     try:
         loop.start()
-        conn.send(("ok", None))
+        conn.send((0, "ok", None))
         while True:
             try:
-                method, args = conn.recv()
+                seq, method, args = conn.recv()
             except (EOFError, OSError):
                 break  # the parent is gone: stop, zero torque, drives disabled
             if method == "close":
@@ -95,17 +98,17 @@ def _child_main(
                     result = getattr(loop, method)(*args)
                 else:
                     raise AttributeError(f"not a control call: {method}")
-                conn.send(("ok", result))
+                conn.send((seq, "ok", result))
             except BaseException as exc:  # sent back, raised in the parent
                 try:
-                    conn.send(("err", exc))
+                    conn.send((seq, "err", exc))
                 except Exception:
-                    conn.send(("err", RuntimeError(repr(exc))))
+                    conn.send((seq, "err", RuntimeError(repr(exc))))
     finally:
         loop.close()
         ring.close()
         with contextlib.suppress(Exception):
-            conn.send(("ok", "closed"))
+            conn.send((-1, "ok", "closed"))
 
 
 class ControlProcess:
@@ -127,6 +130,7 @@ class ControlProcess:
         self._proc: Any = None
         self._conn: Any = None
         self._lock = threading.Lock()
+        self._seq = 0
         self._status_cache: tuple[float, dict[str, Any]] | None = None
         self.leg_cols: list[str] = []
         self.leg_order = [
@@ -158,7 +162,7 @@ class ControlProcess:
         try:
             if not parent.poll(START_TIMEOUT_S):
                 raise ControlProcessError("the control process did not start")
-            status, value = parent.recv()
+            _, status, value = parent.recv()
         except (EOFError, OSError, ControlProcessError) as exc:
             self.close()
             raise ControlProcessError(f"the control process did not start: {exc!r}") from None
@@ -171,7 +175,7 @@ class ControlProcess:
         with self._lock:
             if self._conn is not None:
                 with contextlib.suppress(Exception):
-                    self._conn.send(("close", ()))
+                    self._conn.send((-1, "close", ()))
                     if self._conn.poll(REPLY_TIMEOUT_S):
                         self._conn.recv()
                 with contextlib.suppress(Exception):
@@ -192,11 +196,20 @@ class ControlProcess:
         with self._lock:
             if self._conn is None:
                 raise ControlProcessError("the control process is not running")
+            # Every request carries a sequence number: a reply that comes after its
+            # caller gave up (timeout) is dropped instead of answering the next call.
+            self._seq += 1
+            seq = self._seq
+            deadline = time.monotonic() + REPLY_TIMEOUT_S
             try:
-                self._conn.send((method, args))
-                if not self._conn.poll(REPLY_TIMEOUT_S):
-                    raise ControlProcessError(f"the control process did not answer {method}")
-                status, value = self._conn.recv()
+                self._conn.send((seq, method, args))
+                while True:
+                    left = deadline - time.monotonic()
+                    if left <= 0 or not self._conn.poll(left):
+                        raise ControlProcessError(f"the control process did not answer {method}")
+                    got, status, value = self._conn.recv()
+                    if got == seq:
+                        break
             except (EOFError, OSError, BrokenPipeError) as exc:
                 raise ControlProcessError(f"the control process is gone: {exc}") from None
         if status == "err":

@@ -136,3 +136,20 @@ def test_parent_death_stops_the_control_process(tmp_path) -> None:
             pytest.fail("the control process outlived its parent")
     finally:
         parent.kill()
+
+
+def test_a_late_reply_does_not_answer_the_next_call(monkeypatch) -> None:
+    import controller.loop_process as lp
+
+    cp = ControlProcess(_params(), scenario="walk", duration=30.0)
+    cp.start()
+    try:
+        monkeypatch.setattr(lp, "REPLY_TIMEOUT_S", 0.0)  # the caller gives up at once
+        with pytest.raises(lp.ControlProcessError, match="did not answer"):
+            cp.changes()
+        monkeypatch.setattr(lp, "REPLY_TIMEOUT_S", 5.0)
+        time.sleep(0.2)  # the reply to changes() is now waiting in the pipe
+        assert isinstance(cp.params(), Params)
+        assert cp.changes() == [] or all(hasattr(c, "key") for c in cp.changes())
+    finally:
+        cp.close()
