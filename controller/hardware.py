@@ -19,8 +19,11 @@ from typing import Any
 
 import can
 
+from controller.canopen.errors import DriveError
 from controller.config import Params
 from controller.loop import ControlLoop, DriveNetworkLike
+
+__all__ = ["DriveError", "Hardware", "build_controller", "open_can_bus", "open_hardware"]
 
 
 @dataclass

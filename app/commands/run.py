@@ -26,7 +26,6 @@ from typing import Any
 
 import numpy as np
 
-from controller.canopen.errors import DriveError
 from controller.config import ConfigError, Params, apply_patch
 from controller.loop import ControlLoop, fifo_scheduling
 from controller.metrics import leg_metrics
@@ -130,7 +129,7 @@ def run(args: argparse.Namespace, params: Params) -> int:
             raise ConfigError(f"folder does not exist: {path.parent}")
     params = apply_patch(params, drive_mode_patch(args.drive))
 
-    from controller.hardware import build_controller
+    from controller.hardware import DriveError, build_controller
 
     if args.rt_priority is not None and not 1 <= args.rt_priority <= 99:
         raise ConfigError("--rt-priority must be within 1..99")
