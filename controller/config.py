@@ -40,8 +40,8 @@ class AssistanceParams(_Section):
     k_a: float = Field(0.7, ge=0.0, le=10.0, description="K_A, Nm (motor side) per rad")
     horizon: float = Field(0.1, ge=0.0, le=0.5, description="prediction horizon Δt, s")
     # p_max and epsilon: tuned with the oscillator (docs/oscillators.md)
-    p_max: float = Field(0.056, gt=0.0, le=0.5, description="|p| below which w_A > 0.5, rad")
-    epsilon: float = Field(0.009, gt=0.0, le=0.2, description="width of the w_A transition, rad")
+    p_max: float = Field(0.0627, gt=0.0, le=0.5, description="|p| below which w_A > 0.5, rad")
+    epsilon: float = Field(0.0104, gt=0.0, le=0.2, description="width of the w_A transition, rad")
     right: bool = True
     left: bool = True
 
@@ -52,32 +52,34 @@ class OscillatorParams(_Section):
     variant: Literal["paper", "robust"] = "robust"
     n: int = Field(4, ge=1, le=8, description="number of oscillators (harmonics)")
     # with scale_gains (robust) the three gains apply at ω = gain_omega_ref
-    k_phi: float = Field(26.0, ge=0.0, le=1000.0, description="phase coupling gain, 1/(rad s)")
-    k_omega: float = Field(50.0, ge=0.0, le=1000.0, description="frequency gain, 1/(rad s^2)")
-    k_alpha: float = Field(1.4, ge=0.0, le=200.0, description="amplitude gain, 1/s")
-    omega_init: float = Field(4.9, gt=0.0, le=30.0, description="initial ω, rad/s")
+    k_phi: float = Field(28.5, ge=0.0, le=1000.0, description="phase coupling gain, 1/(rad s)")
+    k_omega: float = Field(48.3, ge=0.0, le=1000.0, description="frequency gain, 1/(rad s^2)")
+    k_alpha: float = Field(1.252, ge=0.0, le=200.0, description="amplitude gain, 1/s")
+    omega_init: float = Field(4.459, gt=0.0, le=30.0, description="initial ω, rad/s")
     omega_min: float = Field(1.9, gt=0.0, le=30.0, description="lower ω bound (robust), rad/s")
-    omega_max: float = Field(10.0, gt=0.0, le=30.0, description="upper ω bound (robust), rad/s")
+    omega_max: float = Field(9.926, gt=0.0, le=30.0, description="upper ω bound (robust), rad/s")
     # --- robust additions; each one can be switched off (see docs/oscillators.md) ---
     clamp_omega: bool = Field(True, description="robust: keep ω within [omega_min, omega_max]")
     amplitude_max: float = Field(1.2, gt=0.0, le=5.0, description="robust: |α_i| bound, rad")
     init_offset: bool = Field(True, description="robust: α_0 starts at the first sample of q")
     gate_standing: bool = Field(True, description="robust: freeze learning, fade out assistance")
     standing_speed: float = Field(
-        0.14, gt=0.0, le=5.0, description="robust: joint speed above which the user moves, rad/s"
+        0.1501, gt=0.0, le=5.0, description="robust: joint speed above which the user moves, rad/s"
     )
     activity_tau: float = Field(
-        0.27, gt=0.0, le=5.0, description="robust: still for this long => standing, s"
+        0.2209, gt=0.0, le=5.0, description="robust: still for this long => standing, s"
     )
-    gate_tau: float = Field(0.14, gt=0.0, le=5.0, description="robust: gate fade time constant, s")
+    gate_tau: float = Field(0.162, gt=0.0, le=5.0, description="robust: gate fade time constant, s")
     stop_detect: bool = Field(
         True, description="robust: standing at once when the leg is still but expected to move"
     )
-    stop_tau: float = Field(0.05, gt=0.0, le=1.0, description="robust: ... for this long, s")
+    stop_tau: float = Field(0.0516, gt=0.0, le=1.0, description="robust: ... for this long, s")
     filter_p: bool = Field(True, description="robust: w_A from a low-passed |p|")
-    p_filter_tau: float = Field(0.33, gt=0.0, le=5.0, description="robust: |p| filter (falling), s")
+    p_filter_tau: float = Field(
+        0.2535, gt=0.0, le=5.0, description="robust: |p| filter (falling), s"
+    )
     p_attack_tau: float = Field(
-        0.33, gt=0.0, le=5.0, description="robust: |p| filter while |p| rises, s"
+        0.282, gt=0.0, le=5.0, description="robust: |p| filter while |p| rises, s"
     )
     positive_amplitude: bool = Field(
         True, description="robust: keep α_i >= 0 by moving the sign into the phase"
@@ -100,9 +102,11 @@ class OscillatorParams(_Section):
     )
     error_boost: bool = Field(True, description="robust: larger k_alpha while |p| is large")
     boost_gain: float = Field(
-        3.2, ge=1.0, le=20.0, description="robust: k_alpha factor at |p|_f >= boost_p"
+        3.379, ge=1.0, le=20.0, description="robust: k_alpha factor at |p|_f >= boost_p"
     )
-    boost_p: float = Field(0.25, gt=0.0, le=1.0, description="robust: |p|_f of the full boost, rad")
+    boost_p: float = Field(
+        0.2716, gt=0.0, le=1.0, description="robust: |p|_f of the full boost, rad"
+    )
 
     @model_validator(mode="after")
     def _bounds_ordered(self) -> OscillatorParams:

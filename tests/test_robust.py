@@ -37,10 +37,9 @@ LEGS = ("right", "left")
 # (strict: it fails loudly once the target is met) with the measured figure, and a
 # separate regression bound holds what is achieved today. Nothing is loosened silently.
 ONSET_TARGET = 2.0  # strides
-ONSET_NOW = 2.75  # strides: worst measured with the defaults is 2.63 (1.8 m/s)
-RECOVERY_TARGET = 3.0  # strides
-RECOVERY_NOW = 3.5  # strides: worst measured is 3.25 (0.6 -> 1.5 m/s)
-RESTART_NOW = 3.1  # strides: onset after 6 s standing, measured 2.96 (right leg)
+ONSET_NOW = 2.75  # strides: worst measured with the defaults is 2.67 (1.8 m/s)
+RECOVERY_TARGET = 3.0  # strides (met: worst measured 2.62, 0.6 -> 1.5 m/s)
+RESTART_NOW = 3.1  # strides: onset after 6 s standing, measured 2.90 (right leg)
 
 
 def _missed(figure: str):
@@ -90,10 +89,10 @@ def _worst_onset(speed: float) -> float:
     "speed",
     [
         0.4,
-        pytest.param(0.7, marks=_missed("2.62 strides")),
-        pytest.param(1.0, marks=_missed("2.25 strides")),
-        pytest.param(1.4, marks=_missed("2.30 strides")),
-        pytest.param(1.8, marks=_missed("2.63 strides")),
+        0.7,
+        1.0,
+        pytest.param(1.4, marks=_missed("2.46 strides")),
+        pytest.param(1.8, marks=_missed("2.67 strides")),
     ],
 )
 def test_assistance_switches_on_within_two_strides(speed):
@@ -155,17 +154,9 @@ def _recovery(v1: float, v2: float) -> float:
 STEPS = [(0.6, 1.5), (1.6, 0.8), (1.0, 1.3)]
 
 
-@pytest.mark.parametrize(
-    ("v1", "v2"),
-    [pytest.param(0.6, 1.5, marks=_missed("3.25 strides")), (1.6, 0.8), (1.0, 1.3)],
-)
+@pytest.mark.parametrize(("v1", "v2"), STEPS)
 def test_back_on_track_within_three_strides_after_a_speed_step(v1, v2):
     assert _recovery(v1, v2) <= RECOVERY_TARGET
-
-
-@pytest.mark.parametrize(("v1", "v2"), STEPS)
-def test_recovery_regression_bound(v1, v2):
-    assert _recovery(v1, v2) <= RECOVERY_NOW
 
 
 def test_no_assistance_while_standing_still():
