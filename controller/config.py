@@ -37,7 +37,7 @@ class TransparencyParams(_Section):
 
 
 class AssistanceParams(_Section):
-    k_a: float = Field(0.7, ge=0.0, le=10.0, description="K_A, Nm (motor side) per rad")
+    k_a: float = Field(1.5, ge=0.0, le=10.0, description="K_A, Nm (motor side) per rad")
     horizon: float = Field(0.1, ge=0.0, le=0.5, description="prediction horizon Δt, s")
     # p_max and epsilon: tuned with the oscillator (docs/oscillators.md)
     p_max: float = Field(0.0627, gt=0.0, le=0.5, description="|p| below which w_A > 0.5, rad")
@@ -106,6 +106,28 @@ class OscillatorParams(_Section):
     )
     boost_p: float = Field(
         0.2716, gt=0.0, le=1.0, description="robust: |p|_f of the full boost, rad"
+    )
+
+    start_boost: bool = Field(
+        False, description="robust: larger k_phi, k_alpha after each start, annealed per stride"
+    )
+    start_gain: float = Field(
+        3.0, ge=1.0, le=20.0, description="robust: gain factor at the start"
+    )
+    start_strides: float = Field(
+        0.7, gt=0.0, le=20.0, description="robust: decay of the start factor, strides"
+    )
+    release_per_stride: bool = Field(
+        False, description="robust: |p| filter falls with p_release_strides x the stride period"
+    )
+    p_release_strides: float = Field(
+        0.25, gt=0.0, le=5.0, description="robust: |p| filter fall time constant, strides"
+    )
+    relative_w: bool = Field(
+        False, description="robust: w_A from |p|_f x w_amplitude_ref / (α_1 + ... + α_N)"
+    )
+    w_amplitude_ref: float = Field(
+        0.5, gt=0.0, le=5.0, description="robust: amplitude at which p_max applies as set, rad"
     )
 
     @model_validator(mode="after")

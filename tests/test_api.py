@@ -16,7 +16,7 @@ from fastapi.testclient import TestClient
 
 from app.api import create_app
 from app.storage import Store
-from controller.config import LEGS
+from controller.config import LEGS, Params
 from tests.conftest import wait_for
 
 
@@ -76,7 +76,10 @@ def test_params_round_trip(client: TestClient, sim_loop) -> None:
     assert sim_loop.params().assistance.k_a == 1.3
     changes = client.get("/api/changes").json()
     mine = {c["key"]: c for c in changes if c["source"] == "api"}
-    assert mine["assistance.k_a"]["old"] == 0.7 and mine["assistance.k_a"]["new"] == 1.3
+    assert (
+        mine["assistance.k_a"]["old"] == Params().assistance.k_a
+        and mine["assistance.k_a"]["new"] == 1.3
+    )
 
 
 def test_a_change_is_in_effect_within_one_cycle(client: TestClient, sim_loop) -> None:
@@ -333,7 +336,7 @@ def test_token_guards_state_changes(sim_loop, store) -> None:
         wrong = {"Authorization": "Bearer nope"}
         assert c.patch("/api/params", json={"assistance": {"k_a": 2.0}}, headers=wrong
                        ).status_code == 401  # fmt: skip
-        assert sim_loop.params().assistance.k_a == 0.7
+        assert sim_loop.params().assistance.k_a == Params().assistance.k_a
         ok = {"Authorization": f"Bearer {token}"}
         assert c.patch("/api/params", json={"assistance": {"k_a": 2.0}}, headers=ok
                        ).status_code == 200  # fmt: skip

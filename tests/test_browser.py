@@ -82,13 +82,15 @@ def test_dashboard_controls_reach_the_controller(browser, server: ServeProcess, 
     assert server.gui, server.output
     page = _open(browser, server.gui)
     thumb = _control(page, "K_A (Nm/rad)").get_by_role("slider")
-    assert float(thumb.get_attribute("aria-valuenow")) == pytest.approx(0.7)
+    k_a0 = api.get("/api/params").json()["assistance"]["k_a"]
+    assert float(thumb.get_attribute("aria-valuenow")) == pytest.approx(k_a0)
 
     # move the K_A slider six steps of 0.05 Nm/rad
     thumb.focus()
     for _ in range(6):
         thumb.press("ArrowRight")
-    wait_for(lambda: abs(api.get("/api/params").json()["assistance"]["k_a"] - 1.0) < 1e-9)
+    target = k_a0 + 6 * 0.05
+    wait_for(lambda: abs(api.get("/api/params").json()["assistance"]["k_a"] - target) < 1e-9)
     changes = api.get("/api/changes").json()
     assert any(c["key"] == "assistance.k_a" and c["source"] == "gui" for c in changes)
 
@@ -143,7 +145,9 @@ def test_dashboard_controls_reach_the_controller(browser, server: ServeProcess, 
 def test_pages_subjects_presets_trials(browser, server: ServeProcess, api):
     page = _open(browser, server.api + "/")
     frame = page.locator("iframe#dashboard")
-    frame.wait_for()
+    frame.wait_for(state="attached")
+    # the page sets the src once /api/health has answered
+    wait_for(lambda: frame.get_attribute("src") is not None)
     assert frame.get_attribute("src").rstrip("/") == server.gui.rstrip("/")
 
     page.goto(server.api + "/static/subjects.html")

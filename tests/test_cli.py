@@ -5,7 +5,7 @@ import math
 from mcap.reader import make_reader
 
 from app.cli import main
-from controller.config import Params
+from controller.config import Params, load_params
 from controller.law import ControlLaw
 from controller.recording import RecordingWriter
 
@@ -46,7 +46,7 @@ def test_bad_override_and_bad_config_exit_2_with_a_message(tmp_path, capsys):
     assert "assistance.k_a" in capsys.readouterr().err
     assert main([*args, "--config", str(tmp_path / "missing.toml")]) == 2
     assert "config file not found" in capsys.readouterr().err
-    assert Params().assistance.k_a == 0.7
+    assert load_params().assistance.k_a == Params().assistance.k_a
 
 
 def test_unknown_command_is_refused(capsys):

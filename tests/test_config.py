@@ -11,9 +11,10 @@ def test_default_toml_matches_model_defaults():
 
 def test_patch_validates_and_leaves_original_untouched():
     p = Params()
+    default = p.assistance.k_a
     q = apply_patch(p, {"assistance": {"k_a": 0.9}})
     assert q.assistance.k_a == 0.9
-    assert p.assistance.k_a == 0.7
+    assert p.assistance.k_a == default
     for bad in (
         {"assistance": {"k_a": math.nan}},
         {"assistance": {"k_a": math.inf}},

@@ -94,7 +94,7 @@ def test_export_reads_back_with_the_mcap_reader(tmp_path, recording):
     assert events[1]["kind"] == "fault" and events[1]["fault"] == "stale_feedback"
     assert events[1]["t"] == t[400]
     assert metadata["recording"]["subject"] == "S03"
-    assert json.loads(metadata["config"]["assistance"])["k_a"] == 0.7
+    assert json.loads(metadata["config"]["assistance"])["k_a"] == Params().assistance.k_a
 
 
 def test_bad_input_leaves_no_file(tmp_path, recording, capsys):

@@ -146,7 +146,7 @@ def test_writer_round_trip_with_sidecar(tmp_path):
         assert np.array_equal(data[f"assist_{leg}"], assist)
     assert meta["complete"] is True and meta["rows"] == 2500
     assert meta["subject"] == "S01"
-    assert meta["config"]["assistance"]["k_a"] == 0.7
+    assert meta["config"]["assistance"]["k_a"] == Params().assistance.k_a
     assert meta["columns"] == columns(4)
     assert meta["changes"] == [
         {
