@@ -5,6 +5,7 @@ A third Bus on the same `virtual` channel sniffs every frame (COB-ID and payload
 
 from __future__ import annotations
 
+import copy
 import math
 import struct
 import uuid
@@ -364,3 +365,18 @@ def test_the_simulated_exchange_is_deterministic(params) -> None:
     first, second = run(), run()
     assert first == second
     assert len({row[0][0] for row in first}) > 10  # and the joints did move
+
+
+@pytest.mark.parametrize("data", [b"", b"\x01", b"12345678", bytearray(b"\x0f\x00\x14\x00")])
+def test_frame_has_the_fields_of_a_message_built_by_python_can(data) -> None:
+    # frame() fills the fields in directly (the 1 kHz path): it must build exactly what
+    # can.Message's own constructor builds, on whatever python-can is installed
+    from controller.canopen.frames import Frame, frame
+
+    made = frame(0x181, data)
+    ref = Frame(arbitration_id=0x181, data=data, is_extended_id=False)
+    assert type(made) is Frame
+    for field in set(can.Message.__slots__) - {"__weakref__"}:
+        assert getattr(made, field) == getattr(ref, field), field
+    assert made.equals(ref, timestamp_delta=None)
+    assert copy.deepcopy(made) is made

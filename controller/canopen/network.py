@@ -14,6 +14,7 @@ already queued, so the master never waits. For real drives it is None.
 from __future__ import annotations
 
 import contextlib
+import math
 import struct
 import threading
 import time
@@ -32,9 +33,9 @@ from controller.canopen.frames import FrameBus, TracedBus, frame
 from controller.canopen.nmt import NmtCommand, NmtState, nmt_state_name
 from controller.canopen.sdo import SdoClient, SdoError
 from controller.canopen.units import (
+    TWO_PI,
     motor_counts_to_rad,
     output_counts_to_rad,
-    permille_to_torque,
     torque_to_permille,
 )
 from controller.config import JointParams, Params
@@ -49,6 +50,11 @@ MAX_EVENTS = 1000
 DISABLE_LOCK_WAIT_S = 0.05
 _FAULT_STATES = (cia402.FAULT, cia402.FAULT_REACTION_ACTIVE)
 _HEARTBEAT_OPERATIONAL = bytes([NmtState.OPERATIONAL])
+# precompiled: the 1 kHz path packs and unpacks with these
+_RPDO1 = struct.Struct(od.RPDO1_FORMAT)
+_TPDO1 = struct.Struct(od.TPDO1_FORMAT)
+_TPDO2 = struct.Struct(od.TPDO2_FORMAT)
+_PI = math.pi
 
 
 @dataclass(slots=True)
@@ -89,6 +95,16 @@ class _Drive:
         self.last_heartbeat: float | None = None
         self.heartbeat_lost = False
         self.nmt_state: int | None = None
+        # The joint's constants for the per-cycle conversions (controller/canopen/units.py
+        # computes the same expressions; a JointParams never changes under a network).
+        self.name = joint.name
+        self.motor_sign = joint.motor_sign
+        self.output_sign = joint.output_sign
+        self.output_offset = joint.output_offset
+        self.output_counts_per_rev = joint.output_counts_per_rev
+        self.rated_torque = joint.rated_torque
+        self.motor_scale = TWO_PI / (joint.motor_counts_per_rev * joint.gear_ratio)
+        self.decoded: tuple[int, str] | None = None  # last (statusword, its CiA 402 state)
 
 
 class DriveNetwork:
@@ -129,6 +145,11 @@ class DriveNetwork:
             self._dispatch[d.tpdo2_id] = (d, "tpdo2")
             self._dispatch[od.emcy_cob_id(d.node)] = (d, "emcy")
             self._dispatch[od.heartbeat_cob_id(d.node)] = (d, "heartbeat")
+        # the TPDOs alone, for the per-cycle collection: COB-ID -> (drive, 1 | 2)
+        self._tpdo_dispatch: dict[int, tuple[_Drive, int]] = {}
+        for d in self.drives:
+            self._tpdo_dispatch[d.tpdo1_id] = (d, 1)
+            self._tpdo_dispatch[d.tpdo2_id] = (d, 2)
         self._sdo = {
             d.node: SdoClient(
                 self._io,
@@ -278,62 +299,74 @@ class DriveNetwork:
             self.time += self.period
             self.cycles += 1
             self._drain()
+            send, pack, limit = self._io.send, _RPDO1.pack, self.torque_limit
+            enabled = self.enabled
             for d in self.drives:
-                tau = torques.get(d.joint.name, 0.0)
-                if d.state not in cia402.TORQUE_STATES or not self.enabled:
-                    tau = 0.0
-                value = torque_to_permille(tau, d.joint, self.torque_limit)
-                self._send(d.rpdo1_id, struct.pack(od.RPDO1_FORMAT, d.controlword, value))
+                value = 0  # torque_to_permille(0.0)
+                if enabled and d.state in cia402.TORQUE_STATES:
+                    value = torque_to_permille(torques.get(d.name, 0.0), d.joint, limit)
+                try:
+                    send(frame(d.rpdo1_id, pack(d.controlword, value)))
+                except can.CanError as exc:
+                    self._bus_error(f"send 0x{d.rpdo1_id:03X} failed: {exc}")
                 d.got1 = d.got2 = False
             if self.time >= self._next_heartbeat:
                 self._next_heartbeat = self.time + self.heartbeat_period
                 with contextlib.suppress(can.CanError):
-                    self._io.send(frame(self._heartbeat_id, _HEARTBEAT_OPERATIONAL))
+                    send(frame(self._heartbeat_id, _HEARTBEAT_OPERATIONAL))
             try:
-                self._io.send(frame(od.SYNC_COB_ID))
+                send(frame(od.SYNC_COB_ID))
             except can.CanError as exc:
                 self._bus_error(f"SYNC send failed: {exc}")
-            self._service()
+            if self.after_sync is not None:
+                self.after_sync()
             if self._collect():
                 self._bus_failing = False
             self._check_heartbeats()
-            return {d.joint.name: self._feedback(d) for d in self.drives}
+            feedback = self._feedback
+            return {d.name: feedback(d) for d in self.drives}
 
     def _collect(self) -> bool:
         """Read the TPDOs answering this SYNC; True if all of them came."""
         pending = 2 * len(self.drives)
+        # with a synchronous pump every answer is queued already: poll, never wait
         synchronous = self.after_sync is not None
-        deadline = time.monotonic() + self.tpdo_timeout
-        bus, dispatch = self._io, self._dispatch
+        deadline = 0.0 if synchronous else time.monotonic() + self.tpdo_timeout
+        recv, tpdos = self._io.recv, self._tpdo_dispatch
+        unpack1, unpack2 = _TPDO1.unpack, _TPDO2.unpack
+        timeout = 0.0
         while pending > 0:
-            timeout = 0.0 if synchronous else max(deadline - time.monotonic(), 0.0)
+            if not synchronous:
+                timeout = max(deadline - time.monotonic(), 0.0)
             try:
-                msg = bus.recv(timeout=timeout)
+                msg = recv(timeout)
             except can.CanError as exc:
                 self._bus_error(f"receive failed: {exc}")
                 return False
             if msg is None:
                 return False
-            entry = dispatch.get(msg.arbitration_id)
-            if entry is None or entry[1] not in ("tpdo1", "tpdo2") or msg.is_remote_frame:
-                self._handle_frame(msg)
+            entry = tpdos.get(msg.arbitration_id)
+            if entry is None or msg.is_remote_frame:
+                self._handle_frame(msg)  # EMCY, heartbeat, other traffic
                 continue
-            d, kind = entry
+            d, n = entry
             data = msg.data
-            if kind == "tpdo1":
+            if n == 1:
                 if len(data) != 8:
                     self._malformed(d, 1, msg)
                     continue
-                d.counts = struct.unpack(od.TPDO1_FORMAT, data)
-                pending -= not d.got1
-                d.got1 = True
+                d.counts = unpack1(data)
+                if not d.got1:
+                    pending -= 1
+                    d.got1 = True
             else:
                 if len(data) != 4:
                     self._malformed(d, 2, msg)
                     continue
-                d.status = struct.unpack(od.TPDO2_FORMAT, data)
-                pending -= not d.got2
-                d.got2 = True
+                d.status = unpack2(data)
+                if not d.got2:
+                    pending -= 1
+                    d.got2 = True
         return True
 
     def _malformed(self, d: _Drive, n: int, msg: can.Message) -> None:
@@ -346,22 +379,31 @@ class DriveNetwork:
         )
 
     def _feedback(self, d: _Drive) -> JointFeedback | None:
-        if not (d.got1 or d.got2) or d.counts is None or d.status is None:
+        got1, got2 = d.got1, d.got2
+        if not (got1 or got2) or d.counts is None or d.status is None:
             return None
         statusword, torque = d.status
-        state = cia402.state_from_statusword(statusword)
+        decoded = d.decoded
+        if decoded is not None and decoded[0] == statusword:
+            state = decoded[1]
+        else:
+            state = cia402.state_from_statusword(statusword)
+            d.decoded = (statusword, state)
         if state != d.state:
-            self._event(d.node, "state", f"{d.joint.name}: {d.state} -> {state}", statusword)
+            self._event(d.node, "state", f"{d.name}: {d.state} -> {state}", statusword)
             d.state = state
         motor, output = d.counts
-        joint = d.joint
+        sign = d.motor_sign
+        # units.output_counts_to_rad, motor_counts_to_rad and permille_to_torque, with
+        # the joint's constants cached (the same expressions, so the same floats)
+        raw = TWO_PI * output / d.output_counts_per_rev
         return JointFeedback(
-            q=output_counts_to_rad(output, joint),
-            q_motor=motor_counts_to_rad(motor, joint, d.motor_offset),
-            torque_actual=permille_to_torque(torque, joint),
-            statusword=statusword,
-            state=state,
-            fresh=d.got1 and d.got2,
+            d.output_sign * ((raw - d.output_offset + _PI) % TWO_PI - _PI),
+            sign * motor * d.motor_scale - d.motor_offset,
+            sign * torque * d.rated_torque / 1000.0,
+            statusword,
+            state,
+            got1 and got2,
         )
 
     # --- bring-up ------------------------------------------------------------------

@@ -55,6 +55,7 @@ from controller.config import JointParams, Params
 EMCY_HEARTBEAT = 0x8130
 EMCY_BUS_OFF = 0x81FD
 EMCY_PDO_LENGTH = 0x8210
+_I32_MIN, _I32_MAX = -(2**31), 2**31 - 1
 
 
 class Plant(Protocol):
@@ -81,7 +82,7 @@ class _Tpdo:
 
 @dataclass(frozen=True, slots=True)
 class _Rpdo:
-    fmt: str
+    fmt: struct.Struct
     size: int
     entries: list[Entry]
     controlword: Entry | None
@@ -282,11 +283,12 @@ class SimulatedDrive:
             self._apply_rpdo(rpdo, data)
 
     def _apply_rpdo(self, rpdo: _Rpdo, data: bytes) -> None:
-        for entry, value in zip(rpdo.entries, struct.unpack(rpdo.fmt, data), strict=True):
-            if entry.high is not None:
-                value = min(entry.high, value)
-            if entry.low is not None:
-                value = max(entry.low, value)
+        for entry, value in zip(rpdo.entries, rpdo.fmt.unpack(data), strict=True):
+            high, low = entry.high, entry.low
+            if high is not None and value > high:
+                value = high
+            if low is not None and value < low:
+                value = low
             entry.value = value
         if rpdo.controlword is not None:
             self._apply_controlword(int(rpdo.controlword.value))
@@ -311,12 +313,14 @@ class SimulatedDrive:
             self._injections.popleft()()
         self.t += dt
         operational = self.nmt_state == NmtState.OPERATIONAL and not self.bus_off
-        if sync and operational and self._rpdo_latched:
+        latched = self._rpdo_latched
+        if sync and operational and latched:
             rpdos = self._pdos()[1]
-            for n, data in sorted(self._rpdo_latched.items()):
+            # in RPDO number order (one RPDO, the usual case, needs no sorting)
+            for n, data in latched.items() if len(latched) == 1 else sorted(latched.items()):
                 if n in rpdos:
                     self._apply_rpdo(rpdos[n], data)
-            self._rpdo_latched.clear()
+            latched.clear()
         torque = 0.0
         if self.state in cia402.TORQUE_STATES and self._mode_display.value == od.MODE_CST:
             torque = self._target_torque.value * self._nm_per_permille
@@ -328,8 +332,10 @@ class SimulatedDrive:
         if self.state == cia402.FAULT_REACTION_ACTIVE:
             self.state = cia402.FAULT  # the reaction (torque off) took one period
             self._update_statusword()
-        self._produce_heartbeat()
-        self._check_consumer()
+        if self.t + 1e-9 >= self._next_heartbeat:  # inf while 0x1017 is 0
+            self._produce_heartbeat()
+        if self._consumer_armed:
+            self._check_consumer()
 
     def _update_scales(self) -> None:
         """Per-mille <-> Nm of the drive's own 0x6076 (µNm), in the joint direction."""
@@ -341,31 +347,41 @@ class SimulatedDrive:
         j, p = self.joint, self.plant
         motor = rad_to_motor_counts(p.motor_angle - self._motor_zero, j)
         output = rad_to_output_counts(p.output_angle, j)
-        for sensor in (1, 2):
-            if sensor in self._glitch:
-                counts, cycles = self._glitch[sensor]
-                if sensor == 1:
-                    motor += counts
-                else:
-                    output = (output + counts) % j.output_counts_per_rev
-                if cycles <= 1:
-                    del self._glitch[sensor]
-                else:
-                    self._glitch[sensor] = (counts, cycles - 1)
-        self._sensor_1.value = max(-(2**31), min(2**31 - 1, motor))
+        glitch = self._glitch
+        if glitch:
+            for sensor in (1, 2):
+                if sensor in glitch:
+                    counts, cycles = glitch[sensor]
+                    if sensor == 1:
+                        motor += counts
+                    else:
+                        output = (output + counts) % j.output_counts_per_rev
+                    if cycles <= 1:
+                        del glitch[sensor]
+                    else:
+                        glitch[sensor] = (counts, cycles - 1)
+        # saturated to the objects' types (i32, i16)
+        self._sensor_1.value = (
+            _I32_MAX if motor > _I32_MAX else _I32_MIN if motor < _I32_MIN else motor
+        )
         self._sensor_2.value = output
         tq = round(p.torque_actual * self._permille_per_nm)
-        self._torque_actual.value = max(-32768, min(32767, tq))
+        self._torque_actual.value = 32767 if tq > 32767 else -32768 if tq < -32768 else tq
 
     def _send_tpdos(self) -> None:
-        drop = self._drop
+        """Called on SYNC in Operational, so never while bus-off."""
+        drop, sync_count, send = self._drop, self._sync_count, self._send_raw
         for tpdo in self._pdos()[0]:
-            if self._sync_count % tpdo.every:
+            if sync_count % tpdo.every:
                 continue
             if drop.get(tpdo.n, 0) > 0:
                 drop[tpdo.n] -= 1
                 continue
-            self._send(tpdo.cob_id, tpdo.fmt.pack(*[e.value for e in tpdo.entries]))
+            e = tpdo.entries
+            if len(e) == 2:  # both of this project's TPDOs
+                send(tpdo.cob_id, tpdo.fmt.pack(e[0].value, e[1].value))
+            else:
+                send(tpdo.cob_id, tpdo.fmt.pack(*[x.value for x in e]))
 
     def _pdos(self) -> tuple[list[_Tpdo], dict[int, _Rpdo]]:
         """The valid PDOs as configured, recomputed after any PDO parameter write."""
@@ -384,13 +400,13 @@ class SimulatedDrive:
                     objs = [e[k] for k in keys]
                     cw = e[(0x6040, 0)] if (0x6040, 0) in keys else None
                     ttype = self.od[(od.RPDO_COMMUNICATION + n - 1, 2)]
-                    fmt = _format(objs)
-                    rpdos[n] = _Rpdo(fmt, struct.calcsize(fmt), objs, cw, ttype <= 240)
+                    fmt = struct.Struct(_format(objs))
+                    rpdos[n] = _Rpdo(fmt, fmt.size, objs, cw, ttype <= 240)
             self._pdo_cache = (tpdos, rpdos)
         return self._pdo_cache
 
     def _produce_heartbeat(self) -> None:
-        if self.t + 1e-9 >= self._next_heartbeat:  # inf while 0x1017 is 0
+        if self.t + 1e-9 >= self._next_heartbeat:  # inf while 0x1017 is 0 (tick checks too)
             self._next_heartbeat += self.od[(0x1017, 0)] / 1000.0
             if not self.heartbeat_stopped:
                 self._send(od.heartbeat_cob_id(self.node), bytes([self.nmt_state]))
@@ -510,6 +526,11 @@ class SimulatedBus:
         self.channel = channel if channel is not None else params.hardware.can.channel
         self.bus = can.Bus(interface="virtual", channel=self.channel)
         self._queue: queue.Queue[can.Message] = self.bus.queue  # type: ignore[attr-defined]
+        # the queue's deque (see _recv_nowait), if it is the plain unbounded queue.Queue
+        pending = getattr(self._queue, "queue", None)
+        self._pending: deque[can.Message] | None = (
+            pending if self._queue.maxsize <= 0 and isinstance(pending, deque) else None
+        )
         self._master_buses: list[can.BusABC] = []
         period = 1.0 / params.control.rate_hz
         plants = dict(plants or {})
@@ -564,7 +585,7 @@ class SimulatedBus:
                 if cob == od.SYNC_COB_ID:
                     for d in self.by_node.values():
                         # a bus-off drive hears no SYNC (tick() knows), but its time passes
-                        d.tick(d.period, sync=True)
+                        d.tick(d.period, True)
                 elif cob == od.NMT_COB_ID:
                     if len(data) == 2:
                         for d in self.by_node.values():
@@ -583,7 +604,13 @@ class SimulatedBus:
 
     def _recv_nowait(self) -> can.Message | None:
         # The slave side reads its VirtualBus queue directly: BusABC.recv's timeout and
-        # filter machinery costs more than the rest of a frame here (bench_can.py).
+        # filter machinery costs more than the rest of a frame here (bench_can.py). This
+        # bus is the queue's only consumer and the queue is unbounded (nobody waits on
+        # "not full"), so the frames come straight off its deque: no lock, no
+        # condition variable, no queue.Empty raised at the end of every pump.
+        pending = self._pending
+        if pending is not None:
+            return pending.popleft() if pending else None
         try:
             return self._queue.get_nowait()
         except queue.Empty:

@@ -32,7 +32,10 @@ def torque_to_permille(tau: float, joint: JointParams, limit: float) -> int:
         return 0
     tau = limit if tau > limit else -limit if tau < -limit else tau
     value = round(joint.motor_sign * tau / joint.rated_torque * 1000.0)
-    return max(-TARGET_TORQUE_LIMIT, min(TARGET_TORQUE_LIMIT, value))
+    # clipped to ±TARGET_TORQUE_LIMIT (conditionals: this runs per drive per cycle)
+    if value > TARGET_TORQUE_LIMIT:
+        return TARGET_TORQUE_LIMIT
+    return -TARGET_TORQUE_LIMIT if value < -TARGET_TORQUE_LIMIT else value
 
 
 def permille_to_torque(value: int, joint: JointParams) -> float:
