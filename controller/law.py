@@ -21,6 +21,7 @@ from controller.config import Params
 from controller.oscillators import OscillatorPool
 
 MAX_ANGLE = 2.0 * math.pi  # rad: |q| beyond this is a sensor fault, not a hip angle
+_isfinite, _tanh = math.isfinite, math.tanh
 
 
 def transparency_torque(q: float, q_motor: float, k_t: float) -> float:
@@ -65,7 +66,12 @@ class JointOutput:
 
 
 class JointLaw:
-    """Transparency for one joint, plus oscillator assistance if it is a hip."""
+    """Transparency for one joint, plus oscillator assistance if it is a hip.
+
+    The parameters step() needs are read once from `params` when it is set (here or
+    through set_params), not through attribute chains every cycle: a new Params goes
+    through set_params() or an assignment to `params`, never an in-place change.
+    """
 
     def __init__(self, params: Params, side: str, hip: bool = True) -> None:
         self.side = side
@@ -73,6 +79,19 @@ class JointLaw:
         self.pool = OscillatorPool(params.oscillator, self.dt) if hip else None
         self.params = params
         self.assist_enabled = bool(getattr(params.assistance, side, False)) and hip
+
+    @property
+    def params(self) -> Params:
+        return self._params
+
+    @params.setter
+    def params(self, params: Params) -> None:
+        self._params = params
+        t, a = params.transparency, params.assistance
+        self._limit = params.control.torque_limit
+        self._k_t = t.k_t if t.enabled else None  # None: transparency off
+        self._horizon, self._k_a = a.horizon, a.k_a
+        self._p_max, self._epsilon = a.p_max, a.epsilon
 
     def set_params(self, params: Params) -> None:
         if self.pool is not None:
@@ -85,40 +104,46 @@ class JointLaw:
             self.pool.reset()
 
     def step(self, q: float, q_motor: float) -> JointOutput:
-        prm = self.params
-        limit = prm.control.torque_limit
+        # The formulas are those of transparency_torque, assistance_weight,
+        # assistance_torque and saturate, written out (the same expressions in the same
+        # order, so the same floats): this runs per joint every cycle.
         if not (-MAX_ANGLE <= q <= MAX_ANGLE and -MAX_ANGLE <= q_motor <= MAX_ANGLE):
             # Bad feedback (NaN, inf, beyond any joint's travel): command nothing and
             # keep the learned state unpoisoned.
             return self._idle(q, q_motor)
-        tau_t = (
-            transparency_torque(q, q_motor, prm.transparency.k_t)
-            if prm.transparency.enabled
-            else 0.0
-        )
-        if self.pool is None:
+        k_t = self._k_t
+        tau_t = k_t * (q - q_motor) if k_t is not None else 0.0
+        limit = self._limit
+        pool = self.pool
+        if pool is None:
             tau = saturate(tau_t, limit)
             return JointOutput(q, q_motor, q, q, 0.0, 0.0, 0.0, (), tau_t, 0.0, tau, False)
-        a = prm.assistance
         # ω and α as they were when qhat and qpred were computed (the row is coherent)
-        s = self.pool.state
+        s = pool.state
         omega = s.omega
         alpha = tuple(s.alpha)
         try:
-            est = self.pool.step(q, a.horizon)
+            est = pool.step(q, self._horizon)
         except (ValueError, OverflowError):  # math domain error of a diverged state
             est = None
-        if est is None or not math.isfinite(est.qhat + est.qpred + est.p_weight):
+        if est is None or not _isfinite(est.qhat + est.qpred + est.p_weight):
             # gains beyond what explicit Euler at this rate tolerates (k·dt ~ 1): the
             # state diverged; start again from the initial conditions, no torque now
-            self.pool.reset()
+            pool.reset()
             return self._idle(q, q_motor)
-        w = assistance_weight(est.p_weight, a.p_max, a.epsilon) * est.gate
-        tau_a = assistance_torque(est.qpred, est.qhat, a.k_a)
+        qhat, qpred = est.qhat, est.qpred
+        w = 0.5 * (1.0 - _tanh((est.p_weight - self._p_max) / self._epsilon)) * est.gate
+        tau_a = self._k_a * (qpred - qhat)
         assist = self.assist_enabled
-        tau = saturate(tau_t + w * tau_a if assist else tau_t, limit)
+        tau = tau_t + w * tau_a if assist else tau_t
+        if not _isfinite(tau):
+            tau = 0.0
+        elif tau > limit:
+            tau = limit
+        elif tau < -limit:
+            tau = -limit
         return JointOutput(
-            q, q_motor, est.qhat, est.qpred, est.p, w, omega, alpha,
+            q, q_motor, qhat, qpred, est.p, w, omega, alpha,
             tau_t, tau_a, tau, assist,
         )  # fmt: skip
 
@@ -126,7 +151,7 @@ class JointLaw:
         if self.pool is None:
             return JointOutput(q, q_motor, q, q, 0.0, 0.0, 0.0, (), 0.0, 0.0, 0.0, False)
         s = self.pool.state
-        qhat, qpred = self.pool.predict(self.params.assistance.horizon)
+        qhat, qpred = self.pool.predict(self._horizon)
         return JointOutput(
             q, q_motor, qhat, qpred, 0.0, 0.0, s.omega, tuple(s.alpha), 0.0, 0.0, 0.0, False
         )
