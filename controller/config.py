@@ -109,25 +109,21 @@ class OscillatorParams(_Section):
     )
 
     start_boost: bool = Field(
-        False, description="robust: larger k_phi, k_alpha after each start, annealed per stride"
+        True, description="robust: larger gains after each start, annealed per stride"
     )
-    start_gain: float = Field(
-        3.0, ge=1.0, le=20.0, description="robust: gain factor at the start"
-    )
+    start_gain: float = Field(2.0, ge=1.0, le=20.0, description="robust: gain factor at the start")
     start_strides: float = Field(
-        0.7, gt=0.0, le=20.0, description="robust: decay of the start factor, strides"
+        2.0, gt=0.0, le=20.0, description="robust: decay of the start factor, strides"
     )
     release_per_stride: bool = Field(
-        False, description="robust: |p| filter falls with p_release_strides x the stride period"
+        True, description="robust: |p| filter falls with p_release_strides x the stride period"
     )
     p_release_strides: float = Field(
-        0.25, gt=0.0, le=5.0, description="robust: |p| filter fall time constant, strides"
+        0.15, gt=0.0, le=5.0, description="robust: |p| filter fall time constant, strides"
     )
-    relative_w: bool = Field(
-        False, description="robust: w_A from |p|_f x w_amplitude_ref / (α_1 + ... + α_N)"
-    )
+    relative_w: bool = Field(True, description="robust: w_A from |p|_f x w_amplitude_ref / α_1")
     w_amplitude_ref: float = Field(
-        0.5, gt=0.0, le=5.0, description="robust: amplitude at which p_max applies as set, rad"
+        0.22, gt=0.0, le=5.0, description="robust: α_1 at which p_max applies as set, rad"
     )
 
     @model_validator(mode="after")

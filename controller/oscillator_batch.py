@@ -22,6 +22,7 @@ import numpy as np
 
 from controller.config import OscillatorParams
 from controller.oscillators import (
+    AMPLITUDE_FLOOR,
     LOCKED_FRACTION,
     LOCKED_OMEGA_TAU,
     P_START,
@@ -41,6 +42,9 @@ _FLAGS = (
     "scale",
     "boost",
     "stop_detect",
+    "start_boost",
+    "release_stride",
+    "relative_w",
 )
 _NUMBERS = (
     "k_phi",
@@ -61,6 +65,10 @@ _NUMBERS = (
     "boost_gain",
     "boost_p",
     "stop_tau",
+    "start_gain",
+    "start_strides",
+    "p_release_strides",
+    "w_amplitude_ref",
 )
 
 
@@ -122,6 +130,7 @@ class BatchPool:
         self.omega = omega
         self.omega_locked = omega.copy()
         self.locked_once = np.zeros(b, dtype=bool)
+        self.since_start = np.full(b, np.inf)
         self.p_filt = np.ones(b)
         self.q_lp = np.zeros(b)
         self.still = np.full(b, np.inf)
@@ -177,16 +186,21 @@ class BatchPool:
                     self.still,
                 )
             self.walking = self.still < nb["activity_tau"]
-            self.p_filt = np.where(
-                self.walking & ~was_walking, np.maximum(self.p_filt, P_START), self.p_filt
-            )
+            start = self.walking & ~was_walking
+            self.p_filt = np.where(start, np.maximum(self.p_filt, P_START), self.p_filt)
+            self.since_start = np.where(start, 0.0, self.since_start)
             self.gate = self.gate + self.a_gate * (self.walking.astype(float) - self.gate)
             g = self.gate
         else:
             g = np.ones_like(p)
+        omega_b = np.minimum(np.maximum(omega, nb["omega_min"]), nb["omega_max"])
         abs_p = np.abs(p)
         if fl["filter_p"]:
-            tau_f = np.where(abs_p > self.p_filt, nb["p_attack_tau"], nb["p_filter_tau"])
+            if fl["release_stride"]:
+                release = nb["p_release_strides"] * TWO_PI / omega_b
+            else:
+                release = nb["p_filter_tau"]
+            tau_f = np.where(abs_p > self.p_filt, nb["p_attack_tau"], release)
             self.p_filt = self.p_filt + dt / tau_f * (abs_p - self.p_filt)
             p_w = self.p_filt
         else:
@@ -204,6 +218,12 @@ class BatchPool:
         if fl["boost"]:
             bst = 1.0 + (nb["boost_gain"] - 1.0) * np.minimum(1.0, p_w / nb["boost_p"])
             ka = ka * bst
+        if fl["start_boost"]:
+            f = 1.0 + (nb["start_gain"] - 1.0) * np.exp(-self.since_start / nb["start_strides"])
+            kp = kp * f
+            ka = ka * f
+            ko = ko * f
+            self.since_start = self.since_start + dt * omega_b / TWO_PI
         ka_i = ka * g
         cos1 = cosines[:, 0]
         new_phi = phi + dt * (self.harmonic[None, :] * omega[:, None] + kp[:, None] * cosines)
@@ -238,6 +258,8 @@ class BatchPool:
             alpha[:, 1:] = np.where(stop[:, None], 0.0, alpha[:, 1:])
         self.phi = phi
         self.omega = omega
+        if fl["relative_w"]:
+            p_w = p_w * nb["w_amplitude_ref"] / np.maximum(np.abs(alpha[:, 1]), AMPLITUDE_FLOOR)
         return qhat, qpred, p, p_w, g
 
     def _lock_guard(

@@ -64,10 +64,22 @@ Variants (oscillator.variant):
                      so tau_A is zero (needs gate_standing). A pool that has not locked
                      since its last start is not restarted (a pause in the first strides
                      is not a stop worth forgetting anything for)
+  start_boost        after each start (needs gate_standing) k_phi, k_alpha and k_omega
+                     are multiplied by 1 + (start_gain - 1) exp(-n / start_strides), n the
+                     strides since the start counted at the learnt ω (an annealed
+                     schedule: fast acquisition of amplitude, phase and ω in the first
+                     strides, the tuned gains once locked)
+  release_per_stride the |p| filter falls with p_release_strides x 2π/ω instead of
+                     p_filter_tau: the same share of a stride at every speed (a fixed
+                     time in seconds lags a third of a stride at 1.8 m/s)
+  relative_w         w_A from |p|_f x w_amplitude_ref / α_1 (α_1 at least AMPLITUDE_FLOOR):
+                     the match is judged relative to the learnt fundamental amplitude,
+                     p_max (rad) applies as set at α_1 = w_amplitude_ref; a leg swinging
+                     twice as far tolerates twice the absolute error
 
 Order of one robust sample (the batch form follows it exactly): start-up, estimate,
-walking detector and gate, |p| filter, Euler step, positive amplitudes, lock guard,
-clamps and phase wrap, restart on stop.
+walking detector and gate, |p| filter, Euler step (start_boost on the gains), positive
+amplitudes, lock guard, clamps and phase wrap, restart on stop, relative_w.
 """
 
 from __future__ import annotations
@@ -83,6 +95,7 @@ SPEED_FILTER_TAU = 0.03  # s: low-pass of q whose derivative is the walking dete
 STOP_SPEED_RATIO = 3.0  # stop_detect: expected speed above 3 x standing_speed, leg still
 LOCKED_FRACTION = 0.1  # restart_on_stop: the pool counts as locked while |p|_f < 0.1 α_1
 P_START = 0.2  # rad: the filtered |p| at each start (gate_standing with filter_p)
+AMPLITUDE_FLOOR = 0.05  # rad: relative_w divides by at least this sum of amplitudes
 LOCKED_OMEGA_TAU = 1.0  # s: restart_on_stop remembers ω averaged over this while locked
 
 
@@ -103,6 +116,7 @@ class PoolState:
     relocks: int = 0  # how often the lock guard re-seated the pool
     omega_locked: float = 0.0  # ω averaged while locked (restart_on_stop)
     locked_once: bool = False  # locked since the last (re)start: a stop restarts the pool
+    since_start: float = math.inf  # strides (at the learnt ω) since the last start
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -141,6 +155,13 @@ class PoolParams:
     gate_tau: float
     p_filter_tau: float
     p_attack_tau: float
+    start_boost: bool
+    start_gain: float
+    start_strides: float
+    release_stride: bool
+    p_release_strides: float
+    relative_w: bool
+    w_amplitude_ref: float
 
     @classmethod
     def from_params(cls, p: OscillatorParams) -> PoolParams:
@@ -175,6 +196,13 @@ class PoolParams:
             gate_tau=p.gate_tau,
             p_filter_tau=p.p_filter_tau,
             p_attack_tau=p.p_attack_tau,
+            start_boost=robust and p.start_boost and p.gate_standing,
+            start_gain=p.start_gain,
+            start_strides=p.start_strides,
+            release_stride=robust and p.release_per_stride,
+            p_release_strides=p.p_release_strides,
+            relative_w=robust and p.relative_w,
+            w_amplitude_ref=p.w_amplitude_ref,
         )
 
 
@@ -284,11 +312,19 @@ class OscillatorPool:
             if s.walking and not was_walking:
                 # a start: assistance is earned by tracking, however long the user stood
                 s.p_filt = max(s.p_filt, P_START)
+                s.since_start = 0.0
             s.gate += dt / pp.gate_tau * ((1.0 if s.walking else 0.0) - s.gate)
             g = s.gate
+        # ω within its bounds (it is, with clamp_omega): the stride period of the rules below
+        omega_b = min(max(omega, pp.omega_min), pp.omega_max)
         abs_p = abs(p)
         if pp.filter_p:
-            tau_f = pp.p_attack_tau if abs_p > s.p_filt else pp.p_filter_tau
+            if abs_p > s.p_filt:
+                tau_f = pp.p_attack_tau
+            elif pp.release_stride:
+                tau_f = pp.p_release_strides * TWO_PI / omega_b  # a fixed part of a stride
+            else:
+                tau_f = pp.p_filter_tau
             s.p_filt += dt / tau_f * (abs_p - s.p_filt)
             p_w = s.p_filt
         else:
@@ -307,6 +343,13 @@ class OscillatorPool:
         if pp.boost:
             b = 1.0 + (pp.boost_gain - 1.0) * min(1.0, p_w / pp.boost_p)
             ka = ka * b
+        if pp.start_boost:
+            # annealed: start_gain at each start, back to the plain gains within strides
+            f = 1.0 + (pp.start_gain - 1.0) * math.exp(-s.since_start / pp.start_strides)
+            kp = kp * f
+            ka = ka * f
+            ko = ko * f
+            s.since_start += dt * omega_b / TWO_PI
         ka_i = ka * g
         cos1 = cosines[0]
         for k in range(n):
@@ -367,4 +410,7 @@ class OscillatorPool:
                     phi[k] = 0.0
                     alpha[k + 1] = 0.0
         s.omega = omega
+        if pp.relative_w:
+            # the match relative to the learnt amplitude: p_max applies at w_amplitude_ref
+            p_w = p_w * pp.w_amplitude_ref / max(abs(alpha[1]), AMPLITUDE_FLOOR)
         return Estimate(qhat, qpred, p, p_w, g)

@@ -37,9 +37,9 @@ LEGS = ("right", "left")
 # (strict: it fails loudly once the target is met) with the measured figure, and a
 # separate regression bound holds what is achieved today. Nothing is loosened silently.
 ONSET_TARGET = 2.0  # strides
-ONSET_NOW = 2.75  # strides: worst measured with the defaults is 2.67 (1.8 m/s)
-RECOVERY_TARGET = 3.0  # strides (met: worst measured 2.62, 0.6 -> 1.5 m/s)
-RESTART_NOW = 3.1  # strides: onset after 6 s standing, measured 2.90 (right leg)
+ONSET_NOW = 2.75  # strides: a bound kept from before the target was met (now 1.77 worst)
+RECOVERY_TARGET = 3.0  # strides (met: worst measured 2.44, 0.6 -> 1.5 m/s)
+RESTART_NOW = 3.1  # strides: onset after 6 s standing, measured 2.18 (right leg)
 
 
 def _missed(figure: str):
@@ -91,8 +91,8 @@ def _worst_onset(speed: float) -> float:
         0.4,
         0.7,
         1.0,
-        pytest.param(1.4, marks=_missed("2.46 strides")),
-        pytest.param(1.8, marks=_missed("2.67 strides")),
+        1.4,
+        1.8,
     ],
 )
 def test_assistance_switches_on_within_two_strides(speed):
@@ -200,6 +200,9 @@ ALL_OFF = {
     "scale_gains": False,
     "error_boost": False,
     "stop_detect": False,
+    "start_boost": False,
+    "release_per_stride": False,
+    "relative_w": False,
 }
 
 
@@ -322,3 +325,52 @@ def test_scaled_gains_are_the_rule_of_thumb_scaling():
     manual = {**base, "k_phi": p.k_phi * r, "k_alpha": p.k_alpha * r}
     _, by_hand, _ = _pool_run(manual, spec)
     np.testing.assert_allclose(scaled, by_hand, rtol=0, atol=1e-9)
+
+
+def test_start_boost_is_annealed_from_each_start():
+    # start_gain = 1 is the plain law, bit for bit
+    spec = walk(1.4, 4.0, seed=1)
+    _, off, _ = _pool_run({"start_boost": False}, spec)
+    _, unit, _ = _pool_run({"start_boost": True, "start_gain": 1.0}, spec)
+    np.testing.assert_array_equal(unit, off)
+    # the decay runs in strides at the learnt ω: since_start counts them from the start
+    tr, _, pool = _pool_run({}, spec)
+    k_start = int(np.nonzero(tr.t >= 0.5)[0][0])
+    elapsed = tr.phase["right"][-1] - tr.phase["right"][k_start]
+    assert pool.state.since_start == pytest.approx(elapsed, rel=0.15)
+    # and it is what makes the fast starts quick (1.8 m/s, the slowest leg and seed)
+    params_off = apply_patch(Params(), {"oscillator": {"start_boost": False}})
+    tr, out_on = run(Params(), walk(1.8, 8.0, 1), legs=("left",))
+    _, out_off = run(params_off, walk(1.8, 8.0, 1), legs=("left",))
+    on = onset_strides(tr, "left", out_on["left"]["w"], 0.5)
+    off_ = onset_strides(tr, "left", out_off["left"]["w"], 0.5)
+    print(f"1.8 m/s left seed 1: onset {on:.2f} strides with start_boost, {off_:.2f} without")
+    assert on < off_ - 0.2
+
+
+def test_release_per_stride_is_a_fixed_part_of_the_stride():
+    # with ω held constant, a release of p_release_strides x 2π/ω equals p_filter_tau
+    spec = walk(1.0, 4.0, seed=8)
+    w0 = 5.0
+    base = {"omega_init": w0, "k_omega": 0.0, "p_release_strides": 0.2}
+    _, per_stride, _ = _pool_run({**base, "release_per_stride": True}, spec)
+    fixed = {**base, "release_per_stride": False, "p_filter_tau": 0.2 * 2 * math.pi / w0}
+    _, by_hand, _ = _pool_run(fixed, spec)
+    np.testing.assert_allclose(per_stride, by_hand, rtol=0, atol=1e-9)
+
+
+def test_relative_w_scales_the_filtered_error_by_the_learnt_amplitude():
+    p = Params().oscillator
+    params = apply_patch(Params(), {"oscillator": {"relative_w": True}})
+    pool = OscillatorPool(params.oscillator, 1.0 / RATE)
+    tr = synthesize(walk(1.6, 4.0, seed=3), RATE)
+    for x in tr.q["right"]:
+        e = pool.step(float(x), 0.1)
+        s = pool.state
+        want = s.p_filt * p.w_amplitude_ref / max(s.alpha[1], 0.05)
+        assert e.p_weight == pytest.approx(want, rel=1e-12)
+    assert pool.state.alpha[1] > 0.3  # learnt: at 1.6 m/s p_max applies more loosely
+    off = apply_patch(Params(), {"oscillator": {"relative_w": False}})
+    pool = OscillatorPool(off.oscillator, 1.0 / RATE)
+    for x in tr.q["right"][:2000]:
+        assert pool.step(float(x), 0.1).p_weight == pool.state.p_filt  # |p|_f itself
