@@ -26,9 +26,11 @@ lets time pass without SYNC (a host that stopped altogether).
 
 from __future__ import annotations
 
+import functools
 import math
 import queue
 import struct
+import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -49,7 +51,7 @@ from controller.canopen.sim_od import (
     SimObjectDictionary,
 )
 from controller.canopen.sim_sdo import SdoServer
-from controller.canopen.units import rad_to_motor_counts, rad_to_output_counts
+from controller.canopen.units import TWO_PI
 from controller.config import JointParams, Params
 
 EMCY_HEARTBEAT = 0x8130
@@ -103,6 +105,10 @@ class SimulatedDrive:
         self._send_raw = send
         self.default_period = period
         self.on_cob_ids_changed: Callable[[], None] = lambda: None
+        # the joint's encoder constants, for the per-period count conversion
+        self._motor_sign, self._mcpr = joint.motor_sign, joint.motor_counts_per_rev
+        self._output_sign, self._output_offset = joint.output_sign, joint.output_offset
+        self._ocpr = joint.output_counts_per_rev
         # fault injection state
         self.bus_off = False
         self.heartbeat_stopped = False
@@ -345,8 +351,11 @@ class SimulatedDrive:
 
     def _update_inputs(self) -> None:
         j, p = self.joint, self.plant
-        motor = rad_to_motor_counts(p.motor_angle - self._motor_zero, j)
-        output = rad_to_output_counts(p.output_angle, j)
+        # units.rad_to_motor_counts and rad_to_output_counts with the joint's constants
+        # cached (the same expressions, so the same counts)
+        motor = round(self._motor_sign * (p.motor_angle - self._motor_zero) / TWO_PI * self._mcpr)
+        n = self._ocpr
+        output = round((self._output_sign * p.output_angle + self._output_offset) / TWO_PI * n) % n
         glitch = self._glitch
         if glitch:
             for sensor in (1, 2):
@@ -532,6 +541,13 @@ class SimulatedBus:
             pending if self._queue.maxsize <= 0 and isinstance(pending, deque) else None
         )
         self._master_buses: list[can.BusABC] = []
+        # _send() may do VirtualBus.send's work itself if this is python-can 4's
+        # VirtualBus with its defaults (no own messages, send-time timestamps)
+        self._direct_send = (
+            all(hasattr(self.bus, a) for a in ("_open", "channel", "channel_id", "queue"))
+            and not getattr(self.bus, "receive_own_messages", True)
+            and not getattr(self.bus, "preserve_timestamps", True)
+        )
         period = 1.0 / params.control.rate_hz
         plants = dict(plants or {})
         self.drives: dict[str, SimulatedDrive] = {}
@@ -558,7 +574,24 @@ class SimulatedBus:
         return self.drives[key] if isinstance(key, str) else self.by_node[key]
 
     def _send(self, cob_id: int, data: bytes) -> None:
-        self.bus.send(frame(cob_id, data))
+        bus = self.bus
+        if not self._direct_send:
+            bus.send(frame(cob_id, data))
+            return
+        # What VirtualBus.send does with a Frame (whose deep copy is itself), minus its
+        # layers: the same frame object, stamped, into every other queue of the channel
+        # (the master's, and any sniffer's), where the master's python-can recv() reads
+        # it. The drives send 4 of the 7 frames of a cycle, and VirtualBus.send costs
+        # as much again as the queue's own put().
+        if not bus._open:
+            bus._check_if_open()  # raises CanOperationError, as send() would
+        msg = frame(cob_id, data)
+        msg.timestamp = time.time()
+        msg.channel = bus.channel_id
+        own = self._queue
+        for q in bus.channel:
+            if q is not own:
+                q.put(msg)
 
     def _rebuild_dispatch(self) -> None:
         if not hasattr(self, "by_node"):
@@ -567,7 +600,7 @@ class SimulatedBus:
         for d in self.by_node.values():
             table[od.sdo_rx_cob_id(d.node)] = d.on_sdo
             for cob, n in d.rpdo_cob_ids().items():
-                table[cob] = lambda data, d=d, n=n: d.on_rpdo(n, data)
+                table[cob] = functools.partial(d.on_rpdo, n)
         self._dispatch = table
 
     def pump(self) -> None:
@@ -576,8 +609,14 @@ class SimulatedBus:
             return
         self._pumping = True
         try:
-            recv, dispatch = self._recv_nowait, self._dispatch
-            while (msg := recv()) is not None:
+            recv, dispatch, pending = self._recv_nowait, self._dispatch, self._pending
+            while True:
+                if pending is not None:  # _recv_nowait(), inlined
+                    if not pending:
+                        break
+                    msg = pending.popleft()
+                elif (msg := recv()) is None:
+                    break
                 self.frames_received += 1
                 if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
                     continue
