@@ -204,6 +204,7 @@ class ControlLoop:
         )
         self.n_osc = params.oscillator.n
         self.leg_cols = leg_signals(self.n_osc)
+        self._no_alpha = (0.0,) * (self.n_osc + 1)  # a row's alpha columns without a pool
         cols = telemetry_columns(params)
         if telemetry_ring is not None and telemetry_ring.columns != cols:
             raise ValueError("telemetry ring: its columns do not match this configuration")
@@ -509,9 +510,10 @@ class ControlLoop:
         blocked = False
         if self._estop_request is not None:
             self._take_estop()
-        while True:
+        commands = self._commands
+        while not commands.empty():  # this thread alone takes from the queue
             try:
-                cmd = self._commands.get_nowait()
+                cmd = commands.get_nowait()
             except queue.Empty:
                 break
             blocked |= self._execute(cmd)
@@ -568,13 +570,15 @@ class ControlLoop:
 
     def _write_row(self, t: float, outputs: dict[str, JointOutput]) -> None:
         row: list[float] = [t]
+        extend = row.extend
         by_leg = {}
+        legs = self.legs
         for leg in self.leg_order:
-            o = outputs[self.legs[leg]]
+            o = outputs[legs[leg]]
             by_leg[leg] = o
-            row += [o.q, o.q_motor, o.qhat, o.qpred, o.p, o.w, o.omega]
-            row += o.alpha if o.alpha else [0.0] * (self.n_osc + 1)
-            row += [o.tau_t, o.tau_a, o.tau, 1.0 if o.assist else 0.0]
+            extend((o.q, o.q_motor, o.qhat, o.qpred, o.p, o.w, o.omega))
+            extend(o.alpha if o.alpha else self._no_alpha)
+            extend((o.tau_t, o.tau_a, o.tau, 1.0 if o.assist else 0.0))
         rec = self._recorder
         if rec is not None:
             rec.append(t, by_leg)
