@@ -5,7 +5,9 @@
 1. Without --realtime: the real-time factor (controller seconds per wall second) with
    the CAN frames in the loop (SimulatedDrives on the virtual bus), and in the same run
    the same loop on the same plants without CAN (controller/sim.py PlantNetwork) as the
-   baseline; the difference per cycle is what the drive layer costs.
+   baseline; the difference per cycle is what the drive layer costs. Wall and CPU time
+   (time.process_time) both: on a shared machine the wall time moves with the load,
+   the CPU time much less.
 2. With --realtime at 1 kHz: |period error| p50/p99/max and late cycles against the
    SPEC section 8 bar (p99 <= 200 us, <= 0.1 % of cycles more than 0.5 ms late), with
    the default scheduler and with --rt-priority 50 (SCHED_FIFO, if permitted); and as
@@ -41,27 +43,28 @@ from controller.loop import ControlLoop
 from controller.sim import PlantNetwork, build_joints, interaction_by_leg
 
 
-def _run_cli(args: list[str], allow_fault: bool = False) -> tuple[dict, float]:
+def _run_cli(args: list[str], allow_fault: bool = False) -> tuple[dict, float, float]:
+    """(metrics, wall s, CPU s) of `exoassist run ARGS` in this process."""
     with tempfile.TemporaryDirectory() as d:
         met = Path(d) / "m.json"
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         with contextlib.redirect_stdout(io.StringIO()):
             rc = main(["run", *args, "--metrics", str(met)])
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         if rc != 0 and not (allow_fault and rc == 1 and met.exists()):
             raise SystemExit(f"exoassist run {' '.join(args)} exited {rc}")
-        return json.loads(met.read_text()), wall
+        return json.loads(met.read_text()), wall, cpu
 
 
-def _baseline(duration: float) -> float:
-    """Wall seconds for the same loop and plants without CAN."""
+def _baseline(duration: float) -> tuple[float, float]:
+    """(wall s, CPU s) for the same loop and plants without CAN."""
     params = Params()
     joints = build_joints(params, "walk", duration)
     loop = ControlLoop(params, PlantNetwork(params, joints),
                        interaction=lambda: interaction_by_leg(joints))  # fmt: skip
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     loop.run_for(duration)
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, time.process_time() - c0
 
 
 def _bare_pacing(seconds: float, busy_us: float, priority: int | None) -> dict[str, float]:
@@ -173,20 +176,25 @@ def main_bench() -> None:
     a = ap.parse_args()
     print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f} at start")
 
-    m, wall = _run_cli(["--scenario", "walk", "--duration", str(a.duration)])
+    m, wall, cpu = _run_cli(["--scenario", "walk", "--duration", str(a.duration)])
     cycles = m["loop"]["cycles"]
-    base = _baseline(a.duration)
-    rtf, rtf_base = a.duration / wall, a.duration / base
+    base, base_cpu = _baseline(a.duration)
+    rtf, rtf_cpu = a.duration / wall, a.duration / cpu
     us_can, us_base = wall / cycles * 1e6, base / cycles * 1e6
-    print(f"run --scenario walk --duration {a.duration:g} (not paced), {cycles} cycles:")
+    cpu_can, cpu_base = cpu / cycles * 1e6, base_cpu / cycles * 1e6
+    print(f"run --scenario walk --duration {a.duration:g} (not paced), {cycles} cycles "
+          "(the whole command: bring-up, loop, summary):")  # fmt: skip
     print(f"  with CAN (SimulatedDrives on the virtual bus): {wall:.2f} s wall, "
-          f"real-time factor {rtf:.1f}x, {us_can:.0f} us/cycle "
-          f"({'meets' if rtf >= 10 else 'MISSES'} the 10x bar)")  # fmt: skip
+          f"real-time factor {rtf:.1f}x, {us_can:.1f} us/cycle wall "
+          f"({'meets' if rtf >= 10 else 'MISSES'} the 10x bar); {cpu:.2f} s CPU, "
+          f"{cpu_can:.1f} us/cycle CPU ({rtf_cpu:.1f}x)")  # fmt: skip
     print(f"  baseline, same loop and plants without CAN:    {base:.2f} s wall, "
-          f"real-time factor {rtf_base:.1f}x, {us_base:.0f} us/cycle")  # fmt: skip
-    print(f"  drive layer (frames, master, simulated drives): {us_can - us_base:.0f} us/cycle "
-          f"= {(us_can - us_base) / us_can:.0%} of the cycle; ratio CAN/baseline "
-          f"{us_can / us_base:.2f}")  # fmt: skip
+          f"real-time factor {a.duration / base:.1f}x, {us_base:.1f} us/cycle wall; "
+          f"{cpu_base:.1f} us/cycle CPU")  # fmt: skip
+    print(f"  drive layer (frames, master, simulated drives): {us_can - us_base:.1f} us/cycle "
+          f"wall, {cpu_can - cpu_base:.1f} CPU = {(cpu_can - cpu_base) / cpu_can:.0%} of the "
+          f"cycle's CPU; ratio CAN/baseline {us_can / us_base:.2f} wall, "
+          f"{cpu_can / cpu_base:.2f} CPU")  # fmt: skip
     print(f"  load average after: {os.getloadavg()[0]:.2f}")
 
     if a.skip_rt:
@@ -198,7 +206,7 @@ def main_bench() -> None:
         ("default scheduler", []),
         ("--rt-priority 50", ["--rt-priority", "50"]),
     ):
-        m, wall = _run_cli(
+        m, wall, _ = _run_cli(
             ["--scenario", "walk", "--duration", str(a.rt_duration), "--realtime", *extra_args],
             allow_fault=True,  # an overrun streak is a fault: report it, do not stop
         )
