@@ -76,7 +76,10 @@ class OscillatorParams(_Section):
     stop_tau: float = Field(0.0516, gt=0.0, le=1.0, description="robust: ... for this long, s")
     filter_p: bool = Field(True, description="robust: w_A from a low-passed |p|")
     p_filter_tau: float = Field(
-        0.2535, gt=0.0, le=5.0, description="robust: |p| filter (falling), s"
+        0.2535,
+        gt=0.0,
+        le=5.0,
+        description="robust: |p| filter (falling, unless release_per_stride), s",
     )
     p_attack_tau: float = Field(
         0.282, gt=0.0, le=5.0, description="robust: |p| filter while |p| rises, s"

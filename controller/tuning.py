@@ -64,6 +64,10 @@ SEARCH_SPACE: dict[str, tuple[str, str, float, float, str]] = {
     "standing_speed": ("oscillator", "standing_speed", 0.08, 0.3, "log"),
     "gate_tau": ("oscillator", "gate_tau", 0.05, 0.3, "log"),
     "stop_tau": ("oscillator", "stop_tau", 0.04, 0.15, "log"),
+    "start_gain": ("oscillator", "start_gain", 1.0, 4.0, "lin"),
+    "start_strides": ("oscillator", "start_strides", 0.5, 4.0, "log"),
+    "p_release_strides": ("oscillator", "p_release_strides", 0.08, 0.4, "log"),
+    "w_amplitude_ref": ("oscillator", "w_amplitude_ref", 0.15, 0.5, "log"),
     "p_max": ("assistance", "p_max", 0.03, 0.07, "lin"),
     "epsilon": ("assistance", "epsilon", 0.005, 0.02, "log"),
 }
