@@ -522,6 +522,20 @@ class SimulatedDrive:
                 self.od.mappable_obj(value, receive)
 
 
+def _put_unbounded(q: queue.Queue[can.Message], msg: can.Message) -> None:
+    """q.put(msg), for a plain unbounded queue.Queue without Condition.notify()'s call
+    when no thread waits (the synchronous master polls, it never waits): that call
+    costs as much as the append. The same lock, counter and wake-up otherwise."""
+    if type(q) is not queue.Queue or q.maxsize > 0:
+        q.put(msg)
+        return
+    with q.mutex:
+        q.queue.append(msg)
+        q.unfinished_tasks += 1
+        if q.not_empty._waiters:  # type: ignore[attr-defined]
+            q.not_empty.notify()
+
+
 class SimulatedBus:
     """The slave side of a `virtual` channel with a simulated drive per present joint."""
 
@@ -591,7 +605,7 @@ class SimulatedBus:
         own = self._queue
         for q in bus.channel:
             if q is not own:
-                q.put(msg)
+                _put_unbounded(q, msg)
 
     def _rebuild_dispatch(self) -> None:
         if not hasattr(self, "by_node"):
