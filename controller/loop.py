@@ -197,7 +197,7 @@ class ControlLoop:
         self.joint_names = [j.name for j in self.joints]
         self.law = ControlLaw(params)
         self.legs = {j.side: j.name for j in self.joints if j.role == "hip"}  # side -> joint
-        self._pools = [(n, jl) for n, jl in self.law.joints.items() if jl.pool is not None]
+        self._laws = list(self.law.joints.items())  # (joint name, JointLaw), in order
         self.leg_order = [s for s in ("right", "left") if s in self.legs]
         self.safety = SafetySupervisor(
             params.safety, self.joint_names, {j.node_id: j.name for j in self.joints}
@@ -524,42 +524,23 @@ class ControlLoop:
         feedback = self.network.cycle(self._tau_out)
         events = self.network.events()
         usable = safety.check_inputs(t, feedback, events, late)
-        nan = math.nan
-        q: dict[str, float] = {}
-        q_motor: dict[str, float] = {}
-        last_q = self._last_q
-        for name in self.joint_names:
-            if name in usable:
-                fb = feedback[name]
-                q[name] = last_q[name] = fb.q
-                q_motor[name] = fb.q_motor
-            else:
-                # q_M = NaN makes the law idle (zero torque, estimator untouched); q keeps
-                # its last good value so that the estimates stay finite
-                q[name] = last_q[name]
-                q_motor[name] = nan
-        # NaN inside an estimator is a fault even though the law recovers from it on its
-        # own (it resets a diverged pool): checked before the step can hide it
-        for name, jl in self._pools:
-            st = jl.pool.state
-            if not math.isfinite(st.omega + sum(st.alpha) + sum(st.phi)):
-                safety.trip(t, "nan", name, f"NaN in the estimator state: {name}")
-        outputs = self.law.step(q, q_motor)
+        outputs = self._step_laws(t, feedback, usable)
         safety.check_outputs(t, outputs)
-        tau = {name: out.tau for name, out in outputs.items()}
-        limit = self._params.control.torque_limit
-        gated = safety.gate(t, tau, usable)
-        for name, v in gated.items():  # every torque path saturates, whatever came before
-            gated[name] = limit if v > limit else -limit if v < -limit else v
+        gated = safety.gate(t, {name: out.tau for name, out in outputs.items()}, usable)
         if safety.tripped:
             a = self._params.assistance
             if any(getattr(a, s) for s in self.leg_order):
                 self._assistance_off("safety")
         tripped = safety.tripped
+        limit = self._params.control.torque_limit
         for name, o in outputs.items():
+            # every torque path saturates, whatever came before
+            v = gated[name]
+            v = limit if v > limit else -limit if v < -limit else v
+            gated[name] = v
             # what is recorded is what goes out: the gated torque, assistance as applied
-            if gated[name] != o.tau or (tripped and o.assist):
-                outputs[name] = replace(o, tau=gated[name], assist=o.assist and not tripped)
+            if v != o.tau or (tripped and o.assist):
+                outputs[name] = replace(o, tau=v, assist=o.assist and not tripped)
         self._tau_out = gated
         self._outputs = outputs
         if len(safety.history) != self._faults_logged:
@@ -568,20 +549,46 @@ class ControlLoop:
         self.cycles += 1
         return blocked
 
+    def _step_laws(
+        self, t: float, feedback: dict[str, Any], usable: set[str]
+    ) -> dict[str, JointOutput]:
+        """Each joint's law on its feedback, in joint order (ControlLaw.step's work, in
+        the same pass that picks the angles and checks the estimator)."""
+        nan, isfinite = math.nan, math.isfinite
+        last_q = self._last_q
+        outputs: dict[str, JointOutput] = {}
+        for name, jl in self._laws:
+            if name in usable:
+                fb = feedback[name]
+                q = last_q[name] = fb.q
+                q_motor = fb.q_motor
+            else:
+                # q_M = NaN makes the law idle (zero torque, estimator untouched); q keeps
+                # its last good value so that the estimates stay finite
+                q, q_motor = last_q[name], nan
+            pool = jl.pool
+            if pool is not None:
+                # NaN inside an estimator is a fault even though the law recovers from it
+                # on its own (it resets a diverged pool): checked before the step can
+                # hide it
+                st = pool.state
+                if not isfinite(st.omega + sum(st.alpha) + sum(st.phi)):
+                    self.safety.trip(t, "nan", name, f"NaN in the estimator state: {name}")
+            outputs[name] = jl.step(q, q_motor)
+        return outputs
+
     def _write_row(self, t: float, outputs: dict[str, JointOutput]) -> None:
         row: list[float] = [t]
         extend = row.extend
-        by_leg = {}
         legs = self.legs
         for leg in self.leg_order:
             o = outputs[legs[leg]]
-            by_leg[leg] = o
             extend((o.q, o.q_motor, o.qhat, o.qpred, o.p, o.w, o.omega))
             extend(o.alpha if o.alpha else self._no_alpha)
             extend((o.tau_t, o.tau_a, o.tau, 1.0 if o.assist else 0.0))
         rec = self._recorder
-        if rec is not None:
-            rec.append(t, by_leg)
+        if rec is not None:  # the by-leg view only when something records it
+            rec.append(t, {leg: outputs[legs[leg]] for leg in self.leg_order})
         inter = self._interaction() if self._interaction is not None else {}
         row.append(inter.get("right", 0.0))
         row.append(inter.get("left", 0.0))
