@@ -11,6 +11,7 @@ is the same ring in shared memory, for a control loop in its own process.
 from __future__ import annotations
 
 import contextlib
+import struct
 import threading
 from typing import Any
 
@@ -33,6 +34,13 @@ class TelemetryRing:
         self._buf = np.full((capacity, len(self.columns)), np.nan)
         self._seq = 0  # number of rows ever written; row n lives at n % capacity
         self._lock = threading.Lock()
+        # write() packs the row's floats straight into the buffer's bytes: the same
+        # float64 values as `buf[i] = row`, without numpy's list conversion (about 0.9
+        # -> 0.5 us per row)
+        row_format = struct.Struct(f"={len(self.columns)}d")
+        self._pack_row = row_format.pack_into
+        self._row_bytes = row_format.size
+        self._buf_bytes = memoryview(self._buf).cast("B")
 
     @property
     def seq(self) -> int:
@@ -41,7 +49,7 @@ class TelemetryRing:
     def write(self, row: list[float]) -> int:
         """Append one row (len(columns) floats); returns its sequence number (1-based)."""
         with self._lock:
-            self._buf[self._seq % self.capacity] = row
+            self._pack_row(self._buf_bytes, self._seq % self.capacity * self._row_bytes, *row)
             self._seq += 1
             return self._seq
 
