@@ -171,6 +171,22 @@ def telemetry_columns(params: Params) -> list[str]:
     return [*columns(params.oscillator.n, legs), *EXTRA_SIGNALS]
 
 
+def state_body(
+    row: dict[str, float] | None, legs: list[str], leg_cols: list[str], status: dict[str, Any]
+) -> dict[str, Any]:
+    """The GET /api/state body from the newest telemetry row and the loop's status (the
+    same for the loop in a thread and in its own process)."""
+    by_leg: dict[str, dict[str, Any]] = {}
+    for leg in legs:
+        d: dict[str, Any] = {}
+        for c in leg_cols:
+            v = row[f"{c}_{leg}"] if row else 0.0
+            d[c] = bool(v) if c == "assist" else v
+        d["interaction"] = row[f"interaction_{leg}"] if row else 0.0
+        by_leg[leg] = d
+    return {"t": row["t"] if row else 0.0, "legs": by_leg, **status}
+
+
 class ControlLoop:
     """The soft real-time control loop with its safety supervisor (ControlInterface)."""
 
@@ -265,16 +281,9 @@ class ControlLoop:
         self._submit("enable", None, source)
 
     def snapshot(self) -> dict[str, Any]:
-        row = self.telemetry_ring.latest()
-        legs: dict[str, dict[str, Any]] = {}
-        for leg in self.leg_order:
-            d: dict[str, Any] = {}
-            for c in self.leg_cols:
-                v = row[f"{c}_{leg}"] if row else 0.0
-                d[c] = bool(v) if c == "assist" else v
-            d["interaction"] = row[f"interaction_{leg}"] if row else 0.0
-            legs[leg] = d
-        return {"t": row["t"] if row else 0.0, "legs": legs, **self.status()}
+        return state_body(
+            self.telemetry_ring.latest(), self.leg_order, self.leg_cols, self.status()
+        )
 
     def status(self) -> dict[str, Any]:
         """The snapshot's parts that do not come from the telemetry ring."""

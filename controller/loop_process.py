@@ -27,7 +27,7 @@ from typing import Any
 
 from controller.config import Params
 from controller.interface import ParamChange
-from controller.loop import fifo_scheduling, telemetry_columns
+from controller.loop import fifo_scheduling, state_body, telemetry_columns
 from controller.telemetry import SharedTelemetryRing
 
 REPLY_TIMEOUT_S = 5.0
@@ -250,15 +250,7 @@ class ControlProcess:
     def snapshot(self) -> dict[str, Any]:
         assert self.telemetry_ring is not None, "start() first"
         row = self.telemetry_ring.latest()
-        legs: dict[str, dict[str, Any]] = {}
-        for leg in self.leg_order:
-            d: dict[str, Any] = {}
-            for c in self.leg_cols:
-                v = row[f"{c}_{leg}"] if row else 0.0
-                d[c] = bool(v) if c == "assist" else v
-            d["interaction"] = row[f"interaction_{leg}"] if row else 0.0
-            legs[leg] = d
-        return {"t": row["t"] if row else 0.0, "legs": legs, **self._status()}
+        return state_body(row, self.leg_order, self.leg_cols, self._status())
 
     def telemetry(self, since: int) -> tuple[list[dict[str, Any]], int]:
         assert self.telemetry_ring is not None, "start() first"

@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import sys
 
+from controller import mcap_export
 from controller.config import Params
-from controller.mcap_export import export_mcap
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -15,13 +14,5 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace, params: Params) -> int:
-    try:
-        path = export_mcap(args.recording, args.out)
-    except ValueError as exc:
-        print(f"exoassist export: error: {exc}", file=sys.stderr)
-        return 2
-    except OSError as exc:
-        print(f"exoassist export: error: cannot write: {exc}", file=sys.stderr)
-        return 1
-    print(f"wrote {path}")
-    return 0
+    # the same checks, messages and exit codes as `python -m controller.mcap_export`
+    return mcap_export.main([args.recording, args.out])
