@@ -231,7 +231,6 @@ class SimParams(_Section):
     motor_torque_limit: float = Field(0.5, gt=0.0, description="motor side peak torque, Nm")
     human_stiffness: float = Field(200.0, ge=0.0, description="human-leg coupling, Nm/rad")
     human_damping: float = Field(4.0, ge=0.0, description="human-leg coupling, Nm s/rad")
-    sensor_noise: float = Field(math.radians(0.02), ge=0.0, description="angle noise SD, rad")
     seed: int = 1
     # 2 at 1 kHz: the stiffest mode (gear contact, ~300 rad/s) at 0.15 rad per step; 4
     # gives the same transparency figures within 1 %
