@@ -339,5 +339,7 @@ def load_params(path: str | Path | None = None, overrides: list[str] | None = No
 
 
 def hip_legs(params: Params) -> list[str]:
-    """The sides that have a present hip joint (they get the oscillator assistance)."""
-    return [j.side for j in params.hardware.joints if j.role == "hip" and j.present]
+    """The sides that have a present hip joint (they get the oscillator assistance), in
+    the recording's leg order (right, then left)."""
+    sides = {j.side for j in params.hardware.joints if j.role == "hip" and j.present}
+    return [s for s in LEGS if s in sides]

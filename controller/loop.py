@@ -38,7 +38,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from controller.config import ConfigError, Params, apply_patch
+from controller.config import ConfigError, Params, apply_patch, hip_legs
 from controller.interface import Mode, ParamChange
 from controller.law import ControlLaw, JointOutput
 from controller.recording import RecordingWriter, columns, leg_signals
@@ -166,9 +166,7 @@ def fifo_scheduling(priority: int | None) -> Iterator[str]:
 
 def telemetry_columns(params: Params) -> list[str]:
     """The telemetry ring's columns for a config: the recording's, then EXTRA_SIGNALS."""
-    sides = {j.side for j in params.hardware.joints if j.present and j.role == "hip"}
-    legs = [s for s in ("right", "left") if s in sides]
-    return [*columns(params.oscillator.n, legs), *EXTRA_SIGNALS]
+    return [*columns(params.oscillator.n, hip_legs(params)), *EXTRA_SIGNALS]
 
 
 def state_body(
@@ -214,7 +212,7 @@ class ControlLoop:
         self.law = ControlLaw(params)
         self.legs = {j.side: j.name for j in self.joints if j.role == "hip"}  # side -> joint
         self._laws = list(self.law.joints.items())  # (joint name, JointLaw), in order
-        self.leg_order = [s for s in ("right", "left") if s in self.legs]
+        self.leg_order = hip_legs(params)
         self.safety = SafetySupervisor(
             params.safety, self.joint_names, {j.node_id: j.name for j in self.joints}
         )

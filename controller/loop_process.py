@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from controller.config import Params
+from controller.config import Params, hip_legs
 from controller.interface import ParamChange
 from controller.loop import fifo_scheduling, state_body, telemetry_columns
 from controller.telemetry import SharedTelemetryRing
@@ -133,10 +133,7 @@ class ControlProcess:
         self._seq = 0
         self._status_cache: tuple[float, dict[str, Any]] | None = None
         self.leg_cols: list[str] = []
-        self.leg_order = [
-            s for s in ("right", "left")
-            if any(j.side == s and j.role == "hip" and j.present for j in params.hardware.joints)
-        ]  # fmt: skip
+        self.leg_order = hip_legs(params)
 
     # ---- lifecycle ----
     def start(self) -> None:
