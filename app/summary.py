@@ -36,6 +36,7 @@ import numpy as np
 
 from app.models import LegSummary, Summary
 from controller.config import LEGS
+from controller.recording import read_recording
 
 WINDOW_S = 1.5
 WALKING_SD = math.radians(3.0)
@@ -43,26 +44,9 @@ HYSTERESIS_MIN = math.radians(1.0)
 
 
 def load_recording(path: str | Path) -> dict[str, np.ndarray]:
-    """Columns of a recording CSV by name; an incomplete last line is dropped."""
-    lines = Path(path).read_text().splitlines()
-    if not lines:
-        raise ValueError(f"{path}: empty recording")
-    header = [h.strip() for h in lines[0].split(",")]
-    if "t" not in header:
-        raise ValueError(f"{path}: no 't' column")
-    rows = lines[1:]
-    ncol = len(header)
-    # after a kill the last line may be half written: drop anything that does not parse
-    while rows and (rows[-1].count(",") != ncol - 1 or not rows[-1].strip()):
-        rows.pop()
-    if not rows:
-        return {h: np.zeros(0) for h in header}
-    try:
-        data = np.loadtxt(rows, delimiter=",", ndmin=2)
-    except ValueError:
-        rows.pop()  # the last line ended inside a number
-        data = np.loadtxt(rows, delimiter=",", ndmin=2) if rows else np.zeros((0, ncol))
-    return {h: data[:, k] for k, h in enumerate(header)}
+    """Columns of a recording CSV by name, read and checked by the recording module (an
+    incomplete last line after a kill is dropped there)."""
+    return read_recording(path)[0]
 
 
 def _moving(x: np.ndarray, half: int) -> tuple[np.ndarray, np.ndarray]:
