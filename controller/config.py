@@ -29,6 +29,18 @@ class ControlParams(_Section):
     torque_limit: float = Field(
         0.275, gt=0.0, le=1.0, description="saturation of the commanded torque, Nm motor side"
     )
+    # How a paced loop waits for its next deadline (docs/control-loop.md has the figures):
+    # "spin" busy-waits the whole period (one core stays busy, the caches stay warm, no
+    # wake-up to miss); "sleep" sleeps until shortly before the deadline, then spins;
+    # "auto" spins when the loop has its interpreter to itself (its own process, or a
+    # headless run), else sleeps (a spinning thread would hold the web side's GIL).
+    pacing: Literal["auto", "spin", "sleep"] = "auto"
+    cpu_latency_us: int | None = Field(
+        0,
+        ge=0,
+        le=10_000,
+        description="PM QoS wake-up latency held while paced, us (None: leave the OS alone)",
+    )
 
 
 class TransparencyParams(_Section):
@@ -250,7 +262,12 @@ class Params(_Section):
 # Sections that may change while the loop runs; the rest needs a restart.
 TUNABLE_SECTIONS = ("control", "transparency", "assistance", "oscillator", "safety")
 # Keys that must not change while the loop runs even inside a tunable section.
-RESTART_KEYS = {("control", "rate_hz"), ("oscillator", "n")}
+RESTART_KEYS = {
+    ("control", "rate_hz"),
+    ("control", "pacing"),
+    ("control", "cpu_latency_us"),
+    ("oscillator", "n"),
+}
 
 
 class ConfigError(ValueError):

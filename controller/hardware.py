@@ -89,11 +89,16 @@ def open_hardware(
 
 
 def build_controller(
-    params: Params, *, rt_priority: int | None = None, **kwargs: Any
+    params: Params,
+    *,
+    rt_priority: int | None = None,
+    own_interpreter: bool = False,
+    **kwargs: Any,
 ) -> tuple[ControlLoop, Hardware]:
     """A ControlLoop on the configured hardware (not yet started: call start() or
-    run_for()); `loop.close()` stops it and releases the hardware. kwargs go to
-    open_hardware (scenario, duration, drive_mode, repeat)."""
+    run_for()); `loop.close()` stops it and releases the hardware. `own_interpreter`:
+    nothing else of weight runs in this process (ControlLoop's "auto" pacing). kwargs
+    go to open_hardware (scenario, duration, drive_mode, repeat)."""
     hw = open_hardware(params, **kwargs)
     loop = ControlLoop(
         params,
@@ -101,5 +106,6 @@ def build_controller(
         interaction=hw.interaction if hw.sim is not None else None,
         on_close=hw.close,
         rt_priority=rt_priority,
+        own_interpreter=own_interpreter,
     )
     return loop, hw

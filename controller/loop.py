@@ -41,12 +41,14 @@ import numpy as np
 from controller.config import ConfigError, Params, apply_patch, hip_legs
 from controller.interface import Mode, ParamChange
 from controller.law import ControlLaw, JointOutput
+from controller.realtime import cpu_latency, fifo_scheduling
 from controller.recording import RecordingWriter, columns, leg_signals
 from controller.safety import SafetySupervisor
 from controller.telemetry import EXTRA_SIGNALS, TelemetryRing
 
 HIST_MAX_US = 20_000  # period error / cycle cost histograms: 1 µs bins up to 20 ms
 APPLY_TIMEOUT_S = 2.0  # how long update_params() waits for the loop to take a change
+REST_GUARD_NS = 300_000  # a spinning loop rests only if this much is left after the rest
 SWITCH_INTERVAL_S = float(os.environ.get("EXOASSIST_SWITCH_INTERVAL", "0.0001"))
 
 
@@ -139,31 +141,6 @@ class LoopStats:
         return dict(err), dict(cost)
 
 
-@contextlib.contextmanager
-def fifo_scheduling(priority: int | None) -> Iterator[str]:
-    """The calling thread runs SCHED_FIFO at `priority` (1..99; None/0: unchanged) inside
-    the block, and with its previous policy after it. Linux, needs root or CAP_SYS_NICE;
-    yields "fifo N" or why it was not applied, and never raises for lack of permission.
-    Threads started inside the block inherit the policy."""
-    if not priority:
-        yield "off"
-        return
-    if not hasattr(os, "sched_setscheduler"):
-        yield "not applied: no sched_setscheduler on this system"
-        return
-    old_policy, old_param = os.sched_getscheduler(0), os.sched_getparam(0)
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except OSError as exc:
-        yield f"not applied: {exc.strerror}"
-        return
-    try:
-        yield f"fifo {priority}"
-    finally:
-        with contextlib.suppress(OSError):
-            os.sched_setscheduler(0, old_policy, old_param)
-
-
 def telemetry_columns(params: Params) -> list[str]:
     """The telemetry ring's columns for a config: the recording's, then EXTRA_SIGNALS."""
     return [*columns(params.oscillator.n, hip_legs(params)), *EXTRA_SIGNALS]
@@ -185,6 +162,19 @@ def state_body(
     return {"t": row["t"] if row else 0.0, "legs": by_leg, **status}
 
 
+def _rt_budget() -> float | None:
+    """The share of CPU time the kernel grants real-time threads (Linux default 0.95),
+    None if unlimited; assumed the default where it cannot be read."""
+    try:
+        with open("/proc/sys/kernel/sched_rt_runtime_us") as f:
+            runtime = int(f.read())
+        with open("/proc/sys/kernel/sched_rt_period_us") as f:
+            period = int(f.read())
+    except (OSError, ValueError):
+        return 0.95
+    return None if runtime < 0 else runtime / period
+
+
 class ControlLoop:
     """The soft real-time control loop with its safety supervisor (ControlInterface)."""
 
@@ -198,6 +188,7 @@ class ControlLoop:
         on_close: Callable[[], None] | None = None,
         rt_priority: int | None = None,
         telemetry_ring: TelemetryRing | None = None,
+        own_interpreter: bool = False,
     ) -> None:
         self._params = params
         self.network = network
@@ -206,6 +197,11 @@ class ControlLoop:
         # SCHED_FIFO priority (1..99) for the paced cycles; None: the default scheduler
         self.rt_priority = rt_priority
         self.rt_status = "off"  # "fifo N" once applied, or why it could not be
+        # pacing "auto" spins only where no other thread needs this interpreter's GIL:
+        # run_for() (headless), or a process of the loop's own (ControlProcess)
+        self._own_interpreter = own_interpreter
+        self.pacing_status = "not paced"  # how the paced cycles wait, once they run
+        self.cpu_latency_status = "off"
         self.dt = 1.0 / params.control.rate_hz
         self.joints = [j for j in params.hardware.joints if j.present]
         self.joint_names = [j.name for j in self.joints]
@@ -346,6 +342,8 @@ class ControlLoop:
             "period_error_us": err,
             "paced": self.stats.paced > 0,
             "scheduling": self.rt_status,
+            "pacing": self.pacing_status,
+            "cpu_latency": self.cpu_latency_status,
             "max_late_us": self.stats.max_late_us,
             "cycle_cost_us": cost,
         }
@@ -365,9 +363,6 @@ class ControlLoop:
         if self._thread is not None and self._thread.is_alive():
             return
         self.bring_up()
-        # A woken control thread waits for the GIL up to the switch interval (5 ms by
-        # default) while another thread computes: shorten it for the whole process.
-        sys.setswitchinterval(min(sys.getswitchinterval(), SWITCH_INTERVAL_S))
         self._stop.clear()
         self._active = True
         self._stopped = False
@@ -412,7 +407,7 @@ class ControlLoop:
         self._stopped = False
         try:
             if realtime:
-                self._paced(lambda k: k < n, on_cycle)
+                self._paced(lambda k: k < n, on_cycle, own_interpreter=True)
             else:
                 for k in range(n):
                     self._cycle(late=False)
@@ -440,22 +435,64 @@ class ControlLoop:
             self._fail_pending()
 
     def _paced(
-        self, keep_going: Callable[[int], bool], on_cycle: Callable[[int], None] | None = None
+        self,
+        keep_going: Callable[[int], bool],
+        on_cycle: Callable[[int], None] | None = None,
+        own_interpreter: bool = False,
     ) -> None:
+        # A woken control thread waits for the GIL up to the switch interval (5 ms by
+        # default) while another thread computes, and a spinning one hands the GIL to
+        # the others (recorder, request server) only when that interval forces it:
+        # shorten it for the whole process.
+        sys.setswitchinterval(min(sys.getswitchinterval(), SWITCH_INTERVAL_S))
         with self._realtime_scheduling():
-            self._paced_cycles(keep_going, on_cycle)
+            rest_ns = self._resolve_pacing(own_interpreter or self._own_interpreter)
+            self._paced_cycles(keep_going, on_cycle, rest_ns)
 
     @contextlib.contextmanager
     def _realtime_scheduling(self) -> Iterator[None]:
-        """SCHED_FIFO for the calling thread while it paces cycles; the previous policy
-        is restored afterwards so that run_for() does not leave the caller real-time."""
-        with fifo_scheduling(self.rt_priority) as status:
+        """SCHED_FIFO for the calling thread and the PM QoS wake-up latency while it paces
+        cycles; both are undone afterwards so that run_for() leaves the caller as it was."""
+        with (
+            fifo_scheduling(self.rt_priority) as status,
+            cpu_latency(self._params.control.cpu_latency_us) as latency,
+        ):
             if self.rt_priority:
                 self.rt_status = status
+            self.cpu_latency_status = latency
             yield
 
+    def _resolve_pacing(self, own_interpreter: bool) -> int | None:
+        """How the paced cycles wait: None to sleep until shortly before each deadline;
+        else spin through the period, first resting (sleeping) that many ns right after
+        each cycle (0: never)."""
+        pacing = self._params.control.pacing
+        auto = pacing == "auto"
+        if auto:
+            pacing = "spin" if own_interpreter else "sleep"
+        if pacing == "sleep":
+            self.pacing_status = "sleep (auto)" if auto else "sleep"
+            return None
+        rest = 0
+        budget = _rt_budget() if self.rt_status.startswith("fifo") else None
+        if budget is not None:
+            # A SCHED_FIFO thread that never sleeps uses up the kernel's real-time budget
+            # (sched_rt_runtime_us of every sched_rt_period_us, 95 % by default) and is
+            # then stopped for the rest of that period: tens of ms without a cycle. So it
+            # gives back three times the unbudgeted share, right after each cycle, when
+            # even a late wake-up leaves the deadline hundreds of us away.
+            period = 1e9 / self._params.control.rate_hz
+            rest = round(min(0.5, 3.0 * (1.0 - budget)) * period)
+        self.pacing_status = ("spin (auto)" if auto else "spin") + (
+            f", resting {rest / 1000:.0f} us per cycle (RT budget)" if rest else ""
+        )
+        return rest
+
     def _paced_cycles(
-        self, keep_going: Callable[[int], bool], on_cycle: Callable[[int], None] | None
+        self,
+        keep_going: Callable[[int], bool],
+        on_cycle: Callable[[int], None] | None,
+        rest_ns: int | None = None,
     ) -> None:
         period = round(1e9 / self._params.control.rate_hz)
         clock = time.perf_counter_ns
@@ -469,7 +506,10 @@ class ControlLoop:
             late_thr = round(self._params.safety.late_threshold_s * 1e9)
             wake = next_t - margin
             now = clock()
-            if wake > now:
+            if rest_ns is not None:  # spin, after the rest if there is time for it
+                if rest_ns and now + rest_ns + REST_GUARD_NS < next_t:
+                    sleep(rest_ns * 1e-9)
+            elif wake > now:
                 sleep((wake - now) * 1e-9)
                 over = clock() - wake
                 # track the sleep overshoot: jump up at once, decay slowly

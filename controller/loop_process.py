@@ -27,7 +27,8 @@ from typing import Any
 
 from controller.config import Params, hip_legs
 from controller.interface import ParamChange
-from controller.loop import fifo_scheduling, state_body, telemetry_columns
+from controller.loop import state_body, telemetry_columns
+from controller.realtime import fifo_scheduling
 from controller.telemetry import SharedTelemetryRing
 
 REPLY_TIMEOUT_S = 5.0
@@ -75,7 +76,9 @@ def _child_main(
         fifo_scheduling(max(1, rt_priority - 1)).__enter__()
     ring = SharedTelemetryRing.attach(shm_name, telemetry_columns(params), capacity)
     try:
-        loop, _hw = build_controller(params, rt_priority=rt_priority, **hw_kwargs)
+        loop, _hw = build_controller(
+            params, rt_priority=rt_priority, own_interpreter=True, **hw_kwargs
+        )
     except BaseException as exc:
         conn.send((0, "err", exc))
         ring.close()

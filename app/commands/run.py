@@ -27,8 +27,9 @@ from typing import Any
 import numpy as np
 
 from controller.config import ConfigError, Params, apply_patch
-from controller.loop import ControlLoop, fifo_scheduling
+from controller.loop import ControlLoop
 from controller.metrics import leg_metrics
+from controller.realtime import fifo_scheduling
 from controller.recording import write_json_atomic
 from controller.sim import DRIVE_MODES, SCENARIOS, drive_mode_patch
 

@@ -1,0 +1,71 @@
+"""What the operating system can do for a paced loop: SCHED_FIFO and the CPU wake-up
+latency (PM QoS). Linux; elsewhere, or without permission, each says why it did
+nothing and never raises for it.
+
+Why the wake-up latency matters (measured on this project's 2-core VM, bench_run.py,
+docs/control-loop.md): a loop that sleeps between cycles lets the CPU go idle, and an
+idle virtual CPU halts; waking it takes the hypervisor up to milliseconds. Holding
+/dev/cpu_dma_latency at 0 makes the idle CPUs poll instead of halting (cpuidle then
+picks its POLL state), the standard request of real-time Linux programs (cyclictest
+makes it too). On bare metal it keeps the cores out of deep C-states, which cost tens
+to hundreds of microseconds to leave. The request holds while the file stays open and
+ends when it is closed, or when the process dies.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import struct
+from collections.abc import Iterator
+
+CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
+
+
+@contextlib.contextmanager
+def fifo_scheduling(priority: int | None) -> Iterator[str]:
+    """The calling thread runs SCHED_FIFO at `priority` (1..99; None/0: unchanged) inside
+    the block, and with its previous policy after it. Linux, needs root or CAP_SYS_NICE;
+    yields "fifo N" or why it was not applied, and never raises for lack of permission.
+    Threads started inside the block inherit the policy."""
+    if not priority:
+        yield "off"
+        return
+    if not hasattr(os, "sched_setscheduler"):
+        yield "not applied: no sched_setscheduler on this system"
+        return
+    old_policy, old_param = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except OSError as exc:
+        yield f"not applied: {exc.strerror}"
+        return
+    try:
+        yield f"fifo {priority}"
+    finally:
+        with contextlib.suppress(OSError):
+            os.sched_setscheduler(0, old_policy, old_param)
+
+
+@contextlib.contextmanager
+def cpu_latency(max_us: int | None, device: str = CPU_LATENCY_DEVICE) -> Iterator[str]:
+    """Ask the kernel (PM QoS) to keep every CPU's wake-up latency at or below `max_us`
+    inside the block (None: leave the system alone). Yields "N us" or why not; needs
+    write access to the device (root, as SCHED_FIFO does)."""
+    if max_us is None:
+        yield "off"
+        return
+    try:
+        fd = os.open(device, os.O_WRONLY)
+    except OSError as exc:
+        yield f"not applied: {device}: {exc.strerror}"
+        return
+    try:
+        try:
+            os.write(fd, struct.pack("i", max_us))  # a binary s32, as the kernel reads it
+        except OSError as exc:
+            yield f"not applied: {device}: {exc.strerror}"
+            return
+        yield f"{max_us} us"
+    finally:
+        os.close(fd)  # ends the request

@@ -1,0 +1,146 @@
+"""How a paced loop waits (control.pacing) and what it asks of the OS (controller/realtime.py)."""
+
+from __future__ import annotations
+
+import itertools
+import os
+import struct
+import threading
+
+import pytest
+
+from controller import loop as loop_module
+from controller.config import ConfigError, Params, apply_patch
+from controller.hardware import build_controller
+from controller.realtime import cpu_latency, fifo_scheduling
+
+_channels = itertools.count()
+
+
+def _params(patch: dict | None = None) -> Params:
+    channel = f"test-realtime-{next(_channels)}"
+    return apply_patch(Params(), {"hardware": {"can": {"channel": channel}}, **(patch or {})})
+
+
+def test_cpu_latency_holds_the_request_while_the_block_runs(tmp_path) -> None:
+    device = tmp_path / "cpu_dma_latency"
+    device.write_bytes(b"")
+    with cpu_latency(0, str(device)) as status:
+        assert status == "0 us"
+        # the kernel reads a binary s32 from the open file
+        assert device.read_bytes() == struct.pack("i", 0)
+    with cpu_latency(20, str(device)) as status:
+        assert status == "20 us"
+    assert device.read_bytes() == struct.pack("i", 20)
+
+
+def test_cpu_latency_says_why_it_did_nothing(tmp_path) -> None:
+    with cpu_latency(None) as status:
+        assert status == "off"
+    with cpu_latency(0, str(tmp_path / "missing" / "device")) as status:
+        assert status.startswith("not applied:") and "missing" in status
+
+
+def test_fifo_scheduling_off_and_restored() -> None:
+    with fifo_scheduling(None) as status:
+        assert status == "off"
+    before = os.sched_getscheduler(0)
+    with fifo_scheduling(10) as status:
+        assert status == "fifo 10" or status.startswith("not applied:")
+        if status == "fifo 10":
+            assert os.sched_getscheduler(0) == os.SCHED_FIFO
+    assert os.sched_getscheduler(0) == before
+
+
+@pytest.mark.parametrize(
+    ("pacing", "own", "expected"),
+    [
+        ("auto", True, "spin (auto)"),
+        ("auto", False, "sleep (auto)"),
+        ("spin", False, "spin"),
+        ("sleep", True, "sleep"),
+    ],
+)
+def test_pacing_resolution(pacing: str, own: bool, expected: str) -> None:
+    loop, _hw = build_controller(_params({"control": {"pacing": pacing}}))
+    try:
+        rest = loop._resolve_pacing(own)
+        assert loop.pacing_status == expected
+        assert rest == (None if expected.startswith("sleep") else 0)
+    finally:
+        loop.close()
+
+
+def test_spinning_under_fifo_rests_inside_the_rt_budget(monkeypatch) -> None:
+    # 95 % for real-time threads (the Linux default): a spinning FIFO loop gives back
+    # three times the remaining 5 % of each 1 ms period, 150 us; unlimited: nothing
+    loop, _hw = build_controller(_params({"control": {"pacing": "spin"}}))
+    try:
+        loop.rt_status = "fifo 50"
+        monkeypatch.setattr(loop_module, "_rt_budget", lambda: 0.95)
+        assert loop._resolve_pacing(True) == 150_000
+        assert "resting 150 us" in loop.pacing_status
+        monkeypatch.setattr(loop_module, "_rt_budget", lambda: None)
+        assert loop._resolve_pacing(True) == 0
+        loop.rt_status = "off"
+        monkeypatch.setattr(loop_module, "_rt_budget", lambda: 0.95)
+        assert loop._resolve_pacing(True) == 0  # the default scheduler has no RT budget
+    finally:
+        loop.close()
+
+
+@pytest.mark.parametrize("pacing", ["spin", "sleep"])
+def test_paced_run_keeps_the_period_and_reports_how(pacing: str) -> None:
+    params = _params(
+        {
+            "control": {"pacing": pacing, "cpu_latency_us": None},
+            # about the pacing, not the timing of a shared test machine
+            "safety": {"overrun_streak": 10000},
+        }
+    )
+    loop, _hw = build_controller(params)
+    try:
+        t0 = loop_module.time.perf_counter()
+        n = loop.run_for(0.3, realtime=True)
+        wall = loop_module.time.perf_counter() - t0
+        stats = loop.loop_stats()
+    finally:
+        loop.close()
+    assert n == 300 and stats["cycles"] == 300 and stats["paced"]
+    assert stats["pacing"] == pacing and stats["cpu_latency"] == "off"
+    assert wall >= 0.299  # paced by the clock: never faster than real time
+    assert stats["period_error_us"]["p50"] < 100  # the median period is the nominal one
+
+
+def test_a_spinning_loop_leaves_other_threads_running() -> None:
+    # the recorder and the request server share the interpreter: the switch interval
+    # hands them the GIL while the loop spins
+    loop, _hw = build_controller(_params({"control": {"pacing": "spin", "cpu_latency_us": None}}))
+    ticks = 0
+    stop = threading.Event()
+
+    def other() -> None:
+        nonlocal ticks
+        while not stop.is_set():
+            ticks += 1
+
+    thread = threading.Thread(target=other)
+    thread.start()
+    try:
+        loop.run_for(0.2, realtime=True)
+    finally:
+        stop.set()
+        thread.join()
+        loop.close()
+    assert ticks > 1000
+
+
+def test_pacing_cannot_change_while_running() -> None:
+    loop, _hw = build_controller(_params())
+    try:
+        with pytest.raises(ConfigError, match="control.pacing: cannot change while running"):
+            loop.update_params({"control": {"pacing": "sleep"}}, "test")
+        with pytest.raises(ConfigError):
+            apply_patch(Params(), {"control": {"pacing": "busy"}})
+    finally:
+        loop.close()
