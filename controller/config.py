@@ -11,7 +11,7 @@ import copy
 import math
 import tomllib
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -35,11 +35,10 @@ class ControlParams(_Section):
     # "auto" spins when the loop has its interpreter to itself (its own process, or a
     # headless run), else sleeps (a spinning thread would hold the web side's GIL).
     pacing: Literal["auto", "spin", "sleep"] = "auto"
-    cpu_latency_us: int | None = Field(
-        0,
-        ge=0,
-        le=10_000,
-        description="PM QoS wake-up latency held while paced, us (None: leave the OS alone)",
+    # PM QoS (controller/realtime.py): 0 keeps idle CPUs polling, so that the loop's
+    # wake-up takes microseconds instead of a halted CPU's (a VM's: milliseconds)
+    cpu_latency_us: Annotated[int, Field(ge=0, le=10_000)] | Literal["off"] = Field(
+        0, description='CPU wake-up latency requested while paced, us ("off": none)'
     )
 
 

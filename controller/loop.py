@@ -453,9 +453,10 @@ class ControlLoop:
     def _realtime_scheduling(self) -> Iterator[None]:
         """SCHED_FIFO for the calling thread and the PM QoS wake-up latency while it paces
         cycles; both are undone afterwards so that run_for() leaves the caller as it was."""
+        latency_us = self._params.control.cpu_latency_us
         with (
             fifo_scheduling(self.rt_priority) as status,
-            cpu_latency(self._params.control.cpu_latency_us) as latency,
+            cpu_latency(None if latency_us == "off" else latency_us) as latency,
         ):
             if self.rt_priority:
                 self.rt_status = status

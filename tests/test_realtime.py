@@ -93,7 +93,7 @@ def test_spinning_under_fifo_rests_inside_the_rt_budget(monkeypatch) -> None:
 def test_paced_run_keeps_the_period_and_reports_how(pacing: str) -> None:
     params = _params(
         {
-            "control": {"pacing": pacing, "cpu_latency_us": None},
+            "control": {"pacing": pacing, "cpu_latency_us": "off"},
             # about the pacing, not the timing of a shared test machine
             "safety": {"overrun_streak": 10000},
         }
@@ -115,7 +115,7 @@ def test_paced_run_keeps_the_period_and_reports_how(pacing: str) -> None:
 def test_a_spinning_loop_leaves_other_threads_running() -> None:
     # the recorder and the request server share the interpreter: the switch interval
     # hands them the GIL while the loop spins
-    loop, _hw = build_controller(_params({"control": {"pacing": "spin", "cpu_latency_us": None}}))
+    loop, _hw = build_controller(_params({"control": {"pacing": "spin", "cpu_latency_us": "off"}}))
     ticks = 0
     stop = threading.Event()
 
@@ -138,7 +138,7 @@ def test_a_spinning_loop_leaves_other_threads_running() -> None:
 def test_pacing_cannot_change_while_running() -> None:
     loop, _hw = build_controller(_params())
     try:
-        with pytest.raises(ConfigError, match="control.pacing: cannot change while running"):
+        with pytest.raises(ConfigError, match=r"control\.pacing: cannot change while running"):
             loop.update_params({"control": {"pacing": "sleep"}}, "test")
         with pytest.raises(ConfigError):
             apply_patch(Params(), {"control": {"pacing": "busy"}})
