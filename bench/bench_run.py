@@ -9,11 +9,14 @@
    (time.process_time) both: on a shared machine the wall time moves with the load,
    the CPU time much less.
 2. With --realtime at 1 kHz: |period error| p50/p99/max and late cycles against the
-   SPEC section 8 bar (p99 <= 200 us, <= 0.1 % of cycles more than 0.5 ms late), with
-   the default scheduler and with --rt-priority 50 (SCHED_FIFO, if permitted); and as
-   the baseline in the same run, a bare pacing loop (the same sleep-then-spin on
-   absolute deadlines, the same busy time per cycle, no controller): what this machine
-   allows at all.
+   SPEC section 8 bar (p99 <= 200 us, <= 0.1 % of cycles more than 0.5 ms late), for
+   each way of pacing (control.pacing sleep/spin, with and without the PM QoS wake-up
+   latency request control.cpu_latency_us, default scheduler and --rt-priority 50
+   SCHED_FIFO if permitted); the first variant, sleep without the request, is how the
+   loop was paced before both existed: the baseline. And, in the same run, a bare
+   pacing loop (the same sleep-then-spin on absolute deadlines with the wake-up latency
+   request held, the same busy time per cycle, no controller): what this machine allows
+   at all.
 
 3. The loop paced at 1 kHz (SCHED_FIFO 50) for `--clients-duration` s while three
    synthetic dashboard clients read it the way /api/stream does (every 20 ms: new
@@ -40,6 +43,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from app.cli import main
 from controller.config import Params
 from controller.loop import ControlLoop
+from controller.realtime import cpu_latency
 from controller.sim import PlantNetwork, build_joints, interaction_by_leg
 
 
@@ -76,6 +80,8 @@ def _bare_pacing(seconds: float, busy_us: float, priority: int | None) -> dict[s
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
         except OSError:
             old = None
+    latency = cpu_latency(0)
+    latency.__enter__()
     clock = time.perf_counter_ns
     period, margin, busy = 1_000_000, 300_000, round(busy_us * 1000)
     n = round(seconds * 1000)
@@ -103,6 +109,7 @@ def _bare_pacing(seconds: float, busy_us: float, priority: int | None) -> dict[s
             if overrun:
                 next_t += (end - next_t) // period * period
     finally:
+        latency.__exit__(None, None, None)
         if old is not None:
             os.sched_setscheduler(0, *old)
     e = sorted(errs)
@@ -170,7 +177,7 @@ def _print_rt(label: str, cycles: int, pe: dict, late: int, extra: str = "") -> 
 def main_bench() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--duration", type=float, default=60.0)
-    ap.add_argument("--rt-duration", type=float, default=60.0)
+    ap.add_argument("--rt-duration", type=float, default=30.0, help="per variant")
     ap.add_argument("--skip-rt", action="store_true")
     ap.add_argument("--clients-duration", type=float, default=20.0)
     a = ap.parse_args()
@@ -202,9 +209,16 @@ def main_bench() -> None:
     print(f"run --scenario walk --duration {a.rt_duration:g} --realtime at 1000 Hz "
           "(bar: p99 |period error| <= 200 us, <= 0.1 % late > 0.5 ms):")  # fmt: skip
     busy = 0.0
+    fifo = ["--rt-priority", "50"]
+    no_qos = ["--set", "control.cpu_latency_us=off"]
     for label, extra_args in (
-        ("default scheduler", []),
-        ("--rt-priority 50", ["--rt-priority", "50"]),
+        # how the loop was paced before control.pacing and control.cpu_latency_us: the
+        # baseline of this section
+        ("sleep, no QoS", ["--set", "control.pacing=sleep", *no_qos]),
+        ("sleep", ["--set", "control.pacing=sleep"]),
+        ("spin (default)", []),
+        ("FIFO 50, sleep", [*fifo, "--set", "control.pacing=sleep"]),
+        ("FIFO 50, spin", fifo),
     ):
         m, wall, _ = _run_cli(
             ["--scenario", "walk", "--duration", str(a.rt_duration), "--realtime", *extra_args],
@@ -215,12 +229,13 @@ def main_bench() -> None:
         if m["faults"]:
             print(f"  {label}: FAULT {m['faults'][0]['reason']} at t = {m['faults'][0]['t']:.3f} s"
                   " (zero torque from then on; the run went on)")  # fmt: skip
-        _print_rt(f"{label:<18}", lp["cycles"], lp["period_error_us"], lp["late_cycles"],
-                  f"; scheduling {lp['scheduling']}, cycle cost p50 {busy:.0f} us, "
+        _print_rt(f"{label:<20}", lp["cycles"], lp["period_error_us"], lp["late_cycles"],
+                  f"; {lp['scheduling']}, pacing {lp['pacing']}, wake-up latency "
+                  f"{lp['cpu_latency']}, cycle cost p50 {busy:.0f} us, "
                   f"p99 {lp['cycle_cost_us']['p99']:.0f} us")  # fmt: skip
     for label, prio in (("bare pacing, default", None), ("bare pacing, FIFO 50", 50)):
         b = _bare_pacing(a.rt_duration, busy, prio)
-        _print_rt(f"{label:<18}", b["cycles"], b, b["late"], f"; busy {busy:.0f} us/cycle")
+        _print_rt(f"{label:<20}", b["cycles"], b, b["late"], f"; busy {busy:.0f} us/cycle")
     print(f"  load average after: {os.getloadavg()[0]:.2f}")
     _with_clients(a.clients_duration)
     print(f"  load average after: {os.getloadavg()[0]:.2f}")

@@ -248,6 +248,10 @@ def main() -> int:
     ap.add_argument(
         "--loop", choices=("thread", "process"), default="thread", help="as serve --loop"
     )
+    ap.add_argument(
+        "--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+        help="config override, as exoassist's --set (e.g. control.pacing=sleep)",
+    )  # fmt: skip
     ap.add_argument("--browser-helper", nargs=3, metavar=("URL", "N", "S"), help=argparse.SUPPRESS)
     ap.add_argument("--stream-helper", nargs=3, metavar=("URL", "N", "S"), help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -267,11 +271,11 @@ def main() -> int:
     from app.api import Clinic, create_app
     from app.dashboard import Dashboard
     from app.storage import Store
-    from controller.config import Params, apply_patch
+    from controller.config import apply_patch, load_params
     from controller.hardware import build_controller
 
     print(f"bench_web: {os.cpu_count()} cores, load average {os.getloadavg()} at start")
-    params = apply_patch(Params(), {"control": {"rate_hz": args.rate}})
+    params = apply_patch(load_params(None, args.set), {"control": {"rate_hz": args.rate}})
     hw = {"scenario": "walk", "duration": 60.0, "repeat": True}
     if args.loop == "process":
         from controller.loop_process import ControlProcess
@@ -339,6 +343,7 @@ def main() -> int:
     msgs = sum(len(c) for c in samples)
     rate_hz = msgs / len(samples) / (args.seconds + 4.0) if samples else 0.0
 
+    final_loop = loop.snapshot()["loop"]  # how it was paced, before it stops
     server.should_exit = True
     web_thread.join(timeout=10)
     dashboard.stop()
@@ -352,7 +357,9 @@ def main() -> int:
     rt = f"SCHED_FIFO {args.rt_priority}" if args.rt_priority else "default scheduler"
     print(
         f"bench_web: control loop as a {args.loop}, {args.rate:.0f} Hz, {args.seconds:.0f} s "
-        f"per phase, {rt}"
+        f"per phase, {rt}; loop scheduling {final_loop.get('scheduling')}, pacing "
+        f"{final_loop.get('pacing')}, CPU wake-up latency {final_loop.get('cpu_latency')}"
+        + (f"; --set {' '.join(args.set)}" if args.set else "")
     )
     head = ("phase", "cycles", "p50|err|", "p99|err|", "max|err|", "late>0.5ms", "web CPU",
             "ctrl CPU", "clients", "bar")  # fmt: skip
