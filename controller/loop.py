@@ -14,9 +14,10 @@ so a tool can share the virtual bus). One cycle:
 5. the supervisor gates them: zero for everything once anything tripped
 6. telemetry row, recording row
 
-Timing (thread or `realtime=True`): absolute deadlines on perf_counter_ns; sleep until
-shortly before the deadline (the margin follows the measured sleep overshoot), then
-spin. Period error = actual period - nominal; a cycle that starts more than
+Timing (thread or `realtime=True`): absolute deadlines on perf_counter_ns; either spin
+through the period or sleep until shortly before the deadline (the margin follows the
+measured sleep overshoot) and then spin (`control.pacing`), with the CPUs' wake-up
+latency held low (`control.cpu_latency_us`, controller/realtime.py). Period error = actual period - nominal; a cycle that starts more than
 safety.late_threshold_s after its deadline is late; after a stall of more than a few
 periods the schedule is re-anchored instead of bursting to catch up.
 """
