@@ -123,16 +123,17 @@ class JointLaw:
         omega = s.omega
         alpha = tuple(s.alpha)
         try:
-            est = pool.step(q, self._horizon)
+            # pool.step()'s Estimate as a plain tuple (the same numbers, no NamedTuple)
+            qhat, qpred, p, p_weight, gate = pool.advance(q, self._horizon)
+            diverged = not _isfinite(qhat + qpred + p_weight)
         except (ValueError, OverflowError):  # math domain error of a diverged state
-            est = None
-        if est is None or not _isfinite(est.qhat + est.qpred + est.p_weight):
+            diverged = True
+        if diverged:
             # gains beyond what explicit Euler at this rate tolerates (k·dt ~ 1): the
             # state diverged; start again from the initial conditions, no torque now
             pool.reset()
             return self._idle(q, q_motor)
-        qhat, qpred = est.qhat, est.qpred
-        w = 0.5 * (1.0 - _tanh((est.p_weight - self._p_max) / self._epsilon)) * est.gate
+        w = 0.5 * (1.0 - _tanh((p_weight - self._p_max) / self._epsilon)) * gate
         tau_a = self._k_a * (qpred - qhat)
         assist = self.assist_enabled
         tau = tau_t + w * tau_a if assist else tau_t
@@ -143,7 +144,7 @@ class JointLaw:
         elif tau < -limit:
             tau = -limit
         return JointOutput(
-            q, q_motor, qhat, qpred, est.p, w, omega, alpha,
+            q, q_motor, qhat, qpred, p, w, omega, alpha,
             tau_t, tau_a, tau, assist,
         )  # fmt: skip
 

@@ -214,6 +214,9 @@ class Estimate(NamedTuple):
     gate: float  # multiplies w_A (1 unless the standing gate is on)
 
 
+_estimate = tuple.__new__  # Estimate from a tuple without the Python-level __new__
+
+
 def initial_state(pp: PoolParams) -> PoolState:
     omega = pp.omega_init
     if pp.clamp:
@@ -225,12 +228,52 @@ def initial_state(pp: PoolParams) -> PoolState:
 
 
 class OscillatorPool:
-    """N adaptive oscillators for one joint, stepped once per control cycle."""
+    """N adaptive oscillators for one joint, stepped once per control cycle.
+
+    The constants of step() that depend only on the parameters and dt (dt / tau
+    products, slopes, negated bounds) are computed once, whenever `pp` or `dt` is
+    replaced (set_params assigns `pp`), not every cycle. Each is the sub-expression
+    step() evaluated before (`dt / tau * x` is `(dt / tau) * x`), so the floats are the
+    same.
+    """
 
     def __init__(self, params: OscillatorParams, dt: float) -> None:
-        self.dt = dt
+        self._dt = dt
         self.pp = PoolParams.from_params(params)
         self.state = initial_state(self.pp)
+        self._sines: list[float] = []  # scratch of step(): sin and cos of the old phases
+        self._cosines: list[float] = []
+
+    @property
+    def pp(self) -> PoolParams:
+        return self._pp
+
+    @pp.setter
+    def pp(self, pp: PoolParams) -> None:
+        self._pp = pp
+        self._derive()
+
+    @property
+    def dt(self) -> float:
+        return self._dt
+
+    @dt.setter
+    def dt(self, dt: float) -> None:
+        self._dt = dt
+        self._derive()
+
+    def _derive(self) -> None:
+        pp, dt = self._pp, self._dt
+        self._harmonic = tuple(float(i) for i in range(1, pp.n + 1))  # i = 1..N
+        self._a_speed = dt / SPEED_FILTER_TAU
+        self._a_gate = dt / pp.gate_tau
+        self._a_attack = dt / pp.p_attack_tau
+        self._a_filter = dt / pp.p_filter_tau
+        self._a_locked = dt / LOCKED_OMEGA_TAU
+        self._release = pp.p_release_strides * TWO_PI  # x 1/ω: the release time constant
+        self._v_stop = STOP_SPEED_RATIO * pp.standing_speed
+        self._boost_slope = pp.boost_gain - 1.0
+        self._start_slope = pp.start_gain - 1.0
 
     def set_params(self, params: OscillatorParams) -> None:
         """New gains/bounds between cycles; the state is kept (N must not change)."""
@@ -258,9 +301,14 @@ class OscillatorPool:
 
     def step(self, q: float, horizon: float) -> Estimate:
         """One sample: estimate from the current state, then one Euler step."""
+        return _estimate(Estimate, self.advance(q, horizon))
+
+    def advance(self, q: float, horizon: float) -> tuple[float, float, float, float, float]:
+        """step() with the estimate as a plain tuple (qhat, qpred, p, p_weight, gate):
+        what the control law calls every cycle."""
         s = self.state
-        pp = self.pp
-        dt = self.dt
+        pp = self._pp
+        dt = self._dt
         sin = math.sin
         cos = math.cos
         if not s.started:
@@ -272,12 +320,16 @@ class OscillatorPool:
         phi = s.phi
         alpha = s.alpha
         omega = s.omega
+        harmonic = self._harmonic  # float(k + 1): i * x is the same float as (k + 1) * x
         n = len(phi)
+        if len(self._sines) != n:
+            self._sines = [0.0] * n
+            self._cosines = [0.0] * n
+        sines = self._sines
+        cosines = self._cosines
         w_h = omega * horizon
         qhat = alpha[0]
         qpred = alpha[0]
-        sines = [0.0] * n
-        cosines = [0.0] * n
         vhat = 0.0  # d(qhat)/dt at the learnt frequency: the speed the pool expects
         for k in range(n):
             ph = phi[k]
@@ -286,9 +338,10 @@ class OscillatorPool:
             sines[k] = sp
             cosines[k] = c
             a = alpha[k + 1]
+            i = harmonic[k]
             qhat += a * sp
-            qpred += a * sin(ph + (k + 1) * w_h)
-            vhat += (k + 1) * a * c
+            qpred += a * sin(ph + i * w_h)
+            vhat += i * a * c
         vhat *= omega
         p = q - qhat
 
@@ -296,37 +349,44 @@ class OscillatorPool:
         g = 1.0
         was_walking = s.walking
         if pp.gate:
-            speed = (q - s.q_lp) / SPEED_FILTER_TAU  # d/dt of the low-passed q
-            s.q_lp += dt / SPEED_FILTER_TAU * (q - s.q_lp)
+            q_lp = s.q_lp
+            speed = (q - q_lp) / SPEED_FILTER_TAU  # d/dt of the low-passed q
+            s.q_lp = q_lp + self._a_speed * (q - q_lp)
             moving = abs(speed) > pp.standing_speed
-            s.still = 0.0 if moving else s.still + dt
+            still = 0.0 if moving else s.still + dt
             if pp.stop_detect:
                 # the leg is still while the pool expects it to move fast: a stop
-                if not moving and abs(vhat) > STOP_SPEED_RATIO * pp.standing_speed:
+                if not moving and abs(vhat) > self._v_stop:
                     s.mismatch += dt
                 else:
                     s.mismatch = 0.0
                 if s.mismatch >= pp.stop_tau:
-                    s.still = max(s.still, pp.activity_tau)
-            s.walking = s.still < pp.activity_tau
-            if s.walking and not was_walking:
+                    still = max(still, pp.activity_tau)
+            s.still = still
+            walking = s.walking = still < pp.activity_tau
+            if walking and not was_walking:
                 # a start: assistance is earned by tracking, however long the user stood
                 s.p_filt = max(s.p_filt, P_START)
                 s.since_start = 0.0
-            s.gate += dt / pp.gate_tau * ((1.0 if s.walking else 0.0) - s.gate)
-            g = s.gate
-        # ω within its bounds (it is, with clamp_omega): the stride period of the rules below
-        omega_b = min(max(omega, pp.omega_min), pp.omega_max)
+            g = s.gate = s.gate + self._a_gate * ((1.0 if walking else 0.0) - s.gate)
+        # ω within its bounds (it is, with clamp_omega): the stride period of the rules
+        # below (the test first: min(max()) costs two calls, and ω is nearly always in)
+        omega_min = pp.omega_min
+        omega_max = pp.omega_max
+        if omega_min <= omega <= omega_max:
+            omega_b = omega
+        else:
+            omega_b = min(max(omega, omega_min), omega_max)
         abs_p = abs(p)
         if pp.filter_p:
-            if abs_p > s.p_filt:
-                tau_f = pp.p_attack_tau
+            p_f = s.p_filt
+            if abs_p > p_f:
+                a_f = self._a_attack  # dt / p_attack_tau
             elif pp.release_stride:
-                tau_f = pp.p_release_strides * TWO_PI / omega_b  # a fixed part of a stride
+                a_f = dt / (self._release / omega_b)  # a fixed part of a stride
             else:
-                tau_f = pp.p_filter_tau
-            s.p_filt += dt / tau_f * (abs_p - s.p_filt)
-            p_w = s.p_filt
+                a_f = self._a_filter  # dt / p_filter_tau
+            p_w = s.p_filt = p_f + a_f * (abs_p - p_f)
         else:
             p_w = abs_p
 
@@ -341,36 +401,40 @@ class OscillatorPool:
             ka = pp.k_alpha * p
             ko = pp.k_omega
         if pp.boost:
-            b = 1.0 + (pp.boost_gain - 1.0) * min(1.0, p_w / pp.boost_p)
+            x = p_w / pp.boost_p
+            b = 1.0 + self._boost_slope * (x if x < 1.0 else 1.0)  # min(1, |p|_f / boost_p)
             ka = ka * b
         if pp.start_boost:
             # annealed: start_gain at each start, back to the plain gains within strides
-            f = 1.0 + (pp.start_gain - 1.0) * math.exp(-s.since_start / pp.start_strides)
+            f = 1.0 + self._start_slope * math.exp(-s.since_start / pp.start_strides)
             kp = kp * f
             ka = ka * f
             ko = ko * f
             s.since_start += dt * omega_b / TWO_PI
         ka_i = ka * g
-        cos1 = cosines[0]
+        d_alpha = dt * ka_i  # x sin(phi_i): dt * ka_i * sin(phi_i) as one product
+        positive = pp.positive
         for k in range(n):
-            ph = phi[k]
-            phi[k] = ph + dt * ((k + 1) * omega + kp * cosines[k])
-            alpha[k + 1] += dt * ka_i * sines[k]
+            ph = phi[k] + dt * (harmonic[k] * omega + kp * cosines[k])
+            a = alpha[k + 1] + d_alpha * sines[k]
+            if positive and a < 0.0:
+                # robust, on the new state: the same qhat with a positive amplitude (each
+                # oscillator on its own, so it is applied as each one is stepped)
+                a = -a
+                ph += math.pi
+            phi[k] = ph
+            alpha[k + 1] = a
         alpha[0] += dt * ka
-        omega += dt * ko * p * g * cos1
+        omega += dt * ko * p * g * cosines[0]
 
         # --- robust additions on the new state ---
-        if pp.positive:
-            for k in range(n):
-                if alpha[k + 1] < 0.0:
-                    alpha[k + 1] = -alpha[k + 1]
-                    phi[k] += math.pi
         if pp.lock_guard:
             j_lock = 0
             a_lock = pp.lock_ratio * alpha[1]
+            a_min = pp.lock_min_amplitude
             for j in range(2, n + 1):
                 a = alpha[j]
-                if a > a_lock and a > pp.lock_min_amplitude and j * omega <= pp.omega_max:
+                if a > a_lock and a > a_min and j * omega <= omega_max:
                     j_lock = j
                     a_lock = a
             if j_lock:
@@ -386,21 +450,21 @@ class OscillatorPool:
                         alpha[k + 1] = 0.0
                 s.relocks += 1
         if pp.clamp:
-            omega = min(max(omega, pp.omega_min), pp.omega_max)
+            if not omega_min <= omega <= omega_max:
+                omega = min(max(omega, omega_min), omega_max)
             amax = pp.amplitude_max
-            for k in range(1, n + 1):
-                a = alpha[k]
-                if a > amax:
-                    alpha[k] = amax
-                elif a < -amax:
-                    alpha[k] = -amax
             for k in range(n):
+                a = alpha[k + 1]
+                if a > amax:
+                    alpha[k + 1] = amax
+                elif a < -amax:
+                    alpha[k + 1] = -amax
                 ph = phi[k]
                 if ph > TWO_PI or ph < -TWO_PI:
                     phi[k] = math.fmod(ph, TWO_PI)
         if pp.restart:
             if s.walking and g > 0.9 and p_w < LOCKED_FRACTION * alpha[1]:
-                s.omega_locked += dt / LOCKED_OMEGA_TAU * (omega - s.omega_locked)
+                s.omega_locked += self._a_locked * (omega - s.omega_locked)
                 s.locked_once = True
             elif was_walking and not s.walking and s.locked_once:  # the user stopped
                 s.locked_once = False
@@ -413,4 +477,4 @@ class OscillatorPool:
         if pp.relative_w:
             # the match relative to the learnt amplitude: p_max applies at w_amplitude_ref
             p_w = p_w * pp.w_amplitude_ref / max(abs(alpha[1]), AMPLITUDE_FLOOR)
-        return Estimate(qhat, qpred, p, p_w, g)
+        return qhat, qpred, p, p_w, g
