@@ -31,13 +31,9 @@ from controller.canopen.emcy import EmcyFormatError, parse_emcy
 from controller.canopen.errors import DriveError
 from controller.canopen.frames import FrameBus, TracedBus, frame
 from controller.canopen.nmt import NmtCommand, NmtState, nmt_state_name
+from controller.canopen.od import TARGET_TORQUE_LIMIT
 from controller.canopen.sdo import SdoClient, SdoError
-from controller.canopen.units import (
-    TWO_PI,
-    motor_counts_to_rad,
-    output_counts_to_rad,
-    torque_to_permille,
-)
+from controller.canopen.units import TWO_PI, motor_counts_to_rad, output_counts_to_rad
 from controller.config import JointParams, Params
 
 EventKind = Literal["emcy", "heartbeat_lost", "state", "bus"]
@@ -55,6 +51,9 @@ _RPDO1 = struct.Struct(od.RPDO1_FORMAT)
 _TPDO1 = struct.Struct(od.TPDO1_FORMAT)
 _TPDO2 = struct.Struct(od.TPDO2_FORMAT)
 _PI = math.pi
+_TORQUE_STATES = cia402.TORQUE_STATES
+_isfinite = math.isfinite
+_NUMBER = (int, float)  # isinstance(x, int | float) builds the union object on every call
 
 
 @dataclass(slots=True)
@@ -303,8 +302,18 @@ class DriveNetwork:
             enabled = self.enabled
             for d in self.drives:
                 value = 0  # torque_to_permille(0.0)
-                if enabled and d.state in cia402.TORQUE_STATES:
-                    value = torque_to_permille(torques.get(d.name, 0.0), d.joint, limit)
+                if enabled and d.state in _TORQUE_STATES:
+                    # units.torque_to_permille with the joint's constants cached: the same
+                    # checks and expressions in the same order, so the same integer (a
+                    # test pins it), without a call and two attribute reads per drive
+                    tau = torques.get(d.name, 0.0)
+                    if isinstance(tau, _NUMBER) and _isfinite(tau):
+                        tau = limit if tau > limit else -limit if tau < -limit else tau
+                        value = round(d.motor_sign * tau / d.rated_torque * 1000.0)
+                        if value > TARGET_TORQUE_LIMIT:
+                            value = TARGET_TORQUE_LIMIT
+                        elif value < -TARGET_TORQUE_LIMIT:
+                            value = -TARGET_TORQUE_LIMIT
                 try:
                     send(frame(d.rpdo1_id, pack(d.controlword, value)))
                 except can.CanError as exc:
@@ -323,8 +332,10 @@ class DriveNetwork:
             if self._collect():
                 self._bus_failing = False
             self._check_heartbeats()
-            feedback = self._feedback
-            return {d.name: feedback(d) for d in self.drives}
+            feedback, out = self._feedback, {}
+            for d in self.drives:  # a loop: a comprehension is one more frame per cycle
+                out[d.name] = feedback(d)
+            return out
 
     def _collect(self) -> bool:
         """Read the TPDOs answering this SYNC; True if all of them came."""

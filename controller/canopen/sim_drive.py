@@ -34,7 +34,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 import can
 
@@ -42,6 +42,7 @@ from controller.canopen import cia402, od
 from controller.canopen.emcy import build_emcy, error_register_for
 from controller.canopen.frames import frame
 from controller.canopen.nmt import NmtCommand, NmtState
+from controller.canopen.sim_bus import open_virtual
 from controller.canopen.sim_od import (
     ABORT_DEVICE_STATE,
     ABORT_INCOMPATIBLE,
@@ -58,6 +59,18 @@ EMCY_HEARTBEAT = 0x8130
 EMCY_BUS_OFF = 0x81FD
 EMCY_PDO_LENGTH = 0x8210
 _I32_MIN, _I32_MAX = -(2**31), 2**31 - 1
+# Bound once for the per-SYNC path: an IntEnum member or a module attribute is a lookup
+# per use (NmtState.OPERATIONAL: ~70 ns on the shared machine, as much as the compare).
+_OPERATIONAL = NmtState.OPERATIONAL
+_TORQUE_STATES = cia402.TORQUE_STATES
+_FAULT = cia402.FAULT
+_FAULT_REACTION_ACTIVE = cia402.FAULT_REACTION_ACTIVE
+_MODE_CST = od.MODE_CST
+# The consumer-heartbeat check (_check_consumer) is skipped until this long before the
+# earliest deadline: far more than the rounding of `t - last` (1e-13 s after hours of
+# drive time), so skipping it never hides a timeout the exact check would see.
+_CONSUMER_MARGIN_S = 1e-6
+_time = time.time
 
 
 class Plant(Protocol):
@@ -73,12 +86,12 @@ class Plant(Protocol):
 Send = Callable[[int, bytes], None]
 
 
-@dataclass(frozen=True, slots=True)
-class _Tpdo:
+class _Tpdo(NamedTuple):
+    # a tuple: _send_tpdos unpacks it in its loop, cheaper than attribute reads
     n: int
     cob_id: int
     every: int  # transmission type 1..240: every n-th SYNC
-    fmt: struct.Struct
+    pack: Callable[..., bytes]  # struct.Struct(...).pack of the mapped objects
     entries: list[Entry]
 
 
@@ -125,7 +138,10 @@ class SimulatedDrive:
         self.nmt_state = NmtState.PRE_OPERATIONAL
         self.state = cia402.SWITCH_ON_DISABLED
         self.previous_controlword = 0
-        self._settled: tuple[str, int] | None = None
+        # (state, controlword) the last command produced; two attributes, not a tuple
+        # built per call (_apply_controlword runs on every SYNC)
+        self._settled_state: str | None = None
+        self._settled_cw: int | None = None
         self.t = 0.0
         self.error_code = 0
         self.fault_persists = False
@@ -135,6 +151,7 @@ class SimulatedDrive:
         self._next_heartbeat = math.inf
         # producer node -> (time of its last heartbeat, 0x1016 timeout), once heard
         self._consumer_armed: dict[int, tuple[float, float]] = {}
+        self._consumer_quiet_until = math.inf  # see _rearm_consumer
         self.sdo_server = SdoServer(self.od, self._write)
         e = self.od.entries
         # hot objects, touched on every SYNC
@@ -237,7 +254,7 @@ class SimulatedDrive:
         self._update_statusword()
 
     def _apply_controlword(self, cw: int) -> None:
-        if (self.state, cw) == self._settled:
+        if cw == self._settled_cw and self.state == self._settled_state:
             return  # the same command on the state it produced: nothing changes
         new = cia402.next_state(self.state, cw, self.previous_controlword)
         if self.state == cia402.FAULT and new != cia402.FAULT:
@@ -250,7 +267,7 @@ class SimulatedDrive:
                 self._send(od.emcy_cob_id(self.node), build_emcy(0, 0))  # error reset
         self.state = new
         self.previous_controlword = cw
-        self._settled = (new, cw)
+        self._settled_state, self._settled_cw = new, cw
         self._update_statusword()
 
     def _update_statusword(self) -> None:
@@ -275,9 +292,9 @@ class SimulatedDrive:
             self.power_on()
 
     def on_rpdo(self, n: int, data: bytes) -> None:
-        if self.nmt_state != NmtState.OPERATIONAL or self.bus_off:
+        if self.nmt_state != _OPERATIONAL or self.bus_off:
             return
-        rpdo = self._pdos()[1].get(n)
+        rpdo = (self._pdo_cache or self._pdos())[1].get(n)
         if rpdo is None:
             return
         if len(data) != rpdo.size:
@@ -296,8 +313,12 @@ class SimulatedDrive:
             if low is not None and value < low:
                 value = low
             entry.value = value
-        if rpdo.controlword is not None:
-            self._apply_controlword(int(rpdo.controlword.value))
+        controlword = rpdo.controlword
+        if controlword is not None:
+            cw = int(controlword.value)
+            # _apply_controlword's first check, here: the same command on every SYNC
+            if cw != self._settled_cw or self.state != self._settled_state:
+                self._apply_controlword(cw)
 
     def on_heartbeat(self, producer: int, data: bytes) -> None:
         if self.bus_off or len(data) != 1:
@@ -305,6 +326,17 @@ class SimulatedDrive:
         timeout = self._consumer_time(producer)
         if timeout is not None:
             self._consumer_armed[producer] = (self.t, timeout)
+            self._rearm_consumer()
+
+    def _rearm_consumer(self) -> None:
+        """After any change of _consumer_armed: tick() calls _check_consumer only from
+        shortly before the earliest deadline on (the exact check decides)."""
+        armed = self._consumer_armed
+        self._consumer_quiet_until = (
+            min(last + timeout for last, timeout in armed.values()) - _CONSUMER_MARGIN_S
+            if armed
+            else math.inf
+        )
 
     def _consumer_time(self, producer: int) -> float | None:
         for sub in (1, 2):
@@ -315,32 +347,35 @@ class SimulatedDrive:
 
     def tick(self, dt: float, sync: bool) -> None:
         """One period of drive time: latched RPDOs, torque, plant, TPDOs, heartbeat."""
-        while self._injections:
-            self._injections.popleft()()
+        injections = self._injections
+        while injections:
+            injections.popleft()()
         self.t += dt
-        operational = self.nmt_state == NmtState.OPERATIONAL and not self.bus_off
-        latched = self._rpdo_latched
-        if sync and operational and latched:
-            rpdos = self._pdos()[1]
-            # in RPDO number order (one RPDO, the usual case, needs no sorting)
-            for n, data in latched.items() if len(latched) == 1 else sorted(latched.items()):
-                if n in rpdos:
-                    self._apply_rpdo(rpdos[n], data)
-            latched.clear()
+        # a SYNC heard in Operational: latched RPDOs now, TPDOs after the plant's step
+        synced = sync and self.nmt_state == _OPERATIONAL and not self.bus_off
+        if synced:
+            latched = self._rpdo_latched
+            if latched:
+                rpdos = (self._pdo_cache or self._pdos())[1]
+                # in RPDO number order (one RPDO, the usual case, needs no sorting)
+                for n, data in latched.items() if len(latched) == 1 else sorted(latched.items()):
+                    if n in rpdos:
+                        self._apply_rpdo(rpdos[n], data)
+                latched.clear()
         torque = 0.0
-        if self.state in cia402.TORQUE_STATES and self._mode_display.value == od.MODE_CST:
+        if self.state in _TORQUE_STATES and self._mode_display.value == _MODE_CST:
             torque = self._target_torque.value * self._nm_per_permille
         self.plant.step(torque, dt)
         self._update_inputs()
-        if sync and operational:
+        if synced:
             self._sync_count += 1
             self._send_tpdos()
-        if self.state == cia402.FAULT_REACTION_ACTIVE:
-            self.state = cia402.FAULT  # the reaction (torque off) took one period
+        if self.state == _FAULT_REACTION_ACTIVE:
+            self.state = _FAULT  # the reaction (torque off) took one period
             self._update_statusword()
         if self.t + 1e-9 >= self._next_heartbeat:  # inf while 0x1017 is 0
             self._produce_heartbeat()
-        if self._consumer_armed:
+        if self.t > self._consumer_quiet_until:  # inf while nothing is armed
             self._check_consumer()
 
     def _update_scales(self) -> None:
@@ -380,17 +415,16 @@ class SimulatedDrive:
     def _send_tpdos(self) -> None:
         """Called on SYNC in Operational, so never while bus-off."""
         drop, sync_count, send = self._drop, self._sync_count, self._send_raw
-        for tpdo in self._pdos()[0]:
-            if sync_count % tpdo.every:
+        for n, cob_id, every, pack, e in (self._pdo_cache or self._pdos())[0]:
+            if sync_count % every:
                 continue
-            if drop.get(tpdo.n, 0) > 0:
-                drop[tpdo.n] -= 1
+            if drop.get(n, 0) > 0:
+                drop[n] -= 1
                 continue
-            e = tpdo.entries
             if len(e) == 2:  # both of this project's TPDOs
-                send(tpdo.cob_id, tpdo.fmt.pack(e[0].value, e[1].value))
+                send(cob_id, pack(e[0].value, e[1].value))
             else:
-                send(tpdo.cob_id, tpdo.fmt.pack(*[x.value for x in e]))
+                send(cob_id, pack(*[x.value for x in e]))
 
     def _pdos(self) -> tuple[list[_Tpdo], dict[int, _Rpdo]]:
         """The valid PDOs as configured, recomputed after any PDO parameter write."""
@@ -402,7 +436,8 @@ class SimulatedDrive:
                 ttype = self.od[(od.TPDO_COMMUNICATION + n - 1, 2)]
                 if not cob & od.PDO_COB_ID_INVALID and 1 <= ttype <= 240:
                     objs = [e[(i, s)] for i, s, _ in self._mapping(od.TPDO_MAPPING, n)]
-                    tpdos.append(_Tpdo(n, cob & 0x7FF, ttype, struct.Struct(_format(objs)), objs))
+                    pack = struct.Struct(_format(objs)).pack
+                    tpdos.append(_Tpdo(n, cob & 0x7FF, ttype, pack, objs))
                 cob = self.od[(od.RPDO_COMMUNICATION + n - 1, 1)]
                 if not cob & od.PDO_COB_ID_INVALID:
                     keys = [(i, s) for i, s, _ in self._mapping(od.RPDO_MAPPING, n)]
@@ -426,6 +461,7 @@ class SimulatedDrive:
         for producer, (last, timeout) in list(self._consumer_armed.items()):
             if self.t - last > timeout + 1e-9:
                 del self._consumer_armed[producer]  # re-armed by the next heartbeat
+                self._rearm_consumer()
                 self._enter_fault(EMCY_HEARTBEAT)
 
     def _mapping(self, base: int, n: int) -> list[tuple[int, int, int]]:
@@ -480,6 +516,7 @@ class SimulatedDrive:
                 self.od[(0x1003, i)] = 0
         elif index == 0x1016:
             self._consumer_armed.clear()  # re-armed by the next heartbeat
+            self._rearm_consumer()
         elif index == 0x60C2:
             self._update_period()
         elif (index, sub) == (0x6076, 0):
@@ -522,20 +559,6 @@ class SimulatedDrive:
                 self.od.mappable_obj(value, receive)
 
 
-def _put_unbounded(q: queue.Queue[can.Message], msg: can.Message) -> None:
-    """q.put(msg), for a plain unbounded queue.Queue without Condition.notify()'s call
-    when no thread waits (the synchronous master polls, it never waits): that call
-    costs as much as the append. The same lock, counter and wake-up otherwise."""
-    if type(q) is not queue.Queue or q.maxsize > 0:
-        q.put(msg)
-        return
-    with q.mutex:
-        q.queue.append(msg)
-        q.unfinished_tasks += 1
-        if q.not_empty._waiters:  # type: ignore[attr-defined]
-            q.not_empty.notify()
-
-
 class SimulatedBus:
     """The slave side of a `virtual` channel with a simulated drive per present joint."""
 
@@ -562,9 +585,12 @@ class SimulatedBus:
             and not getattr(self.bus, "receive_own_messages", True)
             and not getattr(self.bus, "preserve_timestamps", True)
         )
+        # frames the drives send while pump() runs, delivered when it returns (_send)
+        self._outbox: list[can.Message] = []
         period = 1.0 / params.control.rate_hz
         plants = dict(plants or {})
         self.drives: dict[str, SimulatedDrive] = {}
+        self._pumping = False
         for j in params.hardware.joints:
             if not j.present:
                 continue
@@ -573,7 +599,7 @@ class SimulatedBus:
             drive.on_cob_ids_changed = self._rebuild_dispatch
             self.drives[j.name] = drive
         self.by_node = {d.node: d for d in self.drives.values()}
-        self._pumping = False
+        self._drive_list = list(self.by_node.values())
         self.frames_received = 0
         self._rebuild_dispatch()
 
@@ -600,14 +626,39 @@ class SimulatedBus:
         if not bus._open:
             bus._check_if_open()  # raises CanOperationError, as send() would
         msg = frame(cob_id, data)
-        msg.timestamp = time.time()
+        msg.timestamp = _time()
         msg.channel = bus.channel_id
+        if self._pumping:
+            # Nobody reads the channel until pump() returns (the synchronous master
+            # waits for it; a reader in another thread sees the frames a little later,
+            # in the same order): one lock per queue for all of them (_deliver) instead
+            # of one per frame. Measured: 0.98 -> 0.5 us per TPDO.
+            self._outbox.append(msg)
+        else:
+            self._deliver((msg,))
+
+    def _deliver(self, msgs: list[can.Message] | tuple[can.Message, ...]) -> None:
+        """`msgs`, in order, into every other queue of the channel: what q.put() does per
+        frame, for the plain unbounded queue.Queue under one lock (and without
+        Condition.notify()'s call when no thread waits: the synchronous master polls)."""
         own = self._queue
-        for q in bus.channel:
-            if q is not own:
-                _put_unbounded(q, msg)
+        for q in self.bus.channel:
+            if q is own:
+                continue
+            if type(q) is queue.Queue and q.maxsize <= 0:
+                with q.mutex:
+                    q.queue.extend(msgs)
+                    q.unfinished_tasks += len(msgs)
+                    if q.not_empty._waiters:  # type: ignore[attr-defined]
+                        q.not_empty.notify(len(msgs))
+            else:
+                for msg in msgs:
+                    q.put(msg)
 
     def _rebuild_dispatch(self) -> None:
+        """COB-ID -> handler(data) for every frame the drives listen to, in the
+        precedence of the CiA 301 services: SYNC, NMT and heartbeats before SDO/RPDO
+        COB-IDs (an RPDO configured onto one of those ids is never dispatched)."""
         if not hasattr(self, "by_node"):
             return
         table: dict[int, Callable[[bytes], None]] = {}
@@ -615,13 +666,33 @@ class SimulatedBus:
             table[od.sdo_rx_cob_id(d.node)] = d.on_sdo
             for cob, n in d.rpdo_cob_ids().items():
                 table[cob] = functools.partial(d.on_rpdo, n)
+        for producer in range(1, 0x80):
+            table[0x700 + producer] = functools.partial(self._on_heartbeat, producer)
+        table[od.NMT_COB_ID] = self._on_nmt
+        table[od.SYNC_COB_ID] = self._on_sync
         self._dispatch = table
+
+    def _on_sync(self, data: bytes) -> None:
+        for d in self._drive_list:
+            # a bus-off drive hears no SYNC (tick() knows), but its time passes
+            d.tick(d.period, True)
+
+    def _on_nmt(self, data: bytes) -> None:
+        if len(data) == 2:
+            for d in self._drive_list:
+                if data[1] in (0, d.node):
+                    d.on_nmt(data[0])
+
+    def _on_heartbeat(self, producer: int, data: bytes) -> None:
+        for d in self._drive_list:
+            d.on_heartbeat(producer, data)
 
     def pump(self) -> None:
         """Process every pending frame now (re-entrant calls return at once)."""
         if self._pumping:
             return
         self._pumping = True
+        received = 0
         try:
             recv, dispatch, pending = self._recv_nowait, self._dispatch, self._pending
             while True:
@@ -631,29 +702,19 @@ class SimulatedBus:
                     msg = pending.popleft()
                 elif (msg := recv()) is None:
                     break
-                self.frames_received += 1
+                received += 1
                 if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
                     continue
-                cob, data = msg.arbitration_id, bytes(msg.data)
-                if cob == od.SYNC_COB_ID:
-                    for d in self.by_node.values():
-                        # a bus-off drive hears no SYNC (tick() knows), but its time passes
-                        d.tick(d.period, True)
-                elif cob == od.NMT_COB_ID:
-                    if len(data) == 2:
-                        for d in self.by_node.values():
-                            if data[1] in (0, d.node):
-                                d.on_nmt(data[0])
-                elif 0x701 <= cob <= 0x77F:
-                    for d in self.by_node.values():
-                        d.on_heartbeat(cob - 0x700, data)
-                else:
-                    handler = dispatch.get(cob)
-                    if handler is not None:
-                        handler(data)
-                        dispatch = self._dispatch  # a write may have moved an RPDO
+                handler = dispatch.get(msg.arbitration_id)
+                if handler is not None:
+                    handler(bytes(msg.data))
+                    dispatch = self._dispatch  # a write may have moved an RPDO
         finally:
+            self.frames_received += received
             self._pumping = False
+            if self._outbox:
+                out, self._outbox = self._outbox, []
+                self._deliver(out)
 
     def _recv_nowait(self) -> can.Message | None:
         # The slave side reads its VirtualBus queue directly: BusABC.recv's timeout and
@@ -677,10 +738,13 @@ class SimulatedBus:
                 d.tick(d.period, sync=False)
 
     def master_network(self, joints: list[JointParams] | None = None):  # -> DriveNetwork
-        """A DriveNetwork on a second bus of this channel, pumped by this simulator."""
+        """A DriveNetwork on a second bus of this channel, pumped by this simulator.
+
+        The bus is a sim_bus.SimVirtualBus: a python-can VirtualBus whose recv/send
+        skip python-can's generic layers in this synchronous, single-threaded use."""
         from controller.canopen.network import DriveNetwork
 
-        bus = can.Bus(interface="virtual", channel=self.channel)
+        bus = open_virtual(self.channel)
         self._master_buses.append(bus)
         joints = joints if joints is not None else self.params.hardware.joints
         return DriveNetwork(bus, joints, self.params, after_sync=self.pump)

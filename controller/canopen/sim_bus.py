@@ -1,0 +1,142 @@
+"""`SimVirtualBus`: python-can's `virtual` bus with a lean path for the simulator.
+
+The simulator (sim_drive.py) and its master share one `virtual` channel in one thread:
+the master sends, the simulated drives answer synchronously, and the master polls
+(`recv(timeout=0)`). python-can's generic path costs more than the frame itself there
+(measured with python-can 4.6 on the shared 2-core machine, Python 3.11):
+
+- `BusABC.recv` -> `VirtualBus._recv_internal` -> `queue.Queue.get`: the call layers,
+  the queue's Condition and lock, the filter check and a `LOG.log(9, ...)` call per
+  received frame, about 1.3 us per recv (5 per 1 kHz cycle with two joints);
+- `VirtualBus.send`: a deep copy per receiver (none for a `frames.Frame`, still a call)
+  and `queue.Queue.put` with its lock and `Condition.notify()`, about 1.5 us per send.
+
+`SimVirtualBus` is a `VirtualBus` (same channel registry, same queues, same frames)
+whose `recv` and `send` do the same work directly when they can, and fall back to the
+base class for anything else:
+
+- recv: a frame is waiting, no filters are set, and the queue is the plain unbounded
+  `queue.Queue` -> it comes straight off the queue's deque, under the queue's lock (a
+  second reader in another thread stays safe) but without its Condition. Nothing
+  waiting and `timeout == 0` -> None at once (what the base class returns then). With
+  filters, a timeout to wait, or a bounded queue: `VirtualBus.recv`, unchanged.
+- send: a `frames.Frame` (its deep copy is itself), without `receive_own_messages` or
+  `preserve_timestamps` -> the frame object, stamped with the send time, the channel
+  and `is_rx`, into every other queue of the channel, as `VirtualBus.send` does for a
+  Frame; a bounded queue gets the base class's blocking put. Anything else: base class.
+
+Every other bus on the channel (a sniffer, a second python-can `virtual` bus in a test,
+the simulator's own side) sees every frame as before: same object kinds, same order,
+same fields. The master (network.DriveNetwork) does not know about any of this: it
+talks to a can.BusABC as on real hardware.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import time
+from collections import deque
+from typing import Any
+
+import can
+from can.interfaces.virtual import VirtualBus
+
+from controller.canopen.frames import Frame
+
+# BusABC.recv logs every received frame on this logger at RECV_LOGGING_LEVEL (9).
+# Logger.isEnabledFor answers from the logger's own cache of levels (cleared by
+# logging whenever a level changes); reading that cache first skips the call when it
+# already says "not enabled" (a Python call per frame, for a level nobody logs at).
+_LOG = logging.getLogger("can.bus")
+_LOG_ENABLED: dict[int, bool] = getattr(_LOG, "_cache", {})
+_Queue = queue.Queue
+_time = time.time
+
+
+def put_unbounded(q: queue.Queue[can.Message], msg: can.Message) -> None:
+    """q.put(msg) for a plain unbounded queue.Queue, without Condition.notify()'s call
+    when no thread waits (a synchronous reader polls, it never waits): that call costs
+    as much as the append (0.93 -> 0.53 us per put). The same lock, counter and wake-up
+    otherwise; any other queue gets its own put()."""
+    if type(q) is not _Queue or q.maxsize > 0:
+        q.put(msg)
+        return
+    with q.mutex:
+        q.queue.append(msg)
+        q.unfinished_tasks += 1
+        if q.not_empty._waiters:  # type: ignore[attr-defined]
+            q.not_empty.notify()
+
+
+class SimVirtualBus(VirtualBus):
+    """A python-can `virtual` bus; recv/send take a direct path when they may (above)."""
+
+    def __init__(self, channel: Any = "channel-0", **kwargs: Any) -> None:
+        super().__init__(channel, **kwargs)
+        q = self.queue
+        # the deque under the queue, if it is the plain unbounded queue.Queue
+        self._pending: deque[can.Message] | None = (
+            q.queue if type(q) is _Queue and q.maxsize <= 0 and type(q.queue) is deque else None
+        )
+        self._mutex = q.mutex
+        self._lean_send = not self.receive_own_messages and not self.preserve_timestamps
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        pending = self._pending
+        if pending is None or self._filters is not None:
+            return super().recv(timeout)
+        if not self._open:
+            self._check_if_open()  # raises CanOperationError, as recv() would
+        if pending:
+            # under the queue's lock: a Queue.get() in another thread (a second reader
+            # of this bus) pops between its own size check and popleft under that lock
+            with self._mutex:
+                msg = pending.popleft() if pending else None
+            if msg is None:  # that other reader took it meanwhile
+                return super().recv(timeout)
+            level = self.RECV_LOGGING_LEVEL
+            if _LOG_ENABLED.get(level, True) and _LOG.isEnabledFor(level):
+                _LOG.log(level, "Received: %s", msg)
+            return msg
+        if timeout == 0:
+            return None  # Queue.get(timeout=0) on an empty queue: BusABC.recv gives None
+        return super().recv(timeout)  # wait (or None: forever), as python-can does
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if type(msg) is not Frame or not self._lean_send:
+            super().send(msg, timeout)
+            return
+        if not self._open:
+            self._check_if_open()
+        timestamp = _time()
+        own, channel_id = self.queue, self.channel_id
+        all_sent = True
+        for q in self.channel:
+            if q is own:
+                continue
+            msg.timestamp = timestamp
+            msg.channel = channel_id
+            msg.is_rx = True
+            if type(q) is _Queue and q.maxsize <= 0:
+                with q.mutex:  # put_unbounded(q, msg), inline: this runs 3 times a cycle
+                    q.queue.append(msg)
+                    q.unfinished_tasks += 1
+                    if q.not_empty._waiters:  # type: ignore[attr-defined]
+                        q.not_empty.notify()
+                continue
+            try:
+                q.put(msg, block=True, timeout=timeout)
+            except queue.Full:
+                all_sent = False
+        if not all_sent:
+            raise can.CanOperationError("Could not send message to one or more recipients")
+
+
+def open_virtual(channel: Any) -> SimVirtualBus:
+    """A SimVirtualBus on `channel`, configured as `can.Bus(interface="virtual",
+    channel=channel)` would configure a VirtualBus (python-can's config files and
+    environment merged in)."""
+    config = can.util.load_config(config={"interface": "virtual", "channel": channel})
+    config.pop("interface", None)
+    return SimVirtualBus(config.pop("channel", channel), **config)
