@@ -412,56 +412,68 @@ class OscillatorPool:
             ko = ko * f
             s.since_start += dt * omega_b / TWO_PI
         ka_i = ka * g
-        d_alpha = dt * ka_i  # x sin(phi_i): dt * ka_i * sin(phi_i) as one product
+        d_alpha = dt * ka_i  # dt * ka_i * sin(phi_i) is (dt * ka_i) * sin(phi_i)
+        omega_new = omega + dt * ko * p * g * cosines[0]
+        alpha[0] += dt * ka
+
+        # One pass over the oscillators: the Euler step of oscillator i, then what the
+        # robust additions do with oscillator i alone on the new state (positive
+        # amplitude; the lock guard's test, in the order i = 2..N; whether a clamp has
+        # anything to do). The re-seat and the clamps follow: the same operations in
+        # the same order as one pass per addition, with one loop instead of three.
         positive = pp.positive
+        guard = pp.lock_guard
+        clamp = pp.clamp
+        amax = pp.amplitude_max
+        a_min = pp.lock_min_amplitude
+        j_lock = 0
+        a_lock = 0.0
+        beyond = False  # an amplitude or phase the clamps may change (NaN counts)
         for k in range(n):
             ph = phi[k] + dt * (harmonic[k] * omega + kp * cosines[k])
             a = alpha[k + 1] + d_alpha * sines[k]
             if positive and a < 0.0:
-                # robust, on the new state: the same qhat with a positive amplitude (each
-                # oscillator on its own, so it is applied as each one is stepped)
-                a = -a
+                a = -a  # the same qhat with a positive amplitude
                 ph += math.pi
             phi[k] = ph
             alpha[k + 1] = a
-        alpha[0] += dt * ka
-        omega += dt * ko * p * g * cosines[0]
+            if guard:
+                # oscillator j >= 2 carries clearly more than the first: locked to ω/j
+                if k == 0:
+                    a_lock = pp.lock_ratio * a
+                elif a > a_lock and a > a_min and harmonic[k] * omega_new <= omega_max:
+                    j_lock = k + 1
+                    a_lock = a
+            if clamp and not (-amax <= a <= amax and -TWO_PI <= ph <= TWO_PI):
+                beyond = True
+        omega = omega_new
 
         # --- robust additions on the new state ---
-        if pp.lock_guard:
-            j_lock = 0
-            a_lock = pp.lock_ratio * alpha[1]
-            a_min = pp.lock_min_amplitude
-            for j in range(2, n + 1):
-                a = alpha[j]
-                if a > a_lock and a > a_min and j * omega <= omega_max:
-                    j_lock = j
-                    a_lock = a
-            if j_lock:
-                # oscillator j*i carries harmonic i of the true stride: re-seat
-                omega = j_lock * omega
-                for k in range(n):
-                    src = j_lock * (k + 1)
-                    if src <= n:
-                        phi[k] = phi[src - 1]
-                        alpha[k + 1] = alpha[src]
-                    else:
-                        phi[k] = (k + 1) * phi[0]
-                        alpha[k + 1] = 0.0
-                s.relocks += 1
-        if pp.clamp:
+        if j_lock:
+            # lock_guard: oscillator j*i carries harmonic i of the true stride: re-seat
+            omega = j_lock * omega
+            for k in range(n):
+                src = j_lock * (k + 1)
+                if src <= n:
+                    phi[k] = phi[src - 1]
+                    alpha[k + 1] = alpha[src]
+                else:
+                    phi[k] = (k + 1) * phi[0]
+                    alpha[k + 1] = 0.0
+            s.relocks += 1
+        if clamp:
             if not omega_min <= omega <= omega_max:
                 omega = min(max(omega, omega_min), omega_max)
-            amax = pp.amplitude_max
-            for k in range(n):
-                a = alpha[k + 1]
-                if a > amax:
-                    alpha[k + 1] = amax
-                elif a < -amax:
-                    alpha[k + 1] = -amax
-                ph = phi[k]
-                if ph > TWO_PI or ph < -TWO_PI:
-                    phi[k] = math.fmod(ph, TWO_PI)
+            if beyond or j_lock:  # otherwise nothing is beyond a bound
+                for k in range(n):
+                    a = alpha[k + 1]
+                    if a > amax:
+                        alpha[k + 1] = amax
+                    elif a < -amax:
+                        alpha[k + 1] = -amax
+                    ph = phi[k]
+                    if ph > TWO_PI or ph < -TWO_PI:
+                        phi[k] = math.fmod(ph, TWO_PI)
         if pp.restart:
             if s.walking and g > 0.9 and p_w < LOCKED_FRACTION * alpha[1]:
                 s.omega_locked += self._a_locked * (omega - s.omega_locked)
