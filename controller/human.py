@@ -65,10 +65,11 @@ class Human:
             return 0.0, 0.0, 0.0, 0.0
         if self.repeat:
             t = math.fmod(t, self.period)
-        k = int(t / self.dt + 1e-9)
-        last = len(self._q) - 1
-        if k >= last:
-            return self._q[last], 0.0, self.stiffness, self.damping
-        frac = t / self.dt - k
-        q = self._q[k] + frac * (self._q[k + 1] - self._q[k])
+        x = t / self.dt  # samples since the start of the reference
+        k = int(x + 1e-9)
+        q_ref = self._q
+        if k >= len(q_ref) - 1:
+            return q_ref[-1], 0.0, self.stiffness, self.damping
+        q0 = q_ref[k]
+        q = q0 + (x - k) * (q_ref[k + 1] - q0)
         return q, self._dq[k], self.stiffness, self.damping

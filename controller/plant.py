@@ -35,7 +35,12 @@ def eccentric_equilibrium(sim: SimParams) -> float:
 
 
 class JointPlant:
-    """One joint: motor + gear (ratio N, backlash ±b) + link pendulum + optional human."""
+    """One joint: motor + gear (ratio N, backlash ±b) + link pendulum + optional human.
+
+    The parameters step() needs are read once from `sim` when it is set, not from the
+    model every call: new parameters go through an assignment to `sim`, never an
+    in-place change of the model.
+    """
 
     def __init__(
         self,
@@ -58,7 +63,34 @@ class JointPlant:
         self.human_work = 0.0  # J done by the human on the link since start (< 0: assisted)
         # A held motor shaft (brake / non-backdrivable drive): the `pendulum-stiff` case.
         self.motor_locked = False
+        self._dt = None  # the dt that _n_sub and _h were computed for
+
+    @property
+    def sim(self) -> SimParams:
+        return self._sim
+
+    @sim.setter
+    def sim(self, sim: SimParams) -> None:
+        """Replacing the parameters recomputes what step() reads from them."""
+        self._sim = sim
         self._mgl = sim.link_mass * sim.gravity * sim.com_distance
+        # step()'s constants as plain floats: read once here, not from the pydantic
+        # model on every call (the same values, so the same floats)
+        self._constants = (
+            sim.backlash,
+            sim.gear_stiffness,
+            sim.gear_damping,
+            sim.link_inertia,
+            sim.motor_inertia,
+            sim.link_damping,
+            sim.friction_coulomb,
+            sim.friction_viscous,
+            sim.friction_smoothing,
+            1.0 - sim.gear_efficiency,  # the share of the transmitted torque lost
+            sim.com_angle,
+            sim.motor_torque_limit,
+        )
+        self._dt = None
 
     @property
     def motor_output_angle(self) -> float:
@@ -67,23 +99,19 @@ class JointPlant:
 
     def step(self, torque_motor_nm: float, dt: float) -> None:
         """Advance by dt (s) with the motor torque (Nm, motor side) held constant."""
-        sim = self.sim
-        lim = sim.motor_torque_limit
+        b, k_g, d_g, j_l, j_m, c_l, f_c, c_v, w_s, loss, q_com, lim = self._constants
         tau_m = torque_motor_nm if math.isfinite(torque_motor_nm) else 0.0
         tau_m = lim if tau_m > lim else -lim if tau_m < -lim else tau_m
         self.torque_actual = tau_m
 
-        # at least `substeps`, and never a step longer than MAX_SUBSTEP_S (slow rates)
-        n_sub = max(sim.substeps, math.ceil(dt / MAX_SUBSTEP_S - 1e-9))
-        h = dt / n_sub
+        if dt != self._dt:
+            # at least `substeps`, and never a step longer than MAX_SUBSTEP_S (slow rates)
+            self._n_sub = max(self._sim.substeps, math.ceil(dt / MAX_SUBSTEP_S - 1e-9))
+            self._h = dt / self._n_sub
+            self._dt = dt
+        n_sub, h = self._n_sub, self._h
         n = self.gear_ratio
-        b = sim.backlash
-        k_g, d_g = sim.gear_stiffness, sim.gear_damping
-        j_l, j_m = sim.link_inertia, sim.motor_inertia
-        c_l = sim.link_damping
-        f_c, c_v, w_s = sim.friction_coulomb, sim.friction_viscous, sim.friction_smoothing
-        loss = 1.0 - sim.gear_efficiency
-        mgl, q_com = self._mgl, sim.com_angle
+        mgl = self._mgl
         locked = self.motor_locked
         if self.human is not None:
             q_ref, dq_ref, k_h, d_h = self.human.target(self.t)
