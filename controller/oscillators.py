@@ -330,37 +330,39 @@ class OscillatorPool:
         w_h = omega * horizon
         qhat = alpha[0]
         qpred = alpha[0]
-        vhat = 0.0  # d(qhat)/dt at the learnt frequency: the speed the pool expects
         for k in range(n):
             ph = phi[k]
             sp = sin(ph)
-            c = cos(ph)
             sines[k] = sp
-            cosines[k] = c
+            cosines[k] = cos(ph)
             a = alpha[k + 1]
-            i = harmonic[k]
             qhat += a * sp
-            qpred += a * sin(ph + i * w_h)
-            vhat += i * a * c
-        vhat *= omega
+            qpred += a * sin(ph + harmonic[k] * w_h)
         p = q - qhat
 
         # --- robust: walking detector, gate and filtered |p| (paper: g = 1, raw |p|) ---
         g = 1.0
         was_walking = s.walking
         if pp.gate:
-            q_lp = s.q_lp
-            speed = (q - q_lp) / SPEED_FILTER_TAU  # d/dt of the low-passed q
-            s.q_lp = q_lp + self._a_speed * (q - q_lp)
+            dq = q - s.q_lp
+            speed = dq / SPEED_FILTER_TAU  # d/dt of the low-passed q
+            s.q_lp += self._a_speed * dq
             moving = abs(speed) > pp.standing_speed
             still = 0.0 if moving else s.still + dt
             if pp.stop_detect:
                 # the leg is still while the pool expects it to move fast: a stop
-                if not moving and abs(vhat) > self._v_stop:
-                    s.mismatch += dt
-                else:
-                    s.mismatch = 0.0
-                if s.mismatch >= pp.stop_tau:
+                mismatch = 0.0
+                if not moving:
+                    # d(qhat)/dt at the learnt frequency: the speed the pool expects
+                    # (only needed while the leg is still)
+                    vhat = 0.0
+                    for k in range(n):
+                        vhat += harmonic[k] * alpha[k + 1] * cosines[k]
+                    vhat *= omega
+                    if abs(vhat) > self._v_stop:
+                        mismatch = s.mismatch + dt
+                s.mismatch = mismatch
+                if mismatch >= pp.stop_tau:
                     still = max(still, pp.activity_tau)
             s.still = still
             walking = s.walking = still < pp.activity_tau
@@ -488,5 +490,6 @@ class OscillatorPool:
         s.omega = omega
         if pp.relative_w:
             # the match relative to the learnt amplitude: p_max applies at w_amplitude_ref
-            p_w = p_w * pp.w_amplitude_ref / max(abs(alpha[1]), AMPLITUDE_FLOOR)
+            a1 = abs(alpha[1])
+            p_w = p_w * pp.w_amplitude_ref / (AMPLITUDE_FLOOR if a1 < AMPLITUDE_FLOOR else a1)
         return qhat, qpred, p, p_w, g
