@@ -184,4 +184,7 @@ class ControlLaw:
 
     def step(self, q: dict[str, float], q_motor: dict[str, float]) -> dict[str, JointOutput]:
         """q, q_motor by joint name -> output by joint name."""
-        return {name: law.step(q[name], q_motor[name]) for name, law in self.joints.items()}
+        out = {}  # a plain loop: a dict comprehension is a function call per cycle
+        for name, law in self.joints.items():
+            out[name] = law.step(q[name], q_motor[name])
+        return out
