@@ -7,6 +7,7 @@ these tests say so sample for sample.
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -137,3 +138,46 @@ def test_batch_form_agrees_with_scalar_form(variant):
 def test_batch_rejects_mixed_variants():
     with pytest.raises(ValueError, match="variant switch"):
         BatchParams.from_params(_rows("paper")[:1] + _rows("robust")[:1])
+
+
+def test_new_params_rebuild_the_pools_precomputed_constants():
+    """step() reads dt / tau products and slopes computed when `pp` or `dt` is set: after
+    set_params (or an assignment to `pp` or `dt`) the pool steps exactly like a pool
+    built with the new values from the same state."""
+    base = Params().oscillator
+    new = base.model_copy(update={"gate_tau": 0.05, "p_attack_tau": 0.03, "p_filter_tau": 0.4,
+                                  "p_release_strides": 0.3, "standing_speed": 0.25,
+                                  "boost_gain": 2.0, "start_gain": 3.0, "k_alpha": 2.5,
+                                  "release_per_stride": False})  # fmt: skip
+    q = _gait(6.0, speed=1.0).q["right"]
+    changed = OscillatorPool(base, 1.0 / RATE)
+    for x in q[:3000]:
+        changed.step(float(x), 0.1)
+    fresh = OscillatorPool(new, 1.0 / RATE)
+    fresh.state = copy.deepcopy(changed.state)
+    changed.set_params(new)
+    assert changed.pp == fresh.pp
+    for x in q[3000:]:
+        assert changed.step(float(x), 0.1) == fresh.step(float(x), 0.1)
+    assert changed.state == fresh.state
+    # dt and pp assigned directly
+    slow = OscillatorPool(new, 1.0 / 500.0)
+    slow.state = copy.deepcopy(fresh.state)
+    fresh.dt = 1.0 / 500.0
+    for x in q[::2]:
+        assert fresh.step(float(x), 0.1) == slow.step(float(x), 0.1)
+    fresh.pp = changed.pp = OscillatorPool(base, 1.0 / RATE).pp
+    changed.dt = 1.0 / 500.0
+    changed.state = copy.deepcopy(fresh.state)
+    for x in q[::2]:
+        assert fresh.step(float(x), 0.1) == changed.step(float(x), 0.1)
+
+
+def test_step_is_advance_as_an_estimate():
+    rows = _rows("robust")[:2]
+    q = _gait(2.0).q["right"]
+    a, b = (OscillatorPool(rows[0], 1.0 / RATE) for _ in range(2))
+    for x in q:
+        e = a.step(float(x), 0.1)
+        assert type(e).__name__ == "Estimate" and e.p_weight == e[3]
+        assert tuple(e) == b.advance(float(x), 0.1)

@@ -152,3 +152,30 @@ def test_slow_control_rates_stay_stable() -> None:
         plant.step(0.0, 0.02)
         assert abs(plant.output_angle - human.target((k + 1) * 0.02)[0]) < math.radians(5)
         assert abs(plant.motor_output_angle - plant.output_angle) < sim.backlash + 0.01
+
+
+def test_new_sim_params_and_dt_take_effect_at_once() -> None:
+    # step() reads the parameters from a tuple built when `sim` is assigned and the
+    # substeps from a cache keyed by dt: a replaced model or another dt must apply
+    # from the next step, exactly as in a plant built with them
+    def state(p: JointPlant) -> tuple[float, ...]:
+        return (p.output_angle, p.output_velocity, p.motor_angle, p.motor_velocity,
+                p.torque_actual, p.interaction_torque, p.contact_torque, p.human_work)  # fmt: skip
+
+    old, new = SimParams(), SimParams(backlash=0.02, gear_damping=3.0, friction_coulomb=0.01,
+                                      motor_torque_limit=0.2, substeps=3)  # fmt: skip
+    spec = scenario("walk", 3.0)
+    changed = JointPlant(old, human=Human.walking(old, spec, "right", 1000.0))
+    for k in range(1000):
+        changed.step(0.3 * math.sin(0.01 * k), DT)
+    fresh = JointPlant(new, human=Human.walking(new, spec, "right", 1000.0))
+    for name in ("t", "output_angle", "output_velocity", "motor_angle", "motor_velocity",
+                 "human_work"):  # fmt: skip
+        setattr(fresh, name, getattr(changed, name))
+    changed.sim = new
+    for k in range(1000, 2000):
+        dt = DT if k < 1500 else 0.0023  # a new dt: more substeps
+        changed.step(0.3 * math.sin(0.01 * k), dt)
+        fresh.step(0.3 * math.sin(0.01 * k), dt)
+        assert state(changed) == state(fresh)
+    assert changed.torque_actual <= new.motor_torque_limit
