@@ -29,6 +29,7 @@ from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
+from fastapi_offline import FastAPIOffline
 from starlette.websockets import WebSocketDisconnect
 
 from app import models
@@ -633,7 +634,9 @@ def create_app(
     clinic: Clinic | None = None,
 ) -> FastAPI:
     """The FastAPI app around a running controller and a store (both owned by the caller)."""
-    app = FastAPI(
+    # FastAPI's /docs and /redoc load Swagger UI and ReDoc from a CDN; FastAPIOffline
+    # serves the same pages from the files it ships, under /static-offline-docs
+    app = FastAPIOffline(
         title="exoassist",
         version=VERSION,
         summary="Control and clinician API of the exoassist hip exoskeleton (SI units).",

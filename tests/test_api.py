@@ -8,6 +8,7 @@ import io
 import itertools
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -56,7 +57,15 @@ def test_health_state_and_docs(client: TestClient) -> None:
         assert isinstance(leg[key], float), key
     assert isinstance(leg["assist"], bool)
     assert {"rate_hz", "cycles", "late_cycles", "period_error_us"} <= set(state["loop"])
-    assert client.get("/docs").status_code == 200
+    docs = client.get("/docs")
+    assert docs.status_code == 200
+    # the API docs work offline: every script and style comes from this server
+    assets = re.findall(r'(?:src|href)="([^"]+\.(?:js|css))"', docs.text)
+    assert len(assets) == 2 and all(a.startswith("/") for a in assets), assets
+    for url in assets:
+        r = client.get(url)
+        assert r.status_code == 200 and len(r.content) > 10_000, url
+    assert "cdn" not in client.get("/redoc").text.lower()
     paths = client.get("/openapi.json").json()["paths"]
     for route in ("/api/params", "/api/legs/{leg}/assist", "/api/presets/{preset_id}/apply",
                   "/api/recordings/{rec_id}/data.csv"):  # fmt: skip
