@@ -41,6 +41,10 @@ EventKind = Literal["emcy", "heartbeat_lost", "state", "bus"]
 # The consumers (the drive's 0x1016 for the host, ours for each drive's 0x1017) allow
 # this many heartbeat periods of silence: one lost frame is not a fault.
 HEARTBEAT_TOLERANCE = 3
+# cycle() calls _check_heartbeats only from this long before the earliest timeout on:
+# far more than the rounding of `time - last_heartbeat` (1e-13 s after hours of network
+# time), so skipping the exact check never hides a timeout it would see.
+_HEARTBEAT_MARGIN_S = 1e-6
 STATE_TIMEOUT_S = 0.5  # per CiA 402 transition
 MAX_EVENTS = 1000
 DISABLE_LOCK_WAIT_S = 0.05
@@ -103,7 +107,9 @@ class _Drive:
         self.output_counts_per_rev = joint.output_counts_per_rev
         self.rated_torque = joint.rated_torque
         self.motor_scale = TWO_PI / (joint.motor_counts_per_rev * joint.gear_ratio)
-        self.decoded: tuple[int, str] | None = None  # last (statusword, its CiA 402 state)
+        # the last statusword and its CiA 402 state (decoded again only when it changes)
+        self.decoded_statusword: int | None = None
+        self.decoded_state = ""
 
 
 class DriveNetwork:
@@ -164,6 +170,7 @@ class DriveNetwork:
         self._heartbeat_id = od.heartbeat_cob_id(self.host_node_id)
         self.time = 0.0  # network time: control periods since start (s)
         self._next_heartbeat = 0.0
+        self._heartbeat_quiet_until = math.inf  # see _rewatch_heartbeats
         self.cycles = 0
         self.late_tpdos = 0
         self.closed = False
@@ -261,6 +268,7 @@ class DriveNetwork:
         drive.heartbeat_lost = False
         drive.nmt_state = state
         drive.last_heartbeat = self.time
+        self._rewatch_heartbeats()
 
     def _drain(self) -> None:
         while True:
@@ -285,6 +293,20 @@ class DriveNetwork:
                     f"{d.joint.name}: no heartbeat for {self.time - d.last_heartbeat:.3f} s "
                     f"(timeout {self.heartbeat_timeout:.3f} s)",
                 )
+        self._rewatch_heartbeats()
+
+    def _rewatch_heartbeats(self) -> None:
+        """After any change of a drive's last_heartbeat or heartbeat_lost: cycle() calls
+        _check_heartbeats only from shortly before the earliest timeout on (the exact
+        check decides), not on every cycle."""
+        watched = [
+            d.last_heartbeat
+            for d in self.drives
+            if d.last_heartbeat is not None and not d.heartbeat_lost
+        ]
+        self._heartbeat_quiet_until = (
+            min(watched) + self.heartbeat_timeout - _HEARTBEAT_MARGIN_S if watched else math.inf
+        )
 
     # --- the cyclic exchange -------------------------------------------------------
     def cycle(self, torques: dict[str, float]) -> dict[str, JointFeedback | None]:
@@ -331,7 +353,8 @@ class DriveNetwork:
                 self.after_sync()
             if self._collect():
                 self._bus_failing = False
-            self._check_heartbeats()
+            if self.time > self._heartbeat_quiet_until:
+                self._check_heartbeats()
             feedback, out = self._feedback, {}
             for d in self.drives:  # a loop: a comprehension is one more frame per cycle
                 out[d.name] = feedback(d)
@@ -394,12 +417,11 @@ class DriveNetwork:
         if not (got1 or got2) or d.counts is None or d.status is None:
             return None
         statusword, torque = d.status
-        decoded = d.decoded
-        if decoded is not None and decoded[0] == statusword:
-            state = decoded[1]
+        if statusword == d.decoded_statusword:
+            state = d.decoded_state
         else:
-            state = cia402.state_from_statusword(statusword)
-            d.decoded = (statusword, state)
+            state = d.decoded_state = cia402.state_from_statusword(statusword)
+            d.decoded_statusword = statusword
         if state != d.state:
             self._event(d.node, "state", f"{d.name}: {d.state} -> {state}", statusword)
             d.state = state
@@ -470,6 +492,7 @@ class DriveNetwork:
             if d.last_heartbeat is None:
                 d.last_heartbeat = self.time  # a drive that never beats is lost too
             d.nmt_state = NmtState.OPERATIONAL  # started: any other state is news
+        self._rewatch_heartbeats()
 
     def _align_encoders(self, drives: list[_Drive]) -> None:
         """Zero-torque cycles until each drive answered; then q_M := q (within the play).

@@ -15,11 +15,11 @@ the master sends, the simulated drives answer synchronously, and the master poll
 whose `recv` and `send` do the same work directly when they can, and fall back to the
 base class for anything else:
 
-- recv: a frame is waiting, no filters are set, and the queue is the plain unbounded
-  `queue.Queue` -> it comes straight off the queue's deque, under the queue's lock (a
-  second reader in another thread stays safe) but without its Condition. Nothing
-  waiting and `timeout == 0` -> None at once (what the base class returns then). With
-  filters, a timeout to wait, or a bounded queue: `VirtualBus.recv`, unchanged.
+- recv: a frame is waiting, no filters are set, no thread waits in the queue's get()
+  and the queue is the plain unbounded `queue.Queue` -> it comes straight off the
+  queue's deque. Nothing waiting and `timeout == 0` -> None at once (what the base
+  class returns then). With filters, a timeout to wait, a waiting thread or a bounded
+  queue: `VirtualBus.recv`, unchanged.
 - send: a `frames.Frame` (its deep copy is itself), without `receive_own_messages` or
   `preserve_timestamps` -> the frame object, stamped with the send time, the channel
   and `is_rx`, into every other queue of the channel, as `VirtualBus.send` does for a
@@ -54,21 +54,6 @@ _Queue = queue.Queue
 _time = time.time
 
 
-def put_unbounded(q: queue.Queue[can.Message], msg: can.Message) -> None:
-    """q.put(msg) for a plain unbounded queue.Queue, without Condition.notify()'s call
-    when no thread waits (a synchronous reader polls, it never waits): that call costs
-    as much as the append (0.93 -> 0.53 us per put). The same lock, counter and wake-up
-    otherwise; any other queue gets its own put()."""
-    if type(q) is not _Queue or q.maxsize > 0:
-        q.put(msg)
-        return
-    with q.mutex:
-        q.queue.append(msg)
-        q.unfinished_tasks += 1
-        if q.not_empty._waiters:  # type: ignore[attr-defined]
-            q.not_empty.notify()
-
-
 class SimVirtualBus(VirtualBus):
     """A python-can `virtual` bus; recv/send take a direct path when they may (above)."""
 
@@ -79,21 +64,23 @@ class SimVirtualBus(VirtualBus):
         self._pending: deque[can.Message] | None = (
             q.queue if type(q) is _Queue and q.maxsize <= 0 and type(q.queue) is deque else None
         )
-        self._mutex = q.mutex
+        self._not_empty = q.not_empty
         self._lean_send = not self.receive_own_messages and not self.preserve_timestamps
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         pending = self._pending
-        if pending is None or self._filters is not None:
+        if pending is None or self._filters is not None or self._not_empty._waiters:  # type: ignore[attr-defined]
             return super().recv(timeout)
         if not self._open:
             self._check_if_open()  # raises CanOperationError, as recv() would
         if pending:
-            # under the queue's lock: a Queue.get() in another thread (a second reader
-            # of this bus) pops between its own size check and popleft under that lock
-            with self._mutex:
-                msg = pending.popleft() if pending else None
-            if msg is None:  # that other reader took it meanwhile
+            # Without the queue's lock: a bus has one reader at a time (python-can's
+            # buses are not for concurrent recv; its ThreadSafeBus serialises them), no
+            # thread waits in Queue.get() (checked above), and the senders' append and
+            # this popleft are atomic. The lock, through `with`, cost 0.17 us a frame.
+            try:
+                msg = pending.popleft()
+            except IndexError:  # not this bus's use, but not an error either
                 return super().recv(timeout)
             level = self.RECV_LOGGING_LEVEL
             if _LOG_ENABLED.get(level, True) and _LOG.isEnabledFor(level):
@@ -109,26 +96,37 @@ class SimVirtualBus(VirtualBus):
             return
         if not self._open:
             self._check_if_open()
-        timestamp = _time()
-        own, channel_id = self.queue, self.channel_id
-        all_sent = True
-        for q in self.channel:
+        channel = self.channel
+        if len(channel) < 2:
+            return  # only this bus's own queue: nobody receives, nothing is stamped
+        # the one frame object goes to every receiver: stamped once (VirtualBus.send
+        # stamps each receiver's copy with the same values)
+        msg.timestamp = _time()
+        msg.channel = self.channel_id
+        msg.is_rx = True
+        own, all_sent = self.queue, True
+        for q in channel:
             if q is own:
                 continue
-            msg.timestamp = timestamp
-            msg.channel = channel_id
-            msg.is_rx = True
             if type(q) is _Queue and q.maxsize <= 0:
-                with q.mutex:  # put_unbounded(q, msg), inline: this runs 3 times a cycle
+                # Queue.put(msg) of the plain unbounded queue: the same lock, counter and
+                # wake-up, without Condition.notify()'s call when no thread waits (it
+                # costs as much as the append) and with acquire/release rather than
+                # `with` (which builds two bound methods per frame: 0.17 -> 0.12 us)
+                mutex = q.mutex
+                mutex.acquire()
+                try:
                     q.queue.append(msg)
                     q.unfinished_tasks += 1
                     if q.not_empty._waiters:  # type: ignore[attr-defined]
                         q.not_empty.notify()
-                continue
-            try:
-                q.put(msg, block=True, timeout=timeout)
-            except queue.Full:
-                all_sent = False
+                finally:
+                    mutex.release()
+            else:
+                try:
+                    q.put(msg, block=True, timeout=timeout)
+                except queue.Full:
+                    all_sent = False
         if not all_sent:
             raise can.CanOperationError("Could not send message to one or more recipients")
 

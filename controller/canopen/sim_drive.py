@@ -66,6 +66,7 @@ _TORQUE_STATES = cia402.TORQUE_STATES
 _FAULT = cia402.FAULT
 _FAULT_REACTION_ACTIVE = cia402.FAULT_REACTION_ACTIVE
 _MODE_CST = od.MODE_CST
+_SYNC_COB_ID = od.SYNC_COB_ID
 # The consumer-heartbeat check (_check_consumer) is skipped until this long before the
 # earliest deadline: far more than the rounding of `t - last` (1e-13 s after hours of
 # drive time), so skipping it never hides a timeout the exact check would see.
@@ -646,17 +647,21 @@ class SimulatedBus:
             if q is own:
                 continue
             if type(q) is queue.Queue and q.maxsize <= 0:
-                with q.mutex:
+                mutex = q.mutex  # acquire/release: `with` builds two bound methods
+                mutex.acquire()
+                try:
                     q.queue.extend(msgs)
                     q.unfinished_tasks += len(msgs)
                     if q.not_empty._waiters:  # type: ignore[attr-defined]
                         q.not_empty.notify(len(msgs))
+                finally:
+                    mutex.release()
             else:
                 for msg in msgs:
                     q.put(msg)
 
     def _rebuild_dispatch(self) -> None:
-        """COB-ID -> handler(data) for every frame the drives listen to, in the
+        """COB-ID -> handler(data) for every frame the drives listen to but SYNC, in the
         precedence of the CiA 301 services: SYNC, NMT and heartbeats before SDO/RPDO
         COB-IDs (an RPDO configured onto one of those ids is never dispatched)."""
         if not hasattr(self, "by_node"):
@@ -669,13 +674,8 @@ class SimulatedBus:
         for producer in range(1, 0x80):
             table[0x700 + producer] = functools.partial(self._on_heartbeat, producer)
         table[od.NMT_COB_ID] = self._on_nmt
-        table[od.SYNC_COB_ID] = self._on_sync
+        table.pop(od.SYNC_COB_ID, None)  # SYNC: pump() ticks the drives itself
         self._dispatch = table
-
-    def _on_sync(self, data: bytes) -> None:
-        for d in self._drive_list:
-            # a bus-off drive hears no SYNC (tick() knows), but its time passes
-            d.tick(d.period, True)
 
     def _on_nmt(self, data: bytes) -> None:
         if len(data) == 2:
@@ -695,6 +695,7 @@ class SimulatedBus:
         received = 0
         try:
             recv, dispatch, pending = self._recv_nowait, self._dispatch, self._pending
+            drives = self._drive_list
             while True:
                 if pending is not None:  # _recv_nowait(), inlined
                     if not pending:
@@ -705,7 +706,13 @@ class SimulatedBus:
                 received += 1
                 if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
                     continue
-                handler = dispatch.get(msg.arbitration_id)
+                cob = msg.arbitration_id
+                if cob == _SYNC_COB_ID:  # a third of the frames: no lookup, no data copy
+                    for d in drives:
+                        # a bus-off drive hears no SYNC (tick() knows), but its time passes
+                        d.tick(d.period, True)
+                    continue
+                handler = dispatch.get(cob)
                 if handler is not None:
                     handler(bytes(msg.data))
                     dispatch = self._dispatch  # a write may have moved an RPDO
