@@ -35,6 +35,9 @@ class ControlParams(_Section):
     # "auto" spins when the loop has its interpreter to itself (its own process, or a
     # headless run), else sleeps (a spinning thread would hold the web side's GIL).
     pacing: Literal["auto", "spin", "sleep"] = "auto"
+    # the CPU the loop's own process runs on, all others left to the web side: "auto"
+    # the highest one if there are two or more (controller/realtime.py); "off" none
+    cpu: Annotated[int, Field(ge=0, le=1023)] | Literal["auto", "off"] = "auto"
     # PM QoS (controller/realtime.py): 0 keeps idle CPUs polling, so that the loop's
     # wake-up takes microseconds instead of a halted CPU's (a VM's: milliseconds)
     cpu_latency_us: Annotated[int, Field(ge=0, le=10_000)] | Literal["off"] = Field(
@@ -265,6 +268,7 @@ RESTART_KEYS = {
     ("control", "rate_hz"),
     ("control", "pacing"),
     ("control", "cpu_latency_us"),
+    ("control", "cpu"),
     ("oscillator", "n"),
 }
 

@@ -17,9 +17,10 @@ so a tool can share the virtual bus). One cycle:
 Timing (thread or `realtime=True`): absolute deadlines on perf_counter_ns; either spin
 through the period or sleep until shortly before the deadline (the margin follows the
 measured sleep overshoot) and then spin (`control.pacing`), with the CPUs' wake-up
-latency held low (`control.cpu_latency_us`, controller/realtime.py). Period error = actual period - nominal; a cycle that starts more than
-safety.late_threshold_s after its deadline is late; after a stall of more than a few
-periods the schedule is re-anchored instead of bursting to catch up.
+latency held low (`control.cpu_latency_us`, controller/realtime.py). Period error =
+actual period - nominal; a cycle that starts more than safety.late_threshold_s after its
+deadline is late; after a stall of more than a few periods the schedule is re-anchored
+instead of bursting to catch up.
 """
 
 from __future__ import annotations
@@ -203,6 +204,7 @@ class ControlLoop:
         self._own_interpreter = own_interpreter
         self.pacing_status = "not paced"  # how the paced cycles wait, once they run
         self.cpu_latency_status = "off"
+        self.cpu_status = "any"  # the CPU(s) it runs on (ControlProcess pins its own)
         self.dt = 1.0 / params.control.rate_hz
         self.joints = [j for j in params.hardware.joints if j.present]
         self.joint_names = [j.name for j in self.joints]
@@ -345,6 +347,7 @@ class ControlLoop:
             "scheduling": self.rt_status,
             "pacing": self.pacing_status,
             "cpu_latency": self.cpu_latency_status,
+            "cpu": self.cpu_status,
             "max_late_us": self.stats.max_late_us,
             "cycle_cost_us": cost,
         }

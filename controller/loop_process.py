@@ -28,7 +28,7 @@ from typing import Any
 from controller.config import Params, hip_legs
 from controller.interface import ParamChange
 from controller.loop import state_body, telemetry_columns
-from controller.realtime import fifo_scheduling
+from controller.realtime import allowed_cpus, fifo_scheduling, loop_cpu, set_process_affinity
 from controller.telemetry import SharedTelemetryRing
 
 REPLY_TIMEOUT_S = 5.0
@@ -55,10 +55,14 @@ def _child_main(
     shm_name: str,
     capacity: int,
     conn: Any,
+    cpu: int | None = None,
 ) -> None:
     import signal
 
     from controller.hardware import build_controller
+
+    # first, so that every thread started below inherits it
+    cpu_status = set_process_affinity({cpu}) if cpu is not None else "any"
 
     def _terminate(signum: int, frame: object) -> None:
         raise SystemExit(0)  # through the finally below: the drives get disabled
@@ -84,6 +88,7 @@ def _child_main(
         ring.close()
         return
     loop.telemetry_ring = ring
+    loop.cpu_status = cpu_status
     try:
         loop.start()
         conn.send((0, "ok", None))
@@ -137,6 +142,8 @@ class ControlProcess:
         self._status_cache: tuple[float, dict[str, Any]] | None = None
         self.leg_cols: list[str] = []
         self.leg_order = hip_legs(params)
+        self.cpu: int | None = None  # the CPU the loop has to itself, if any
+        self._parent_cpus: set[int] | None = None  # this process's, while it keeps off it
 
     # ---- lifecycle ----
     def start(self) -> None:
@@ -150,14 +157,20 @@ class ControlProcess:
         )
         ctx = mp.get_context("spawn")  # a clean interpreter: no threads copied by fork
         parent, child = ctx.Pipe()
+        self.cpu = loop_cpu(self._params.control.cpu)
         self._proc = ctx.Process(
             target=_child_main,
             args=(self._params, self._hw_kwargs, self._rt_priority,
-                  self.telemetry_ring.name, self._capacity, child),
+                  self.telemetry_ring.name, self._capacity, child, self.cpu),
             name="exoassist-control", daemon=True,
         )  # fmt: skip
         self._proc.start()
         child.close()
+        if self.cpu is not None:
+            # the loop's CPU is the loop's: this process (the web side, and the threads
+            # and processes it starts from now on) keeps to the others until close()
+            self._parent_cpus = allowed_cpus()
+            set_process_affinity(self._parent_cpus - {self.cpu})
         self._conn = parent
         try:
             if not parent.poll(START_TIMEOUT_S):
@@ -189,6 +202,9 @@ class ControlProcess:
                 self._proc = None
         if self.telemetry_ring is not None:
             self.telemetry_ring.close()
+        if self._parent_cpus is not None:
+            set_process_affinity(self._parent_cpus)
+            self._parent_cpus = None
 
     stop = close
 

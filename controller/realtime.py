@@ -10,6 +10,11 @@ picks its POLL state), the standard request of real-time Linux programs (cyclict
 makes it too). On bare metal it keeps the cores out of deep C-states, which cost tens
 to hundreds of microseconds to leave. The request holds while the file stays open and
 ends when it is closed, or when the process dies.
+
+Why a CPU of its own (control.cpu): the kernel may run non-preemptible ("Dynamic
+Preempt: none" on this VM), so a woken real-time thread waits until whatever runs on
+its CPU leaves the kernel; with the loop's process alone on one CPU and the web side
+kept to the others, nothing of ours is there to wait for.
 """
 
 from __future__ import annotations
@@ -69,3 +74,41 @@ def cpu_latency(max_us: int | None, device: str = CPU_LATENCY_DEVICE) -> Iterato
         yield f"{max_us} us"
     finally:
         os.close(fd)  # ends the request
+
+
+def allowed_cpus() -> set[int]:
+    """The CPUs this process may run on (all of them where affinity is unknown)."""
+    try:
+        return set(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return set(range(os.cpu_count() or 1))
+
+
+def loop_cpu(setting: int | str) -> int | None:
+    """The CPU a loop in its own process should have to itself under `control.cpu`:
+    "auto" takes the highest allowed CPU if at least two are allowed (one is left for
+    everything else), "off" none, an int that CPU if it is allowed."""
+    cpus = allowed_cpus()
+    if setting == "off":
+        return None
+    if setting == "auto":
+        return max(cpus) if len(cpus) >= 2 else None
+    return int(setting) if int(setting) in cpus else None
+
+
+def set_process_affinity(cpus: set[int]) -> str:
+    """Every thread of this process (and the threads and children it starts later) runs
+    on `cpus` only. Yields what was done, or why not; never raises."""
+    if not cpus:
+        return "not applied: no CPU"
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        tids = [0]
+    try:
+        for tid in tids:
+            with contextlib.suppress(ProcessLookupError):  # a thread that just ended
+                os.sched_setaffinity(tid, cpus)
+    except (AttributeError, OSError) as exc:
+        return f"not applied: {getattr(exc, 'strerror', None) or exc}"
+    return "CPU " + ",".join(str(c) for c in sorted(cpus))

@@ -144,3 +144,53 @@ def test_pacing_cannot_change_while_running() -> None:
             apply_patch(Params(), {"control": {"pacing": "busy"}})
     finally:
         loop.close()
+
+
+def test_loop_cpu_choice(monkeypatch) -> None:
+    from controller import realtime
+
+    monkeypatch.setattr(realtime, "allowed_cpus", lambda: {0, 1, 2, 3})
+    assert realtime.loop_cpu("auto") == 3  # the highest; the others for everything else
+    assert realtime.loop_cpu("off") is None
+    assert realtime.loop_cpu(1) == 1
+    assert realtime.loop_cpu(7) is None  # not allowed here: not pinned
+    monkeypatch.setattr(realtime, "allowed_cpus", lambda: {0})
+    assert realtime.loop_cpu("auto") is None  # one CPU: nothing to separate
+
+
+@pytest.mark.skipif(
+    not hasattr(os, "sched_getaffinity") or len(os.sched_getaffinity(0)) < 2,
+    reason="needs two CPUs and Linux affinity",
+)
+def test_control_process_has_its_cpu_and_the_caller_keeps_off_it() -> None:
+    from controller.loop_process import ControlProcess
+
+    mine = os.sched_getaffinity(0)
+    params = _params({"safety": {"overrun_streak": 10000}})
+    cp = ControlProcess(params)
+    cp.start()
+    try:
+        assert cp.cpu == max(mine)
+        child = {
+            int(t): os.sched_getaffinity(int(t)) for t in os.listdir(f"/proc/{cp._proc.pid}/task")
+        }
+        assert child and all(cpus == {cp.cpu} for cpus in child.values())  # every thread
+        assert os.sched_getaffinity(0) == mine - {cp.cpu}
+        assert cp.snapshot()["loop"]["cpu"] == f"CPU {cp.cpu}"
+    finally:
+        cp.close()
+    assert os.sched_getaffinity(0) == mine  # given back
+
+
+def test_control_process_unpinned_with_cpu_off() -> None:
+    from controller.loop_process import ControlProcess
+
+    mine = os.sched_getaffinity(0)
+    cp = ControlProcess(_params({"control": {"cpu": "off"}}))
+    cp.start()
+    try:
+        assert cp.cpu is None and os.sched_getaffinity(0) == mine
+        assert os.sched_getaffinity(cp._proc.pid) == mine
+        assert cp.snapshot()["loop"]["cpu"] == "any"
+    finally:
+        cp.close()
