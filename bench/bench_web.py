@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import os
 import subprocess
@@ -53,8 +54,17 @@ TICKS = os.sysconf("SC_CLK_TCK")
 # ---- helpers that run in their own processes -------------------------------------------
 
 
+def _like_an_outside_program() -> None:
+    """Clients are not the server's children: undo the CPU restriction that a pinned
+    control process puts on the bench (serve's) process, which they inherited."""
+    with contextlib.suppress(AttributeError, OSError):
+        os.sched_setaffinity(0, range(os.cpu_count() or 1))
+
+
 def browser_helper(url: str, pages: int, seconds: float) -> None:
     from playwright.sync_api import sync_playwright
+
+    _like_an_outside_program()
 
     with sync_playwright() as p:
         b = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
@@ -71,6 +81,8 @@ def browser_helper(url: str, pages: int, seconds: float) -> None:
 
 def stream_helper(url: str, clients: int, seconds: float) -> None:
     import websockets
+
+    _like_an_outside_program()
 
     async def one(k: int, out: list) -> None:
         async with websockets.connect(url, max_size=None) as ws:
@@ -89,6 +101,56 @@ def stream_helper(url: str, clients: int, seconds: float) -> None:
 
     results = asyncio.run(main())
     print(json.dumps(results), flush=True)
+
+
+def bare_helper(seconds: float, cpu: int, priority: int) -> None:
+    """What this machine allows at all: the loop's pacing (spin through the period,
+    resting 150 us after each 100 us of work, PM QoS held) with no controller, pinned
+    to `cpu`. Prints p99 |period error| and the late share as JSON."""
+    from controller.realtime import cpu_latency, fifo_scheduling, set_process_affinity
+
+    set_process_affinity({cpu})
+    clock, period = time.perf_counter_ns, 1_000_000
+    errs, late = [], 0
+    with fifo_scheduling(priority), cpu_latency(0):
+        next_t = clock() + period
+        prev = 0
+        for _ in range(round(seconds * 1000)):
+            while clock() < next_t:
+                pass
+            start = clock()
+            late += start - next_t > 500_000
+            if prev:
+                errs.append(abs(start - prev - period) / 1000.0)
+            prev = start
+            while clock() - start < 100_000:  # the work of a cycle
+                pass
+            if clock() + 450_000 < next_t + period:
+                time.sleep(150e-6)  # the rest inside the RT budget, as the loop's
+            next_t += period
+            if clock() - next_t > period:
+                next_t += (clock() - next_t) // period * period
+    print(json.dumps({"p99": float(np.percentile(errs, 99)), "late": late / len(errs)}))
+
+
+def _bare_pacing(seconds: float, cpu: int, priority: int, others_busy: bool) -> dict:
+    """bare_helper in a process of its own, with busy loops on every other CPU or not."""
+    from controller.realtime import allowed_cpus
+
+    burners = []
+    if others_busy:
+        for c in sorted(allowed_cpus() - {cpu}):
+            code = "import os, time\nos.sched_setaffinity(0, {%d})\nend = time.time() + %f\n"
+            code += "while time.time() < end: pass\n"
+            burners.append(subprocess.Popen([sys.executable, "-c", code % (c, seconds + 2)]))
+    out = subprocess.run(
+        [sys.executable, str(Path(__file__).resolve()), "--bare-helper", str(seconds), str(cpu),
+         str(priority)],
+        capture_output=True, text=True, check=True,
+    )  # fmt: skip
+    for b in burners:
+        b.wait()
+    return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 # ---- the bench ---------------------------------------------------------------------------
@@ -252,9 +314,13 @@ def main() -> int:
         "--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
         help="config override, as exoassist's --set (e.g. control.pacing=sleep)",
     )  # fmt: skip
+    ap.add_argument("--bare-helper", nargs=3, metavar=("S", "CPU", "PRIO"), help=argparse.SUPPRESS)
     ap.add_argument("--browser-helper", nargs=3, metavar=("URL", "N", "S"), help=argparse.SUPPRESS)
     ap.add_argument("--stream-helper", nargs=3, metavar=("URL", "N", "S"), help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.bare_helper:
+        bare_helper(float(args.bare_helper[0]), int(args.bare_helper[1]), int(args.bare_helper[2]))
+        return 0
     if args.browser_helper:
         url, n, s = args.browser_helper
         browser_helper(url, int(n), float(s))
@@ -386,6 +452,19 @@ def main() -> int:
             f"{rate_hz:.1f} msg/s each): p50 {np.percentile(lat, 50):.1f} ms, "
             f"p99 {np.percentile(lat, 99):.1f} ms, max {lat.max():.1f} ms"
         )
+    cpu = getattr(loop, "cpu", None)
+    if cpu is not None:
+        # the same pacing without a controller, on the loop's CPU: alone, and with every
+        # other CPU busy (as three browsers on this machine keep it): what the machine
+        # itself allows, whatever the program does
+        prio = args.rt_priority or 0
+        for label, busy in (("others idle", False), ("others busy", True)):
+            b = _bare_pacing(min(args.seconds, 15.0), cpu, prio, busy)
+            ok = b["p99"] <= BAR_P99_US and b["late"] <= BAR_LATE_SHARE
+            print(
+                f"bare pacing loop on CPU {cpu}, {label}: p99 |period error| {b['p99']:.1f} us, "
+                f"late {100 * b['late']:.3f} % -> {'PASS' if ok else 'FAIL'}"
+            )
     per_tick = 1000.0 * dashboard.busy_s / max(dashboard.ticks, 1)
     print(
         f"bench_web: dashboard {dashboard.ticks} update ticks, {per_tick:.2f} ms wall each "
