@@ -32,8 +32,9 @@ class ControlParams(_Section):
     # How a paced loop waits for its next deadline (docs/control-loop.md has the figures):
     # "spin" busy-waits the whole period (one core stays busy, the caches stay warm, no
     # wake-up to miss); "sleep" sleeps until shortly before the deadline, then spins;
-    # "auto" spins when the loop has its interpreter to itself (its own process, or a
-    # headless run), else sleeps (a spinning thread would hold the web side's GIL).
+    # "auto" spins when the loop runs SCHED_FIFO with its interpreter to itself (its own
+    # process, or a headless run), else sleeps (under the fair scheduler a spinner gets
+    # sliced; in the web side's interpreter it would hold the GIL).
     pacing: Literal["auto", "spin", "sleep"] = "auto"
     # the CPU the loop's own process runs on, all others left to the web side: "auto"
     # the highest one if there are two or more (controller/realtime.py); "off" none

@@ -473,13 +473,19 @@ class ControlLoop:
         each cycle (0: never)."""
         pacing = self._params.control.pacing
         auto = pacing == "auto"
+        fifo = self.rt_status.startswith("fifo")
         if auto:
-            pacing = "spin" if own_interpreter else "sleep"
+            # Spinning pays only where nothing can take the CPU from the loop: under
+            # SCHED_FIFO. Under the fair scheduler a spinning loop is just a CPU hog that
+            # gets sliced (ms-long gaps as soon as a browser shares its CPU), while a
+            # sleeping one is woken ahead of the others. And never with the web side in
+            # the same interpreter: a spinning thread holds the GIL it needs.
+            pacing = "spin" if own_interpreter and fifo else "sleep"
         if pacing == "sleep":
             self.pacing_status = "sleep (auto)" if auto else "sleep"
             return None
         rest = 0
-        budget = _rt_budget() if self.rt_status.startswith("fifo") else None
+        budget = _rt_budget() if fifo else None
         if budget is not None:
             # A SCHED_FIFO thread that never sleeps uses up the kernel's real-time budget
             # (sched_rt_runtime_us of every sched_rt_period_us, 95 % by default) and is

@@ -53,17 +53,20 @@ def test_fifo_scheduling_off_and_restored() -> None:
 
 
 @pytest.mark.parametrize(
-    ("pacing", "own", "expected"),
+    ("pacing", "own", "fifo", "expected"),
     [
-        ("auto", True, "spin (auto)"),
-        ("auto", False, "sleep (auto)"),
-        ("spin", False, "spin"),
-        ("sleep", True, "sleep"),
+        ("auto", True, True, "spin (auto)"),
+        ("auto", True, False, "sleep (auto)"),  # the fair scheduler would slice a spinner
+        ("auto", False, True, "sleep (auto)"),  # the web side shares the GIL
+        ("spin", False, False, "spin"),
+        ("sleep", True, True, "sleep"),
     ],
 )
-def test_pacing_resolution(pacing: str, own: bool, expected: str) -> None:
+def test_pacing_resolution(monkeypatch, pacing: str, own: bool, fifo: bool, expected: str) -> None:
+    monkeypatch.setattr(loop_module, "_rt_budget", lambda: None)  # no RT throttling
     loop, _hw = build_controller(_params({"control": {"pacing": pacing}}))
     try:
+        loop.rt_status = "fifo 50" if fifo else "off"
         rest = loop._resolve_pacing(own)
         assert loop.pacing_status == expected
         assert rest == (None if expected.startswith("sleep") else 0)
