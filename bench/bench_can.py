@@ -6,7 +6,8 @@
    - canopen: the same frames through the canopen library (Network + Notifier thread,
      RPDO/TPDO maps, SYNC producer, PDO callbacks);
    and the plants alone, so the exchange's own share is visible.
-2. Send + receive of one frame on the virtual bus: can.Message vs Frame (cheap copy).
+2. Send + receive of one frame on the virtual bus: can.Message vs Frame (cheap copy),
+   and a Frame between two SimVirtualBus (the simulator's master bus, sim_bus.py).
 3. The bus load the frame layout implies at the configured bitrate and control rate,
    with a worst-case bit-stuffing estimate.
 
@@ -33,6 +34,7 @@ from canopen.objectdictionary import datatypes as dt
 
 from controller.canopen import od
 from controller.canopen.frames import frame
+from controller.canopen.sim_bus import open_virtual
 from controller.canopen.sim_drive import SimulatedBus
 from controller.config import Params
 from controller.plant import JointPlant
@@ -170,24 +172,28 @@ def plants_only(params: Params, cycles: int) -> tuple[float, float]:
     return clock.per(cycles)
 
 
-def frame_copy(n: int) -> tuple[float, float]:
-    """CPU µs per send + recv of an 8-byte frame: can.Message, Frame."""
-    channel = f"bench-{uuid.uuid4()}"
-    a = can.Bus(interface="virtual", channel=channel)
-    b = can.Bus(interface="virtual", channel=channel)
+def frame_copy(n: int) -> tuple[float, float, float]:
+    """CPU µs per send + recv of an 8-byte frame: can.Message and Frame between two
+    python-can VirtualBus, Frame between two sim_bus.SimVirtualBus (the simulator's)."""
     out = []
-    for make in (
-        lambda: can.Message(arbitration_id=0x181, data=b"12345678", is_extended_id=False),
-        lambda: frame(0x181, b"12345678"),
+    for make, open_bus in (
+        (
+            lambda: can.Message(arbitration_id=0x181, data=b"12345678", is_extended_id=False),
+            lambda ch: can.Bus(interface="virtual", channel=ch),
+        ),
+        (lambda: frame(0x181, b"12345678"), lambda ch: can.Bus(interface="virtual", channel=ch)),
+        (lambda: frame(0x181, b"12345678"), open_virtual),
     ):
+        channel = f"bench-{uuid.uuid4()}"
+        a, b = open_bus(channel), open_bus(channel)
         with Clock() as clock:
             for _ in range(n):
                 a.send(make())
                 b.recv(timeout=0.0)
         out.append(clock.per(n)[0])
-    a.shutdown()
-    b.shutdown()
-    return out[0], out[1]
+        a.shutdown()
+        b.shutdown()
+    return out[0], out[1], out[2]
 
 
 def frame_bits(data_bytes: int) -> tuple[int, int]:
@@ -262,8 +268,11 @@ def main() -> int:
         f"  60 s at 1 kHz: {secs:.2f} s CPU of exchange + plants "
         f"({60 / secs:.1f}x real time, without the law)"
     )
-    msg, fr = frame_copy(20000)
-    print(f"virtual bus send+recv of one 8-byte frame: can.Message {msg:.2f} µs, Frame {fr:.2f} µs")
+    msg, fr, lean = frame_copy(20000)
+    print(
+        f"virtual bus send+recv of one 8-byte frame: can.Message {msg:.2f} µs, Frame {fr:.2f} µs"
+        f" (VirtualBus); Frame {lean:.2f} µs (SimVirtualBus, the simulator's master bus)"
+    )
     bus_load(params)
     load = os.getloadavg()
     print(f"load average after: {load[0]:.2f}")

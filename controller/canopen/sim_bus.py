@@ -91,11 +91,9 @@ class SimVirtualBus(VirtualBus):
         return super().recv(timeout)  # wait (or None: forever), as python-can does
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        if type(msg) is not Frame or not self._lean_send:
-            super().send(msg, timeout)
+        if type(msg) is not Frame or not self._lean_send or not self._open:
+            super().send(msg, timeout)  # (on a closed bus: raises CanOperationError)
             return
-        if not self._open:
-            self._check_if_open()
         channel = self.channel
         if len(channel) < 2:
             return  # only this bus's own queue: nobody receives, nothing is stamped
@@ -111,17 +109,14 @@ class SimVirtualBus(VirtualBus):
             if type(q) is _Queue and q.maxsize <= 0:
                 # Queue.put(msg) of the plain unbounded queue: the same lock, counter and
                 # wake-up, without Condition.notify()'s call when no thread waits (it
-                # costs as much as the append) and with acquire/release rather than
-                # `with` (which builds two bound methods per frame: 0.17 -> 0.12 us)
-                mutex = q.mutex
-                mutex.acquire()
-                try:
+                # costs as much as the append). `with`, not acquire() + try: a signal
+                # handler that raises (Ctrl-C) between acquire() and try would leave the
+                # lock held, and the shutdown's next send would deadlock on it.
+                with q.mutex:
                     q.queue.append(msg)
                     q.unfinished_tasks += 1
                     if q.not_empty._waiters:  # type: ignore[attr-defined]
                         q.not_empty.notify()
-                finally:
-                    mutex.release()
             else:
                 try:
                     q.put(msg, block=True, timeout=timeout)

@@ -88,7 +88,7 @@ Send = Callable[[int, bytes], None]
 
 
 class _Tpdo(NamedTuple):
-    # a tuple: _send_tpdos unpacks it in its loop, cheaper than attribute reads
+    # a tuple: tick() unpacks it in its TPDO loop, cheaper than attribute reads
     n: int
     cob_id: int
     every: int  # transmission type 1..240: every n-th SYNC
@@ -147,7 +147,7 @@ class SimulatedDrive:
         self.error_code = 0
         self.fault_persists = False
         self._motor_zero = self.plant.motor_angle  # incremental: zero where it stands
-        self._rpdo_latched: dict[int, bytes] = {}
+        self._rpdo_latched: dict[int, bytes | bytearray] = {}
         self._sync_count = 0
         self._next_heartbeat = math.inf
         # producer node -> (time of its last heartbeat, 0x1016 timeout), once heard
@@ -292,7 +292,7 @@ class SimulatedDrive:
         elif command in (NmtCommand.RESET_NODE, NmtCommand.RESET_COMMUNICATION):
             self.power_on()
 
-    def on_rpdo(self, n: int, data: bytes) -> None:
+    def on_rpdo(self, n: int, data: bytes | bytearray) -> None:
         if self.nmt_state != _OPERATIONAL or self.bus_off:
             return
         rpdo = (self._pdo_cache or self._pdos())[1].get(n)
@@ -306,7 +306,7 @@ class SimulatedDrive:
         else:
             self._apply_rpdo(rpdo, data)
 
-    def _apply_rpdo(self, rpdo: _Rpdo, data: bytes) -> None:
+    def _apply_rpdo(self, rpdo: _Rpdo, data: bytes | bytearray) -> None:
         for entry, value in zip(rpdo.entries, rpdo.fmt.unpack(data), strict=True):
             high, low = entry.high, entry.low
             if high is not None and value > high:
@@ -369,8 +369,19 @@ class SimulatedDrive:
         self.plant.step(torque, dt)
         self._update_inputs()
         if synced:
-            self._sync_count += 1
-            self._send_tpdos()
+            # the TPDOs, inline (a call per drive and SYNC less); never while bus-off
+            self._sync_count = sync_count = self._sync_count + 1
+            drop, send = self._drop, self._send_raw
+            for n, cob_id, every, pack, e in (self._pdo_cache or self._pdos())[0]:
+                if sync_count % every:
+                    continue
+                if drop.get(n, 0) > 0:
+                    drop[n] -= 1
+                    continue
+                if len(e) == 2:  # both of this project's TPDOs
+                    send(cob_id, pack(e[0].value, e[1].value))
+                else:
+                    send(cob_id, pack(*[x.value for x in e]))
         if self.state == _FAULT_REACTION_ACTIVE:
             self.state = _FAULT  # the reaction (torque off) took one period
             self._update_statusword()
@@ -412,20 +423,6 @@ class SimulatedDrive:
         self._sensor_2.value = output
         tq = round(p.torque_actual * self._permille_per_nm)
         self._torque_actual.value = 32767 if tq > 32767 else -32768 if tq < -32768 else tq
-
-    def _send_tpdos(self) -> None:
-        """Called on SYNC in Operational, so never while bus-off."""
-        drop, sync_count, send = self._drop, self._sync_count, self._send_raw
-        for n, cob_id, every, pack, e in (self._pdo_cache or self._pdos())[0]:
-            if sync_count % every:
-                continue
-            if drop.get(n, 0) > 0:
-                drop[n] -= 1
-                continue
-            if len(e) == 2:  # both of this project's TPDOs
-                send(cob_id, pack(e[0].value, e[1].value))
-            else:
-                send(cob_id, pack(*[x.value for x in e]))
 
     def _pdos(self) -> tuple[list[_Tpdo], dict[int, _Rpdo]]:
         """The valid PDOs as configured, recomputed after any PDO parameter write."""
@@ -647,15 +644,11 @@ class SimulatedBus:
             if q is own:
                 continue
             if type(q) is queue.Queue and q.maxsize <= 0:
-                mutex = q.mutex  # acquire/release: `with` builds two bound methods
-                mutex.acquire()
-                try:
+                with q.mutex:  # (not acquire() + try: see sim_bus.SimVirtualBus.send)
                     q.queue.extend(msgs)
                     q.unfinished_tasks += len(msgs)
                     if q.not_empty._waiters:  # type: ignore[attr-defined]
                         q.not_empty.notify(len(msgs))
-                finally:
-                    mutex.release()
             else:
                 for msg in msgs:
                     q.put(msg)
@@ -667,15 +660,19 @@ class SimulatedBus:
         if not hasattr(self, "by_node"):
             return
         table: dict[int, Callable[[bytes], None]] = {}
+        rpdo_handlers = set()
         for d in self.by_node.values():
             table[od.sdo_rx_cob_id(d.node)] = d.on_sdo
             for cob, n in d.rpdo_cob_ids().items():
-                table[cob] = functools.partial(d.on_rpdo, n)
+                table[cob] = handler = functools.partial(d.on_rpdo, n)
+                rpdo_handlers.add(handler)
         for producer in range(1, 0x80):
             table[0x700 + producer] = functools.partial(self._on_heartbeat, producer)
         table[od.NMT_COB_ID] = self._on_nmt
         table.pop(od.SYNC_COB_ID, None)  # SYNC: pump() ticks the drives itself
         self._dispatch = table
+        # the entries that stayed RPDOs: pump() hands them the frame's data as it is
+        self._rpdo_dispatch = {cob: h for cob, h in table.items() if h in rpdo_handlers}
 
     def _on_nmt(self, data: bytes) -> None:
         if len(data) == 2:
@@ -695,7 +692,7 @@ class SimulatedBus:
         received = 0
         try:
             recv, dispatch, pending = self._recv_nowait, self._dispatch, self._pending
-            drives = self._drive_list
+            rpdos, drives = self._rpdo_dispatch, self._drive_list
             while True:
                 if pending is not None:  # _recv_nowait(), inlined
                     if not pending:
@@ -712,10 +709,18 @@ class SimulatedBus:
                         # a bus-off drive hears no SYNC (tick() knows), but its time passes
                         d.tick(d.period, True)
                     continue
+                handler = rpdos.get(cob)
+                if handler is not None:
+                    # An RPDO (two thirds of the frames) latches the frame's data without
+                    # a copy: a Frame is never changed after its send, and any other
+                    # message in this queue is VirtualBus.send's private deep copy.
+                    handler(msg.data)
+                    continue
                 handler = dispatch.get(cob)
                 if handler is not None:
                     handler(bytes(msg.data))
-                    dispatch = self._dispatch  # a write may have moved an RPDO
+                    # an SDO write may have moved an RPDO
+                    dispatch, rpdos = self._dispatch, self._rpdo_dispatch
         finally:
             self.frames_received += received
             self._pumping = False
