@@ -216,9 +216,9 @@ def main_bench() -> None:
         # baseline of this section
         ("sleep, no QoS", ["--set", "control.pacing=sleep", *no_qos]),
         ("sleep", ["--set", "control.pacing=sleep"]),
-        ("spin (default)", []),
+        ("spin", ["--set", "control.pacing=spin"]),
         ("FIFO 50, sleep", [*fifo, "--set", "control.pacing=sleep"]),
-        ("FIFO 50, spin", fifo),
+        ("FIFO 50, auto: spin", fifo),  # the default pacing under --rt-priority
     ):
         m, wall, _ = _run_cli(
             ["--scenario", "walk", "--duration", str(a.rt_duration), "--realtime", *extra_args],
