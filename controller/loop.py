@@ -199,8 +199,8 @@ class ControlLoop:
         # SCHED_FIFO priority (1..99) for the paced cycles; None: the default scheduler
         self.rt_priority = rt_priority
         self.rt_status = "off"  # "fifo N" once applied, or why it could not be
-        # pacing "auto" spins only where no other thread needs this interpreter's GIL:
-        # run_for() (headless), or a process of the loop's own (ControlProcess)
+        # pacing "auto" spins only under SCHED_FIFO and where no other thread needs this
+        # interpreter's GIL: run_for() (headless), or a process of its own (ControlProcess)
         self._own_interpreter = own_interpreter
         self.pacing_status = "not paced"  # how the paced cycles wait, once they run
         self.cpu_latency_status = "off"
