@@ -452,11 +452,15 @@ def main() -> int:
             f"{rate_hz:.1f} msg/s each): p50 {np.percentile(lat, 50):.1f} ms, "
             f"p99 {np.percentile(lat, 99):.1f} ms, max {lat.max():.1f} ms"
         )
+    from controller.realtime import allowed_cpus
+
     cpu = getattr(loop, "cpu", None)
-    if cpu is not None:
-        # the same pacing without a controller, on the loop's CPU: alone, and with every
-        # other CPU busy (as three browsers on this machine keep it): what the machine
-        # itself allows, whatever the program does
+    if cpu is None:
+        cpu = max(allowed_cpus())
+    if len(allowed_cpus()) >= 2:
+        # the same pacing without a controller, on the loop's CPU (or the last one): alone,
+        # and with every other CPU busy (as three browsers on this machine keep it): what
+        # the machine itself allows, whatever the program does
         prio = args.rt_priority or 0
         for label, busy in (("others idle", False), ("others busy", True)):
             b = _bare_pacing(min(args.seconds, 15.0), cpu, prio, busy)

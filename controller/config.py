@@ -37,8 +37,10 @@ class ControlParams(_Section):
     # sliced; in the web side's interpreter it would hold the GIL).
     pacing: Literal["auto", "spin", "sleep"] = "auto"
     # the CPU the loop's own process runs on, all others left to the web side: "auto"
-    # the highest one if there are two or more (controller/realtime.py); "off" none
-    cpu: Annotated[int, Field(ge=0, le=1023)] | Literal["auto", "off"] = "auto"
+    # the highest one if there are two or more (controller/realtime.py); "off" (the
+    # default) none: with browsers on the same 2-CPU machine, pinning measured more late
+    # cycles (docs/control-loop.md)
+    cpu: Annotated[int, Field(ge=0, le=1023)] | Literal["auto", "off"] = "off"
     # PM QoS (controller/realtime.py): 0 keeps idle CPUs polling, so that the loop's
     # wake-up takes microseconds instead of a halted CPU's (a VM's: milliseconds)
     cpu_latency_us: Annotated[int, Field(ge=0, le=10_000)] | Literal["off"] = Field(

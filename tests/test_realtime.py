@@ -169,7 +169,7 @@ def test_control_process_has_its_cpu_and_the_caller_keeps_off_it() -> None:
     from controller.loop_process import ControlProcess
 
     mine = os.sched_getaffinity(0)
-    params = _params({"safety": {"overrun_streak": 10000}})
+    params = _params({"control": {"cpu": "auto"}, "safety": {"overrun_streak": 10000}})
     cp = ControlProcess(params)
     cp.start()
     try:
