@@ -37,6 +37,7 @@ import logging
 import queue
 import time
 from collections import deque
+from collections.abc import Sequence
 from typing import Any
 
 import can
@@ -52,6 +53,25 @@ _LOG = logging.getLogger("can.bus")
 _LOG_ENABLED: dict[int, bool] = getattr(_LOG, "_cache", {})
 _Queue = queue.Queue
 _time = time.time
+
+
+def is_plain_unbounded(q: queue.Queue[Any]) -> bool:
+    """The plain unbounded queue.Queue that put_unbounded() may fill directly."""
+    return type(q) is _Queue and q.maxsize <= 0
+
+
+def put_unbounded(q: queue.Queue[Any], msgs: Sequence[can.Message]) -> None:
+    """q.put(msg) for each of `msgs`, in order, for a queue where is_plain_unbounded(q):
+    the same lock, counter and wake-up, one lock for all of them, and without
+    Condition.notify()'s call when no thread waits (it costs as much as the append).
+    `with`, not acquire() + try: a signal handler that raises (Ctrl-C) between acquire()
+    and try would leave the lock held, and the shutdown's next send would deadlock on it.
+    """
+    with q.mutex:
+        q.queue.extend(msgs)
+        q.unfinished_tasks += len(msgs)
+        if q.not_empty._waiters:  # type: ignore[attr-defined]
+            q.not_empty.notify(len(msgs))
 
 
 class SimVirtualBus(VirtualBus):
@@ -106,17 +126,8 @@ class SimVirtualBus(VirtualBus):
         for q in channel:
             if q is own:
                 continue
-            if type(q) is _Queue and q.maxsize <= 0:
-                # Queue.put(msg) of the plain unbounded queue: the same lock, counter and
-                # wake-up, without Condition.notify()'s call when no thread waits (it
-                # costs as much as the append). `with`, not acquire() + try: a signal
-                # handler that raises (Ctrl-C) between acquire() and try would leave the
-                # lock held, and the shutdown's next send would deadlock on it.
-                with q.mutex:
-                    q.queue.append(msg)
-                    q.unfinished_tasks += 1
-                    if q.not_empty._waiters:  # type: ignore[attr-defined]
-                        q.not_empty.notify()
+            if is_plain_unbounded(q):
+                put_unbounded(q, (msg,))
             else:
                 try:
                     q.put(msg, block=True, timeout=timeout)

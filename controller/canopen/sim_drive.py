@@ -42,7 +42,7 @@ from controller.canopen import cia402, od
 from controller.canopen.emcy import build_emcy, error_register_for
 from controller.canopen.frames import frame
 from controller.canopen.nmt import NmtCommand, NmtState
-from controller.canopen.sim_bus import open_virtual
+from controller.canopen.sim_bus import is_plain_unbounded, open_virtual, put_unbounded
 from controller.canopen.sim_od import (
     ABORT_DEVICE_STATE,
     ABORT_INCOMPATIBLE,
@@ -637,18 +637,14 @@ class SimulatedBus:
 
     def _deliver(self, msgs: list[can.Message] | tuple[can.Message, ...]) -> None:
         """`msgs`, in order, into every other queue of the channel: what q.put() does per
-        frame, for the plain unbounded queue.Queue under one lock (and without
-        Condition.notify()'s call when no thread waits: the synchronous master polls)."""
+        frame, for the plain unbounded queue.Queue under one lock (sim_bus.put_unbounded;
+        the synchronous master polls, nobody waits)."""
         own = self._queue
         for q in self.bus.channel:
             if q is own:
                 continue
-            if type(q) is queue.Queue and q.maxsize <= 0:
-                with q.mutex:  # (not acquire() + try: see sim_bus.SimVirtualBus.send)
-                    q.queue.extend(msgs)
-                    q.unfinished_tasks += len(msgs)
-                    if q.not_empty._waiters:  # type: ignore[attr-defined]
-                        q.not_empty.notify(len(msgs))
+            if is_plain_unbounded(q):
+                put_unbounded(q, msgs)
             else:
                 for msg in msgs:
                     q.put(msg)
