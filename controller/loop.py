@@ -429,7 +429,7 @@ class ControlLoop:
     def _thread_main(self) -> None:
         self._cycling_thread = threading.current_thread()
         try:
-            self._paced(lambda k: not self._stop.is_set())
+            self._paced(lambda k: not self._stop.is_set(), None, self._own_interpreter)
         except BaseException as exc:  # the loop must never die with torque applied
             self.error = exc
             self.safety.trip(self.t, "drive", None, f"control loop crashed: {exc!r}")
@@ -441,8 +441,8 @@ class ControlLoop:
     def _paced(
         self,
         keep_going: Callable[[int], bool],
-        on_cycle: Callable[[int], None] | None = None,
-        own_interpreter: bool = False,
+        on_cycle: Callable[[int], None] | None,
+        own_interpreter: bool,
     ) -> None:
         # A woken control thread waits for the GIL up to the switch interval (5 ms by
         # default) while another thread computes, and a spinning one hands the GIL to
@@ -450,7 +450,7 @@ class ControlLoop:
         # shorten it for the whole process.
         sys.setswitchinterval(min(sys.getswitchinterval(), SWITCH_INTERVAL_S))
         with self._realtime_scheduling():
-            rest_ns = self._resolve_pacing(own_interpreter or self._own_interpreter)
+            rest_ns = self._resolve_pacing(own_interpreter)
             self._paced_cycles(keep_going, on_cycle, rest_ns)
 
     @contextlib.contextmanager

@@ -63,7 +63,6 @@ class JointPlant:
         self.human_work = 0.0  # J done by the human on the link since start (< 0: assisted)
         # A held motor shaft (brake / non-backdrivable drive): the `pendulum-stiff` case.
         self.motor_locked = False
-        self._dt = None  # the dt that _n_sub and _h were computed for
 
     @property
     def sim(self) -> SimParams:
@@ -90,7 +89,7 @@ class JointPlant:
             sim.com_angle,
             sim.motor_torque_limit,
         )
-        self._dt = None
+        self._dt: float | None = None  # the dt that _n_sub and _h were computed for
 
     @property
     def motor_output_angle(self) -> float:

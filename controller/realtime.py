@@ -98,7 +98,7 @@ def loop_cpu(setting: int | str) -> int | None:
 
 def set_process_affinity(cpus: set[int]) -> str:
     """Every thread of this process (and the threads and children it starts later) runs
-    on `cpus` only. Yields what was done, or why not; never raises."""
+    on `cpus` only. Returns what was done, or why not; never raises."""
     if not cpus:
         return "not applied: no CPU"
     try:
