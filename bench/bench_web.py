@@ -104,33 +104,16 @@ def stream_helper(url: str, clients: int, seconds: float) -> None:
 
 
 def bare_helper(seconds: float, cpu: int, priority: int) -> None:
-    """What this machine allows at all: the loop's pacing (spin through the period,
-    resting 150 us after each 100 us of work, PM QoS held) with no controller, pinned
-    to `cpu`. Prints p99 |period error| and the late share as JSON."""
-    from controller.realtime import cpu_latency, fifo_scheduling, set_process_affinity
+    """What this machine allows at all: bench_run.py's bare pacing loop (the loop's
+    spin pacing, resting 150 us after each 100 us of work, PM QoS held, no controller),
+    pinned to `cpu`. Prints p99 |period error| and the late share as JSON."""
+    from bench_run import _bare_pacing as bare_pacing  # this script's folder is on sys.path
+
+    from controller.realtime import set_process_affinity
 
     set_process_affinity({cpu})
-    clock, period = time.perf_counter_ns, 1_000_000
-    errs, late = [], 0
-    with fifo_scheduling(priority), cpu_latency(0):
-        next_t = clock() + period
-        prev = 0
-        for _ in range(round(seconds * 1000)):
-            while clock() < next_t:
-                pass
-            start = clock()
-            late += start - next_t > 500_000
-            if prev:
-                errs.append(abs(start - prev - period) / 1000.0)
-            prev = start
-            while clock() - start < 100_000:  # the work of a cycle
-                pass
-            if clock() + 450_000 < next_t + period:
-                time.sleep(150e-6)  # the rest inside the RT budget, as the loop's
-            next_t += period
-            if clock() - next_t > period:
-                next_t += (clock() - next_t) // period * period
-    print(json.dumps({"p99": float(np.percentile(errs, 99)), "late": late / len(errs)}))
+    b = bare_pacing(seconds, 100.0, priority or None, rest_ns=150_000)
+    print(json.dumps({"p99": b["p99"], "late": b["late"] / b["cycles"]}))
 
 
 def _bare_pacing(seconds: float, cpu: int, priority: int, others_busy: bool) -> dict:
