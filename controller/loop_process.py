@@ -62,7 +62,13 @@ def _child_main(
     from controller.hardware import build_controller
 
     # first, so that every thread started below inherits it
-    cpu_status = set_process_affinity({cpu}) if cpu is not None else "any"
+    setting = params.control.cpu
+    if cpu is not None:
+        cpu_status = set_process_affinity({cpu})
+    elif isinstance(setting, int):
+        cpu_status = f"any (control.cpu {setting}: not a CPU this process may use)"
+    else:
+        cpu_status = "any"
 
     def _terminate(signum: int, frame: object) -> None:
         raise SystemExit(0)  # through the finally below: the drives get disabled

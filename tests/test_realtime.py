@@ -185,6 +185,18 @@ def test_control_process_has_its_cpu_and_the_caller_keeps_off_it() -> None:
     assert os.sched_getaffinity(0) == mine  # given back
 
 
+def test_control_process_says_why_a_cpu_was_not_pinned() -> None:
+    from controller.loop_process import ControlProcess
+
+    cp = ControlProcess(_params({"control": {"cpu": 1023}}))  # no such CPU here
+    cp.start()
+    try:
+        assert cp.cpu is None
+        assert cp.snapshot()["loop"]["cpu"].startswith("any (control.cpu 1023: not a CPU")
+    finally:
+        cp.close()
+
+
 def test_control_process_unpinned_with_cpu_off() -> None:
     from controller.loop_process import ControlProcess
 
