@@ -1,0 +1,68 @@
+"""The evaluation's gait families: deterministic by seed, ground truth consistent."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from controller.sim.gait_families import FAMILIES, RAMP_STRIDES, family, level_targets
+
+
+@pytest.mark.parametrize("name", list(FAMILIES))
+def test_family_is_deterministic_by_seed_and_its_truth_is_consistent(name):
+    a, b, c = family(name, seed=4, rate_hz=250.0), family(name, seed=4, rate_hz=250.0), \
+        family(name, seed=5, rate_hz=250.0)  # fmt: skip
+    for leg in ("right", "left"):
+        np.testing.assert_array_equal(a.q[leg], b.q[leg])
+        assert not np.array_equal(a.q[leg], c.q[leg])  # another seed, another draw
+        assert np.all(np.isfinite(a.q[leg])) and np.all(np.isfinite(a.q_true[leg]))
+        # the phase never goes back, and advances only while walking
+        dph = np.diff(a.phase[leg])
+        assert np.all(dph >= -1e-12)
+        assert np.all(dph[~a.walking[1:] & ~a.walking[:-1]] == 0.0)
+        # the phase advances at the labelled stride frequency
+        w = a.walking[1:] & a.walking[:-1] & (a.freq[1:] == a.freq[:-1])
+        np.testing.assert_allclose(dph[w] * a.rate_hz, a.freq[1:][w], rtol=1e-6)
+        # a hip angle, never a jump (the true angle moves less than 1° per sample here)
+        assert np.max(np.abs(np.diff(a.q_true[leg]))) < math.radians(1.0)
+        assert np.all(np.abs(a.q_true[leg]) < math.radians(110.0))
+    assert np.all(a.freq[~a.walking] == 0.0) and np.all(a.freq[a.walking] > 0.0)
+    assert np.all(a.walking[a.steady])
+    for t0 in a.starts:  # each start begins from a standstill
+        k = int(np.searchsorted(a.t, t0))
+        assert k == 0 or not a.walking[k - 1]
+
+
+def test_sit_stand_is_never_walking_and_reaches_seat_off_flexion():
+    tr = family("sit_stand", seed=0)
+    assert not tr.walking.any() and not tr.starts
+    q = np.degrees(tr.q_true["right"])
+    assert 90.0 < q.max() < 105.0  # hip flexion at seat-off
+    assert q.min() < 5.0  # standing upright
+
+
+def test_cadence_steps_are_abrupt_and_labelled():
+    tr = family("cadence_steps", seed=2)
+    assert len(tr.steps) == 4
+    for ts in tr.steps:  # within one stride the labelled frequency changes by 15 % or more
+        before = tr.freq[np.searchsorted(tr.t, ts - 2.0) : np.searchsorted(tr.t, ts - 0.05)]
+        after = tr.freq[np.searchsorted(tr.t, ts + 1.5) : np.searchsorted(tr.t, ts + 3.0)]
+        assert abs(np.mean(after) / np.mean(before) - 1.0) > 0.15
+
+
+def test_stairs_are_slower_with_more_flexion_than_level_walking():
+    up = family("stairs_up", seed=0)
+    level_f, level_flex, _ = level_targets(1.0)
+    mid = (up.t > 12.0) & (up.t < 20.0)  # on the stairs
+    assert np.mean(up.freq[mid]) < level_f
+    assert np.max(up.q_true["right"][mid]) > level_flex + math.radians(25.0)
+
+
+def test_starts_ramp_in_over_half_a_stride():
+    tr = family("starts", seed=0)
+    k0 = int(np.searchsorted(tr.t, tr.starts[0]))
+    ph = tr.phase["right"]
+    k_full = int(np.searchsorted(ph, ph[k0] + RAMP_STRIDES))
+    assert tr.walking[k0 + 1] and not tr.steady[k0:k_full].any()
