@@ -32,7 +32,7 @@ import math
 from dataclasses import dataclass
 
 from controller.config import GEAR_RATIO, Params
-from controller.oscillators import OscillatorPool
+from controller.oscillators import make_pool, pool_class
 
 MAX_ANGLE = 2.0 * math.pi  # rad: |q| beyond this is a sensor fault, not a hip angle
 _isfinite, _tanh = math.isfinite, math.tanh
@@ -163,7 +163,7 @@ class JointLaw:
     def __init__(self, params: Params, side: str, hip: bool = True) -> None:
         self.side = side
         self.dt = 1.0 / params.control.rate_hz
-        self.pool = OscillatorPool(params.oscillator, self.dt) if hip else None
+        self.pool = make_pool(params.oscillator, self.dt) if hip else None
         self.transparency = TransparencyLaw(params, self.dt)
         self.params = params
         self.assist_enabled = bool(getattr(params.assistance, side, False)) and hip
@@ -184,7 +184,10 @@ class JointLaw:
 
     def set_params(self, params: Params) -> None:
         if self.pool is not None:
-            self.pool.set_params(params.oscillator)
+            if pool_class(params.oscillator) is not type(self.pool):
+                self.pool = make_pool(params.oscillator, self.dt)  # another variant: anew
+            else:
+                self.pool.set_params(params.oscillator)
             self.assist_enabled = bool(getattr(params.assistance, self.side))
         self.params = params
 

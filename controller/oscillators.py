@@ -89,6 +89,7 @@ from dataclasses import asdict, dataclass
 from typing import NamedTuple
 
 from controller.config import OscillatorParams
+from controller.oscillator_normalised import NormalisedPool
 
 TWO_PI = 2.0 * math.pi
 SPEED_FILTER_TAU = 0.03  # s: low-pass of q whose derivative is the walking detector's speed
@@ -493,3 +494,13 @@ class OscillatorPool:
             a1 = abs(alpha[1])
             p_w = p_w * pp.w_amplitude_ref / (AMPLITUDE_FLOOR if a1 < AMPLITUDE_FLOOR else a1)
         return qhat, qpred, p, p_w, g
+
+
+def pool_class(params: OscillatorParams) -> type[OscillatorPool] | type[NormalisedPool]:
+    """The estimator class of `params.variant`."""
+    return NormalisedPool if params.variant == "normalised" else OscillatorPool
+
+
+def make_pool(params: OscillatorParams, dt: float) -> OscillatorPool | NormalisedPool:
+    """The estimator of `params.variant` for one joint."""
+    return pool_class(params)(params, dt)

@@ -1,0 +1,211 @@
+"""Scoring a gait estimator on the evaluation families (controller/sim/gait_families.py).
+
+An estimator is run sample by sample on both legs of a family; what it returns per
+sample (qhat, qpred, w_A, ω) is scored against the family's ground truth with the
+issue's targets as the figures (all at the prediction horizon HORIZON, both legs):
+
+- pred:   RMS of qpred(t) - q_true(t + HORIZON) over whole walking segments,
+          transitions (starts, stops, steps) included, deg. Target <= 1.5.
+- pred_steady: the same in steady walking only, deg.
+- assist: the same error weighted by w_A (what the user is pushed with), deg.
+- onset:  strides (the gait's own phase) from the first motion of a start until
+          w_A > 0.5 holds for SUSTAIN s; worst start and leg; a start that never
+          earns assistance counts MISS strides. Target <= 2.
+- relock: strides after a step of cadence or task until w_A > 0.5 and the estimated
+          stride frequency within RELOCK_TOL of the true one hold together for
+          SUSTAIN s; worst step and leg (MISS if never). Target <= 2.
+- f_err:  RMS of the estimated stride frequency minus the true one averaged over
+          three strides, in steady walking, Hz. Target <= 0.02.
+- idle:   the largest assistance w_A (qpred - qhat) while not walking (standing,
+          sitting, standing up), deg: what would push a leg that does not walk;
+          from STOP_GRACE s after a stop (no estimator can tell a stop from a long
+          stance at once; the gait's envelope has then been at zero that long, half a
+          stride after the last motion began to fade). Target 0.
+
+The control law's own code computes w_A and the prediction (controller/law.py, the
+1 kHz path): `law_runner` drives a JointLaw per leg, so what is scored is what the
+loop would command.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from controller.config import LEGS, Params, apply_patch
+from controller.law import JointLaw
+from controller.sim.gait_families import FamilyTrace
+
+HORIZON = 0.1  # s: the prediction horizon the targets are stated at
+SUSTAIN = 1.0  # s
+MISS = 10.0  # strides: an onset or re-lock that never comes
+STOP_GRACE = 0.4  # s after the end of a walking bout before standing is scored
+RELOCK_TOL = 0.05  # relative stride-frequency error at which the estimate is back
+TARGETS = {"pred": 1.5, "onset": 2.0, "relock": 2.0, "f_err": 0.02, "idle": 0.0}
+
+
+@dataclass
+class Run:
+    """One leg's samples: what the estimator returned."""
+
+    qhat: np.ndarray
+    qpred: np.ndarray
+    w: np.ndarray
+    omega: np.ndarray
+
+
+# an estimator: (measured q of one leg, rate in Hz, leg) -> its samples
+Runner = Callable[[np.ndarray, float, str], Run]
+
+
+def law_params(params: Params) -> Params:
+    """`params` with the evaluation's horizon and both hips assisted."""
+    return apply_patch(params, {"assistance": {"horizon": HORIZON, "right": True, "left": True}})
+
+
+def law_runner(params: Params) -> Runner:
+    """Run the control law's JointLaw (transparency off: q_motor = q) sample by sample."""
+    p = law_params(params)
+
+    def run(q: np.ndarray, rate_hz: float, leg: str) -> Run:
+        pr = (
+            p if rate_hz == p.control.rate_hz else apply_patch(p, {"control": {"rate_hz": rate_hz}})
+        )
+        law = JointLaw(pr, leg, hip=True)
+        n = len(q)
+        qhat, qpred, w, om = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+        step = law.step
+        for k, x in enumerate(q.tolist()):
+            o = step(x, x)
+            qhat[k], qpred[k], w[k], om[k] = o.qhat, o.qpred, o.w, o.omega
+        return Run(qhat, qpred, w, om)
+
+    return run
+
+
+@dataclass
+class Scores:
+    pred: float
+    pred_steady: float
+    assist: float
+    onset: float
+    relock: float
+    f_err: float
+    idle: float
+
+    def as_dict(self) -> dict[str, float]:
+        return asdict(self)
+
+    def score(self) -> float:
+        """One number for selection (lower is better): each figure over its target
+        (idle over 0.1°), the worst of onset and re-lock counted once each."""
+        return (
+            self.pred / TARGETS["pred"]
+            + self.onset / TARGETS["onset"]
+            + self.relock / TARGETS["relock"]
+            + self.f_err / TARGETS["f_err"]
+            + self.idle / 0.1
+        )
+
+
+def _sustained(ok: np.ndarray, k0: int, k1: int, hold: int) -> int | None:
+    """First index in [k0, k1) from which `ok` holds for `hold` samples (or to k1)."""
+    run = 0
+    for k in range(k0, k1):
+        if ok[k]:
+            run += 1
+            if run >= hold or k == k1 - 1:
+                return k - run + 1
+        else:
+            run = 0
+    return None
+
+
+def _bout(tr: FamilyTrace, t0: float) -> tuple[int, int]:
+    """(first, end) sample indices of the walking bout that starts or runs at t0."""
+    k0 = int(np.searchsorted(tr.t, t0))
+    while k0 < len(tr.t) - 1 and not tr.walking[k0]:
+        k0 += 1  # a start's first sample has not moved yet
+    rest = np.nonzero(~tr.walking[k0:])[0]
+    return k0, (k0 + int(rest[0]) if len(rest) else len(tr.t))
+
+
+def idle_mask(tr: FamilyTrace) -> np.ndarray:
+    """Not walking, and not within STOP_GRACE s of the end of a walking bout."""
+    k = np.arange(len(tr.t))
+    last_walk = np.maximum.accumulate(np.where(tr.walking, k, -(10**9)))
+    return ~tr.walking & ((k - last_walk) > STOP_GRACE * tr.rate_hz)
+
+
+def score_family(tr: FamilyTrace, runs: dict[str, Run]) -> Scores:
+    rate = tr.rate_hz
+    h = round(HORIZON * rate)
+    hold = round(SUSTAIN * rate)
+    e2 = we2 = w_sum = s2 = 0.0
+    n_e = n_s = 0
+    onset: list[float] = []
+    relock: list[float] = []
+    f_sq = 0.0
+    n_f = 0
+    idle = 0.0
+    for leg in LEGS:
+        r = runs[leg]
+        q_true, ph = tr.q_true[leg], tr.phase[leg]
+        err = r.qpred[:-h] - q_true[h:]
+        m = tr.walking[:-h] & tr.walking[h:]
+        e2 += float(np.sum(err[m] ** 2))
+        n_e += int(m.sum())
+        ms = tr.steady[:-h] & tr.steady[h:]
+        s2 += float(np.sum(err[ms] ** 2))
+        n_s += int(ms.sum())
+        we2 += float(np.sum(r.w[:-h][m] * err[m] ** 2))
+        w_sum += float(np.sum(r.w[:-h][m]))
+        still = idle_mask(tr)
+        if still.any():
+            idle = max(idle, float(np.max(np.abs(r.w[still] * (r.qpred - r.qhat)[still]))))
+        for t0 in tr.starts:
+            k0, k1 = _bout(tr, t0)
+            k = _sustained(r.w > 0.5, k0, k1, hold)
+            onset.append(MISS if k is None else min(MISS, float(ph[k] - ph[k0])))
+        f_est = r.omega / (2 * math.pi)
+        for ts in tr.steps:
+            k0, k1 = _bout(tr, ts)
+            ok = (r.w > 0.5) & (np.abs(f_est / np.maximum(tr.freq, 1e-9) - 1.0) < RELOCK_TOL)
+            k = _sustained(ok, k0, k1, hold)
+            relock.append(MISS if k is None else min(MISS, float(ph[k] - ph[k0])))
+        # steady runs: the true frequency averaged over three strides
+        st = tr.steady.astype(np.int8)
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], st, [0]])))
+        for a, b in zip(edges[::2], edges[1::2], strict=True):
+            f_true = tr.freq[a:b]
+            win = max(1, round(3.0 / float(np.mean(f_true)) * rate))
+            lo, hi = max(0, a - win // 2), min(len(tr.t), b + win // 2)
+            c = np.concatenate([[0.0], np.cumsum(tr.freq[lo:hi])])
+            idx = np.arange(a, b) - lo
+            i0 = np.maximum(idx - win // 2, 0)
+            i1 = np.minimum(idx + win // 2 + 1, hi - lo)
+            f_avg = (c[i1] - c[i0]) / (i1 - i0)
+            f_sq += float(np.sum((f_est[a:b] - f_avg) ** 2))
+            n_f += b - a
+    return Scores(
+        pred=math.degrees(math.sqrt(e2 / n_e)) if n_e else 0.0,
+        pred_steady=math.degrees(math.sqrt(s2 / n_s)) if n_s else 0.0,
+        assist=math.degrees(math.sqrt(we2 / w_sum)) if w_sum > 0 else 0.0,
+        onset=max(onset) if onset else 0.0,
+        relock=max(relock) if relock else 0.0,
+        f_err=math.sqrt(f_sq / n_f) if n_f else 0.0,
+        idle=math.degrees(idle),
+    )
+
+
+def evaluate_family(runner: Runner, tr: FamilyTrace) -> Scores:
+    runs = {leg: runner(tr.q[leg], tr.rate_hz, leg) for leg in LEGS}
+    return score_family(tr, runs)
+
+
+def worst(scores: Sequence[Scores]) -> Scores:
+    """The worst of every figure over the families."""
+    return Scores(**{k: max(getattr(s, k) for s in scores) for k in Scores.__dataclass_fields__})
