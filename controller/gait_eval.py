@@ -209,3 +209,11 @@ def evaluate_family(runner: Runner, tr: FamilyTrace) -> Scores:
 def worst(scores: Sequence[Scores]) -> Scores:
     """The worst of every figure over the families."""
     return Scores(**{k: max(getattr(s, k) for s in scores) for k in Scores.__dataclass_fields__})
+
+
+def evaluate_params(params: Params, name: str, seed: int = 0, rate_hz: float = 1000.0) -> Scores:
+    """`params` through the control law on family `name` (a top-level function, so that
+    a process pool can run it)."""
+    from controller.sim.gait_families import family
+
+    return evaluate_family(law_runner(params), family(name, seed, rate_hz))

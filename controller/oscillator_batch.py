@@ -87,6 +87,8 @@ class BatchParams:
 
     @classmethod
     def from_params(cls, rows: Sequence[OscillatorParams]) -> BatchParams:
+        if any(r.variant not in ("paper", "robust") for r in rows):
+            raise ValueError("the batch form holds the paper and robust variants only")
         pps = [PoolParams.from_params(r) for r in rows]
         if not pps:
             raise ValueError("an empty batch")

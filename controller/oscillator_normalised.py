@@ -32,7 +32,8 @@ from one estimated stride to the next,
 (0 for a periodic angle, about 1 for one unrelated to the angle a stride ago; low passes
 over RHO_STRIDES), the fundamental carries at least amplitude_min and dominates every
 harmonic (a pool locked to ω_true / j has its harmonic j above the fundamental; it is
-re-seated at once: ω x j, oscillator j i becomes oscillator i). The gate
+re-seated once it carries RESEAT_RATIO x the fundamental: ω x j, oscillator j i becomes
+oscillator i). The gate
 opens only while ρ <= periodicity_max and both hold (over GATE_STRIDES) and closes as
 fast. Standing still, sitting, standing up or sitting down never repeat at a stride's
 lag, so they get no assistance however well the pool follows the angle; while the test
@@ -59,6 +60,9 @@ GATE_STRIDES = 0.25  # the gate opens or closes fully within a quarter stride
 RHO_STRIDES = 0.5  # the periodicity test's low passes, strides
 P_WEIGHT_STRIDES = 0.25  # the RMS innovation for w_A, strides
 FASTEST_STRIDES = 0.5  # the waveform is not learnt from less than half a stride
+RESEAT_RATIO = 2.0  # harmonic j above twice the fundamental: locked to ω_true / j (in hip
+# gait the second harmonic is below a third of the fundamental; any fit of a partial
+# stride early in a start can briefly put a harmonic just above it)
 
 
 @dataclass
@@ -229,7 +233,7 @@ class NormalisedPool:
                 phi[k] = ph
                 alpha[k + 1] = a
             om = om_new
-        if j_lock and a_top > self.a_min and j_lock * om <= self.omega_max:
+        if j_lock and a_top > RESEAT_RATIO * max(a1, self.a_min) and j_lock * om <= self.omega_max:
             # oscillator j*i carries harmonic i of the true stride: it becomes oscillator i
             om = j_lock * om
             old_phi, old_alpha = phi[:], alpha[:]

@@ -31,8 +31,10 @@ prediction error and a 4 % standing ratio weigh about the same):
 from __future__ import annotations
 
 import math
+import multiprocessing
 import sys
 from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -395,6 +397,62 @@ class Result:
     values: dict[str, float]
 
 
+def chunk_sizes(count: int, chunk: int, jobs: int) -> list[int]:
+    """How `count` candidates are split into batches: at most `chunk` each, and at
+    least `jobs` batches (when there are that many candidates) so that every process
+    has one."""
+    per = min(chunk, max(1, -(-count // max(1, jobs))))
+    return [min(per, count - i) for i in range(0, count, per)]
+
+
+_worker_samples: Any = None  # a worker process's shared progress counter
+
+
+def _init_worker(counter: Any) -> None:
+    global _worker_samples
+    _worker_samples = counter
+
+
+def _tick(count: int) -> None:
+    with _worker_samples.get_lock():
+        _worker_samples.value += count
+
+
+def _evaluate_in_worker(batch: list[Params], suite: list[Trial]) -> list[Figures]:
+    return evaluate(batch, suite, on_samples=_tick if _worker_samples is not None else None)
+
+
+class _Parallel:
+    """A process pool that evaluates batches and reports the samples its workers step
+    through (a shared counter, polled while waiting) as the serial evaluate would."""
+
+    def __init__(self, jobs: int, on_samples: Callable[[int], None] | None) -> None:
+        self.counter = multiprocessing.Value("q", 0)
+        self.seen = 0
+        self.on_samples = on_samples
+        self.pool = ProcessPoolExecutor(jobs, initializer=_init_worker, initargs=(self.counter,))
+
+    def evaluate(self, batches: list[list[Params]], suite: list[Trial]) -> list[Figures]:
+        futures: list[Future[list[Figures]]] = [
+            self.pool.submit(_evaluate_in_worker, b, suite) for b in batches
+        ]
+        pending = set(futures)
+        while pending:
+            _done, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+            self._report()
+        self._report()
+        return [f for fut in futures for f in fut.result()]
+
+    def _report(self) -> None:
+        now = self.counter.value
+        if self.on_samples is not None and now > self.seen:
+            self.on_samples(now - self.seen)
+        self.seen = now
+
+    def close(self) -> None:
+        self.pool.shutdown(cancel_futures=True)
+
+
 def search(
     start: Params,
     candidates: int = 200,
@@ -405,6 +463,7 @@ def search(
     chunk: int = 400,
     progress: Callable[[str], None] | None = None,
     on_samples: Callable[[int], None] | None = None,
+    jobs: int = 1,
 ) -> list[Result]:
     """Random search then refinement around the best; every result, best first.
 
@@ -412,8 +471,34 @@ def search(
     it (σ = 0.08 of each range, in the unit cube; log scale for gains), the other half
     uniform over the search space. Later generations: Gaussian steps (σ = 0.08/g)
     around the best eighth so far. `candidates` per generation; deterministic for a
-    seed.
+    seed. With jobs > 1 the batches of a generation (chunk_sizes) are evaluated in
+    that many processes; the candidates are drawn in this process alone, and every
+    row of a batch is independent of the others, so the results are those of jobs = 1.
     """
+    if jobs < 1:
+        raise ValueError("jobs must be >= 1")
+    parallel = _Parallel(jobs, on_samples) if jobs > 1 else None
+    try:
+        return _search(start, candidates, generations, seed, suite, names, chunk, progress,
+                       on_samples, jobs, parallel)  # fmt: skip
+    finally:
+        if parallel is not None:
+            parallel.close()
+
+
+def _search(
+    start: Params,
+    candidates: int,
+    generations: int,
+    seed: int,
+    suite: Sequence[Trial] | None,
+    names: Sequence[str] | None,
+    chunk: int,
+    progress: Callable[[str], None] | None,
+    on_samples: Callable[[int], None] | None,
+    jobs: int,
+    parallel: _Parallel | None,
+) -> list[Result]:
     suite = list(suite) if suite is not None else default_suite()
     names = list(names) if names is not None else list(SEARCH_SPACE)
     rng = np.random.default_rng(seed)
@@ -440,8 +525,16 @@ def search(
             if p is not None:
                 batch.append((p, full))
         figs: list[Figures] = []
-        for i in range(0, len(batch), chunk):
-            figs += evaluate([p for p, _ in batch[i : i + chunk]], suite, on_samples=on_samples)
+        cut = 0
+        batches = []
+        for size in chunk_sizes(len(batch), chunk, jobs):
+            batches.append([p for p, _ in batch[cut : cut + size]])
+            cut += size
+        if parallel is not None:
+            figs = parallel.evaluate(batches, suite)
+        else:
+            for b in batches:
+                figs += evaluate(b, suite, on_samples=on_samples)
         results += [Result(p, f, v) for (p, v), f in zip(batch, figs, strict=True)]
         best = min(results, key=lambda r: r.figures.score)
         f = best.figures

@@ -6,7 +6,7 @@ import tomllib
 
 from app.cli import main
 from controller.config import Params, apply_patch, load_params
-from controller.tuning import SEARCH_SPACE, default_suite, evaluate
+from controller.tuning import SEARCH_SPACE, default_suite, evaluate, search
 
 
 def test_quick_tune_writes_a_loadable_config_not_worse_than_the_start(tmp_path, capsys):
@@ -44,3 +44,26 @@ def test_score_prefers_the_tuned_kind_of_candidate():
     good, bad = evaluate([Params(), frozen], suite)
     assert bad.onset_worst == 10.0  # never switches on: counted as ONSET_MISS
     assert bad.score > good.score + 5.0
+
+
+def test_parallel_search_gives_the_serial_results():
+    suite = default_suite(3.0, seed=5, quick=True)
+    kw = dict(candidates=5, generations=2, seed=7, suite=suite, chunk=400, progress=lambda m: None)
+    seen: list[int] = []
+    serial = search(Params(), jobs=1, **kw)
+    parallel = search(Params(), jobs=2, on_samples=seen.append, **kw)
+    assert [r.values for r in serial] == [r.values for r in parallel]
+    assert [r.figures.as_dict() for r in serial] == [r.figures.as_dict() for r in parallel]
+    # the workers' progress reaches the caller: every batch's samples (2 batches x 2 gens)
+    assert sum(seen) == 2 * 2 * (3000 // 1000) * 1000
+
+
+def test_tune_jobs_on_the_command_line(tmp_path, capsys):
+    out = tmp_path / "t.toml"
+    argv = ["tune", "--quick", "--duration", "3", "--candidates", "4", "--generations", "1",
+            "--jobs", "2", "--seed", "1", "--out", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    assert "lower is better" in text and "better:" in text
+    assert load_params(out).oscillator.k_phi > 0
+    assert main(["tune", "--jobs", "0", "--out", str(tmp_path / "x.toml")]) == 2

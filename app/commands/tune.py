@@ -24,7 +24,15 @@ import tomli_w
 from app.commands import CommandError
 from app.progress import progress_bar
 from controller.config import Params, apply_patch, deep_merge, load_params
-from controller.tuning import SEARCH_SPACE, Figures, default_suite, evaluate, search, tuned_sections
+from controller.tuning import (
+    SEARCH_SPACE,
+    Figures,
+    chunk_sizes,
+    default_suite,
+    evaluate,
+    search,
+    tuned_sections,
+)
 
 COMMON_FLAGS = ("config", "set")  # synthetic gait only: no hardware
 log = logging.getLogger("exoassist.tune")
@@ -39,6 +47,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quick", action="store_true", help="fewer, shorter trials")
     parser.add_argument("--duration", type=float, default=None, help="trial length, s")
     parser.add_argument("--top", type=int, default=5, help="best candidates to print")
+    parser.add_argument(
+        "--jobs", type=int, default=1, help="processes for the search (same results as 1)"
+    )
     parser.add_argument(
         "--only",
         default=None,
@@ -55,13 +66,28 @@ def _row(label: str, f: Figures) -> str:
 
 HEADER = (
     f"{'':<10} {'score':>7} {'onset':>6} {'worst':>6} {'pred°':>6} {'asst°':>6} "
-    f"{'f %':>6} {'standing':>8} {'recov':>6}"
+    f"{'f %':>6} {'standing':>8} {'recov':>6}\n"
+    f"{'better:':<10} {'lower':>7} {'lower':>6} {'lower':>6} {'lower':>6} {'lower':>6} "
+    f"{'lower':>6} {'lower':>8} {'lower':>6}"
+)
+LEGEND = (
+    "every column: lower is better. onset, worst: strides until assistance (mean, worst "
+    "trial); pred°: prediction RMS in steady walking; asst°: the same weighted by w_A; "
+    "f %: stride-frequency error; standing: assistance standing / walking (RMS); "
+    "recov: strides back on track after a speed step"
 )
 
 
 def run(args: argparse.Namespace, params: Params) -> int:
     if args.candidates < 1 or args.generations < 1:
         raise CommandError("--candidates and --generations must be >= 1")
+    if args.jobs < 1:
+        raise CommandError("--jobs must be >= 1")
+    if params.oscillator.variant == "normalised":
+        raise CommandError(
+            "tune searches the adaptive-oscillator gains of the paper and robust variants; "
+            "the normalised variant's parameters are chosen by bench/bench_gait.py"
+        )
     names = list(SEARCH_SPACE)
     if args.only:
         names = [x.strip() for x in args.only.split(",") if x.strip()]
@@ -79,7 +105,9 @@ def run(args: argparse.Namespace, params: Params) -> int:
         args.candidates * rows, n_samples,
     )  # fmt: skip
     t0 = time.perf_counter()
-    batches = args.generations * -(-args.candidates // SEARCH_CHUNK) + 1  # + the check below
+    # evaluate() runs per batch: its samples count once per batch (+ the check below)
+    first = len(chunk_sizes(args.candidates, SEARCH_CHUNK, args.jobs))
+    batches = args.generations * first + 1
     with progress_bar("tune", total=batches * n_samples) as bar:
         results = search(
             params,
@@ -91,6 +119,7 @@ def run(args: argparse.Namespace, params: Params) -> int:
             chunk=SEARCH_CHUNK,
             progress=log.info,
             on_samples=bar.advance,
+            jobs=args.jobs,
         )
         wall = time.perf_counter() - t0
         # the file holds rounded values: judge what is written, never worse than the start
@@ -118,6 +147,7 @@ def run(args: argparse.Namespace, params: Params) -> int:
     ):
         raise CommandError(f"{out} does not load back as written", code=1)
     log.info("%d candidates in %.1f s; wrote %s", len(results), wall, out)
+    print(LEGEND)
     print(HEADER)
     print(_row("start", start_fig))
     print(_row("written", written_fig))

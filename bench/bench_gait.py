@@ -1,0 +1,204 @@
+"""Every estimator on every gait family: the issue's targets as the columns, the worst
+family per estimator, leave-one-family-out selection for the normalised variant, the
+PyPI `adaptive-oscillator` package as a peer where it is installed, and µs per
+leg-sample of the 1 kHz path.
+
+    .venv/bin/python bench/bench_gait.py [--seed 0] [--jobs 2] [--candidates 12]
+                                         [--families steady,starts] [--no-peer]
+
+Families: controller/sim/gait_families.py (published normative data, independent of the
+tuning generator). Scoring: controller/gait_eval.py (prediction at Δt = 0.1 s, both
+legs, through the control law's JointLaw). Rows:
+
+- paper, robust, normalised: the variants with the defaults of configs/default.toml
+  (the robust defaults were tuned on controller/sim/gait.py, which none of the families
+  come from: every family is held out for them);
+- normalised LOFO: for each family, the candidate (a seeded random draw of the
+  normalised variant's own parameters around its defaults, the defaults included)
+  with the lowest summed score on the *other* families, reported on the held-out one;
+- adaptive-oscillator (peer): its AdaptiveOscillator at its own 100 Hz with its default
+  gains and our omega_init, w_A by the paper's rule from its raw |p| (it has no gate).
+
+Columns (lower is better everywhere; targets in brackets): pred [<= 1.5°] whole walking
+segments; pred_st steady walking only; assist w_A-weighted prediction error; onset and
+relock [<= 2 strides]; f_err [<= 0.02 Hz]; idle [0°] the largest assistance
+w_A (qpred - qhat) while not walking.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import fields
+
+import numpy as np
+
+from controller.config import LEGS, Params, apply_patch
+from controller.gait_eval import (
+    HORIZON,
+    Run,
+    Scores,
+    evaluate_family,
+    evaluate_params,
+    law_params,
+    worst,
+)
+from controller.law import JointLaw
+from controller.sim.gait_families import FAMILIES, family
+
+COLUMNS = [f.name for f in fields(Scores)]
+# the normalised variant's own parameters: (low, high, log scale)
+SPACE = {
+    "lock_strides": (1.5, 4.0, True),
+    "shape_strides": (1.0, 5.0, True),
+    "periodicity_max": (0.25, 0.6, False),
+    "amplitude_min": (0.03, 0.1, True),
+    "meas_noise": (0.005, 0.04, True),
+}
+
+
+def candidates(count: int, seed: int) -> list[dict[str, float]]:
+    rng = np.random.default_rng(seed)
+    out: list[dict[str, float]] = [{}]  # the defaults
+    for _ in range(count - 1):
+        c = {}
+        for name, (lo, hi, log) in SPACE.items():
+            u = rng.uniform()
+            c[name] = math.exp(math.log(lo) + u * math.log(hi / lo)) if log else lo + u * (hi - lo)
+        out.append(c)
+    return out
+
+
+def variant(name: str, extra: dict[str, float] | None = None) -> Params:
+    return apply_patch(Params(), {"oscillator": {"variant": name, **(extra or {})}})
+
+
+def peer_runner(omega_init: float):
+    """The PyPI package's AdaptiveOscillator, or None when it is not installed."""
+    try:
+        from adaptive_oscillator.definitions import AOParameters
+        from adaptive_oscillator.oscillator import AdaptiveOscillator
+    except ImportError:
+        return None
+    import logging
+
+    logging.getLogger("adaptive_oscillator").setLevel(logging.WARNING)
+    a = Params().assistance
+    peer_dt = 0.01
+
+    def run(q: np.ndarray, rate_hz: float, leg: str) -> Run:
+        step = max(1, round(peer_dt * rate_hz))
+        ao = AdaptiveOscillator(AOParameters(omega_init=omega_init))
+        harm = np.arange(1, ao.n + 1)
+        qs = q[::step]
+        qhat, qpred, om = np.empty(len(qs)), np.empty(len(qs)), np.empty(len(qs))
+        for k, x in enumerate(qs.tolist()):
+            ao.update((k + 1) * step / rate_hz, x)
+            qhat[k] = ao.theta_hat
+            qpred[k] = ao.alpha_0 + float(
+                np.sum(ao.alpha * np.sin(ao.phi + harm * ao.omega * HORIZON))
+            )
+            om[k] = ao.omega
+        w = 0.5 * (1.0 - np.tanh((np.abs(qs - qhat) - a.p_max) / a.epsilon))
+        up = lambda x: np.repeat(x, step)[: len(q)]  # noqa: E731 - hold between samples
+        return Run(up(qhat), up(qpred), up(w), up(om))
+
+    return run
+
+
+def _peer_task(name: str, seed: int, rate: float, omega_init: float) -> Scores | None:
+    run = peer_runner(omega_init)
+    return None if run is None else evaluate_family(run, family(name, seed, rate))
+
+
+def us_per_leg_sample(params: Params, samples: int = 20000) -> float:
+    """JointLaw.step per leg on the steady family: the 1 kHz path's cost."""
+    tr = family("steady", seed=0)
+    law = JointLaw(law_params(params), "right", hip=True)
+    q = tr.q["right"][:samples].tolist()
+    best = math.inf
+    for _ in range(3):  # the least disturbed of three runs (a shared machine)
+        law.reset()
+        t0 = time.perf_counter()
+        for x in q:
+            law.step(x, x)
+        best = min(best, (time.perf_counter() - t0) / len(q))
+    return best * 1e6
+
+
+def table(rows: dict[str, list[Scores]], names: list[str]) -> None:
+    head = f"{'estimator':<22} {'family':<14}" + "".join(f"{c:>12}" for c in COLUMNS)
+    print(head)
+    print(f"{'(lower is better)':<22} {'target':<14}" + "".join(
+        f"{t:>12}" for t in ("<=1.5°", "", "", "<=2 str", "<=2 str", "<=0.02 Hz", "0°")
+    ))  # fmt: skip
+    for est, scores in rows.items():
+        for fam, s in zip(names, scores, strict=True):
+            d = s.as_dict()
+            print(f"{est:<22} {fam:<14}" + "".join(f"{d[c]:>12.3f}" for c in COLUMNS))
+        w = worst(scores).as_dict()
+        print(f"{est:<22} {'WORST':<14}" + "".join(f"{w[c]:>12.3f}" for c in COLUMNS))
+        print()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seed", type=int, default=0, help="family seed (and candidate draw)")
+    ap.add_argument("--jobs", type=int, default=2, help="processes")
+    ap.add_argument("--candidates", type=int, default=12, help="LOFO candidates (1: none)")
+    ap.add_argument("--families", default=",".join(FAMILIES))
+    ap.add_argument("--rate", type=float, default=1000.0)
+    ap.add_argument("--no-peer", action="store_true")
+    args = ap.parse_args()
+    names = [x for x in args.families.split(",") if x]
+    t0 = time.perf_counter()
+    rows: dict[str, list[Scores]] = {}
+    cands = candidates(args.candidates, args.seed)
+    with ProcessPoolExecutor(max_workers=args.jobs) as ex:
+        base = {v: [ex.submit(evaluate_params, variant(v), f, args.seed, args.rate) for f in names]
+                for v in ("paper", "robust")}  # fmt: skip
+        grid = [[ex.submit(evaluate_params, variant("normalised", c), f, args.seed, args.rate)
+                 for f in names] for c in cands]  # fmt: skip
+        peer = None
+        if not args.no_peer:
+            w0 = Params().oscillator.omega_init
+            peer = [ex.submit(_peer_task, f, args.seed, args.rate, w0) for f in names]
+        for v, futs in base.items():
+            rows[v] = [f.result() for f in futs]
+        scores = [[f.result() for f in row] for row in grid]
+        rows["normalised"] = scores[0]
+        if len(cands) > 1:
+            lofo = []
+            picks = []
+            for i in range(len(names)):
+                others = [sum(s.score() for j, s in enumerate(row) if j != i) for row in scores]
+                best = int(np.argmin(others))
+                picks.append(best)
+                lofo.append(scores[best][i])
+            rows["normalised LOFO"] = lofo
+        if peer is not None:
+            got = [f.result() for f in peer]
+            if all(g is not None for g in got):
+                rows["adaptive-oscillator"] = [g for g in got if g is not None]
+            else:
+                print("adaptive-oscillator: not installed, no peer row")
+    wall = time.perf_counter() - t0
+    print(f"gait families {', '.join(names)}; seed {args.seed}; {args.rate:g} Hz; both legs "
+          f"{', '.join(LEGS)}; prediction at {HORIZON:g} s")  # fmt: skip
+    table(rows, names)
+    if len(cands) > 1:
+        print("LOFO picks (candidate per held-out family; 0 = the defaults):")
+        for fam, k in zip(names, picks, strict=True):
+            c = cands[k]
+            txt = ", ".join(f"{n} {v:.3g}" for n, v in c.items()) or "defaults"
+            print(f"  {fam:<14} #{k}: {txt}")
+    print()
+    for v in ("paper", "robust", "normalised"):
+        print(f"µs per leg-sample (JointLaw.step, {v}): {us_per_leg_sample(variant(v)):.2f}")
+    print(f"wall time {wall:.0f} s with {args.jobs} process(es), {len(cands)} LOFO candidates")
+
+
+if __name__ == "__main__":
+    main()
