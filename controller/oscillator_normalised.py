@@ -10,7 +10,7 @@ Estimate, as the other variants (N oscillators, φ_k, ω, α):
 Learning (explicit Euler at the control period, derivatives at the old state):
 
     dφ_k/dt = k ω + K_φ λ e cos φ_k        dω/dt = K_ω λ e cos φ_1
-    dα_0/dt = K_α p / 2                    dα_k/dt = K_α p sin φ_k
+    dα_0/dt = K_α p / 2                    dα_k/dt = (K_α / k) p sin φ_k
 
 The gains are derived, not tuned. For q = A sin θ the normalised error is e ≈ cos²φ (θ -
 φ), ½ (θ - φ) over a stride, so phase and frequency form a second-order loop
@@ -20,7 +20,10 @@ K_φ = 2√2 ω_n, K_ω = 2 ω_n², T = 2π/ω the stride period. The amplitudes
 K_α/2 (sin² averages ½): K_α = 2 / (T n), n the strides of memory, growing from
 FASTEST_STRIDES at each (re)start to shape_strides (a running mean of all the strides
 since the start, then an exponential window: the schedule of a recursive least-squares
-fit with forgetting). λ = α_1² / (α_1² + amplitude_min²) keeps phase and ω still while
+fit with forgetting). Harmonic k learns k times slower: hip flexion is dominated by its
+fundamental (the second harmonic is below a third of it), so at a start the fundamental
+takes the stride before a harmonic can (equal rates let the fit of the first partial
+stride put it in a harmonic). λ = α_1² / (α_1² + amplitude_min²) keeps phase and ω still while
 there is no stride to lock to (standing: only sway and noise). A normalised error is
 what makes one set of gains fit 30° of level walking and 60° of stairs alike.
 
@@ -32,12 +35,14 @@ from one estimated stride to the next,
 (0 for a periodic angle, about 1 for one unrelated to the angle a stride ago; low passes
 over RHO_STRIDES), the fundamental carries at least amplitude_min and dominates every
 harmonic (a pool locked to ω_true / j has its harmonic j above the fundamental; it is
-re-seated once it carries RESEAT_RATIO x the fundamental: ω x j, oscillator j i becomes
-oscillator i). The gate
+re-seated once it carries RESEAT_RATIO x the fundamental, after a stride of learning, a
+partial stride's fit is no evidence: ω x j, oscillator j i becomes oscillator i). The gate
 opens only while ρ <= periodicity_max and both hold (over GATE_STRIDES) and closes as
 fast. Standing still, sitting, standing up or sitting down never repeat at a stride's
 lag, so they get no assistance however well the pool follows the angle; while the test
-fails the memory n is back at FASTEST_STRIDES (the pool relearns from scratch). A sample
+fails the memory n is back at FASTEST_STRIDES (the pool relearns from scratch), and once
+the leg is still (no amplitude left) ω is the one averaged over the last stride walked:
+the next start is expected at the user's own cadence. A sample
 whose |p| exceeds OUTLIER_SIGMA x the RMS innovation (with meas_noise) while walking is
 a sensor spike: it teaches nothing. w_A itself is the law's: p_weight is the RMS
 innovation over P_WEIGHT_STRIDES, judged against assistance.p_max.
@@ -57,7 +62,7 @@ TWO_PI = 2.0 * math.pi
 SQRT2 = math.sqrt(2.0)
 OUTLIER_SIGMA = 6.0  # |p| beyond 6 RMS innovations while walking: a sensor spike
 GATE_STRIDES = 0.25  # the gate opens or closes fully within a quarter stride
-RHO_STRIDES = 0.5  # the periodicity test's low passes, strides
+RHO_STRIDES = 0.3  # the periodicity test's low passes, strides
 P_WEIGHT_STRIDES = 0.25  # the RMS innovation for w_A, strides
 FASTEST_STRIDES = 0.5  # the waveform is not learnt from less than half a stride
 RESEAT_RATIO = 2.0  # harmonic j above twice the fundamental: locked to ω_true / j (in hip
@@ -78,6 +83,8 @@ class NormalisedState:
     walking: bool = False
     started: bool = False
     spikes: int = 0
+    omega_walk: float = 0.0  # ω averaged over the last stride while walking
+    active: float = 0.0  # strides with an amplitude of at least amplitude_min
     relocks: int = 0  # re-seats of a pool locked to a fraction of the stride
     history: list[float] = field(default_factory=list)  # ring buffer of q, one per sample
     head: int = 0
@@ -106,6 +113,7 @@ class NormalisedPool:
         self.a_min2 = params.amplitude_min**2
         self.size = math.ceil(TWO_PI / self.omega_min / self.dt) + 2
         self.kk = tuple(float(k) for k in range(1, self.n + 1))
+        self.inv_k = tuple(1.0 / k for k in self.kk)
         self._sines = [0.0] * self.n  # scratch: sin and cos of the old phases
         self._cosines = [0.0] * self.n
 
@@ -114,6 +122,7 @@ class NormalisedPool:
         return NormalisedState(
             phi=[0.0] * self.n,
             omega=om,
+            omega_walk=om,
             alpha=[0.0] * (self.n + 1),
             history=[0.0] * self.size,
         )
@@ -159,6 +168,7 @@ class NormalisedPool:
             s.history = [q] * self.size
         phi, alpha, om = s.phi, s.alpha, s.omega
         kk = self.kk
+        inv_k = self.inv_k
         sines, cosines = self._sines, self._cosines
         w_h = om * horizon
         qhat = qpred = alpha[0]
@@ -226,14 +236,21 @@ class NormalisedPool:
             d_a = dt * ka
             for k in range(n):
                 ph = phi[k] + dt * (kk[k] * om + kp * cosines[k])
-                a = alpha[k + 1] + d_a * sines[k]
+                a = alpha[k + 1] + d_a * sines[k] * inv_k[k]
                 if a < 0.0:  # the same qhat with a positive amplitude: the phase and
                     a = -a  # frequency rules assume α_k > 0 and push the wrong way else
                     ph += math.pi
                 phi[k] = ph
                 alpha[k + 1] = a
             om = om_new
-        if j_lock and a_top > RESEAT_RATIO * max(a1, self.a_min) and j_lock * om <= self.omega_max:
+        # strides (at the estimated ω) for which the pool has carried a stride's amplitude
+        s.active = s.active + dt * spt if a_top >= self.a_min else 0.0
+        if (
+            j_lock
+            and s.active >= 1.0
+            and a_top > RESEAT_RATIO * max(a1, self.a_min)
+            and j_lock * om <= self.omega_max
+        ):
             # oscillator j*i carries harmonic i of the true stride: it becomes oscillator i
             om = j_lock * om
             old_phi, old_alpha = phi[:], alpha[:]
@@ -246,6 +263,12 @@ class NormalisedPool:
                     phi[k] = (k + 1) * old_phi[j_lock - 1]
                     alpha[k + 1] = 0.0
             s.relocks += 1
+        if walking:
+            s.omega_walk += dt * spt * (om - s.omega_walk)  # over a stride
+        elif a_top < self.a_min:
+            # a still leg: no stride to lock to. The next start is expected at the
+            # cadence the user last walked with, not wherever the stop ramp left ω
+            om = s.omega_walk
         if om < self.omega_min:
             om = self.omega_min
         elif om > self.omega_max:
