@@ -350,7 +350,9 @@ class Dashboard:
                 if knob.advanced:
                     self._add_knob(gui, params, knob)
             self._bind(
-                gui.add_dropdown("Variant", ("robust", "paper"), initial_value=o.variant),
+                gui.add_dropdown(
+                    "Variant", ("normalised", "robust", "paper"), initial_value=o.variant
+                ),
                 "oscillator",
                 "variant",
             )

@@ -13,8 +13,8 @@ legs, through the control law's JointLaw). Rows:
 - paper, robust, normalised: the variants with the defaults of configs/default.toml
   (the robust defaults were tuned on controller/sim/gait.py, which none of the families
   come from: every family is held out for them);
-- normalised LOFO: for each family, the candidate (a seeded random draw of the
-  normalised variant's own parameters around its defaults, the defaults included)
+- normalised LOFO: for each family, the candidate (the defaults and seeded uniform
+  draws of the normalised variant's own parameters, controller/tuning.py)
   with the lowest summed score on the *other* families, reported on the held-out one;
 - adaptive-oscillator (peer): its AdaptiveOscillator at its own 100 Hz with its default
   gains and our omega_init, w_A by the paper's rule from its raw |p| (it has no gate).
@@ -47,28 +47,9 @@ from controller.gait_eval import (
 )
 from controller.law import JointLaw
 from controller.sim.gait_families import FAMILIES, family
+from controller.tuning import NORMALISED_SPACE, normalised_candidates
 
 COLUMNS = [f.name for f in fields(Scores)]
-# the normalised variant's own parameters: (low, high, log scale)
-SPACE = {
-    "lock_strides": (1.5, 4.0, True),
-    "shape_strides": (1.0, 5.0, True),
-    "periodicity_max": (0.25, 0.6, False),
-    "amplitude_min": (0.03, 0.1, True),
-    "meas_noise": (0.005, 0.04, True),
-}
-
-
-def candidates(count: int, seed: int) -> list[dict[str, float]]:
-    rng = np.random.default_rng(seed)
-    out: list[dict[str, float]] = [{}]  # the defaults
-    for _ in range(count - 1):
-        c = {}
-        for name, (lo, hi, log) in SPACE.items():
-            u = rng.uniform()
-            c[name] = math.exp(math.log(lo) + u * math.log(hi / lo)) if log else lo + u * (hi - lo)
-        out.append(c)
-    return out
 
 
 def variant(name: str, extra: dict[str, float] | None = None) -> Params:
@@ -155,12 +136,12 @@ def main() -> None:
     names = [x for x in args.families.split(",") if x]
     t0 = time.perf_counter()
     rows: dict[str, list[Scores]] = {}
-    cands = candidates(args.candidates, args.seed)
+    cands = normalised_candidates(variant("normalised"), args.candidates, args.seed)
     with ProcessPoolExecutor(max_workers=args.jobs) as ex:
         base = {v: [ex.submit(evaluate_params, variant(v), f, args.seed, args.rate) for f in names]
                 for v in ("paper", "robust")}  # fmt: skip
-        grid = [[ex.submit(evaluate_params, variant("normalised", c), f, args.seed, args.rate)
-                 for f in names] for c in cands]  # fmt: skip
+        grid = [[ex.submit(evaluate_params, c, f, args.seed, args.rate) for f in names]
+                for c in cands]  # fmt: skip
         peer = None
         if not args.no_peer:
             w0 = Params().oscillator.omega_init
@@ -191,8 +172,8 @@ def main() -> None:
     if len(cands) > 1:
         print("LOFO picks (candidate per held-out family; 0 = the defaults):")
         for fam, k in zip(names, picks, strict=True):
-            c = cands[k]
-            txt = ", ".join(f"{n} {v:.3g}" for n, v in c.items()) or "defaults"
+            o = cands[k].oscillator
+            txt = ", ".join(f"{n} {getattr(o, n):.3g}" for n in NORMALISED_SPACE)
             print(f"  {fam:<14} #{k}: {txt}")
     print()
     for v in ("paper", "robust", "normalised"):

@@ -104,7 +104,7 @@ class AssistanceParams(_Section):
 class OscillatorParams(_Section):
     """The adaptive-oscillator pool; defaults from `exoassist tune` (docs/oscillators.md)."""
 
-    variant: Literal["paper", "robust", "normalised"] = "robust"
+    variant: Literal["paper", "robust", "normalised"] = "normalised"
     n: int = Field(4, ge=1, le=8, description="number of oscillators (harmonics)")
     # with scale_gains (robust) the three gains apply at ω = gain_omega_ref
     k_phi: float = Field(28.5, ge=0.0, le=1000.0, description="phase coupling gain, 1/(rad s)")
@@ -185,28 +185,28 @@ class OscillatorParams(_Section):
     )
     # --- normalised variant (controller/oscillator_normalised.py; also n, ω bounds) ---
     meas_noise: float = Field(
-        0.02,
+        0.027,
         gt=0.0,
         le=0.5,
         description="normalised: SD of the hip angle the periodic model does not explain, rad",
     )
     lock_strides: float = Field(
-        2.0,
+        2.8,
         gt=0.0,
         le=50.0,
         description="normalised: settling time of phase and ω after a change of cadence, strides",
     )
     shape_strides: float = Field(
-        2.0, gt=0.0, le=50.0, description="normalised: waveform adaptation time constant, strides"
+        1.5, gt=0.0, le=50.0, description="normalised: waveform adaptation time constant, strides"
     )
     periodicity_max: float = Field(
-        0.35,
+        0.26,
         gt=0.0,
         le=1.0,
         description="normalised: assist while RMS(q(t) - q(t - stride)) / (√2 SD q) is below this",
     )
     amplitude_min: float = Field(
-        0.06,
+        0.031,
         ge=0.0,
         le=1.0,
         description="normalised: fundamental amplitude that counts as walking, rad",

@@ -34,7 +34,7 @@ import math
 import multiprocessing
 import sys
 from collections.abc import Callable, Sequence
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, as_completed, wait
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -556,3 +556,79 @@ def tuned_sections(params: Params, names: Sequence[str] | None = None) -> dict[s
         v = getattr(getattr(params, sec), key)
         out.setdefault(sec, {})[key] = v if isinstance(v, int) else float(f"{v:.4g}")
     return out
+
+
+# ---- the normalised variant: its five parameters on the gait families ----
+
+# name -> (low, high, log scale); the keys of [oscillator]
+NORMALISED_SPACE: dict[str, tuple[float, float, bool]] = {
+    "lock_strides": (1.5, 4.0, True),
+    "shape_strides": (1.0, 5.0, True),
+    "periodicity_max": (0.25, 0.6, False),
+    "amplitude_min": (0.03, 0.1, True),
+    "meas_noise": (0.005, 0.04, True),
+}
+
+
+def normalised_candidates(start: Params, count: int, seed: int) -> list[Params]:
+    """The start and count - 1 seeded uniform draws of NORMALISED_SPACE."""
+    rng = np.random.default_rng(seed)
+    out = [start]
+    for _ in range(count - 1):
+        vals = {}
+        for name, (lo, hi, log) in NORMALISED_SPACE.items():
+            u = float(rng.uniform())
+            vals[name] = (
+                math.exp(math.log(lo) + u * math.log(hi / lo)) if log else lo + u * (hi - lo)
+            )
+        out.append(apply_patch(start, {"oscillator": vals}))
+    return out
+
+
+@dataclass
+class FamilyResult:
+    params: Params
+    scores: dict[str, Any]  # family -> controller.gait_eval.Scores
+    total: float  # the sum of Scores.score over the families (lower is better)
+
+
+def search_normalised(
+    start: Params,
+    candidates: int,
+    seed: int,
+    families: Sequence[str],
+    jobs: int = 1,
+    on_done: Callable[[int], None] | None = None,
+) -> list[FamilyResult]:
+    """Every candidate on every family (controller/gait_eval.py through the control
+    law, scalar), in `jobs` processes; best (lowest summed score) first. on_done(1) per
+    (candidate, family) evaluated. Each evaluation is a function of its inputs alone:
+    any jobs gives the same results."""
+    from controller.gait_eval import evaluate_params
+
+    cands = normalised_candidates(start, candidates, seed)
+    tasks = [(c, f) for c in range(len(cands)) for f in families]
+    got: dict[tuple[int, str], Any] = {}
+    if jobs > 1:
+        with ProcessPoolExecutor(jobs) as ex:
+            futs = {ex.submit(evaluate_params, cands[c], f, seed): (c, f) for c, f in tasks}
+            for fut in as_completed(futs):
+                got[futs[fut]] = fut.result()
+                if on_done is not None:
+                    on_done(1)
+    else:
+        for c, f in tasks:
+            got[(c, f)] = evaluate_params(cands[c], f, seed)
+            if on_done is not None:
+                on_done(1)
+    out = []
+    for c, p in enumerate(cands):
+        scores = {f: got[(c, f)] for f in families}
+        out.append(FamilyResult(p, scores, sum(s.score() for s in scores.values())))
+    return sorted(out, key=lambda r: r.total)
+
+
+def normalised_sections(params: Params) -> dict[str, Any]:
+    """The normalised variant's tuned keys, three significant figures, TOML-ready."""
+    o = params.oscillator
+    return {"oscillator": {k: float(f"{getattr(o, k):.3g}") for k in NORMALISED_SPACE}}

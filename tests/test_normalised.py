@@ -19,6 +19,7 @@ from controller.sim.gait import GaitSpec, Segment, stride_frequency, synthesize
 from controller.sim.gait_families import family
 
 NORMALISED = apply_patch(Params(), {"oscillator": {"variant": "normalised"}})
+ROBUST = apply_patch(Params(), {"oscillator": {"variant": "robust"}})
 
 
 def _law_run(params: Params, q: np.ndarray, leg: str = "right") -> dict[str, np.ndarray]:
@@ -63,7 +64,7 @@ def test_no_assistance_at_all_while_standing_or_sitting_down_and_up():
 
 def test_robust_variant_does_assist_during_sit_to_stand():
     # the defect the variant removes, as a reference: robust pushes during a sit-to-stand
-    s = evaluate_params(Params(), "sit_stand", seed=0)
+    s = evaluate_params(ROBUST, "sit_stand", seed=0)
     n = evaluate_params(NORMALISED, "sit_stand", seed=0)
     assert s.idle > 5.0 and n.idle == 0.0
 
@@ -128,15 +129,16 @@ def test_parameters_are_validated():
 
 
 def test_variant_switch_between_cycles_rebuilds_the_estimator():
-    law = JointLaw(Params(), "right", hip=True)
+    law = JointLaw(ROBUST, "right", hip=True)
     assert isinstance(law.pool, OscillatorPool)
     law.step(0.1, 0.1)
     law.set_params(NORMALISED)
     assert isinstance(law.pool, NormalisedPool)
     out = law.step(0.1, 0.1)
     assert out.w == 0.0 and math.isfinite(out.qpred)
-    law.set_params(Params())
+    law.set_params(ROBUST)
     assert isinstance(law.pool, OscillatorPool)
+    assert Params().oscillator.variant == "normalised"  # the default
 
 
 def test_run_with_the_normalised_variant(tmp_path):

@@ -93,7 +93,7 @@ def test_paper_variant_matches_the_spec_equations(n):
 
 def _rows(variant: str) -> list:
     """A mixed batch: different gains, N and bounds per row."""
-    base = Params().oscillator
+    base = Params().oscillator.model_copy(update={"variant": "robust"})
     rows = []
     for k, (n, k_phi, k_omega, k_alpha, w0) in enumerate(
         [(4, 30.0, 30.0, 1.5, 5.3), (1, 12.0, 8.0, 3.0, 4.0), (3, 60.0, 50.0, 4.0, 9.0),
@@ -146,7 +146,7 @@ def test_new_params_rebuild_the_pools_precomputed_constants():
     """step() reads dt / tau products and slopes computed when `pp` or `dt` is set: after
     set_params (or an assignment to `pp` or `dt`) the pool steps exactly like a pool
     built with the new values from the same state."""
-    base = Params().oscillator
+    base = Params().oscillator.model_copy(update={"variant": "robust"})
     new = base.model_copy(update={"gate_tau": 0.05, "p_attack_tau": 0.03, "p_filter_tau": 0.4,
                                   "p_release_strides": 0.3, "standing_speed": 0.25,
                                   "boost_gain": 2.0, "start_gain": 3.0, "k_alpha": 2.5,

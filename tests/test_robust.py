@@ -30,6 +30,12 @@ from controller.metrics import prediction_error, sustained_onset
 from controller.oscillators import OscillatorPool
 from controller.sim.gait import GaitSpec, Segment, stride_frequency, synthesize
 
+
+def _robust() -> Params:
+    """The defaults with the robust variant: these are its acceptance tests."""
+    return apply_patch(Params(), {"oscillator": {"variant": "robust"}})
+
+
 RATE = 1000.0
 LEGS = ("right", "left")
 
@@ -78,7 +84,7 @@ def walk(speed: float, seconds: float, seed: int = 0) -> GaitSpec:
 def _worst_onset(speed: float) -> float:
     worst = 0.0
     for seed in (0, 1):
-        tr, out = run(Params(), walk(speed, 8.0, seed))
+        tr, out = run(_robust(), walk(speed, 8.0, seed))
         for leg in LEGS:
             worst = max(worst, onset_strides(tr, leg, out[leg]["w"], 0.5))
     print(f"onset at {speed} m/s: worst of 2 seeds x 2 legs {worst:.2f} strides")
@@ -106,7 +112,7 @@ def test_onset_regression_bound(speed):
 
 @pytest.mark.parametrize("speed", [0.4, 1.0, 1.8])
 def test_steady_prediction_and_frequency(speed):
-    params = Params()
+    params = _robust()
     tr, out = run(params, walk(speed, 30.0, seed=2))
     steady = tr.t >= 10.0
     for leg in LEGS:
@@ -132,7 +138,7 @@ def _moving_average(x: np.ndarray, n: int) -> np.ndarray:
 def _recovery(v1: float, v2: float) -> float:
     t_step = 15.0
     spec = GaitSpec((Segment(0.5, 0.0), Segment(t_step - 0.5, v1), Segment(15.0, v2)), seed=4)
-    tr, out = run(Params(), spec)
+    tr, out = run(_robust(), spec)
     n_win = round(RATE / stride_frequency(v2))  # one stride at the new speed
     om_true = _moving_average(2 * np.pi * tr.freq, n_win)
     k0 = int(np.searchsorted(tr.t, t_step))
@@ -163,7 +169,7 @@ def test_no_assistance_while_standing_still():
     spec = GaitSpec(
         (Segment(0.5, 0.0), Segment(12.0, 1.0), Segment(6.0, 0.0), Segment(8.0, 1.2)), seed=6
     )
-    tr, out = run(Params(), spec)
+    tr, out = run(_robust(), spec)
     standing = (tr.freq == 0.0) & (tr.t > 1.0) & (tr.t < 19.0)
     steady = tr.walking & (tr.t > 6.0) & (tr.t < 12.0)
     for leg in LEGS:
@@ -179,7 +185,7 @@ def test_no_assistance_while_standing_still():
 def test_no_harmonic_lock_from_any_initial_omega(speed):
     true = 2 * math.pi * stride_frequency(speed)
     for factor in (0.5, 0.7, 1.4, 2.0):
-        params = apply_patch(Params(), {"oscillator": {"omega_init": factor * true}})
+        params = apply_patch(_robust(), {"oscillator": {"omega_init": factor * true}})
         tr, out = run(params, walk(speed, 20.0, seed=8), legs=("right",))
         late = tr.t >= 12.0
         ratio = np.mean(out["right"]["omega"][late]) / np.mean(2 * np.pi * tr.freq[late])
@@ -207,7 +213,7 @@ ALL_OFF = {
 
 
 def _pool_run(osc: dict, spec: GaitSpec, leg: str = "right"):
-    params = apply_patch(Params(), {"oscillator": osc})
+    params = apply_patch(_robust(), {"oscillator": osc})
     tr = synthesize(spec, RATE)
     pool = OscillatorPool(params.oscillator, 1.0 / RATE)
     rows = []
@@ -227,12 +233,12 @@ def test_robust_with_every_addition_off_is_the_paper_variant():
 
 def test_clamp_keeps_omega_in_bounds():
     spec = GaitSpec((Segment(6.0, 1.0), Segment(10.0, 0.0)), seed=1)  # stops: ω drifts
-    lo, hi = Params().oscillator.omega_min, Params().oscillator.omega_max
+    lo, hi = _robust().oscillator.omega_min, _robust().oscillator.omega_max
     _, off, _ = _pool_run({**ALL_OFF}, spec)
     _, on, _ = _pool_run({**ALL_OFF, "clamp_omega": True}, spec)
     assert np.min(off[:, 5]) < lo  # without the clamp, ω leaves the bounds while standing
     assert np.all((on[:, 5] >= lo) & (on[:, 5] <= hi))
-    assert np.max(np.abs(on[:, 7:])) <= Params().oscillator.amplitude_max
+    assert np.max(np.abs(on[:, 7:])) <= _robust().oscillator.amplitude_max
 
 
 def test_init_offset_starts_alpha0_at_the_first_sample():
@@ -257,7 +263,7 @@ def test_standing_gate_freezes_learning_and_fades_assistance():
 
 
 def test_filtered_p_stops_w_flickering():
-    params = Params()
+    params = _robust()
     a = params.assistance
     spec = walk(1.0, 20.0, seed=4)
     tr, raw, _ = _pool_run({"filter_p": False}, spec)
@@ -321,7 +327,7 @@ def test_scaled_gains_are_the_rule_of_thumb_scaling():
     r = w0 / ref
     base = {**ALL_OFF, "omega_init": w0, "k_omega": 0.0}
     _, scaled, _ = _pool_run({**base, "scale_gains": True, "gain_omega_ref": ref}, spec)
-    p = Params().oscillator
+    p = _robust().oscillator
     manual = {**base, "k_phi": p.k_phi * r, "k_alpha": p.k_alpha * r}
     _, by_hand, _ = _pool_run(manual, spec)
     np.testing.assert_allclose(scaled, by_hand, rtol=0, atol=1e-9)
@@ -339,8 +345,8 @@ def test_start_boost_is_annealed_from_each_start():
     elapsed = tr.phase["right"][-1] - tr.phase["right"][k_start]
     assert pool.state.since_start == pytest.approx(elapsed, rel=0.15)
     # and it is what makes the fast starts quick (1.8 m/s, the slowest leg and seed)
-    params_off = apply_patch(Params(), {"oscillator": {"start_boost": False}})
-    tr, out_on = run(Params(), walk(1.8, 8.0, 1), legs=("left",))
+    params_off = apply_patch(_robust(), {"oscillator": {"start_boost": False}})
+    tr, out_on = run(_robust(), walk(1.8, 8.0, 1), legs=("left",))
     _, out_off = run(params_off, walk(1.8, 8.0, 1), legs=("left",))
     on = onset_strides(tr, "left", out_on["left"]["w"], 0.5)
     off_ = onset_strides(tr, "left", out_off["left"]["w"], 0.5)
@@ -360,8 +366,8 @@ def test_release_per_stride_is_a_fixed_part_of_the_stride():
 
 
 def test_relative_w_scales_the_filtered_error_by_the_learnt_amplitude():
-    p = Params().oscillator
-    params = apply_patch(Params(), {"oscillator": {"relative_w": True}})
+    p = _robust().oscillator
+    params = apply_patch(_robust(), {"oscillator": {"relative_w": True}})
     pool = OscillatorPool(params.oscillator, 1.0 / RATE)
     tr = synthesize(walk(1.6, 4.0, seed=3), RATE)
     for x in tr.q["right"]:
@@ -370,7 +376,7 @@ def test_relative_w_scales_the_filtered_error_by_the_learnt_amplitude():
         want = s.p_filt * p.w_amplitude_ref / max(s.alpha[1], 0.05)
         assert e.p_weight == pytest.approx(want, rel=1e-12)
     assert pool.state.alpha[1] > 0.3  # learnt: at 1.6 m/s p_max applies more loosely
-    off = apply_patch(Params(), {"oscillator": {"relative_w": False}})
+    off = apply_patch(_robust(), {"oscillator": {"relative_w": False}})
     pool = OscillatorPool(off.oscillator, 1.0 / RATE)
     for x in tr.q["right"][:2000]:
         assert pool.step(float(x), 0.1).p_weight == pool.state.p_filt  # |p|_f itself

@@ -26,11 +26,14 @@ from app.progress import progress_bar
 from controller.config import Params, apply_patch, deep_merge, load_params
 from controller.tuning import (
     SEARCH_SPACE,
+    FamilyResult,
     Figures,
     chunk_sizes,
     default_suite,
     evaluate,
+    normalised_sections,
     search,
+    search_normalised,
     tuned_sections,
 )
 
@@ -83,17 +86,19 @@ def run(args: argparse.Namespace, params: Params) -> int:
         raise CommandError("--candidates and --generations must be >= 1")
     if args.jobs < 1:
         raise CommandError("--jobs must be >= 1")
-    if params.oscillator.variant == "normalised":
-        raise CommandError(
-            "tune searches the adaptive-oscillator gains of the paper and robust variants; "
-            "the normalised variant's parameters are chosen by bench/bench_gait.py"
-        )
     names = list(SEARCH_SPACE)
     if args.only:
         names = [x.strip() for x in args.only.split(",") if x.strip()]
         unknown = [x for x in names if x not in SEARCH_SPACE]
         if unknown:
             raise CommandError(f"--only: unknown parameter(s) {unknown}")
+    if params.oscillator.variant == "normalised":
+        if args.only:
+            raise CommandError(
+                "--only selects among the robust/paper gains; the normalised variant's "
+                "five parameters are searched together"
+            )
+        return _run_normalised(args, params)
     duration = args.duration or (10.0 if args.quick else 20.0)
     suite = default_suite(duration, seed=args.seed, quick=args.quick)
     rows = len(suite) * 2
@@ -156,4 +161,76 @@ def run(args: argparse.Namespace, params: Params) -> int:
     print()
     for sec, body in sections.items():
         print(f"[{sec}] " + ", ".join(f"{k} = {v}" for k, v in body.items()))
+    return 0
+
+
+def _worst(r: FamilyResult) -> dict[str, float]:
+    s = list(r.scores.values())
+    return {k: max(getattr(x, k) for x in s) for k in ("pred", "onset", "relock", "f_err", "idle")}
+
+
+NORMALISED_HEADER = (
+    f"{'':<10} {'score':>8} {'pred°':>7} {'onset':>7} {'relock':>7} {'f Hz':>7} {'idle°':>7}\n"
+    f"{'better:':<10} {'lower':>8} {'lower':>7} {'lower':>7} {'lower':>7} {'lower':>7} "
+    f"{'lower':>7}"
+)
+NORMALISED_LEGEND = (
+    "every column: lower is better. score: the sum over the gait families of each figure "
+    "over its target; the others are the worst family: pred° prediction RMS over walking "
+    "(0.1 s ahead), onset and relock in strides, f Hz stride-frequency error, idle° "
+    "assistance while not walking"
+)
+
+
+def _nrow(label: str, r: FamilyResult) -> str:
+    w = _worst(r)
+    return (
+        f"{label:<10} {r.total:8.3f} {w['pred']:7.2f} {w['onset']:7.2f} {w['relock']:7.2f} "
+        f"{w['f_err']:7.3f} {w['idle']:7.3f}"
+    )
+
+
+def _run_normalised(args: argparse.Namespace, params: Params) -> int:
+    """The normalised variant: its five parameters on the gait families (one draw of
+    --candidates; --generations, --duration and --only do not apply)."""
+    from controller.sim.gait_families import FAMILIES
+
+    families = ["steady", "cadence_steps", "stop_go"] if args.quick else list(FAMILIES)
+    total = (args.candidates + 1) * len(families)  # + the check of what is written
+    log.info(
+        "normalised variant: %d candidates x %d gait families, %d process(es)",
+        args.candidates, len(families), args.jobs,
+    )  # fmt: skip
+    t0 = time.perf_counter()
+    with progress_bar("tune", total=total) as bar:
+        results = search_normalised(
+            params, args.candidates, args.seed, families, jobs=args.jobs, on_done=bar.advance
+        )
+        sections = normalised_sections(results[0].params)
+        written = apply_patch(params, sections)
+        check = search_normalised(written, 1, args.seed, families, on_done=bar.advance)[0]
+    start = next(r for r in results if r.params is params)
+    if check.total > start.total:
+        sections = normalised_sections(params)
+        check = start
+        log.warning("no candidate beat the starting point; writing it unchanged")
+    out = Path(args.out)
+    header = (
+        "# exoassist tune: the normalised variant's parameters on the gait families\n"
+        f"# seed {args.seed}, {args.candidates} candidates, {len(families)} families; "
+        f"score {check.total:.3f} (start {start.total:.3f}). Load with --config or merge.\n"
+    )
+    out.write_text(header + tomli_w.dumps(sections))
+    loaded = load_params(out)
+    if any(getattr(loaded.oscillator, k) != v for k, v in sections["oscillator"].items()):
+        raise CommandError(f"{out} does not load back as written", code=1)
+    log.info("%d candidates in %.1f s; wrote %s", len(results), time.perf_counter() - t0, out)
+    print(NORMALISED_LEGEND)
+    print(NORMALISED_HEADER)
+    print(_nrow("start", start))
+    print(_nrow("written", check))
+    for k, r in enumerate(results[: args.top], start=1):
+        print(_nrow(f"#{k}", r))
+    print()
+    print("[oscillator] " + ", ".join(f"{k} = {v}" for k, v in sections["oscillator"].items()))
     return 0
