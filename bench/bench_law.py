@@ -4,8 +4,8 @@ Pure compute, no I/O: a synthetic 1 kHz walk is fed cycle by cycle and every cyc
 timed with perf_counter_ns (timer overhead measured and printed, not subtracted).
 
 - ControlLaw.step (both hips through the joint-name dicts, as the loop calls it) and
-  JointLaw.step for each leg, for the default config (variant "robust") and for the
-  "paper" variant;
+  JointLaw.step for each leg, for the default config (its variant, "normalised") and
+  for the "paper" variant;
 - a straightforward numpy implementation of the paper variant written here (state as
   numpy arrays, np.sin/np.cos over the harmonics), once per leg and once with both legs
   in one (2, N) array. It is checked against JointLaw (variant "paper") first: the

@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 import time
 
-from controller.config import Params
+from controller.config import Params, apply_patch
 from controller.tuning import default_suite, search
 
 
@@ -25,7 +25,8 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--jobs", type=int, default=1, help="processes (search(jobs=...))")
     args = ap.parse_args()
-    params = Params()
+    # the batch search tunes the adaptive-oscillator gains: the robust variant's
+    params = apply_patch(Params(), {"oscillator": {"variant": "robust"}})
     suite = default_suite(args.duration, quick=args.quick)
     samples = round(args.duration * params.control.rate_hz)
     pools = args.candidates * len(suite) * 2
