@@ -23,8 +23,8 @@ since the start, then an exponential window: the schedule of a recursive least-s
 fit with forgetting). Harmonic k learns k times slower: hip flexion is dominated by its
 fundamental (the second harmonic is below a third of it), so at a start the fundamental
 takes the stride before a harmonic can (equal rates let the fit of the first partial
-stride put it in a harmonic). λ = α_1² / (α_1² + amplitude_min²) keeps phase and ω still while
-there is no stride to lock to (standing: only sway and noise). A normalised error is
+stride put it in a harmonic). λ = α_1² / (α_1² + amplitude_min²) keeps phase and ω
+still while there is no stride to lock to (standing: only sway and noise). A normalised error is
 what makes one set of gains fit 30° of level walking and 60° of stairs alike.
 
 Walking is a mode, not a threshold on speed: the user walks while the hip angle repeats
@@ -34,18 +34,19 @@ from one estimated stride to the next,
 
 (0 for a periodic angle, about 1 for one unrelated to the angle a stride ago; low passes
 over RHO_STRIDES), the fundamental carries at least amplitude_min and dominates every
-harmonic (a pool locked to ω_true / j has its harmonic j above the fundamental; it is
-re-seated once it carries RESEAT_RATIO x the fundamental, after a stride of learning, a
-partial stride's fit is no evidence: ω x j, oscillator j i becomes oscillator i). The gate
+harmonic (a pool locked to ω_true / j has its harmonic j above the fundamental). Once
+that harmonic carries RESEAT_RATIO x the fundamental after a stride of learning (the fit
+of a partial stride is no evidence) the pool is re-seated: ω x j, oscillator j i becomes
+oscillator i. The gate
 opens only while ρ <= periodicity_max and both hold (over GATE_STRIDES) and closes as
 fast. Standing still, sitting, standing up or sitting down never repeat at a stride's
 lag, so they get no assistance however well the pool follows the angle; while the test
 fails the memory n is back at FASTEST_STRIDES (the pool relearns from scratch), and once
 the leg is still (no amplitude left) ω is the one averaged over the last stride walked:
-the next start is expected at the user's own cadence. A sample
-whose |p| exceeds OUTLIER_SIGMA x the RMS innovation (with meas_noise) while walking is
-a sensor spike: it teaches nothing. w_A itself is the law's: p_weight is the RMS
-innovation over P_WEIGHT_STRIDES, judged against assistance.p_max.
+the next start is expected at the user's own cadence. A sample whose |p| exceeds
+OUTLIER_SIGMA x the RMS innovation (with meas_noise) while walking is a sensor spike: it
+teaches nothing. w_A itself is the law's: p_weight is the RMS innovation over
+P_WEIGHT_STRIDES, judged against assistance.p_max.
 
 Parameters: n, omega_init, omega_min, omega_max (shared with the other variants),
 meas_noise, lock_strides, shape_strides, periodicity_max, amplitude_min.
