@@ -31,10 +31,16 @@ def _sent_permille(sniffer: can.BusABC) -> list[int]:
 
 def test_a_runtime_torque_limit_reaches_the_wire_and_tau_actual(tmp_path) -> None:
     channel = f"test-limit-{next(_channels)}"
-    # a stiff transparency saturates the command whenever the leg moves in the play
+    # a stiff transparency saturates the command whenever the leg moves in the play; the
+    # robust variant's assistance is on from the second stride, so the command also
+    # saturates through 3.5-6 s long enough for the drive's reported torque to follow
     params = apply_patch(
         Params(),
-        {"hardware": {"can": {"channel": channel}}, "transparency": {"k_t": 200.0}},
+        {
+            "hardware": {"can": {"channel": channel}},
+            "transparency": {"k_t": 200.0},
+            "oscillator": {"variant": "robust"},
+        },
     )
     loop, _hw = build_controller(params, scenario="walk", duration=30.0)
     sniffer = can.Bus(interface="virtual", channel=channel)
