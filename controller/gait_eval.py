@@ -15,7 +15,9 @@ issue's targets as the figures (all at the prediction horizon HORIZON, both legs
           stride frequency within RELOCK_TOL of the true one hold together for
           SUSTAIN s; worst step and leg (MISS if never). Target <= 2.
 - f_err:  RMS of the estimated stride frequency minus the true one averaged over
-          three strides, in steady walking, Hz. Target <= 0.02.
+          three strides (within the steady run), in steady walking, Hz. Target <= 0.02.
+          The true frequency itself scores the stride-to-stride variability's share
+          (0.014-0.019 Hz at 2-3 %, 0.048 Hz at 8 %: `variability`).
 - idle:   the largest assistance w_A (qpred - qhat) while not walking (standing,
           sitting, standing up), deg: what would push a leg that does not walk;
           from STOP_GRACE s after a stop (no estimator can tell a stop from a long
@@ -182,7 +184,7 @@ def score_family(tr: FamilyTrace, runs: dict[str, Run]) -> Scores:
         for a, b in zip(edges[::2], edges[1::2], strict=True):
             f_true = tr.freq[a:b]
             win = max(1, round(3.0 / float(np.mean(f_true)) * rate))
-            lo, hi = max(0, a - win // 2), min(len(tr.t), b + win // 2)
+            lo, hi = a, b  # within the run: a window across a step would mix cadences
             c = np.concatenate([[0.0], np.cumsum(tr.freq[lo:hi])])
             idx = np.arange(a, b) - lo
             i0 = np.maximum(idx - win // 2, 0)

@@ -1,0 +1,51 @@
+"""The evaluation's scoring: an oracle scores the targets, a silent or a pushing
+estimator is caught."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from controller.gait_eval import HORIZON, MISS, Run, score_family
+from controller.sim.gait_families import family
+
+
+def _oracle(tr, leg: str, w_walking: float = 1.0) -> Run:
+    h = round(HORIZON * tr.rate_hz)
+    q = tr.q_true[leg]
+    qpred = np.concatenate([q[h:], np.full(h, q[-1])])  # exactly the angle 0.1 s later
+    w = np.where(tr.walking, w_walking, 0.0)
+    return Run(q.copy(), qpred, w, 2 * math.pi * tr.freq)
+
+
+def test_an_oracle_meets_every_target():
+    tr = family("cadence_steps", seed=0, rate_hz=250.0)
+    s = score_family(tr, {leg: _oracle(tr, leg) for leg in ("right", "left")})
+    assert s.pred == pytest.approx(0.0, abs=1e-9) and s.pred_steady == pytest.approx(0.0)
+    assert s.onset == pytest.approx(0.0, abs=0.01)  # assisted from the first motion
+    assert s.relock == pytest.approx(0.0, abs=0.01)
+    assert s.f_err < 0.02  # the true frequency against its own three-stride mean
+    assert s.idle == 0.0
+
+
+def test_a_silent_estimator_misses_onset_and_relock():
+    tr = family("cadence_steps", seed=0, rate_hz=250.0)
+    s = score_family(tr, {leg: _oracle(tr, leg, w_walking=0.0) for leg in ("right", "left")})
+    assert s.onset == MISS and s.relock == MISS
+
+
+def test_assistance_while_not_walking_is_caught():
+    tr = family("sit_stand", seed=0, rate_hz=250.0)
+    runs = {}
+    for leg in ("right", "left"):
+        q = tr.q_true[leg]
+        runs[leg] = Run(q.copy(), q + 0.1, np.ones_like(q), np.full_like(q, 5.0))
+    s = score_family(tr, runs)
+    assert s.idle == pytest.approx(math.degrees(0.1))
+    # the prediction error with a wrong prediction is what it is
+    tr2 = family("steady", seed=0, rate_hz=250.0)
+    bad = {leg: Run(tr2.q_true[leg], tr2.q_true[leg], np.ones_like(tr2.t), 2 * math.pi * tr2.freq)
+           for leg in ("right", "left")}  # fmt: skip
+    assert score_family(tr2, bad).pred > 5.0  # holding the angle is no prediction
