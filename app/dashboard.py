@@ -55,9 +55,14 @@ from controller.safety import EnableRefused
 log = logging.getLogger("exoassist.dashboard")
 
 SOURCE = "gui"
-UPDATE_HZ = 20.0  # plots and controls; the 3D legs every other tick
+UPDATE_HZ = 20.0  # readouts, health and controls
+# The plots and the 3D legs every other tick (10 Hz). Every plot update resends its whole
+# window, of both leg tabs (viser cannot tell which tab a browser shows): at 20 Hz and
+# 25 samples/s that was about 1 MB/s per browser, which a software-rendered browser was
+# still working through seconds after it opened the page (bench/bench_first_data.py).
+PLOT_EVERY_TICKS = 2
 WINDOW_S = 6.0  # seconds of history in the plots
-PLOT_HZ = 25.0  # plot samples per second (decimated from the control rate): 150 per window
+PLOT_HZ = 20.0  # plot samples per second (decimated from the control rate): 120 per window
 LEG_COLOR = {"right": (214, 69, 65), "left": (47, 110, 186)}
 THIGH_M = 0.42
 HIP_HALF_WIDTH_M = 0.12
@@ -441,6 +446,9 @@ class Dashboard:
     def _scene_panel(self, scene: viser.SceneApi) -> None:
         """Pelvis and two thighs that swing with the measured hip angles."""
         scene.set_up_direction("+z")
+        # no shadow pass: in a browser without a GPU (software WebGL) it doubles the cost
+        # of every frame, and a shadow under the legs tells the clinician nothing
+        scene.configure_default_lights(cast_shadow=False)
         scene.add_grid("/floor", width=2.0, height=2.0, cell_size=0.1, position=(0, 0, -0.9))
         scene.add_box("/pelvis", color=(120, 120, 120), dimensions=(0.16, 0.3, 0.1))
         for leg in LEGS:
@@ -639,10 +647,9 @@ class Dashboard:
         with self.server.atomic():
             self._update_status(state)
             self._mirror_params(params)
-            if rows:
+            if rows and self.ticks % PLOT_EVERY_TICKS == 0:
                 self._update_plots(params)
-                if self.ticks % 2 == 0:  # 10 Hz is smooth enough and spares the renderers
-                    self._update_scene(frames[-1])
+                self._update_scene(frames[-1])
             self._update_recording()
         if self._session_dirty.is_set():
             self._session_dirty.clear()
