@@ -21,6 +21,7 @@ from typing import Any, Protocol
 from app import models
 from app.exports import export, export_current, export_targets
 from app.models import tunable_params, without_restart_keys
+from app.session import LiveSession
 from app.storage import NotFound, Store
 from app.summary import summarize_file
 from controller.config import LEGS, ConfigError, Params, apply_patch
@@ -66,6 +67,7 @@ class Clinic:
         self.store = store
         self._lock = threading.RLock()
         self._recording: models.Recording | None = None
+        self._live: LiveSession | None = None  # the running trial's summary so far
         self._changes_seen = 0
         self._listeners: list[Callable[[], None]] = []
         self._stop = threading.Event()
@@ -156,6 +158,7 @@ class Clinic:
             if self._recording is None or self._recording.id != rec.id:
                 return  # stopped meanwhile
             self._recording = None
+            self._set_live(None)
             self.recording_failure = (rec.id, str(error))
             try:
                 self.control.stop_recording()
@@ -207,6 +210,7 @@ class Clinic:
         the background."""
         with self._lock:
             rec, self._recording = self._recording, None
+            self._set_live(None)
         if rec is not None:
             csv_path = Path(rec.files.csv or "")
             files = models.RecordingFiles(csv=str(csv_path), json_sidecar=_sidecar(csv_path))
@@ -365,8 +369,20 @@ class Clinic:
                 trial.id, models.RecordingFiles(csv=str(csv_path), json_sidecar=_sidecar(csv_path))
             )
             self._recording = trial
+            self._set_live(LiveSession(csv_path).start())
         self._notify()
         return trial
+
+    def _set_live(self, live: LiveSession | None) -> None:
+        old, self._live = self._live, live
+        if old is not None:
+            old.stop()
+
+    def live_summary(self) -> models.Summary | None:
+        """The running trial's summary of the rows written so far (app/session.py),
+        refreshed every few seconds; None without a running trial or before the first."""
+        live = self._live
+        return None if live is None or self._recording is None else live.summary
 
     def stop_recording(self, rec_id: int | None = None, source: str = "api") -> models.Recording:
         with self._lock:
@@ -377,6 +393,7 @@ class Clinic:
                 raise Busy("no such recording is running")
             path = self.control.stop_recording()
             self._recording = None
+            self._set_live(None)
         csv_path = Path(path) if path is not None else Path(current.files.csv or "")
         files, summary = _closed_files(csv_path)
         trial = self.store.finish_trial(current.id, files, summary)
@@ -400,10 +417,17 @@ class Clinic:
             self._notify()
 
     def get_recording(self, rec_id: int) -> models.Recording:
-        return public_recording(self.store.get_trial(rec_id))
+        return self._with_live(public_recording(self.store.get_trial(rec_id)))
 
     def list_recordings(self) -> list[models.Recording]:
-        return [public_recording(t) for t in self.store.list_trials()]
+        return [self._with_live(public_recording(t)) for t in self.store.list_trials()]
+
+    def _with_live(self, trial: models.Recording) -> models.Recording:
+        """The running trial with its summary so far (`complete` false)."""
+        rec = self._recording
+        if trial.status != "recording" or rec is None or rec.id != trial.id:
+            return trial
+        return trial.model_copy(update={"summary": self.live_summary()})
 
 
 def _sidecar(csv_path: Path) -> str | None:

@@ -255,6 +255,11 @@ class LegSummary(BaseModel):
     strides: int
     assist_enabled_s: float = Field(description="time with the leg's assistance switched on")
     assist_active_s: float = Field(description="... and its weight w_A above 0.5")
+    measures: dict[str, float | None] = Field(
+        default_factory=dict,
+        description="objective measures of the leg (controller/measures.py, as in the "
+        "metrics' `measures`): chatter_rms, chatter_hz, play_usage, ...",
+    )
 
 
 class Summary(BaseModel):
@@ -272,6 +277,9 @@ class Summary(BaseModel):
     assist_active_s: float = Field(description="time with assistance active on any leg")
     max_abs_tau: float
     faults: list[Any]
+    complete: bool = Field(
+        True, description="false while the trial is still recording (a live summary)"
+    )
 
 
 class RecordingFiles(BaseModel):

@@ -31,7 +31,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.figure import Figure
 
-from controller.config import ControlParams, Params
+from app.summary import params_of
+from controller.config import ControlParams
 from controller.measures import run_measures
 from controller.recording import RecordingError, leg_view, read_recording, temp_prefix
 
@@ -70,7 +71,7 @@ def build_figure(data: dict[str, np.ndarray], meta: dict[str, Any], title: str =
     )  # fmt: skip
     t = data["t"]
     limit, from_meta = _torque_limit(meta)
-    measures = run_measures(_params_of(meta), data)  # what needs no cuff sensor
+    measures = run_measures(params_of(meta), data)  # what needs no cuff sensor
     for col, leg in enumerate(legs):
         s = leg_view(data, leg)
         active = (s["assist"] > 0.5) & (s["w"] > 0.5)
@@ -126,14 +127,6 @@ def build_figure(data: dict[str, np.ndarray], meta: dict[str, Any], title: str =
         fig.suptitle(title, fontsize=11)
     fig.tight_layout()
     return fig
-
-
-def _params_of(meta: dict[str, Any]) -> Params:
-    """The recording's configuration (its sidecar), or the defaults if it has none."""
-    try:
-        return Params.model_validate(meta.get("config") or {})
-    except ValueError:  # pydantic's ValidationError: an older or foreign sidecar
-        return Params()
 
 
 def _measures_text(m: dict[str, Any]) -> str:

@@ -20,6 +20,10 @@ checked by hand against the recording:
   and w_A > 0.5 (the weight that fades assistance in); overall: active on any leg.
 - faults: from the JSON sidecar (its "faults" list, or fault/e-stop entries among its
   parameter changes).
+- objective measures per leg: controller/measures.run_measures on the same columns,
+  with the recording's own configuration (its sidecar; the defaults if it has none):
+  what a recording gives without a cuff sensor (chatter, play usage, the assistance as
+  sent, the drive's torque against the command). The same figures as `run`'s metrics.
 
 A CSV cut short by a kill loses at most its unfinished last line: complete rows are used.
 """
@@ -35,7 +39,8 @@ from typing import Any
 import numpy as np
 
 from app.models import LegSummary, Summary
-from controller.config import LEGS
+from controller.config import LEGS, Params
+from controller.measures import run_measures
 from controller.recording import read_recording
 
 WINDOW_S = 1.5
@@ -47,6 +52,14 @@ def load_recording(path: str | Path) -> dict[str, np.ndarray]:
     """Columns of a recording CSV by name, read and checked by the recording module (an
     incomplete last line after a kill is dropped there)."""
     return read_recording(path)[0]
+
+
+def params_of(meta: dict[str, Any]) -> Params:
+    """A recording's configuration (its sidecar), or the defaults if it has none."""
+    try:
+        return Params.model_validate(meta.get("config") or {})
+    except ValueError:  # pydantic's ValidationError: an older or foreign sidecar
+        return Params()
 
 
 def _moving(x: np.ndarray, half: int) -> tuple[np.ndarray, np.ndarray]:
@@ -126,8 +139,15 @@ def _leg_summary(
     return summary, float(np.mean(roms)) if roms else None
 
 
-def summarize(cols: dict[str, np.ndarray], faults: list[Any] | None = None) -> Summary:
-    """The session summary of a recording given as columns (see load_recording)."""
+def summarize(
+    cols: dict[str, np.ndarray],
+    faults: list[Any] | None = None,
+    params: Params | None = None,
+    complete: bool = True,
+) -> Summary:
+    """The session summary of a recording given as columns (see load_recording), made
+    with `params` (the recording's configuration: params_of(its sidecar)); `complete`
+    False for a trial still recording."""
     t = cols["t"]
     legs = [leg for leg in LEGS if f"q_{leg}" in cols]
     n = len(t)
@@ -135,7 +155,7 @@ def summarize(cols: dict[str, np.ndarray], faults: list[Any] | None = None) -> S
         return Summary(
             duration_s=0.0, walking_time_s=0.0, strides=0, cadence_steps_per_min=None,
             stride_time_s=None, legs={}, rom_symmetry_index_pct=None, assist_active_s=0.0,
-            max_abs_tau=0.0, faults=list(faults or []),
+            max_abs_tau=0.0, faults=list(faults or []), complete=complete,
         )  # fmt: skip
     dt = float(np.median(np.diff(t)))
     half = max(1, round(0.5 * WINDOW_S / dt))
@@ -149,6 +169,10 @@ def summarize(cols: dict[str, np.ndarray], faults: list[Any] | None = None) -> S
     rom: dict[str, float | None] = {}
     for leg in legs:
         per_leg[leg], rom[leg] = _leg_summary(cols, leg, walking, dt, half)
+    measures = run_measures(params or Params(), cols)
+    for leg, m in measures.items():
+        if leg in per_leg:
+            per_leg[leg].measures = {k: _rounded(v) for k, v in m.items()}
 
     omegas = [cols[f"omega_{leg}"][walking] for leg in legs if f"omega_{leg}" in cols]
     omega = np.concatenate(omegas) if omegas else np.zeros(0)
@@ -178,7 +202,15 @@ def summarize(cols: dict[str, np.ndarray], faults: list[Any] | None = None) -> S
         assist_active_s=round(float(active.sum() * dt), 3),
         max_abs_tau=round(max_tau, 4),
         faults=list(faults or []),
+        complete=complete,
     )
+
+
+def _rounded(v: Any) -> float | None:
+    """Four significant digits: what a summary shows, not a float's noise."""
+    if v is None or not math.isfinite(float(v)):
+        return None
+    return float(f"{float(v):.4g}")
 
 
 def faults_from_sidecar(sidecar: dict[str, Any]) -> list[Any]:
@@ -194,10 +226,12 @@ def faults_from_sidecar(sidecar: dict[str, Any]) -> list[Any]:
 
 
 def summarize_file(csv_path: str | Path, sidecar_path: str | Path | None = None) -> Summary:
-    faults: list[Any] = []
+    sidecar: dict[str, Any] = {}
     if sidecar_path is not None and Path(sidecar_path).exists():
         try:
-            faults = faults_from_sidecar(json.loads(Path(sidecar_path).read_text()))
+            sidecar = json.loads(Path(sidecar_path).read_text())
         except (ValueError, OSError):
-            faults = []
-    return summarize(load_recording(csv_path), faults)
+            sidecar = {}
+    faults = faults_from_sidecar(sidecar) if isinstance(sidecar, dict) else []
+    params = params_of(sidecar) if isinstance(sidecar, dict) else Params()
+    return summarize(load_recording(csv_path), faults, params)
