@@ -24,6 +24,7 @@ from app.models import tunable_params, without_restart_keys
 from app.session import LiveSession
 from app.storage import NotFound, Store
 from app.summary import summarize_file
+from app.summary_view import summary_view
 from controller.config import LEGS, ConfigError, Params, apply_patch
 from controller.interface import ControlInterface
 from controller.loop_process import (
@@ -427,7 +428,9 @@ class Clinic:
         rec = self._recording
         if trial.status != "recording" or rec is None or rec.id != trial.id:
             return trial
-        return trial.model_copy(update={"summary": self.live_summary()})
+        live = self.live_summary()
+        view = None if live is None else summary_view(live)
+        return trial.model_copy(update={"summary": live, "summary_view": view})
 
 
 def _sidecar(csv_path: Path) -> str | None:
@@ -458,4 +461,5 @@ def public_recording(trial: models.Recording) -> models.Recording:
     present = {kind: path for kind, path in trial.files.model_dump().items() if path}
     urls = {kind: f"/api/recordings/{trial.id}/{DOWNLOADS[kind][0]}" for kind in present}
     names = models.RecordingFiles(**{kind: Path(path).name for kind, path in present.items()})
-    return trial.model_copy(update={"files": names, "urls": urls})
+    view = None if trial.summary is None else summary_view(trial.summary)
+    return trial.model_copy(update={"files": names, "urls": urls, "summary_view": view})

@@ -34,11 +34,13 @@ import viser.uplot as uplot
 from pydantic import BaseModel
 from pydantic.fields import FieldInfo
 
+from app.chatter import CHATTER_BAR_NM, LiveChatter
 from app.clinic import Busy, Clinic
 from app.dashboard_guard import guarded_viser
-from app.models import RecordingStart, Summary
+from app.models import RecordingStart
 from app.security import TrustPolicy
 from app.storage import Conflict, NotFound
+from app.summary_view import summary_html, summary_view
 from controller.config import (
     GEAR_RATIO,
     LEGS,
@@ -61,6 +63,7 @@ UPDATE_HZ = 20.0  # readouts, health and controls
 # 25 samples/s that was about 1 MB/s per browser, which a software-rendered browser was
 # still working through seconds after it opened the page (bench/bench_first_data.py).
 PLOT_EVERY_TICKS = 2
+CHATTER_EVERY_TICKS = 5  # the smooth / vibrating indicator, 4 times a second
 WINDOW_S = 6.0  # seconds of history in the plots
 PLOT_HZ = 20.0  # plot samples per second (decimated from the control rate): 120 per window
 LEG_COLOR = {"right": (214, 69, 65), "left": (47, 110, 186)}
@@ -236,6 +239,8 @@ class Dashboard:
         self._session_dirty = threading.Event()
         self._session_lock = threading.RLock()  # GUI callbacks and the update thread
         self._subject_ids: dict[str, int] = {}
+        self._chatter: dict[str, LiveChatter] = {}
+        self._live_shown: object = None  # the live summary on screen
         self._preset_ids: dict[str, int] = {}
         self.ticks = 0  # update-thread iterations (tests and the bench read it)
         self.busy_s = 0.0  # wall time spent in those iterations
@@ -248,6 +253,8 @@ class Dashboard:
         self.port = self.server.get_port()
         params = self.clinic.params()
         self._history = self._make_history(params)
+        # the full-rate command (the frames the dashboard reads are every cycle's)
+        self._chatter = {leg: LiveChatter(params.control.rate_hz) for leg in LEGS}
         self._build(params)
         self.clinic.on_change(self._session_dirty.set)
         self._thread = threading.Thread(target=self._run, name="dashboard", daemon=True)
@@ -304,6 +311,8 @@ class Dashboard:
         self._status = gui.add_html(
             _health_html("amber", "STARTING", "waiting for the loop", "", "")
         )
+        # is the device smooth? per leg, in words, the figure beside them (app/chatter.py)
+        self._smooth = gui.add_html(_chatter_html({}))
         estop = gui.add_button(
             "EMERGENCY STOP  (Esc)",
             color="red",
@@ -383,7 +392,7 @@ class Dashboard:
         self._rec_button = gui.add_button("Start recording", color="blue", icon=viser.Icon.CIRCLE)
         self._rec_status = gui.add_markdown("Not recording.")
         self._rec_error = gui.add_html("", visible=False)  # the last trial's write error
-        self._summary = gui.add_markdown("")
+        self._summary = gui.add_html("")
         self._rec_button.on_click(lambda event: self._act(event, self._toggle_recording))
 
     def _plots_panel(
@@ -636,6 +645,9 @@ class Dashboard:
             _, self._seq = self.clinic.control.telemetry(1 << 62)
             return
         frames, self._seq = self.clinic.control.telemetry(self._seq)
+        for f in frames:
+            for leg, live in self._chatter.items():
+                live.add(int(f.get("seq", 0)), float(f.get(f"tau_{leg}", math.nan)))
         hist = self._history
         d = self._decimate
         rows = [
@@ -650,6 +662,10 @@ class Dashboard:
             if rows and self.ticks % PLOT_EVERY_TICKS == 0:
                 self._update_plots(params)
                 self._update_scene(frames[-1])
+            if self.ticks % CHATTER_EVERY_TICKS == 0:
+                text = _chatter_html({leg: c.reading() for leg, c in self._chatter.items()})
+                if self._smooth.content != text:
+                    self._smooth.content = text
             self._update_recording()
         if self._session_dirty.is_set():
             self._session_dirty.clear()
@@ -751,6 +767,10 @@ class Dashboard:
             self._rec_button.color = color
         if self._rec_status.content != status:
             self._rec_status.content = status
+        live = self.clinic.live_summary() if rec is not None else None
+        if rec is not None and live is not None and live is not self._live_shown:
+            self._live_shown = live
+            self._summary.content = summary_html(f"Trial {rec.id} (recording)", summary_view(live))
         failure = self.clinic.recording_failure
         if failure is None:
             self._rec_error.visible = False
@@ -767,9 +787,13 @@ class Dashboard:
     def _refresh_session(self) -> None:
         """Subjects, presets and the newest trial's summary, from the database."""
         self._refresh_subjects()
-        done = [t for t in self.clinic.store.list_trials() if t.summary is not None]
+        if self.clinic.recording is not None:
+            return  # the running trial's summary so far is on screen (_update_recording)
+        done = [(t.id, t.summary) for t in self.clinic.store.list_trials() if t.summary]
         if done:
-            self._summary.content = summary_markdown(done[0].id, done[0].summary)
+            rec_id, summary = done[0]
+            text = summary_html(f"Session summary, trial {rec_id}", summary_view(summary))
+            self._summary.content = text
 
     def _refresh_subjects(self, select: int | None = None) -> None:
         with self._session_lock:
@@ -908,35 +932,28 @@ def _health_html(light: str, headline: str, reason: str, action: str, timing: st
     )
 
 
-def summary_markdown(rec_id: int, s: Summary | None) -> str:
-    """The session summary as a small table (also what the trials page shows)."""
-    if s is None:
-        return ""
-
-    def f(x: float | None, fmt: str = "{:.1f}") -> str:
-        return "–" if x is None else fmt.format(x)
-
-    lines = [
-        f"**Session summary, trial {rec_id}**",
-        "",
-        f"Walking {f(s.walking_time_s)} s of {f(s.duration_s)} s · {s.strides} strides · "
-        f"cadence {f(s.cadence_steps_per_min)} steps/min",
-        "",
-        "| | right | left |",
-        "|---|---|---|",
-    ]
-    legs = s.legs
-    r, left = legs.get("right"), legs.get("left")
-    lines.append(
-        f"| hip ROM (deg) | {f(r.rom_deg if r else None)} | {f(left.rom_deg if left else None)} |"
+def _chatter_html(readings: dict[str, Any]) -> str:
+    """Per leg: smooth or vibrating in words (the light's colour), the figure beside."""
+    parts = []
+    for leg in LEGS:
+        r = readings.get(leg)
+        if r is None or r.rms is None:
+            colour, words, figure = "#868e96", "measuring…", ""
+        else:
+            colour = HEALTH_COLOR["green" if r.rms <= CHATTER_BAR_NM else "amber"]
+            words = r.words
+            at = f" at {r.hz:.0f} Hz" if r.hz is not None and r.rms > CHATTER_BAR_NM else ""
+            figure = f"{r.rms:.3f} Nm{at}"
+        parts.append(
+            f'<span style="color:{colour};font-size:15px;font-weight:700">● {leg.capitalize()}: '
+            f'{_escape(words)}</span> <span style="color:#666;font-size:11px">{figure}</span>'
+        )
+    return (
+        '<div style="padding:2px 10px;line-height:1.5" title="vibration: commanded torque '
+        f'above 5 Hz over the last 4 s, RMS; bar {CHATTER_BAR_NM} Nm">'
+        + "<br>".join(parts)
+        + "</div>"
     )
-    lines.append(
-        f"| assistance active (s) | {f(r.assist_active_s if r else None)} | "
-        f"{f(left.assist_active_s if left else None)} |"
-    )
-    lines.append("")
-    lines.append(f"ROM symmetry index {f(s.rom_symmetry_index_pct)} % · faults: {len(s.faults)}")
-    return "\n".join(lines)
 
 
 def _red_banner(title: str, detail: str, action: str) -> str:

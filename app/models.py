@@ -282,6 +282,31 @@ class Summary(BaseModel):
     )
 
 
+class SummaryRow(BaseModel):
+    """A figure of the session as a whole, in words and units (app/summary_view.py)."""
+
+    label: str
+    value: str
+    hint: str = ""
+
+
+class LegRow(BaseModel):
+    """A per-leg figure: the right and the left column."""
+
+    label: str
+    right: str
+    left: str
+    hint: str = ""
+
+
+class SummaryView(BaseModel):
+    """A session summary as the clinician reads it."""
+
+    live: bool = Field(description="the trial is still recording: figures so far")
+    session: list[SummaryRow] = Field(description="figures of the session as a whole")
+    legs: list[LegRow] = Field(description="per-leg figures: right and left")
+
+
 class RecordingFiles(BaseModel):
     """Where a trial's files are: absolute paths in the store, file names in the API."""
 
@@ -304,6 +329,9 @@ class Recording(BaseModel):
     stopped_at: datetime | None
     files: RecordingFiles
     summary: Summary | None
+    summary_view: SummaryView | None = Field(
+        None, description="the summary in the clinician's words and units, as the pages show it"
+    )
     urls: dict[str, str] = Field(default_factory=dict, description="downloads of this trial")
 
 
