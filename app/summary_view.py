@@ -37,14 +37,15 @@ def _chatter(m: dict[str, float | None]) -> str:
     if rms is None:
         return "–"
     at = f" at {hz:.0f} Hz" if hz is not None and rms > CHATTER_BAR_NM else ""
-    return f"{smoothness(rms)} ({rms:.3f} Nm{at})"
+    return f"{rms:.3f} Nm{at}"
 
 
 # the objective measures shown per leg: (key, label, how, hint)
 _MEASURES: tuple[tuple[str, str, Any, str], ...] = (
+    ("chatter_rms", "Vibration", lambda v: smoothness(v), "smooth: chatter within the bar"),
     (
-        "chatter_rms", "Vibration", None,
-        f"commanded torque above 5 Hz, RMS (bar {CHATTER_BAR_NM} Nm)",
+        "chatter_rms", "Chatter", None,
+        f"commanded torque above 5 Hz, RMS, motor side (bar {CHATTER_BAR_NM} Nm)",
     ),
     (
         "delivered_fraction", "Assistance delivered",
@@ -114,7 +115,7 @@ def summary_view(s: Summary) -> SummaryView:
             continue
 
         def cell(g: LegSummary, key: str = key, how: Any = how) -> str:
-            if key == "chatter_rms":
+            if how is None:
                 return _chatter(g.measures)
             v = g.measures.get(key)
             return "–" if v is None else how(v)

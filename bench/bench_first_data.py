@@ -3,13 +3,16 @@
 Starts `exoassist serve` (simulator, --no-rt, the tests' 500 Hz settings unless --rate
 says otherwise) and opens, in a fresh browser context each time:
 
-  live page    http://API/ (the pages' "Live", the dashboard embedded in an iframe)
   dashboard    the dashboard's own URL (viser, its own port)
+  live page    http://API/ (the pages' "Live"), which opens the dashboard in its tab
+  iframe       the dashboard embedded in an iframe of a page of the API's origin, as the
+               live page showed it before (for the comparison)
 
 and prints, per try, the milestones from `page.goto` on: the page's `load` event, the
-iframe's src set (live page only), the dashboard's first control rendered, and the
-first live value in the readout (a hip angle with a number: telemetry has reached
-the browser). Then the median over the tries.
+dashboard's page received, its socket opened and first message, its first control
+rendered, and the first live value in the readout (a hip angle with a number:
+telemetry has reached the browser), with the messages and bytes it received. Then the
+median over the tries.
 
 Usage: .venv/bin/python bench/bench_first_data.py [--tries 3] [--rate 500]
 """
@@ -22,9 +25,11 @@ import signal
 import statistics
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 CHROMIUM = "/usr/bin/chromium"
@@ -33,6 +38,7 @@ CHROMIUM_ARGS = [
     "--disable-background-networking", "--disable-component-update", "--disable-sync",
 ]  # fmt: skip
 # the readout's first line once a frame has arrived: "Hip angle 12.3°"
+MODES = ("dashboard", "live page", "iframe")
 FIRST_DATA = re.compile(r"Hip angle\s+-?\d+\.\d°")
 
 
@@ -66,7 +72,7 @@ def start_serve(data_dir: Path, rate: float) -> tuple[subprocess.Popen[str], str
     return proc, urls["api"], urls["gui"]
 
 
-def one_try(browser, url: str, embedded: bool, dashboard_url: str) -> dict[str, float]:
+def one_try(browser, api: str, mode: str, dashboard_url: str) -> dict[str, float]:
     context = browser.new_context(viewport={"width": 1920, "height": 1080})
     page = context.new_page()
     page.set_default_timeout(60_000)
@@ -93,14 +99,20 @@ def one_try(browser, url: str, embedded: bool, dashboard_url: str) -> dict[str, 
             marks.setdefault("dashboard page received", time.perf_counter() - t0)
 
     page.on("requestfinished", lambda request: on_response(request))
-    page.goto(url, wait_until="load")
-    marks["load"] = time.perf_counter() - t0
-    if embedded:
-        page.wait_for_function("() => document.getElementById('dashboard').src !== ''")
-        marks["iframe src"] = time.perf_counter() - t0
-        root = page.frame_locator("iframe#dashboard")
+    root: Any = page
+    if mode == "dashboard":
+        page.goto(dashboard_url, wait_until="load")
+    elif mode == "live page":
+        page.goto(api + "/", wait_until="load")
+        page.wait_for_url(dashboard_url.rstrip("/") + "/**")
     else:
-        root = page  # type: ignore[assignment]
+        page.goto(api + "/api/health", wait_until="load")  # anything of that origin
+        page.set_content(
+            f'<iframe id="dashboard" src="{dashboard_url}" '
+            'style="width:100%;height:calc(100vh - 56px);border:0"></iframe>'
+        )
+        root = page.frame_locator("iframe#dashboard")
+    marks["load"] = time.perf_counter() - t0
     root.get_by_role("button", name="EMERGENCY STOP").wait_for()
     marks["first control"] = time.perf_counter() - t0
     root.get_by_text(FIRST_DATA).first.wait_for()
@@ -115,8 +127,10 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--tries", type=int, default=3)
     ap.add_argument("--rate", type=float, default=500.0)
+    ap.add_argument(
+        "--modes", nargs="+", default=list(MODES), choices=MODES, help="what to open, in order"
+    )
     args = ap.parse_args()
-    import tempfile
 
     from playwright.sync_api import sync_playwright
 
@@ -127,11 +141,8 @@ def main() -> int:
                 browser = p.chromium.launch(
                     executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS
                 )
-                for name, url, embedded in (
-                    ("dashboard", gui, False),
-                    ("live page", api + "/", True),
-                ):
-                    runs = [one_try(browser, url, embedded, gui) for _ in range(args.tries)]
+                for name in args.modes:
+                    runs = [one_try(browser, api, name, gui) for _ in range(args.tries)]
                     for k, marks in enumerate(runs):
                         text = ", ".join(f"{m} {v:.2f} s" for m, v in marks.items())
                         print(f"{name:10s} try {k + 1}: {text}")

@@ -113,23 +113,19 @@ function statusStrip() {
   setInterval(refresh, 1000);
 }
 
-function summaryTable(s) {
-  const legs = s.legs || {};
-  const r = legs.right || {}, l = legs.left || {};
-  const t = el("table", { class: "kv" });
-  const row = (k, ...v) => t.append(el("tr", {}, el("td", {}, k), ...v.map((x) => el("td", {}, x))));
-  row("", "right", "left");
-  row("Walking time", `${fmt(s.walking_time_s)} s of ${fmt(s.duration_s)} s`, "");
-  row("Strides", String(s.strides), "");
-  row("Cadence (from ω)", `${fmt(s.cadence_steps_per_min)} steps/min`, `stride ${fmt(s.stride_time_s, 2)} s`);
-  row("Hip range of motion", `${fmt(r.rom_deg)}°`, `${fmt(l.rom_deg)}°`);
-  row("Peak flexion / extension", `${fmt(r.peak_flexion_deg)}° / ${fmt(r.peak_extension_deg)}°`,
-      `${fmt(l.peak_flexion_deg)}° / ${fmt(l.peak_extension_deg)}°`);
-  row("ROM symmetry index", `${fmt(s.rom_symmetry_index_pct)} %`, "0 % = symmetric");
-  row("Assistance on", `${fmt(r.assist_enabled_s)} s`, `${fmt(l.assist_enabled_s)} s`);
-  row("Assistance active (w_A > 0.5)", `${fmt(r.assist_active_s)} s`, `${fmt(l.assist_active_s)} s`);
-  row("Peak |torque|", `${fmt(s.max_abs_tau, 3)} Nm`, "");
-  row("Faults", String((s.faults || []).length),
-      (s.faults || []).map((f) => f.message || f.reason || f.key || JSON.stringify(f)).join("; "));
+// A trial's session summary as the API words it (`summary_view`, app/summary_view.py):
+// the figures of the session as a whole in rows of their own, then the per-leg figures
+// in a right and a left column. `big`: the session view's type, readable across a room.
+function summaryTable(view, big) {
+  const t = el("table", { class: "kv summary" + (big ? " big" : "") });
+  const hint = (r) => (r.hint ? { title: r.hint } : {});
+  for (const r of view.session) {
+    t.append(el("tr", hint(r), el("td", {}, r.label), el("td", { class: "value", colspan: "2" }, r.value)));
+  }
+  t.append(el("tr", { class: "legs" }, el("td", {}, ""), el("th", {}, "Right"), el("th", {}, "Left")));
+  for (const r of view.legs) {
+    t.append(el("tr", hint(r), el("td", {}, r.label), el("td", { class: "value" }, r.right),
+      el("td", { class: "value" }, r.left)));
+  }
   return t;
 }

@@ -14,6 +14,7 @@ Set EXOASSIST_UPDATE_SCREENSHOT=1 to refresh docs/dashboard*.png from this run.
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import signal
 from collections.abc import Iterator
@@ -202,15 +203,24 @@ def test_dashboard_layout(browser, server: ServeProcess, api, width: int, height
     page.close()
 
 
-def test_pages_subjects_presets_trials(browser, server: ServeProcess, api):
+def test_the_live_page_shows_live_data(browser, server: ServeProcess):
+    """Live opens the dashboard in its tab, which shows a hip angle from the telemetry
+    (how long it takes: bench/bench_first_data.py; here only that it comes)."""
     page = _open(browser, server.api + "/")
-    frame = page.locator("iframe#dashboard")
-    frame.wait_for(state="attached")
-    # the page sets the src once /api/health has answered
-    wait_for(lambda: frame.get_attribute("src") is not None)
-    assert frame.get_attribute("src").rstrip("/") == server.gui.rstrip("/")
+    page.wait_for_url(server.gui.rstrip("/") + "/**")
+    page.get_by_text(re.compile(r"Hip angle\s+-?\d+\.\d°")).first.wait_for()
+    # the device's smoothness per leg, in words, once a window of commands is in
+    page.get_by_text(re.compile(r"Right: device (smooth|vibrating)")).wait_for()
+    page.go_back()  # Back leads to the pages, which stay there
+    page.get_by_role("link", name="Open the live dashboard").wait_for()
+    page.wait_for_timeout(1000)
+    assert page.url.startswith(server.api)
+    page.close()
 
-    page.goto(server.api + "/static/subjects.html")
+
+def test_pages_subjects_presets_trials(browser, server: ServeProcess, api):
+    page = _open(browser, server.api + "/static/subjects.html")
+
     page.fill("#subject-name", "Grace")
     page.fill("#subject-notes", "trial 1")
     page.click("#add-subject button[type=submit]")
@@ -237,12 +247,30 @@ def test_pages_subjects_presets_trials(browser, server: ServeProcess, api):
     rec = wait_for(lambda: [t for t in api.get("/api/recordings").json() if t["status"] ==
                             "recording"])[0]  # fmt: skip
     assert rec["subject_id"] == grace["id"]
-    page.wait_for_timeout(2500)
+    # the session view, large type, follows the trial being recorded
+    session = _open(browser, server.api + "/static/session.html")
+    session.locator("#session-title.live", has_text=f"Trial {rec['id']}").wait_for()
+    session.locator(".summary.big td", has_text="Walking time").wait_for()
+    page.get_by_text("Session summary (so far)").wait_for()
+    page.wait_for_timeout(1000)
     page.locator("#rec-stop").click()
-    page.get_by_text("Session summary").wait_for()
+    page.get_by_text("Session summary", exact=True).wait_for()
     page.get_by_text("Walking time").wait_for()
     done = api.get(f"/api/recordings/{rec['id']}").json()
     assert done["status"] == "done" and done["summary"]["duration_s"] > 1.5
+    # not per leg: cadence and symmetry in rows of their own, above the leg columns
+    rows = page.locator(".summary tr").all_inner_texts()
+    legs_at = next(k for k, r in enumerate(rows) if r.split() == ["Right", "Left"])
+    assert any(r.startswith("Cadence") for r in rows[:legs_at]), rows
+    assert any(r.startswith("Symmetry") for r in rows[:legs_at]), rows
+    assert any(r.startswith("Hip range of motion") for r in rows[legs_at:]), rows
+    assert any(r.startswith("Vibration") for r in rows[legs_at:]), rows
+    session.locator("#session-title:not(.live)", has_text=f"Trial {rec['id']}").wait_for()
+    shot = Path(os.environ.get("TMPDIR", "/tmp")) / "session-1920x1080.png"
+    session.screenshot(path=str(shot))
+    if os.environ.get("EXOASSIST_UPDATE_SCREENSHOT"):
+        shutil.copy(shot, ROOT / "docs" / shot.name)
+    session.close()
     # the report figure (app/report.py) appears once drawn: the page polls for it
     img = page.locator(".figure img")
     img.wait_for(timeout=90_000)
@@ -280,7 +308,8 @@ def test_dashboard_subject_preset_recording(browser, server: ServeProcess, api):
     rec = wait_for(lambda: [t for t in api.get("/api/recordings").json() if t["status"] ==
                             "recording"])[0]  # fmt: skip
     assert rec["subject_id"] == hedy["id"] and rec["preset_id"] == presets[0]["id"]
-    page.wait_for_timeout(2000)
+    page.get_by_text(f"Trial {rec['id']} (recording)").wait_for()  # the summary so far
+    page.get_by_text("Cadence").first.wait_for()
     page.get_by_role("button", name="Stop recording").click()
     wait_for(lambda: api.get(f"/api/recordings/{rec['id']}").json()["status"] == "done")
     page.get_by_text(f"Session summary, trial {rec['id']}").wait_for()

@@ -99,6 +99,7 @@ def test_the_summary_rows_keep_session_figures_out_of_the_leg_columns() -> None:
     legs = {r.label: (r.right, r.left) for r in v.legs}
     assert not any("Cadence" in k or "Symmetry" in k for k in legs)
     assert legs["Hip range of motion"] == ("40.0°", "40.0°")
-    assert legs["Vibration"] == ("device smooth (0.004 Nm)", "device vibrating (0.031 Nm at 19 Hz)")
+    assert legs["Vibration"] == ("device smooth", "device vibrating")
+    assert legs["Chatter"] == ("0.004 Nm", "0.031 Nm at 19 Hz")
     html = summary_html("Trial 3", v)
     assert "so far" in html and "<b>Right</b>" in html and "101 steps/min" in html
