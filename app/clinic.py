@@ -394,9 +394,10 @@ class Clinic:
                 raise Busy("no such recording is running")
             path = self.control.stop_recording()
             self._recording = None
+            live = self._live
             self._set_live(None)
         csv_path = Path(path) if path is not None else Path(current.files.csv or "")
-        files, summary = _closed_files(csv_path)
+        files, summary = _closed_files(csv_path, live)
         trial = self.store.finish_trial(current.id, files, summary)
         self.flush_changes()
         self._in_background(self._export, trial.id, csv_path)
@@ -438,10 +439,16 @@ def _sidecar(csv_path: Path) -> str | None:
     return str(side) if side.exists() else None
 
 
-def _closed_files(csv_path: Path) -> tuple[models.RecordingFiles, models.Summary | None]:
-    """A closed recording's files and its summary (None, logged, if it cannot be read)."""
+def _closed_files(
+    csv_path: Path, live: LiveSession | None = None
+) -> tuple[models.RecordingFiles, models.Summary | None]:
+    """A closed recording's files and its summary (None, logged, if it cannot be read):
+    from the live summary's reader if it followed the trial (it reads only the last
+    rows), else from the file."""
     files = models.RecordingFiles(csv=str(csv_path), json_sidecar=_sidecar(csv_path))
     try:
+        if live is not None:
+            return files, live.final()
         return files, summarize_file(csv_path, files.json_sidecar)
     except (OSError, ValueError) as exc:
         log.warning("summary of %s: %s", csv_path, exc)

@@ -12,6 +12,9 @@ heartbeat the control process watches, keeps running in between), and keeps only
 columns the summary needs. A compressed recording (.csv.gz) cannot be read in pieces:
 it is read whole at each look.
 
+When the trial stops, the same reader takes the last rows and gives the final summary
+(`LiveSession.final`), the same figures as `summarize_file` on the closed file.
+
 A background thread refreshes the summary every REFRESH_S, or less often on a long
 trial: never more than a tenth of the time (the pause after a refresh is at least
 nine times what it took), so that a long trial costs the web side at most a tenth of
@@ -66,6 +69,7 @@ class LiveSummary:
         self._blocks: list[np.ndarray] = []
         self._params: Params | None = None
         self._faults: list[Any] = []
+        self._lock = threading.Lock()  # the refresh thread and the stop of the trial
 
     def _read_sidecar(self) -> None:
         """The configuration the trial started with, and the faults so far."""
@@ -108,13 +112,15 @@ class LiveSummary:
         data = self._blocks[0] if self._blocks else np.zeros((0, len(self._cols)))
         return {c: data[:, k] for k, c in enumerate(self._cols)}
 
-    def refresh(self) -> Summary:
-        """The summary of the rows written so far (RecordingError, OSError if unreadable)."""
-        self._read_sidecar()
-        cols = self._columns()
-        if "t" not in cols:
-            cols = {"t": np.zeros(0)}
-        return summarize(cols, self._faults, self._params, complete=False)
+    def refresh(self, complete: bool = False) -> Summary:
+        """The summary of the rows written so far (RecordingError, OSError if unreadable);
+        `complete`: the recording is closed, this is its final summary."""
+        with self._lock:
+            self._read_sidecar()
+            cols = self._columns()
+            if "t" not in cols:
+                cols = {"t": np.zeros(0)}
+            return summarize(cols, self._faults, self._params, complete=complete)
 
 
 class LiveSession:
@@ -133,6 +139,13 @@ class LiveSession:
     def stop(self) -> None:
         """Stop refreshing; returns at once (a refresh under way ends on its own)."""
         self._stop.set()
+
+    def final(self) -> Summary:
+        """The closed recording's summary: only the rows added since the last look are
+        read, where reading the whole file again took most of the time of a stop (a
+        5-minute trial: bench/bench_session.py)."""
+        self.stop()
+        return self._live.refresh(complete=True)
 
     def _run(self) -> None:
         pause = REFRESH_S

@@ -209,7 +209,8 @@ def _day(browser: Any, serve: Any, data: Path) -> None:
         assert _ok(api.get("/api/state"))["mode"] == "running"
 
         # 7. the control process dies; the pages say so in red; their button restarts it
-        page = _open(browser, second.api + "/")
+        page = _open(browser, second.api + "/static/trials.html")
+        dash = _open(browser, second.gui)  # Live opens the dashboard in a tab of its own
         mode = page.locator("#mode")
         wait_for(lambda: mode.text_content() == "RUNNING", timeout=SLOW)
         banner = page.locator("#control-down")
@@ -224,9 +225,9 @@ def _day(browser: Any, serve: Any, data: Path) -> None:
         assert "CONTROL PROCESS STOPPED" in banner.inner_text()
         assert "killed by SIGKILL" in banner.inner_text()
         assert mode.text_content() == "CONTROL DOWN"
-        # the dashboard in the page says it too
-        frame = page.frame_locator("iframe#dashboard")
-        frame.get_by_text("CONTROL PROCESS STOPPED").first.wait_for()
+        # the dashboard says it too
+        dash.get_by_text("CONTROL PROCESS STOPPED").first.wait_for()
+        dash.close()
         assert api.get("/api/health").status_code == 503  # no restart by itself
         banner.locator("#restart").click()
         wait_for(lambda: api.get("/api/health").status_code == 200, timeout=SLOW)

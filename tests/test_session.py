@@ -90,3 +90,22 @@ def test_a_running_trial_has_its_summary_so_far(serve) -> None:
         done = api.post(f"/api/recordings/{rec['id']}/stop").json()
         assert done["summary"]["complete"] is True
         assert done["summary"]["duration_s"] >= later["duration_s"]
+
+
+def test_the_final_summary_from_the_live_reader_is_the_files(
+    recording,  # noqa: F811
+    tmp_path: Path,
+) -> None:
+    """At the stop, the live reader takes the last rows: the summary of the closed file."""
+    from app.session import LiveSession
+
+    path, _, _ = recording
+    lines = path.read_bytes().splitlines(keepends=True)
+    grow = tmp_path / "trial-0002.csv"
+    grow.write_bytes(b"".join(lines[: len(lines) // 2]))
+    session = LiveSession(grow)
+    session._live.refresh()  # a look mid-trial, as the thread makes them
+    grow.write_bytes(b"".join(lines))  # the recorder's last blocks, then the close
+    final = session.final()
+    assert final.complete is True
+    assert final.model_dump() == summarize_file(path).model_dump()
