@@ -6,7 +6,9 @@ the recorder would have written them) and times, per length:
 
   first look      LiveSummary.refresh() on the whole file (a browser opened mid-trial)
   next look       refresh() after 2 s more of rows (what every refresh costs)
-  at stop        summarize_file() on the closed file (the final summary)
+  at stop         the final summary as the clinic makes it: the live reader takes the
+                  last 0.5 s of rows (LiveSession.final)
+  from the file   summarize_file() on the closed file (the path without a live reader)
 
 and the share of one core the live summary then takes (next look / its pause, the
 pause being at least 2 s and at least nine times the look).
@@ -75,14 +77,20 @@ def main() -> int:
             t0 = time.perf_counter()
             s = live.refresh()
             nxt = time.perf_counter() - t0
+            with path.open("ab") as f:
+                f.writelines(shifted(rows[: round(0.5 * rate)], base_s, copies + 1))
+            t0 = time.perf_counter()
+            live.refresh(complete=True)
+            final = time.perf_counter() - t0
             t0 = time.perf_counter()
             summarize_file(path)
-            final = time.perf_counter() - t0
+            whole = time.perf_counter() - t0
             pause = max(REFRESH_S, nxt * (1 - MAX_SHARE) / MAX_SHARE)
             size = path.stat().st_size / 1e6
             print(
                 f"{minutes:5.1f} min ({size:6.0f} MB, {s.strides} strides): first look "
-                f"{first:6.2f} s, next look {nxt:5.2f} s, at stop {final:6.2f} s; "
+                f"{first:6.2f} s, next look {nxt:5.2f} s, at stop {final:5.2f} s, from the "
+                f"file {whole:6.2f} s; "
                 f"live share of a core {nxt / (nxt + pause):.1%}"
             )
     return 0

@@ -210,7 +210,6 @@ def _day(browser: Any, serve: Any, data: Path) -> None:
 
         # 7. the control process dies; the pages say so in red; their button restarts it
         page = _open(browser, second.api + "/static/trials.html")
-        dash = _open(browser, second.gui)  # Live opens the dashboard in a tab of its own
         mode = page.locator("#mode")
         wait_for(lambda: mode.text_content() == "RUNNING", timeout=SLOW)
         banner = page.locator("#control-down")
@@ -225,7 +224,8 @@ def _day(browser: Any, serve: Any, data: Path) -> None:
         assert "CONTROL PROCESS STOPPED" in banner.inner_text()
         assert "killed by SIGKILL" in banner.inner_text()
         assert mode.text_content() == "CONTROL DOWN"
-        # the dashboard says it too
+        # the dashboard (Live opens it in a tab of its own) says it too
+        dash = _open(browser, second.gui)
         dash.get_by_text("CONTROL PROCESS STOPPED").first.wait_for()
         dash.close()
         assert api.get("/api/health").status_code == 503  # no restart by itself
