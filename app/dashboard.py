@@ -291,16 +291,22 @@ class Dashboard:
             self._controls_panel(gui, params)
         with gui.add_folder("Subject and preset", expand_by_default=True):
             self._session_panel(gui)
-        # filled once both panels exist: the session refresh also shows the newest
-        # trial's summary, which lives in the recording panel
-        self._refresh_session()
         # one panel, a tab per leg: two side by side covered the 3D view below 1600 px
         panel = gui.add_panel()
         panel.dock_right()
         for leg in LEGS:
             self._plots_panel(panel, gui, leg, params)
+        # the session as a whole: a tab of its own, so that a summary never pushes the
+        # controls of the left panel off a laptop's screen
+        with panel.add_tab("Session", icon=viser.Icon.REPORT):
+            self._summary = gui.add_html(
+                '<div style="color:#666">No trial yet: start a recording on the left.</div>'
+            )
         panel.set_width(PANEL_WIDTH_PX)
         self._scene_panel(self.server.scene)
+        # filled once the panels exist: the session refresh also shows the newest trial's
+        # summary, in the Session tab
+        self._refresh_session()
         # every browser starts with the camera beside the legs: flexion swings across the view
         self.server.initial_camera.position = (0.9, -2.4, 0.0)
         self.server.initial_camera.look_at = (0.0, 0.0, -0.5)
@@ -387,12 +393,12 @@ class Dashboard:
         load.on_click(lambda event: self._act(event, self._load_preset))
 
     def _recording_panel(self, gui: viser.GuiApi) -> None:
-        """Start/stop a trial (for the selected subject and preset) and its summary."""
+        """Start/stop a trial (for the selected subject and preset); its summary is in the
+        Session tab of the plot panel."""
         self._rec_notes = gui.add_text("Trial notes", "")
         self._rec_button = gui.add_button("Start recording", color="blue", icon=viser.Icon.CIRCLE)
         self._rec_status = gui.add_markdown("Not recording.")
         self._rec_error = gui.add_html("", visible=False)  # the last trial's write error
-        self._summary = gui.add_html("")
         self._rec_button.on_click(lambda event: self._act(event, self._toggle_recording))
 
     def _plots_panel(
@@ -758,7 +764,9 @@ class Dashboard:
         if rec is not None:
             label, color = "Stop recording", "red"
             elapsed = time.time() - rec.started_at.timestamp()
-            status = f"● **Recording trial {rec.id}** · {elapsed:.0f} s"
+            status = (
+                f"● **Recording trial {rec.id}** · {elapsed:.0f} s · figures so far: Session tab"
+            )
         else:
             label, color = "Start recording", "blue"
             status = "Not recording."
@@ -933,26 +941,32 @@ def _health_html(light: str, headline: str, reason: str, action: str, timing: st
 
 
 def _chatter_html(readings: dict[str, Any]) -> str:
-    """Per leg: smooth or vibrating in words (the light's colour), the figure beside."""
-    parts = []
+    """One line: per leg smooth or vibrating in words (coloured by the bar), the figure
+    beside them in small type, the frequency in the tooltip (one line: at 1280x800 the
+    controls below must stay on screen with a fault banner showing)."""
+    parts, tips = [], []
     for leg in LEGS:
         r = readings.get(leg)
         if r is None or r.rms is None:
             colour, words, figure = "#868e96", "measuring…", ""
         else:
             colour = HEALTH_COLOR["green" if r.rms <= CHATTER_BAR_NM else "amber"]
-            words = r.words
-            at = f" at {r.hz:.0f} Hz" if r.hz is not None and r.rms > CHATTER_BAR_NM else ""
-            figure = f"{r.rms:.3f} Nm{at}"
+            words = r.words.removeprefix("device ")
+            figure = f"{r.rms:.3f}"
+            hz = f" at {r.hz:.0f} Hz" if r.hz is not None else ""
+            tips.append(f"{leg} {r.rms:.4f} Nm{hz}")
         parts.append(
-            f'<span style="color:{colour};font-size:15px;font-weight:700">● {leg.capitalize()}: '
+            f'<span style="color:{colour};font-weight:700">● {leg.capitalize()} '
             f'{_escape(words)}</span> <span style="color:#666;font-size:11px">{figure}</span>'
         )
+    tip = (
+        f"vibration: commanded torque above 5 Hz over the last 4 s, RMS (Nm, motor side); "
+        f"bar {CHATTER_BAR_NM} Nm" + (": " + ", ".join(tips) if tips else "")
+    )
     return (
-        '<div style="padding:2px 10px;line-height:1.5" title="vibration: commanded torque '
-        f'above 5 Hz over the last 4 s, RMS; bar {CHATTER_BAR_NM} Nm">'
-        + "<br>".join(parts)
-        + "</div>"
+        f'<div style="padding:0 10px;font-size:14px;white-space:nowrap" title="{tip}">'
+        "Device: " + " · ".join(parts) + ' <span style="color:#666;font-size:11px">Nm</span>'
+        "</div>"
     )
 
 

@@ -183,6 +183,7 @@ def test_dashboard_layout(browser, server: ServeProcess, api, width: int, height
     _on_screen(page, page.get_by_role("button", name="Start recording"), width, height)
     right = _on_screen(page, page.get_by_role("tab", name="Right leg"), width, height)
     _on_screen(page, page.get_by_role("tab", name="Left leg"), width, height)
+    _on_screen(page, page.get_by_role("tab", name="Session"), width, height)
     # the plot panel starts well right of the control panel: the 3D view between stays
     assert right["x"] - (estop["x"] + estop["width"]) >= 300, (estop, right)
     # "Enable drives" only where it leads somewhere: out of a fault or an e-stop (compared
@@ -210,7 +211,7 @@ def test_the_live_page_shows_live_data(browser, server: ServeProcess):
     page.wait_for_url(server.gui.rstrip("/") + "/**")
     page.get_by_text(re.compile(r"Hip angle\s+-?\d+\.\d°")).first.wait_for()
     # the device's smoothness per leg, in words, once a window of commands is in
-    page.get_by_text(re.compile(r"Right: device (smooth|vibrating)")).wait_for()
+    page.get_by_text(re.compile(r"Right (smooth|vibrating)")).wait_for()
     page.go_back()  # Back leads to the pages, which stay there
     page.get_by_role("link", name="Open the live dashboard").wait_for()
     page.wait_for_timeout(1000)
@@ -308,8 +309,9 @@ def test_dashboard_subject_preset_recording(browser, server: ServeProcess, api):
     rec = wait_for(lambda: [t for t in api.get("/api/recordings").json() if t["status"] ==
                             "recording"])[0]  # fmt: skip
     assert rec["subject_id"] == hedy["id"] and rec["preset_id"] == presets[0]["id"]
-    page.get_by_text(f"Trial {rec['id']} (recording)").wait_for()  # the summary so far
-    page.get_by_text("Cadence").first.wait_for()
+    page.get_by_role("tab", name="Session").click()  # the summary so far
+    page.get_by_text(f"Trial {rec['id']} (recording)").wait_for()
+    page.get_by_text("Walking time").wait_for()
     page.get_by_role("button", name="Stop recording").click()
     wait_for(lambda: api.get(f"/api/recordings/{rec['id']}").json()["status"] == "done")
     page.get_by_text(f"Session summary, trial {rec['id']}").wait_for()
