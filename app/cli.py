@@ -33,6 +33,7 @@ COMMANDS = {
     "export": ("app.commands.export", "export a recording as MCAP (Foxglove, PlotJuggler)"),
     "evaluate": ("app.commands.evaluate", "objective measures: passive, transparent, assisted"),
     "drives": ("app.commands.drives", "scan the CAN bus: each drive checked against the config"),
+    "replay-can": ("app.commands.replay_can", "replay a CAN trace through the master's decoding"),
 }
 COMMON_FLAGS = ("config", "set", "hardware")  # what a command honours unless it says
 log = logging.getLogger("exoassist")

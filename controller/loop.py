@@ -40,7 +40,7 @@ from controller.law import ControlLaw, JointOutput, saturate
 from controller.mailbox import ChangeLog, Command, Mailbox
 from controller.pacing import LoopStats, Pacer, choose_pacing, rt_budget
 from controller.realtime import cpu_latency, fifo_scheduling
-from controller.recording import RecordingWriter, columns, leg_signals
+from controller.recording import RecordingWriter, columns, leg_signals, trace_path
 from controller.safety import EnableRefused, SafetySupervisor
 from controller.telemetry import EXTRA_SIGNALS, TelemetryRing
 
@@ -59,6 +59,14 @@ class DriveNetworkLike(Protocol):
     def disable_all(self) -> None: ...
     def fault_reset(self) -> None: ...
     def close(self) -> None: ...
+
+
+def _close_trial(rec: RecordingWriter | None, trace: Any) -> None:
+    """Close a detached recording and its trial trace; a trace that fails to close is
+    named in the sidecar (written by rec.close())."""
+    error = trace.close() if trace is not None else None
+    if rec is not None:
+        rec.close(**({"trace_error": error} if error else {}))
 
 
 def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -239,23 +247,35 @@ class ControlLoop:
         # thread; the loop only swaps the writer in between two cycles.
         params = self._params
         body = {"config": params.model_dump(mode="json"), "drives": self.drives_config(), **meta}
-        writer = RecordingWriter(
-            Path(path), self.n_osc, self.leg_order, body, background=True, flush_interval=0.5
-        )
+        # a tracing CAN master gives the trial its own trace beside the CSV
+        # (controller/canopen/trace.py); the sidecar's "trace" gets its SYNC numbers
+        # once the control thread has attached it
+        open_trace = getattr(self.network, "open_trial_trace", None)
+        trace = open_trace(trace_path(path)) if callable(open_trace) else None
+        if trace is not None:
+            body["trace"] = {"file": trace.path.name}
         try:
-            old = self._submit("record", (writer, params), str(meta.get("source", "api"))).arg
+            writer = RecordingWriter(
+                Path(path), self.n_osc, self.leg_order, body, background=True, flush_interval=0.5
+            )
+        except BaseException:
+            if trace is not None:
+                trace.close()
+            raise
+        try:
+            arg = (writer, params, trace)
+            old = self._submit("record", arg, str(meta.get("source", "api"))).arg
         except BaseException:
             writer.abort()
+            if trace is not None:
+                trace.close()
             raise
-        if old is not None:
-            old.close()
+        _close_trial(*old)
 
     def stop_recording(self) -> Path | None:
-        rec = self._submit("unrecord", None, "api").arg
-        if rec is None:
-            return None
-        rec.close()
-        return rec.path
+        rec, trace = self._submit("unrecord", None, "api").arg
+        _close_trial(rec, trace)
+        return None if rec is None else rec.path
 
     # ------------------------------------------------------------------ state
     @property
@@ -543,12 +563,14 @@ class ControlLoop:
                 blocked = True
                 self._enable(cmd.source)
             elif cmd.kind == "record":
-                writer, params = cmd.arg
+                writer, params, trace = cmd.arg
                 if params is not self._params:  # changed while the files were opened
                     writer.meta["config"] = self._params.model_dump(mode="json")
                 cmd.arg = self._detach_recorder()
                 self._recorder = writer
                 self._recording_path = writer.path
+                if trace is not None:  # its first frames are this cycle's: row 0's
+                    writer.meta["trace"] = self.network.attach_trial_trace(trace)  # type: ignore[attr-defined]
             elif cmd.kind == "unrecord":
                 cmd.arg = self._detach_recorder()
         except BaseException as exc:  # raised in the caller's thread by Mailbox.submit
@@ -615,17 +637,17 @@ class ControlLoop:
         self._faults_logged = len(self.safety.history)
 
     # ---- recording ----
-    def _detach_recorder(self) -> RecordingWriter | None:
-        """Stop writing rows; the caller closes what it gets back."""
+    def _detach_recorder(self) -> tuple[RecordingWriter | None, Any]:
+        """Stop writing rows and the trial trace; the caller closes what it gets back
+        (_close_trial)."""
         rec = self._recorder
         self._recorder = None
         self._recording_path = None
-        return rec
+        detach = getattr(self.network, "detach_trial_trace", None)
+        return rec, detach() if callable(detach) else None
 
     def _close_recording(self) -> None:
-        rec = self._detach_recorder()
-        if rec is not None:
-            rec.close()
+        _close_trial(*self._detach_recorder())
 
     def _shutdown(self) -> None:
         """Zero torque out, drives disabled, recording closed; safe to call twice."""

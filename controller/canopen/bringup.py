@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING
 
 from controller.canopen import cia402
 from controller.canopen.configuration import configure_drive
+from controller.canopen.drive_config import DriveConfiguration
 from controller.canopen.errors import DriveError
 from controller.canopen.nmt import NmtCommand
 from controller.canopen.node import DriveNode, JointFeedback
@@ -50,21 +51,40 @@ def configure_and_start(net: DriveNetwork, drives: list[DriveNode]) -> None:
     """SDO configuration in pre-operational, NMT start, encoder alignment."""
     for d in drives:
         net.nmt(NmtCommand.ENTER_PRE_OPERATIONAL, d.node)
-        d.drive_config = configure_drive(
-            net.sdo(d.node),
-            d.joint,
-            net.period,
-            round(net.heartbeat_period * 1000),
-            net.host_node_id,
-            round(net.heartbeat_timeout * 1000),
+        adopt(
+            d,
+            configure_drive(
+                net.sdo(d.node),
+                d.joint,
+                net.period,
+                round(net.heartbeat_period * 1000),
+                net.host_node_id,
+                round(net.heartbeat_timeout * 1000),
+            ),
         )
-        # every conversion from here on is in the drive's own units
-        d.scale = JointScale.of(d.joint, d.drive_config)
         d.controlword = cia402.CW_DISABLE_VOLTAGE
     for d in drives:
         net.nmt(NmtCommand.START, d.node)
     align_encoders(net, drives)
     net.heartbeats.started(drives, net.time)
+
+
+def adopt(d: DriveNode, config: DriveConfiguration) -> None:
+    """Every conversion from here on is in the drive's own units (also replay.py's,
+    with the configuration a trace's SDO answers give)."""
+    d.drive_config = config
+    d.scale = JointScale.of(d.joint, config)
+
+
+def align(d: DriveNode) -> bool:
+    """q_M := q at the drive's first cycle with both TPDOs after NMT start (also
+    replay.py's); True once aligned."""
+    scale = d.scale
+    if not d.aligned and d.got1 and d.got2 and d.counts is not None and scale:
+        motor, output = d.counts
+        d.motor_offset = scale.q_motor(motor) - scale.q(output)
+        d.aligned = True
+    return d.aligned
 
 
 def align_encoders(net: DriveNetwork, drives: list[DriveNode]) -> None:
@@ -75,13 +95,7 @@ def align_encoders(net: DriveNetwork, drives: list[DriveNode]) -> None:
     """
     for _ in range(poll_cycles(net)):
         zero_cycle(net)
-        for d in drives:
-            scale = d.scale
-            if not d.aligned and d.got1 and d.got2 and d.counts is not None and scale:
-                motor, output = d.counts
-                d.motor_offset = scale.q_motor(motor) - scale.q(output)
-                d.aligned = True
-        if all(d.aligned for d in drives):
+        if all([align(d) for d in drives]):  # a list: every drive aligns in this cycle
             return
     d = next(d for d in drives if not d.aligned)
     raise DriveError(d.node, f"{d.joint.name}: no TPDOs after NMT start")

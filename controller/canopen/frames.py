@@ -39,31 +39,36 @@ class FrameBus(Protocol):
 
 class TracedBus:
     """send/recv through to `bus`; every frame also goes to a python-can writer
-    (can.Logger: .blf, .asc, .log, .csv ...), for debugging on real hardware.
+    (can.Logger: .blf, .asc, .log, .csv ...): the session's trace (hardware.can.trace).
 
-    A trace must never break the control path: a frame the writer refuses is written
+    While a recording runs, every frame goes to its trial trace too (`trial`), and while
+    `capture` is a list (bring-up, fault reset: DriveNetwork) the frames are kept in it,
+    so that each trial trace can begin with the bring-up it needs to be replayed alone.
+
+    A trace must never break the control path: a frame a writer refuses is written
     again without its channel (BLF wants a small channel number), and if that fails
-    too, tracing stops and `error` says why.
+    too, that writer stops and `error` (or `trial_error`) says why.
     """
 
     def __init__(self, bus: can.BusABC, writer: can.Listener) -> None:
         self.bus = bus
         self.writer: can.Listener | None = writer
         self.error: str | None = None
+        self.trial: can.Listener | None = None
+        self.trial_error: str | None = None
+        self.capture: list[can.Message] | None = None
+        self.capture_limit = 0  # frames kept in `capture` at most
 
     def _write(self, msg: can.Message) -> None:
-        if self.writer is None:
-            return
-        try:
-            self.writer.on_message_received(msg)
-        except Exception:
-            try:
-                plain = copy.copy(msg)
-                plain.channel = None
-                self.writer.on_message_received(plain)
-            except Exception as exc:
-                self.error = f"trace stopped: {exc}"
-                self.writer = None
+        if self.writer is not None and (err := write_frame(self.writer, msg)) is not None:
+            self.error, self.writer = err, None
+        if self.trial is not None and (err := write_frame(self.trial, msg)) is not None:
+            self.trial_error, self.trial = err, None
+        capture = self.capture
+        if capture is not None and len(capture) < self.capture_limit:
+            # a copy: the virtual bus hands this very Frame to its receivers, which
+            # stamp it again (timestamp, direction) after it was written here
+            capture.append(copy.copy(msg))
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         msg.is_rx = False
@@ -76,3 +81,17 @@ class TracedBus:
         if msg is not None:
             self._write(msg)
         return msg
+
+
+def write_frame(writer: can.Listener, msg: can.Message) -> str | None:
+    """Hand `msg` to a python-can writer; None, or why the writer refused it for good."""
+    try:
+        writer.on_message_received(msg)
+    except Exception:
+        try:
+            plain = copy.copy(msg)
+            plain.channel = None
+            writer.on_message_received(plain)
+        except Exception as exc:
+            return f"trace stopped: {exc}"
+    return None

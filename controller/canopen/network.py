@@ -20,8 +20,9 @@ import struct
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import can
@@ -34,6 +35,7 @@ from controller.canopen.heartbeat import HEARTBEAT_TOLERANCE, HeartbeatWatch
 from controller.canopen.nmt import NmtCommand, NmtState
 from controller.canopen.node import DriveEvent, DriveNode, EventKind, JointFeedback
 from controller.canopen.sdo import SdoClient, SdoError
+from controller.canopen.trace import PREAMBLE_LIMIT, TrialTrace
 from controller.config import JointParams, Params
 
 __all__ = ["DriveError", "DriveEvent", "DriveNetwork", "JointFeedback", "NetworkSettings"]
@@ -93,6 +95,10 @@ class DriveNetwork:
             self.trace = can.Logger(settings.trace)
         # every frame goes through _io: the bus itself, or the bus plus the trace file
         self._io: FrameBus = bus if self.trace is None else TracedBus(bus, self.trace)
+        # what bring_up() and fault_reset() sent and received: the start of each trial
+        # trace (controller/canopen/trace.py)
+        self._preamble: list[can.Message] = []
+        self._trial: TrialTrace | None = None
         self.settings = settings
         self.after_sync = after_sync
         self.period = settings.period_s
@@ -374,7 +380,7 @@ class DriveNetwork:
         Raises DriveError naming the node and the step that failed; the drives are
         then left disabled (zero torque, controlword disable voltage).
         """
-        with self._lock:
+        with self._lock, self._capturing(restart=True):
             bringup.bring_up(self)
 
     def enable(self) -> None:
@@ -387,8 +393,63 @@ class DriveNetwork:
         Operation enabled for all; a drive that rebooted is configured again first.
         Raises DriveError if a drive answers and its fault persists; a silent drive is
         reported as an event and left to the loop's stale-feedback check."""
-        with self._lock:
+        with self._lock, self._capturing(restart=False):
             bringup.fault_reset(self)
+
+    # --- trial traces (controller/canopen/trace.py) -------------------------------------
+    @contextlib.contextmanager
+    def _capturing(self, restart: bool) -> Iterator[None]:
+        io = self._io
+        if not isinstance(io, TracedBus):
+            yield
+            return
+        if restart:
+            self._preamble = []
+        io.capture, io.capture_limit = self._preamble, PREAMBLE_LIMIT
+        try:
+            yield
+        finally:
+            io.capture = None
+
+    def open_trial_trace(self, path: Path) -> TrialTrace | None:
+        """A trial trace at `path`, the bring-up already in it; None when this network
+        does not trace (hardware.can.trace unset). Any thread; raises TraceError."""
+        if not isinstance(self._io, TracedBus):
+            return None
+        with self._lock:  # the copy only changes under it (bring-up, fault reset)
+            preamble = list(self._preamble)
+        return TrialTrace.open(path, preamble, len(preamble) < PREAMBLE_LIMIT)
+
+    def attach_trial_trace(self, trial: TrialTrace) -> dict[str, Any]:
+        """From the next cycle on every frame also goes to `trial` (call between two
+        cycles, in the cycling thread). Returns the sidecar's "trace" entry."""
+        with self._lock:
+            io = self._io
+            assert isinstance(io, TracedBus), "open_trial_trace() gave this trace"
+            io.trial, io.trial_error, self._trial = trial.writer, None, trial
+            return {
+                "file": trial.path.name,
+                "first_sync": trial.preamble_syncs + 1,
+                "complete_bring_up": trial.complete_preamble,
+                "session_trace": self.settings.trace,
+                "session_first_sync": self.cycles + 1,
+            }
+
+    def detach_trial_trace(self) -> TrialTrace | None:
+        """Stop writing the trial trace (between two cycles); the caller closes it."""
+        with self._lock:
+            trial, self._trial = self._trial, None
+            io = self._io
+            if isinstance(io, TracedBus):
+                if trial is not None:
+                    trial.error = io.trial_error
+                io.trial = None
+            return trial
+
+    @property
+    def trial_trace_error(self) -> str | None:
+        """Why the running trial's trace stopped, if it did."""
+        return self._io.trial_error if isinstance(self._io, TracedBus) else None
 
     # --- shutdown ------------------------------------------------------------------
     def disable_all(self) -> None:
@@ -441,6 +502,11 @@ class DriveNetwork:
             with contextlib.suppress(Exception):
                 self._service()
             self.closed = True
+            # every exit path comes through here (stop, a fault's end of run, SIGTERM's
+            # unwinding): the files get their last container and their header
+            trial, self._trial = self._trial, None
+            if trial is not None:
+                trial.close()
             if self.trace is not None:
                 with contextlib.suppress(Exception):
                     self.trace.stop()

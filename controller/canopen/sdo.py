@@ -50,6 +50,22 @@ class SdoError(Exception):
         self.abort_code = abort_code
 
 
+def expedited_data(answer: bytes | bytearray) -> bytes:
+    """The data bytes of an expedited initiate-upload answer (byte 0 says how many)."""
+    cmd = answer[0]
+    n = 4 - ((cmd >> 2) & 0x3) if cmd & FLAG_SIZE else 4
+    return bytes(answer[4 : 4 + n])
+
+
+def expedited_upload(answer: bytes | bytearray) -> tuple[int, int, bytes] | None:
+    """(index, subindex, data) if `answer` is an expedited initiate-upload answer (what
+    a drive sends for an object of up to 4 bytes), else None."""
+    if len(answer) != 8 or answer[0] >> 5 != SCS_INITIATE_UPLOAD or not answer[0] & FLAG_EXPEDITED:
+        return None
+    index, subindex = struct.unpack_from("<HB", answer, 1)
+    return index, subindex, expedited_data(answer)
+
+
 def abort_frame(index: int, subindex: int, code: int) -> bytes:
     return struct.pack("<BHBI", CS_ABORT << 5, index, subindex, code)
 
@@ -135,8 +151,7 @@ class SdoClient:
         self._check(answer, index, subindex, SCS_INITIATE_UPLOAD, f"read {what}")
         cmd = answer[0]
         if cmd & FLAG_EXPEDITED:
-            n = 4 - ((cmd >> 2) & 0x3) if cmd & FLAG_SIZE else 4
-            return answer[4 : 4 + n]
+            return expedited_data(answer)
         size = struct.unpack_from("<I", answer, 4)[0] if cmd & FLAG_SIZE else None
         out = bytearray()
         toggle = 0

@@ -67,6 +67,7 @@ from controller.recording.schema import (
     parse_columns,
     sidecar_path,
     software_version,
+    trace_path,
 )
 from controller.recording.writer import RecordingWriter
 
@@ -75,6 +76,6 @@ __all__ = [
     "RecordingError", "RecordingWriter", "columns", "format_rows", "gunzip_members",
     "is_compressed", "json_text", "leg_signals", "leg_view", "load_numeric",
     "parse_columns", "pid_alive", "read_header", "read_meta", "read_recording",
-    "remove_stale_temps", "sidecar_path", "software_version", "temp_prefix",
+    "remove_stale_temps", "sidecar_path", "software_version", "temp_prefix", "trace_path",
     "write_json_atomic", "write_temp",
 ]  # fmt: skip

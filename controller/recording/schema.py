@@ -92,3 +92,12 @@ def sidecar_path(csv_path: str | Path) -> Path:
     if is_compressed(p):
         p = p.with_suffix("")
     return p.with_name(p.stem + ".meta.json")
+
+
+def trace_path(csv_path: str | Path) -> Path:
+    """REC.csv (or REC.csv.gz) -> REC.blf: the recording's CAN trace, when the master
+    traces (controller/canopen/trace.py)."""
+    p = Path(csv_path)
+    if is_compressed(p):
+        p = p.with_suffix("")
+    return p.with_name(p.stem + ".blf")
