@@ -26,7 +26,7 @@ from app.commands import CommandError
 from controller.config import ConfigError, Params, hip_legs
 from controller.recording import json_text
 
-COMMON_FLAGS = ("config", "set")
+COMMON_FLAGS = ("config", "set", "hardware")  # the run's, to replay as it ran
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -172,14 +172,28 @@ def read_trace(path: Path) -> tuple[Iterator[can.Message], list[str]]:
     stopped: list[str] = []
 
     def frames() -> Iterator[can.Message]:
+        n = 0
         try:
-            yield from reader
-        except Exception as exc:  # a file cut short (a kill, a full disk), or damaged
+            for msg in reader:
+                n += 1
+                yield msg
+        except Exception as exc:  # a damaged file
             stopped.append(f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__)
         finally:
             stop = getattr(reader, "stop", None)
             if callable(stop):
                 stop()
+        if not stopped and isinstance(reader, can.BLFReader):
+            # python-can reads a BLF up to its last complete container and stops there
+            # without a word; the header, written whole on close, tells
+            announced = reader.object_count
+            if announced == 0 and n > 0:
+                stopped.append(
+                    "the file was never closed (a kill, a power cut): its header is "
+                    "empty, the frames after the last complete container are lost"
+                )
+            elif announced > n:
+                stopped.append(f"cut short: the header announces {announced} frames, {n} read")
 
     return frames(), stopped
 

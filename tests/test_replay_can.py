@@ -1,0 +1,334 @@
+"""CAN traces and `exoassist replay-can`: a paced `run --hardware can` against the
+simulated drives (answering from their own thread, on a `virtual` bus) with tracing on,
+then the trace replayed through the master's decoding.
+
+Alignment: a recording's sidecar names its trace and `first_sync`, the number (from 1
+in that file) of the SYNC whose answers are row 0; row k is SYNC first_sync + k. The
+session trace (hardware.can.trace) has `session_first_sync` for the same rows.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import struct
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import can
+import pytest
+from canopen_rig import drives_on_a_bus
+
+from app.cli import main
+from controller.canopen import od
+from controller.config import Params
+from controller.recording import read_recording
+from tests.conftest import ROOT
+
+# the code path, not the timing of a shared machine (tests/test_can_hardware.py)
+LENIENT = ["--set", "safety.stale_cycles=50", "--set", "safety.overrun_streak=10000"]
+DT = 0.001
+LEGS = ("right", "left")
+
+
+def _can_run(tmp_path: Path, duration: float, inject=None, at: float = 0.0, extra=()):
+    """A paced run on a virtual CAN bus, traced and recorded; `inject(sim)` after `at` s
+    of the run. Returns (exit code, recording columns, sidecar, session trace)."""
+    channel = f"test-replay-{uuid.uuid4()}"
+    session = tmp_path / "session.blf"
+    rec = tmp_path / "trial.csv"
+    with drives_on_a_bus(Params(), channel) as sim:
+        timer = None
+        if inject is not None:
+            timer = threading.Timer(at, inject, args=(sim,))
+        args = ["run", "--hardware", "can", "--set", "hardware.can.interface=virtual",
+                "--set", f"hardware.can.channel={channel}", *LENIENT, *extra,
+                "--set", f"hardware.can.trace={session}", "--duration", str(duration),
+                "--record", str(rec)]  # fmt: skip
+        if timer is not None:
+            # the bring-up takes a moment; the timer starts with the loop's first cycle
+            orig = sim.pump
+            started = []
+
+            def pump() -> None:
+                if not started and any(d.state == "Operation enabled" for d in sim.drives.values()):
+                    started.append(True)
+                    timer.start()
+                orig()
+
+            sim.pump = pump
+        try:
+            rc = main(args)
+        finally:
+            if timer is not None:
+                timer.cancel()
+    cols, meta = read_recording(rec)
+    return rc, cols, meta, session
+
+
+def _replay(trace: Path, *extra: str) -> tuple[int, dict, list[dict[str, str]]]:
+    out = trace.with_suffix(".feedback.csv")
+    # the run's config: --hardware can (its TPDO deadline) and the same --set
+    args = ["replay-can", str(trace), "--hardware", "can", *LENIENT, *extra,
+            "--json", "--out", str(out)]  # fmt: skip
+    rc, text = _main_stdout(args)
+    rows = list(csv.DictReader(out.open())) if out.exists() else []
+    return rc, json.loads(text), rows
+
+
+def _main_stdout(args: list[str]) -> tuple[int, str]:
+    import contextlib
+    import io
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        rc = main(args)
+    return rc, buf.getvalue()
+
+
+def _assert_rows_equal(cols: dict, rows: list[dict[str, str]], first_sync: int) -> int:
+    """The replayed feedback is the recorded one, row k against SYNC first_sync + k,
+    wherever the loop had fresh feedback (the recording keeps the last q otherwise);
+    returns how many rows were compared."""
+    by_sync = {int(r["sync"]): r for r in rows}
+    compared = 0
+    for k in range(len(cols["t"])):
+        r = by_sync[first_sync + k]
+        for leg in LEGS:
+            if r[f"fresh_{leg}"] != "1":
+                continue
+            for c in ("q", "q_motor", "tau_actual"):
+                recorded = float(cols[f"{c}_{leg}"][k])
+                # the recording keeps 9 decimals (controller/recording/csvformat.py)
+                assert float(r[f"{c}_{leg}"]) == pytest.approx(recorded, abs=6e-10), (k, leg, c)
+            compared += 1
+        # the loop's time of the row, as the replay counts loop cycles (a run: from 0)
+        assert float(r["t"]) == pytest.approx(cols["t"][k], abs=1e-9)
+    return compared
+
+
+def test_a_traced_can_run_replays_to_its_recording_sample_for_sample(tmp_path) -> None:
+    rc, cols, meta, session = _can_run(tmp_path, 1.0)
+    trace = meta["trace"]
+    assert trace["file"] == "trial.blf" and trace["complete_bring_up"] is True
+    trial = tmp_path / trace["file"]
+    assert trial.exists() and session.exists()
+    n = len(cols["t"])
+    assert n == 1000
+    moved = max(abs(x) for x in cols["q_right"])
+    assert moved > 0.01  # the simulated user walked: the samples are not all zero
+
+    # the trial's own trace: its bring-up copy first, then the trial's cycles
+    rc_t, s_t, rows_t = _replay(trial)
+    assert s_t["errors"] == [] and s_t["truncated"] is None
+    assert s_t["faults"] == [] and rc_t == 0 == rc
+    assert _assert_rows_equal(cols, rows_t, trace["first_sync"]) >= 0.95 * 2 * n
+    assert s_t["loop_cycles"] == n
+    # the torque commands: the RPDO before SYNC first_sync + k + 1 carries row k's tau,
+    # in per mille of the drive's rated torque
+    by_sync = {int(r["sync"]): r for r in rows_t}
+    for k in range(n - 1):
+        for leg in LEGS:
+            rated = meta["drives"][f"hip_{leg}"]["rated_torque_nm"]
+            sent = float(by_sync[trace["first_sync"] + k + 1][f"tau_command_{leg}"])
+            assert sent == pytest.approx(cols[f"tau_{leg}"][k], abs=rated / 1000 / 2 + 1e-9)
+
+    # the session trace: the same rows from session_first_sync on
+    rc_s, s_s, rows_s = _replay(session)
+    assert s_s["errors"] == [] and s_s["faults"] == [] and rc_s == 0
+    assert _assert_rows_equal(cols, rows_s, trace["session_first_sync"]) >= 0.95 * 2 * n
+    assert s_s["syncs"] > s_t["syncs"]  # the shutdown's SYNCs are only in the session's
+    for node in ("1", "2"):
+        counts = s_s["nodes"][node]
+        assert counts["rpdo1"] == counts["tpdo1"] == s_s["syncs"]
+        assert counts["sdo_request"] == counts["sdo_answer"] > 40
+
+
+def _same_fault(meta: dict, summary: dict, first_sync: int, kind: str) -> dict:
+    recorded = [f for f in meta["faults"] if f["kind"] == kind]
+    assert recorded, meta["faults"]
+    replayed = [f for f in summary["faults"] if f["kind"] == kind]
+    assert replayed, summary["faults"]
+    rf, pf = recorded[0], replayed[0]
+    assert pf["reason"] == rf["message"]
+    assert pf["t"] == pytest.approx(rf["t"], abs=1e-9)
+    # the recording's t is loop cycles since the start: row round(t / dt)
+    assert pf["sync"] == first_sync + round(rf["t"] / DT)
+    return pf
+
+
+def test_an_emcy_fault_replays_as_the_same_fault_at_the_same_sync(tmp_path) -> None:
+    rc, _cols, meta, _ = _can_run(
+        tmp_path, 0.8, inject=lambda sim: sim.drive("hip_left").raise_emcy(0x2310), at=0.3
+    )
+    assert rc == 1
+    rc_r, summary, _ = _replay(tmp_path / meta["trace"]["file"])
+    assert rc_r == 1  # a trace that holds a fault exits non-zero, like the run
+    f = _same_fault(meta, summary, meta["trace"]["first_sync"], "emcy")
+    assert "0x2310" in f["reason"] and f["joint"] == "hip_left"
+    # and everything the run latched, in the same order
+    assert [x["reason"] for x in summary["faults"]] == [x["message"] for x in meta["faults"]]
+
+
+def test_a_heartbeat_loss_replays_as_the_same_fault_at_the_same_sync(tmp_path) -> None:
+    rc, _cols, meta, session = _can_run(
+        tmp_path, 1.0, inject=lambda sim: sim.drive("hip_right").stop_heartbeat(), at=0.2
+    )
+    assert rc == 1
+    for trace, first in ((tmp_path / meta["trace"]["file"], meta["trace"]["first_sync"]),
+                         (session, meta["trace"]["session_first_sync"])):  # fmt: skip
+        rc_r, summary, _ = _replay(trace)
+        assert rc_r == 1
+        f = _same_fault(meta, summary, first, "heartbeat")
+        assert f["joint"] == "hip_right" and "no heartbeat for" in f["reason"]
+
+
+def test_the_sim_traces_too_and_replays_exactly(tmp_path) -> None:
+    # hardware.kind = sim: the same DriveNetwork on the simulator's bus, synchronous
+    trace, rec = tmp_path / "s.blf", tmp_path / "r.csv"
+    rc = main(["run", "--duration", "0.5", "--scenario", "walk",
+               "--set", f"hardware.can.trace={trace}", "--record", str(rec)])  # fmt: skip
+    assert rc == 0
+    cols, meta = read_recording(rec)
+    out = tmp_path / "fb.csv"
+    rc, text = _main_stdout(["replay-can", str(trace), "--out", str(out), "--json"])
+    assert rc == 0 and json.loads(text)["faults"] == []
+    rows = list(csv.DictReader(out.open()))
+    assert _assert_rows_equal(cols, rows, meta["trace"]["session_first_sync"]) == 2 * 500
+
+
+def _sim_trace(tmp_path: Path, seconds: float = 0.5) -> Path:
+    trace = tmp_path / "s.blf"
+    assert main(["run", "--duration", str(seconds), "--set", f"hardware.can.trace={trace}"]) == 0
+    return trace
+
+
+def test_a_truncated_trace_replays_up_to_where_it_ends(tmp_path, capsys) -> None:
+    trace = _sim_trace(tmp_path, 3.0)
+    data = trace.read_bytes()
+    cut = tmp_path / "cut.blf"
+    cut.write_bytes(data[: len(data) // 2 + 7])  # in the middle of a container
+    capsys.readouterr()
+    rc = main(["replay-can", str(cut)])
+    out = capsys.readouterr()
+    assert "Traceback" not in out.out + out.err
+    assert "the trace ends early" in out.out
+    assert rc == 0  # what was there is clean
+    full = main(["replay-can", str(trace), "--json"])
+    assert full == 0
+    whole = json.loads(capsys.readouterr().out)
+    rc, text = _main_stdout(["replay-can", str(cut), "--json"])
+    part = json.loads(text)
+    assert 0 < part["syncs"] < whole["syncs"] and part["truncated"]
+
+
+def test_foreign_frames_and_files_that_are_no_trace_give_a_clear_summary(tmp_path, capsys) -> None:
+    foreign = tmp_path / "other.blf"
+    writer = can.Logger(str(foreign))
+    for i in range(50):  # another device's traffic: extended ids, an error frame, node 99
+        t = i * 0.01
+        for cob, ext, data in ((0x18FF0000 + i, True, b"\x01\x02"), (0x180 + 99, False, bytes(8))):
+            msg = can.Message(arbitration_id=cob, data=data, is_extended_id=ext, timestamp=t)
+            writer.on_message_received(msg)
+    writer.on_message_received(can.Message(is_error_frame=True, timestamp=1.0))
+    writer.stop()
+    rc, text = _main_stdout(["replay-can", str(foreign), "--json"])
+    s = json.loads(text)
+    assert rc == 2
+    assert s["frames"] == 101 and s["foreign_frames"] == 101 and s["syncs"] == 0
+    assert any("no SYNC" in e for e in s["errors"])
+
+    garbage = tmp_path / "garbage.blf"
+    garbage.write_bytes(os.urandom(4096))
+    unknown = tmp_path / "trace.xyz"
+    unknown.write_text("not a trace\n")
+    for path, says in ((garbage, "cannot read it as a CAN trace"),
+                       (unknown, "cannot read it as a CAN trace"),
+                       (tmp_path / "missing.blf", "no such file")):  # fmt: skip
+        capsys.readouterr()
+        assert main(["replay-can", str(path)]) == 2
+        err = capsys.readouterr().err
+        assert says in err and "Traceback" not in err, err
+
+
+def test_a_malformed_master_frame_is_counted_not_a_traceback(tmp_path) -> None:
+    trace = _sim_trace(tmp_path)
+    frames = list(can.LogReader(str(trace)))
+    spoiled = tmp_path / "spoiled.blf"
+    writer = can.Logger(str(spoiled))
+    bad = 0
+    for m in frames:
+        if m.arbitration_id == 0x201 and bad < 3:
+            m = can.Message(arbitration_id=0x201, data=b"\x0f", timestamp=m.timestamp,
+                            is_extended_id=False, is_rx=False)  # fmt: skip
+            bad += 1
+        if m.arbitration_id == 0x181 and bad == 3:  # a TPDO1 of 3 bytes, in the loop
+            m = can.Message(arbitration_id=0x181, data=b"\x00\x01\x02", timestamp=m.timestamp,
+                            is_extended_id=False)  # fmt: skip
+            bad += 1
+        writer.on_message_received(m)
+    writer.stop()
+    rc, text = _main_stdout(["replay-can", str(spoiled), "--json"])
+    s = json.loads(text)
+    assert s["malformed_frames"] == 3
+    # the short TPDO1 is what the master itself reports as a bus fault
+    assert rc == 1 and any("TPDO1 (0x181) has 3 bytes" in f["reason"] for f in s["faults"])
+
+
+def test_a_killed_run_leaves_a_trace_readable_up_to_its_last_container(tmp_path) -> None:
+    """kill -9: no close, so the BLF header keeps its zero counts and the frames still in
+    the writer's buffer (at most 128 KiB before compression) are lost; python-can reads
+    every container written before the kill, and replay-can replays them."""
+    trace = tmp_path / "killed.blf"
+    cmd = [sys.executable, "-m", "app.cli", "run", "--duration", "60", "--realtime",
+           "--set", f"hardware.can.trace={trace}"]  # fmt: skip
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)  # fmt: skip
+    try:
+        deadline = time.monotonic() + 60
+        # two containers at least: about 4 s of a 1 kHz exchange of two drives
+        while time.monotonic() < deadline and (
+            not trace.exists() or trace.stat().st_size < 150_000
+        ):
+            time.sleep(0.2)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+    frames = list(can.LogReader(str(trace)))  # no exception for the cut tail
+    assert len(frames) > 1000
+    rc, text = _main_stdout(["replay-can", str(trace), "--json"])
+    s = json.loads(text)
+    assert s["errors"] == [] and s["syncs"] > 500 and s["faults"] == []
+    assert "never closed" in s["truncated"]
+    assert rc == 0
+
+
+def test_sigterm_closes_the_trace_whole(tmp_path) -> None:
+    trace = tmp_path / "term.blf"
+    cmd = [sys.executable, "-m", "app.cli", "run", "--duration", "60", "--realtime",
+           "--set", f"hardware.can.trace={trace}"]  # fmt: skip
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)  # fmt: skip
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and (not trace.exists() or trace.stat().st_size < 1000):
+        time.sleep(0.1)
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 128 + signal.SIGTERM, err
+    reader = can.BLFReader(str(trace))
+    frames = list(reader)
+    assert reader.object_count == len(frames)  # the header was written on close
+    # and the file ends with the shutdown (controlword disable voltage, then NMT
+    # pre-operational to all): nothing was left in the writer's buffer
+    tail = [(m.arbitration_id, bytes(m.data)) for m in frames[-40:]]
+    assert (0x201, struct.pack("<Hh", 0, 0)) in tail
+    assert tail[-1] == (od.NMT_COB_ID, bytes([0x80, 0]))
