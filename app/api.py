@@ -269,6 +269,12 @@ def download_report(clinic: ClinicDep, rec_id: RecordingId) -> FileResponse:
     return _download(clinic, rec_id, "report_png")
 
 
+@trial_routes.get("/recordings/{rec_id}/trace.blf", response_class=FileResponse)
+def download_trace(clinic: ClinicDep, rec_id: RecordingId) -> FileResponse:
+    """The trial's CAN trace (hardware.can.trace on): `exoassist replay-can` reads it."""
+    return _download(clinic, rec_id, "trace")
+
+
 # ---- access: the login step of browsers -------------------------------------------
 
 

@@ -29,7 +29,7 @@ from controller.loop_process import (
     ControlProcess,
     ControlProcessError,
 )
-from controller.recording import remove_stale_temps, sidecar_path
+from controller.recording import remove_stale_temps, sidecar_path, trace_path
 
 log = logging.getLogger("exoassist.clinic")
 
@@ -209,7 +209,7 @@ class Clinic:
             rec, self._recording = self._recording, None
         if rec is not None:
             csv_path = Path(rec.files.csv or "")
-            files = models.RecordingFiles(csv=str(csv_path), json_sidecar=_sidecar(csv_path))
+            files = _files(csv_path)  # the trace too: readable up to its last container
             self.store.finish_trial(rec.id, files, None, "interrupted", reason)
             log.error("recording %s interrupted: %s", rec.id, reason)
             self._in_background(self._finish_cut_short, rec.id, csv_path)
@@ -361,9 +361,7 @@ class Clinic:
                 if isinstance(exc, ControlProcessError):
                     raise  # 503 with the reason, like every control route
                 raise Busy(f"the recorder refused to start: {exc}") from exc
-            trial = self.store.set_trial_files(
-                trial.id, models.RecordingFiles(csv=str(csv_path), json_sidecar=_sidecar(csv_path))
-            )
+            trial = self.store.set_trial_files(trial.id, _files(csv_path))
             self._recording = trial
         self._notify()
         return trial
@@ -411,9 +409,20 @@ def _sidecar(csv_path: Path) -> str | None:
     return str(side) if side.exists() else None
 
 
+def _files(csv_path: Path) -> models.RecordingFiles:
+    """A recording's CSV, sidecar and CAN trace (REC.blf, written beside it by a
+    tracing master: controller/canopen/trace.py), those that exist."""
+    trace = trace_path(csv_path)
+    return models.RecordingFiles(
+        csv=str(csv_path),
+        json_sidecar=_sidecar(csv_path),
+        trace=str(trace) if trace.exists() else None,
+    )
+
+
 def _closed_files(csv_path: Path) -> tuple[models.RecordingFiles, models.Summary | None]:
     """A closed recording's files and its summary (None, logged, if it cannot be read)."""
-    files = models.RecordingFiles(csv=str(csv_path), json_sidecar=_sidecar(csv_path))
+    files = _files(csv_path)
     try:
         return files, summarize_file(csv_path, files.json_sidecar)
     except (OSError, ValueError) as exc:
@@ -426,6 +435,7 @@ DOWNLOADS = {
     "json_sidecar": ("meta.json", "application/json"),
     "mcap": ("data.mcap", "application/octet-stream"),
     "report_png": ("report.png", "image/png"),
+    "trace": ("trace.blf", "application/octet-stream"),
 }
 
 

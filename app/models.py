@@ -281,6 +281,7 @@ class RecordingFiles(BaseModel):
     json_sidecar: str | None = None
     mcap: str | None = None
     report_png: str | None = None
+    trace: str | None = None  # REC.blf: the trial's CAN trace, when the master traces
 
 
 class Recording(BaseModel):

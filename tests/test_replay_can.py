@@ -332,3 +332,60 @@ def test_sigterm_closes_the_trace_whole(tmp_path) -> None:
     tail = [(m.arbitration_id, bytes(m.data)) for m in frames[-40:]]
     assert (0x201, struct.pack("<Hh", 0, 0)) in tail
     assert tail[-1] == (od.NMT_COB_ID, bytes([0x80, 0]))
+
+
+def test_serve_links_each_trials_trace_and_serves_it(serve, tmp_path) -> None:
+    import httpx
+
+    from tests.conftest import wait_for
+
+    session = tmp_path / "session.blf"
+    server = serve("--set", f"hardware.can.trace={session}")
+    with httpx.Client(base_url=server.api, timeout=10) as api:
+        got = []
+        for _ in range(2):  # two trials: each its own trace, from its own first row
+            rec = api.post("/api/recordings", json={"notes": "traced"}).json()
+            t0 = api.get("/api/state").json()["t"]
+            wait_for(lambda t0=t0: api.get("/api/state").json()["t"] > t0 + 0.5, timeout=30)
+            api.post(f"/api/recordings/{rec['id']}/stop").raise_for_status()
+            done = api.get(f"/api/recordings/{rec['id']}").json()
+            assert done["files"]["trace"] == f"trial-{rec['id']:04d}.blf"
+            assert done["urls"]["trace"] == f"/api/recordings/{rec['id']}/trace.blf"
+            r = api.get(done["urls"]["trace"])
+            assert r.status_code == 200, r.text
+            assert r.headers["content-type"] == "application/octet-stream"
+            trace = tmp_path / f"got-{rec['id']}.blf"
+            trace.write_bytes(r.content)
+            csv_path = tmp_path / f"got-{rec['id']}.csv"
+            csv_path.write_bytes(api.get(done["urls"]["csv"]).content)
+            meta = api.get(done["urls"]["json_sidecar"]).json()
+            assert meta["trace"]["file"] == done["files"]["trace"]
+            got.append((trace, csv_path, meta))
+        missing = api.get("/api/recordings/999/trace.blf")
+        assert missing.status_code == 404
+        # a trial whose trace is gone (deleted by hand): 404 naming it, not a 500
+        (server.data_dir / "recordings" / got[0][2]["trace"]["file"]).unlink()
+        gone = api.get(f"/api/recordings/{got[0][2]['recording_id']}/trace.blf")
+        assert gone.status_code == 404 and "trace.blf is not available" in gone.text
+    for trace, csv_path, meta in got:
+        # the serve's config: TEST_SET (500 Hz, ...); the simulator: the exact split
+        from tests.conftest import TEST_SET
+
+        sets = [a for s in TEST_SET for a in ("--set", s)]
+        out = tmp_path / "fb.csv"
+        rc, text = _main_stdout(["replay-can", str(trace), *sets, "--json", "--out", str(out)])
+        s = json.loads(text)
+        assert s["errors"] == [] and s["truncated"] is None, s
+        rows = {int(r["sync"]): r for r in csv.DictReader(out.open())}
+        data = list(csv.DictReader(csv_path.open()))
+        assert len(data) > 200
+        first = meta["trace"]["first_sync"]
+        for k, row in enumerate(data):
+            r = rows[first + k]
+            for leg in LEGS:
+                assert r[f"fresh_{leg}"] == "1"
+                for c in ("q", "q_motor", "tau_actual"):
+                    assert float(r[f"{c}_{leg}"]) == pytest.approx(
+                        float(row[f"{c}_{leg}"]), abs=6e-10
+                    )
+        assert rc == (1 if s["faults"] else 0)
