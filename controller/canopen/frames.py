@@ -9,7 +9,9 @@ so its deep copy is itself. On every other interface it is just a can.Message.
 from __future__ import annotations
 
 import copy
+import threading
 import time
+from collections import deque
 from typing import Any, Protocol
 
 import can
@@ -38,32 +40,30 @@ class FrameBus(Protocol):
 
 
 class TracedBus:
-    """send/recv through to `bus`; every frame also goes to a python-can writer
-    (can.Logger: .blf, .asc, .log, .csv ...): the session's trace (hardware.can.trace).
+    """send/recv through to `bus`; every frame also goes to a TraceWriter: the session's
+    trace (hardware.can.trace).
 
     While a recording runs, every frame goes to its trial trace too (`trial`), and while
     `capture` is a list (bring-up, fault reset: DriveNetwork) the frames are kept in it,
     so that each trial trace can begin with the bring-up it needs to be replayed alone.
-
-    A trace must never break the control path: a frame a writer refuses is written
-    again without its channel (BLF wants a small channel number), and if that fails
-    too, that writer stops and `error` (or `trial_error`) says why.
     """
 
-    def __init__(self, bus: can.BusABC, writer: can.Listener) -> None:
+    def __init__(self, bus: can.BusABC, writer: TraceWriter) -> None:
         self.bus = bus
-        self.writer: can.Listener | None = writer
-        self.error: str | None = None
-        self.trial: can.Listener | None = None
-        self.trial_error: str | None = None
+        self.writer = writer
+        self.trial: TraceWriter | None = None
         self.capture: list[can.Message] | None = None
         self.capture_limit = 0  # frames kept in `capture` at most
 
+    @property
+    def error(self) -> str | None:
+        return self.writer.error
+
     def _write(self, msg: can.Message) -> None:
-        if self.writer is not None and (err := write_frame(self.writer, msg)) is not None:
-            self.error, self.writer = err, None
-        if self.trial is not None and (err := write_frame(self.trial, msg)) is not None:
-            self.trial_error, self.trial = err, None
+        self.writer.put(msg)
+        trial = self.trial
+        if trial is not None:
+            trial.put(msg)
         capture = self.capture
         if capture is not None and len(capture) < self.capture_limit:
             # a copy: the virtual bus hands this very Frame to its receivers, which
@@ -83,6 +83,70 @@ class TracedBus:
         return msg
 
 
+class TraceWriter:
+    """A python-can writer (can.Logger: .blf, .asc, .log, .csv ...) fed from a thread of
+    its own. The control thread only queues each frame with the fields a receiver may
+    stamp again later (timestamp, direction, channel): formatting a frame costs a few µs,
+    and python-can's BLF writer compresses and writes a container every 128 KiB of
+    frames, milliseconds (zlib; bench/bench_trace.py), which in the control thread would
+    hold back the next SYNC. The thread writes every FLUSH_INTERVAL_S; close() writes
+    the rest and closes the file (BLF: its last container and the header).
+
+    A trace must never break the control path: a frame the writer refuses is written
+    again without its channel (BLF wants a small channel number), and if that fails
+    too, tracing stops and `error` says why.
+    """
+
+    FLUSH_INTERVAL_S = 0.05
+
+    def __init__(self, writer: can.Listener, name: str = "can-trace") -> None:
+        self.writer: can.Listener | None = writer
+        self.error: str | None = None
+        self._queue: deque[tuple[can.Message, float, bool, Any]] = deque()
+        self._stop = threading.Event()
+        self._closed = False
+        self._lock = threading.Lock()  # one writer of the file at a time
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def put(self, msg: can.Message) -> None:
+        self._queue.append((msg, msg.timestamp, msg.is_rx, msg.channel))
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.FLUSH_INTERVAL_S):
+            self._flush()
+
+    def _flush(self) -> None:
+        with self._lock:
+            queue = self._queue
+            while queue:
+                msg, timestamp, is_rx, channel = queue.popleft()
+                writer = self.writer
+                if writer is None:
+                    continue
+                if (msg.timestamp, msg.is_rx, msg.channel) != (timestamp, is_rx, channel):
+                    msg = copy.copy(msg)
+                    msg.timestamp, msg.is_rx, msg.channel = timestamp, is_rx, channel
+                if (err := write_frame(writer, msg)) is not None:
+                    self.error, self.writer = err, None
+                    close_writer(writer)
+
+    def close(self) -> str | None:
+        """Write what is queued, close the file; None, or why the trace is incomplete.
+        Safe to call twice."""
+        self._stop.set()
+        if self._thread is not threading.current_thread():
+            self._thread.join(timeout=5.0)
+        self._flush()
+        with self._lock:
+            writer, self.writer = self.writer, None
+            if writer is not None and not self._closed:
+                self._closed = True
+                if (err := close_writer(writer)) is not None and self.error is None:
+                    self.error = f"trace not closed: {err}"
+        return self.error
+
+
 def write_frame(writer: can.Listener, msg: can.Message) -> str | None:
     """Hand `msg` to a python-can writer; None, or why the writer refused it for good."""
     try:
@@ -94,4 +158,13 @@ def write_frame(writer: can.Listener, msg: can.Message) -> str | None:
             writer.on_message_received(plain)
         except Exception as exc:
             return f"trace stopped: {exc}"
+    return None
+
+
+def close_writer(writer: can.Listener) -> str | None:
+    """Stop a python-can writer (flush and close its file); None, or why that failed."""
+    try:
+        writer.stop()
+    except Exception as exc:  # a full disk: reported, not raised
+        return str(exc) or type(exc).__name__
     return None

@@ -30,7 +30,7 @@ import can
 from controller.canopen import bringup, cia402, od
 from controller.canopen.emcy import EmcyFormatError, parse_emcy
 from controller.canopen.errors import DriveError
-from controller.canopen.frames import FrameBus, TracedBus, frame
+from controller.canopen.frames import FrameBus, TracedBus, TraceWriter, frame
 from controller.canopen.heartbeat import HEARTBEAT_TOLERANCE, HeartbeatWatch
 from controller.canopen.nmt import NmtCommand, NmtState
 from controller.canopen.node import DriveEvent, DriveNode, EventKind, JointFeedback
@@ -90,9 +90,9 @@ class DriveNetwork:
         after_sync: Callable[[], None] | None = None,
     ) -> None:
         self.bus = bus
-        self.trace: can.Listener | None = None
+        self.trace: TraceWriter | None = None
         if settings.trace:
-            self.trace = can.Logger(settings.trace)
+            self.trace = TraceWriter(can.Logger(settings.trace), "can-trace")
         # every frame goes through _io: the bus itself, or the bus plus the trace file
         self._io: FrameBus = bus if self.trace is None else TracedBus(bus, self.trace)
         # what bring_up() and fault_reset() sent and received: the start of each trial
@@ -426,7 +426,7 @@ class DriveNetwork:
         with self._lock:
             io = self._io
             assert isinstance(io, TracedBus), "open_trial_trace() gave this trace"
-            io.trial, io.trial_error, self._trial = trial.writer, None, trial
+            io.trial, self._trial = trial.writer, trial
             return {
                 "file": trial.path.name,
                 "first_sync": trial.preamble_syncs + 1,
@@ -439,17 +439,15 @@ class DriveNetwork:
         """Stop writing the trial trace (between two cycles); the caller closes it."""
         with self._lock:
             trial, self._trial = self._trial, None
-            io = self._io
-            if isinstance(io, TracedBus):
-                if trial is not None:
-                    trial.error = io.trial_error
-                io.trial = None
+            if isinstance(self._io, TracedBus):
+                self._io.trial = None
             return trial
 
     @property
     def trial_trace_error(self) -> str | None:
         """Why the running trial's trace stopped, if it did."""
-        return self._io.trial_error if isinstance(self._io, TracedBus) else None
+        trial = self._trial
+        return trial.writer.error if trial is not None else None
 
     # --- shutdown ------------------------------------------------------------------
     def disable_all(self) -> None:
@@ -508,8 +506,7 @@ class DriveNetwork:
             if trial is not None:
                 trial.close()
             if self.trace is not None:
-                with contextlib.suppress(Exception):
-                    self.trace.stop()
+                self.trace.close()
 
     # --- introspection -------------------------------------------------------------
     @property

@@ -15,8 +15,8 @@ trace.
 
 The writer is opened, and the bring-up copied into it, in the caller's thread
 (ControlLoop.start_recording); the control thread only attaches it between two cycles
-and detaches it again, and the caller closes it (BLF compresses and writes its last
-container on close: milliseconds that must not fall into a cycle).
+and detaches it again, and the caller closes it. Like the session trace it is written
+from a thread of its own (frames.TraceWriter).
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from pathlib import Path
 import can
 
 from controller.canopen import od
-from controller.canopen.frames import write_frame
+from controller.canopen.frames import TraceWriter, close_writer, write_frame
 
 # A bring-up of two drives is about 600 frames, a fault reset a few dozen: this bounds a
 # session with thousands of enables without bounding an ordinary one.
@@ -41,10 +41,9 @@ class TraceError(RuntimeError):
 @dataclass
 class TrialTrace:
     path: Path
-    writer: can.Listener
+    writer: TraceWriter
     preamble_syncs: int  # SYNCs in the copied bring-up
     complete_preamble: bool  # False: the bring-up copy hit PREAMBLE_LIMIT
-    error: str | None = None  # why the writer refused frames while attached, if it did
 
     @classmethod
     def open(cls, path: Path, preamble: list[can.Message], complete: bool) -> TrialTrace:
@@ -54,21 +53,13 @@ class TrialTrace:
             writer = can.Logger(str(path))
         except (OSError, ValueError) as exc:
             raise TraceError(f"trial trace {path}: {exc}") from None
-        for msg in preamble:
+        for msg in preamble:  # here, before any frame of the trial
             if (err := write_frame(writer, msg)) is not None:
                 close_writer(writer)
                 raise TraceError(f"trial trace {path}: {err}")
         syncs = sum(1 for m in preamble if m.arbitration_id == od.SYNC_COB_ID and not m.is_rx)
-        return cls(Path(path), writer, syncs, complete)
+        return cls(Path(path), TraceWriter(writer, "can-trial-trace"), syncs, complete)
 
     def close(self) -> str | None:
-        """Flush and close the file; None, or why it is incomplete."""
-        return close_writer(self.writer) or self.error
-
-
-def close_writer(writer: can.Listener) -> str | None:
-    try:
-        writer.stop()
-    except Exception as exc:  # a full disk, a writer closed twice: reported, not raised
-        return str(exc) or type(exc).__name__
-    return None
+        """Write what is queued, close the file; None, or why it is incomplete."""
+        return self.writer.close()
