@@ -230,7 +230,9 @@ class CanParams(_Section):
         0.8, gt=0.0, le=1.0, description="wait for the TPDOs answering a SYNC, control periods"
     )
     trace: str = Field(
-        "", description="log the master's frames to this .blf/.asc/.log/.csv file; empty: off"
+        "",
+        description="log the master's frames to this .blf/.asc/.log/.csv file (and each "
+        "recording's to REC.blf beside it); empty: off",
     )
 
 
