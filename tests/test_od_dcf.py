@@ -100,3 +100,24 @@ def test_exoassist_drives_checks_the_drives_against_the_dcf(capsys) -> None:
         problems
     )
     assert not any("0x6076" in p or "0x3012" in p or "0x3010" in p for p in problems)
+
+
+def test_the_axis_configuration_layout_reads_maxons_factory_value(dictionary) -> None:
+    """drive_config's 0x3000:01 layout (one byte per sensor) on the DCF's factory value
+    0x00100001, against what the rest of the DCF says about that drive: its main sensor
+    (0x3000:05, 3200 increments) is the 800-pulse incremental encoder 1 (0x3010:01) in
+    quadrature, and it commutates on Hall sensors (a trapezoidal BLDC, 0x6402 = 11)."""
+    factory = _var(dictionary, od.SENSORS_CONFIGURATION).default
+    assert factory == _var(dictionary, od.SENSORS_CONFIGURATION).value == 0x0010_0001
+    values = {obj: _var(dictionary, obj).value for obj in drive_config.OBJECTS}
+    config = drive_config.DriveConfiguration(values)
+    assert config.sensor(1) == "digital incremental encoder 1"
+    assert config.sensor(2) == "none"
+    assert config.sensor(3) == "digital Hall sensor"
+    assert values[od.MAIN_SENSOR_RESOLUTION] == config.motor_counts_per_rev == 4 * 800
+    assert values[od.MOTOR_TYPE] == 11
+    # what the master warns about for this project's layout: no SSI encoder as sensor 2
+    assert config.warnings() == [
+        "0x3000:01 Sensors configuration 0x00100001: sensor 2 is none, "
+        "expected the SSI absolute encoder at the gear output"
+    ]

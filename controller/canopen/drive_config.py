@@ -53,7 +53,12 @@ MOTOR_TYPES = {
     11: "trapezoidal PM BL motor",
 }
 # 0x3000:01, one byte per sensor: sensor 1 in bits 0..7, sensor 2 in 8..15, sensor 3 in
-# 16..23 (maxon's default 0x00100001: incremental encoder 1 and Hall sensors).
+# 16..23 (maxon's default 0x00100001: incremental encoder 1 and Hall sensors). Checked
+# against maxon's EPOS4 DCF (tests/test_od_dcf.py): its factory 0x00100001 reads as
+# encoder 1 + Hall, which the rest of that DCF confirms (0x3000:05 = 4 x 0x3010:01, a
+# Hall-commutated motor); the codes of sensor 2 (2: analog incremental, 3: SSI) follow
+# the EPOS4 firmware specification and are not in the DCF, which has no sensor 2. Only
+# the layout warnings use them: the scaling comes from 0x3010 and 0x3012 themselves.
 SENSOR_TYPES = {
     1: {0x00: "none", 0x01: "digital incremental encoder 1"},
     2: {
