@@ -389,3 +389,12 @@ def test_serve_links_each_trials_trace_and_serves_it(serve, tmp_path) -> None:
                         float(row[f"{c}_{leg}"]), abs=6e-10
                     )
         assert rc == (1 if s["faults"] else 0)
+
+
+def test_a_config_with_other_node_ids_is_named_not_replayed_silently(tmp_path) -> None:
+    trace = _sim_trace(tmp_path)
+    rc, text = _main_stdout(["replay-can", str(trace), "--json",
+                             "--set", "hardware.joints.hip_right.node_id=7"])  # fmt: skip
+    s = json.loads(text)
+    assert rc == 2
+    assert s["errors"][0].startswith("node 7 (hip_right) has no frame in the trace")

@@ -429,6 +429,15 @@ def replay_trace(path: Path, params: Params) -> ReplayResult:
         result.errors.append(
             "the trace holds no SYNC: it is not a trace of this master's cyclic exchange"
         )
+    else:
+        silent = [d for d in replay.net.drives if d.node not in result.nodes]
+        if silent:
+            d = silent[0]
+            result.errors.insert(
+                0,
+                f"node {d.node} ({d.name}) has no frame in the trace: the config's "
+                "node ids are not the run's",
+            )
     return result
 
 
