@@ -41,7 +41,8 @@ class InlineWriter:
         self.writer = writer
         self.error = None
 
-    def put(self, msg: can.Message) -> None:
+    def put(self, msg: can.Message, timestamp: float, is_rx: bool) -> None:
+        msg.timestamp, msg.is_rx = timestamp, is_rx
         write_frame(self.writer, msg)
 
     def close(self) -> None:

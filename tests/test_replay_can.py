@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 import signal
 import struct
@@ -93,15 +94,18 @@ def _main_stdout(args: list[str]) -> tuple[int, str]:
 
 
 def _assert_rows_equal(cols: dict, rows: list[dict[str, str]], first_sync: int) -> int:
-    """The replayed feedback is the recorded one, row k against SYNC first_sync + k,
-    wherever the loop had fresh feedback (the recording keeps the last q otherwise);
-    returns how many rows were compared."""
+    """The replayed feedback is the recorded one, row k against SYNC first_sync + k: the
+    same cycles without fresh feedback (the loop recorded q_M as NaN there and kept the
+    last q; in a run without faults nothing else makes feedback unusable), and the same
+    q, q_M and tau_actual in every other; returns how many rows had fresh feedback."""
     by_sync = {int(r["sync"]): r for r in rows}
     compared = 0
     for k in range(len(cols["t"])):
         r = by_sync[first_sync + k]
         for leg in LEGS:
-            if r[f"fresh_{leg}"] != "1":
+            usable = math.isfinite(cols[f"q_motor_{leg}"][k])
+            assert (r[f"fresh_{leg}"] == "1") == usable, (k, leg, r)
+            if not usable:
                 continue
             for c in ("q", "q_motor", "tau_actual"):
                 recorded = float(cols[f"{c}_{leg}"][k])
@@ -113,8 +117,18 @@ def _assert_rows_equal(cols: dict, rows: list[dict[str, str]], first_sync: int) 
     return compared
 
 
+def _drop_some_tpdos(sim) -> None:
+    # TPDO1 missing for a few cycles, five times: the master times out on them (stale
+    # cycles, not a fault with stale_cycles = 50), which the replay must see the same
+    for _ in range(5):
+        sim.drive("hip_left").drop_tpdos(cycles=3, pdo=1)
+        time.sleep(0.05)
+
+
 def test_a_traced_can_run_replays_to_its_recording_sample_for_sample(tmp_path) -> None:
-    rc, cols, meta, session = _can_run(tmp_path, 1.0)
+    rc, cols, meta, session = _can_run(tmp_path, 1.0, inject=_drop_some_tpdos, at=0.2)
+    stale = sum(not math.isfinite(x) for x in cols["q_motor_left"])
+    assert stale >= 5  # the dropped TPDOs: cycles the master timed out on
     trace = meta["trace"]
     assert trace["file"] == "trial.blf" and trace["complete_bring_up"] is True
     trial = tmp_path / trace["file"]
@@ -128,7 +142,7 @@ def test_a_traced_can_run_replays_to_its_recording_sample_for_sample(tmp_path) -
     rc_t, s_t, rows_t = _replay(trial)
     assert s_t["errors"] == [] and s_t["truncated"] is None
     assert s_t["faults"] == [] and rc_t == 0 == rc
-    assert _assert_rows_equal(cols, rows_t, trace["first_sync"]) >= 0.95 * 2 * n
+    assert _assert_rows_equal(cols, rows_t, trace["first_sync"]) >= 0.9 * 2 * n
     assert s_t["loop_cycles"] == n
     # the torque commands: the RPDO before SYNC first_sync + k + 1 carries row k's tau,
     # in per mille of the drive's rated torque
@@ -142,12 +156,14 @@ def test_a_traced_can_run_replays_to_its_recording_sample_for_sample(tmp_path) -
     # the session trace: the same rows from session_first_sync on
     rc_s, s_s, rows_s = _replay(session)
     assert s_s["errors"] == [] and s_s["faults"] == [] and rc_s == 0
-    assert _assert_rows_equal(cols, rows_s, trace["session_first_sync"]) >= 0.95 * 2 * n
+    assert _assert_rows_equal(cols, rows_s, trace["session_first_sync"]) >= 0.9 * 2 * n
     assert s_s["syncs"] > s_t["syncs"]  # the shutdown's SYNCs are only in the session's
     for node in ("1", "2"):
         counts = s_s["nodes"][node]
-        assert counts["rpdo1"] == counts["tpdo1"] == s_s["syncs"]
+        assert counts["rpdo1"] == counts["tpdo2"] == s_s["syncs"]
         assert counts["sdo_request"] == counts["sdo_answer"] > 40
+    # hip_left (node 2) left out the TPDO1s dropped, hip_right none
+    assert s_s["nodes"]["1"]["tpdo1"] == s_s["syncs"] > s_s["nodes"]["2"]["tpdo1"]
 
 
 def _same_fault(meta: dict, summary: dict, first_sync: int, kind: str) -> dict:
@@ -282,9 +298,10 @@ def test_a_malformed_master_frame_is_counted_not_a_traceback(tmp_path) -> None:
 
 
 def test_a_killed_run_leaves_a_trace_readable_up_to_its_last_container(tmp_path) -> None:
-    """kill -9: no close, so the BLF header keeps its zero counts and the frames still in
-    the writer's buffer (at most 128 KiB before compression) are lost; python-can reads
-    every container written before the kill, and replay-can replays them."""
+    """kill -9: no close, so the BLF header keeps its zero counts and the frames not yet
+    written (the writer thread's queue, the container being filled: at most 128 KiB of
+    frames) are lost; python-can reads what was written before the kill, and replay-can
+    replays it and says the file was never closed."""
     trace = tmp_path / "killed.blf"
     cmd = [sys.executable, "-m", "app.cli", "run", "--duration", "60", "--realtime",
            "--set", f"hardware.can.trace={trace}"]  # fmt: skip
@@ -302,12 +319,12 @@ def test_a_killed_run_leaves_a_trace_readable_up_to_its_last_container(tmp_path)
         proc.send_signal(signal.SIGKILL)
         proc.wait(10)
     frames = list(can.LogReader(str(trace)))  # no exception for the cut tail
-    assert len(frames) > 1000
+    assert len(frames) > 1000, trace.stat().st_size
     rc, text = _main_stdout(["replay-can", str(trace), "--json"])
     s = json.loads(text)
-    assert s["errors"] == [] and s["syncs"] > 500 and s["faults"] == []
-    assert "never closed" in s["truncated"]
-    assert rc == 0
+    assert s["errors"] == [] and s["syncs"] > 500 and s["faults"] == [], s
+    assert "never closed" in s["truncated"], s
+    assert rc == 0, s
 
 
 def test_sigterm_closes_the_trace_whole(tmp_path) -> None:

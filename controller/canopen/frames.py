@@ -16,6 +16,8 @@ from typing import Any, Protocol
 
 import can
 
+from controller.canopen.od import SYNC_COB_ID
+
 
 class Frame(can.Message):
     __slots__ = ()
@@ -41,16 +43,26 @@ class FrameBus(Protocol):
 
 class TracedBus:
     """send/recv through to `bus`; every frame also goes to a TraceWriter: the session's
-    trace (hardware.can.trace).
+    trace (hardware.can.trace), stamped with the master's clock: a sent frame when its
+    send returned, a received one when the master read it (not the bus's receive time:
+    what a replay needs is what the master saw when; a log taken from outside the
+    process, candump or can.logger, has the bus's times). One exception makes the
+    trace say which answers the master took for a SYNC's: a frame it read while still
+    collecting them (until `answered()`) but after their deadline, `answer_window`
+    after the SYNC (its thread woke late), is stamped at that deadline. So every frame
+    stamped within the window after a SYNC was taken as an answer, every later one was
+    read as late (replay.py relies on it).
 
     While a recording runs, every frame goes to its trial trace too (`trial`), and while
     `capture` is a list (bring-up, fault reset: DriveNetwork) the frames are kept in it,
     so that each trial trace can begin with the bring-up it needs to be replayed alone.
     """
 
-    def __init__(self, bus: can.BusABC, writer: TraceWriter) -> None:
+    def __init__(self, bus: can.BusABC, writer: TraceWriter, answer_window: float) -> None:
         self.bus = bus
         self.writer = writer
+        self.answer_window = answer_window  # s: hardware.can.tpdo_timeout_periods
+        self._answer_by: float | None = None  # while the answers to a SYNC are collected
         self.trial: TraceWriter | None = None
         self.capture: list[can.Message] | None = None
         self.capture_limit = 0  # frames kept in `capture` at most
@@ -59,34 +71,46 @@ class TracedBus:
     def error(self) -> str | None:
         return self.writer.error
 
-    def _write(self, msg: can.Message) -> None:
-        self.writer.put(msg)
+    def answered(self) -> None:
+        """The collection of this SYNC's answers is over: what comes next is late."""
+        self._answer_by = None
+
+    def _write(self, msg: can.Message, is_rx: bool) -> float:
+        stamp = time.time()
+        if is_rx and (by := self._answer_by) is not None and stamp > by:
+            stamp = by
+        self.writer.put(msg, stamp, is_rx)
         trial = self.trial
         if trial is not None:
-            trial.put(msg)
+            trial.put(msg, stamp, is_rx)
         capture = self.capture
         if capture is not None and len(capture) < self.capture_limit:
             # a copy: the virtual bus hands this very Frame to its receivers, which
-            # stamp it again (timestamp, direction) after it was written here
-            capture.append(copy.copy(msg))
+            # may stamp it again
+            kept = copy.copy(msg)
+            kept.timestamp, kept.is_rx = stamp, is_rx
+            capture.append(kept)
+        return stamp
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        msg.is_rx = False
-        msg.timestamp = time.time()
-        self._write(msg)
-        self.bus.send(msg, timeout)
+        self.bus.send(msg, timeout)  # a frame that did not go out is not in the trace
+        stamp = self._write(msg, False)
+        # the answers to a SYNC are read right after it, before anything else is sent
+        sync = msg.arbitration_id == SYNC_COB_ID and not msg.is_extended_id
+        self._answer_by = stamp + self.answer_window if sync else None
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         msg = self.bus.recv(timeout)
         if msg is not None:
-            self._write(msg)
+            self._write(msg, True)
         return msg
 
 
 class TraceWriter:
     """A python-can writer (can.Logger: .blf, .asc, .log, .csv ...) fed from a thread of
-    its own. The control thread only queues each frame with the fields a receiver may
-    stamp again later (timestamp, direction, channel): formatting a frame costs a few µs,
+    its own. The control thread only queues each frame with its time, direction and
+    channel (a receiver on the virtual bus may stamp the same object again later):
+    formatting a frame costs a few µs,
     and python-can's BLF writer compresses and writes a container every 128 KiB of
     frames, milliseconds (zlib; bench/bench_trace.py), which in the control thread would
     hold back the next SYNC. The thread writes every FLUSH_INTERVAL_S; close() writes
@@ -109,8 +133,8 @@ class TraceWriter:
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
 
-    def put(self, msg: can.Message) -> None:
-        self._queue.append((msg, msg.timestamp, msg.is_rx, msg.channel))
+    def put(self, msg: can.Message, timestamp: float, is_rx: bool) -> None:
+        self._queue.append((msg, timestamp, is_rx, msg.channel))
 
     def _run(self) -> None:
         while not self._stop.wait(self.FLUSH_INTERVAL_S):

@@ -94,7 +94,11 @@ class DriveNetwork:
         if settings.trace:
             self.trace = TraceWriter(can.Logger(settings.trace), "can-trace")
         # every frame goes through _io: the bus itself, or the bus plus the trace file
-        self._io: FrameBus = bus if self.trace is None else TracedBus(bus, self.trace)
+        self.tpdo_timeout = settings.tpdo_timeout_periods * settings.period_s
+        self._traced: TracedBus | None = None
+        if self.trace is not None:
+            self._traced = TracedBus(bus, self.trace, self.tpdo_timeout)
+        self._io: FrameBus = bus if self._traced is None else self._traced
         # what bring_up() and fault_reset() sent and received: the start of each trial
         # trace (controller/canopen/trace.py)
         self._preamble: list[can.Message] = []
@@ -279,6 +283,8 @@ class DriveNetwork:
                 self.after_sync()
             if self._collect():
                 self._bus_failing = False
+            if self._traced is not None:
+                self._traced.answered()
             heartbeats = self.heartbeats
             if self.time > heartbeats.quiet_until:
                 heartbeats.check(self.time)

@@ -17,9 +17,12 @@ SYNC ends when every TPDO came, or at the tpdo_timeout on real drives; the rest 
 at the start of the next cycle (a late TPDO, ignored). The replay ends each collection
 the same way: at the next frame the master sent, once every TPDO came, and for a trace
 of real drives (hardware.kind = "can") at the first frame stamped later than the SYNC
-plus hardware.can.tpdo_timeout_periods. With the simulator the master reads every
-answer before it sends again, so the split is exact; on a real bus a TPDO that arrived
-within microseconds of the deadline may fall on the other side of it.
+plus hardware.can.tpdo_timeout_periods. The master's own trace makes that exact: it
+stamps each frame when the master sent or read it, and an answer it took after its
+deadline (its thread woke late) at the deadline (frames.TracedBus). With the simulator
+the master reads every answer before it sends again. A trace taken outside the master
+(candump) has the bus's times: a TPDO that arrived after the deadline but was still
+taken, because the master's thread woke late, is counted late there.
 
 The fault checks run from the SYNC after the one that ends a CiA 402 walk (every RPDO
 says Enable operation and every drive answers Operation enabled: where bring-up hands
@@ -55,6 +58,7 @@ from controller.config import Params
 from controller.safety import SafetySupervisor
 
 _RPDO1 = struct.Struct(od.RPDO1_FORMAT)
+STAMP_RESOLUTION_S = 5e-6  # BLF keeps ns, ASC and candump logs µs
 _OBJECTS = {(o.index, o.subindex): o for o in OBJECTS}
 # per-node counts of the summary, by COB-ID function code
 _FUNCTIONS = {
@@ -184,8 +188,8 @@ def read_trace(path: Path) -> tuple[Iterator[can.Message], list[str]]:
             if callable(stop):
                 stop()
         if not stopped and isinstance(reader, can.BLFReader):
-            # python-can reads a BLF up to its last complete container and stops there
-            # without a word; the header, written whole on close, tells
+            # python-can reads a BLF up to where it ends (a cut container in part) and
+            # stops there without a word; the header, written whole on close, tells
             announced = reader.object_count
             if announced == 0 and n > 0:
                 stopped.append(
@@ -213,9 +217,11 @@ class _Replay:
             params.safety, [j.name for j in joints], {j.node_id: j.name for j in joints}
         )
         self.dt = settings.period_s
-        # real drives: a TPDO stamped later than this after its SYNC was read as late
+        # real drives: a frame stamped later than this after its SYNC was read as late
+        # (the master stamps what it took as an answer within it: frames.TracedBus); the
+        # margin covers the file's time resolution, far less than a cycle's computation
         self.deadline = (
-            settings.tpdo_timeout_periods * settings.period_s
+            settings.tpdo_timeout_periods * settings.period_s + STAMP_RESOLUTION_S
             if params.hardware.kind == "can"
             else math.inf
         )
