@@ -17,6 +17,7 @@ assertions).
 from __future__ import annotations
 
 import argparse
+import gc
 import statistics
 import sys
 import tempfile
@@ -41,8 +42,7 @@ class InlineWriter:
         self.writer = writer
         self.error = None
 
-    def put(self, msg: can.Message, timestamp: float, is_rx: bool) -> None:
-        msg.timestamp, msg.is_rx = timestamp, is_rx
+    def put(self, msg: can.Message) -> None:
         write_frame(self.writer, msg)
 
     def close(self) -> None:
@@ -58,6 +58,7 @@ def cycles(
             net.trace.close()
             net.trace = net._io.writer = InlineWriter(can.Logger(params.hardware.can.trace))
         net.bring_up()
+        gc.collect()  # a full collection now, not in one variant's measured cycles by chance
         if trial is not None:
             trace = net.open_trial_trace(trial)
             assert trace is not None

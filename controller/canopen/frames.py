@@ -79,17 +79,19 @@ class TracedBus:
         stamp = time.time()
         if is_rx and (by := self._answer_by) is not None and stamp > by:
             stamp = by
-        self.writer.put(msg, stamp, is_rx)
+        # Stamped on the message itself: nothing allocated per frame (a tuple would be,
+        # and the garbage collector's passes it triggers cost milliseconds). Done once
+        # the frame is through the bus: the virtual bus stamps the very Frame it hands
+        # to its receivers during send(), and nothing changes it afterwards.
+        msg.timestamp = stamp
+        msg.is_rx = is_rx
+        self.writer.put(msg)
         trial = self.trial
         if trial is not None:
-            trial.put(msg, stamp, is_rx)
+            trial.put(msg)
         capture = self.capture
         if capture is not None and len(capture) < self.capture_limit:
-            # a copy: the virtual bus hands this very Frame to its receivers, which
-            # may stamp it again
-            kept = copy.copy(msg)
-            kept.timestamp, kept.is_rx = stamp, is_rx
-            capture.append(kept)
+            capture.append(copy.copy(msg))  # kept past the frame's life on the bus
         return stamp
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
@@ -108,8 +110,7 @@ class TracedBus:
 
 class TraceWriter:
     """A python-can writer (can.Logger: .blf, .asc, .log, .csv ...) fed from a thread of
-    its own. The control thread only queues each frame with its time, direction and
-    channel (a receiver on the virtual bus may stamp the same object again later):
+    its own. The control thread only queues each frame (stamped by TracedBus):
     formatting a frame costs a few µs,
     and python-can's BLF writer compresses and writes a container every 128 KiB of
     frames, milliseconds (zlib; bench/bench_trace.py), which in the control thread would
@@ -126,15 +127,15 @@ class TraceWriter:
     def __init__(self, writer: can.Listener, name: str = "can-trace") -> None:
         self.writer: can.Listener | None = writer
         self.error: str | None = None
-        self._queue: deque[tuple[can.Message, float, bool, Any]] = deque()
+        self._queue: deque[can.Message] = deque()
         self._stop = threading.Event()
         self._closed = False
         self._lock = threading.Lock()  # one writer of the file at a time
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
 
-    def put(self, msg: can.Message, timestamp: float, is_rx: bool) -> None:
-        self._queue.append((msg, timestamp, is_rx, msg.channel))
+    def put(self, msg: can.Message) -> None:
+        self._queue.append(msg)
 
     def _run(self) -> None:
         while not self._stop.wait(self.FLUSH_INTERVAL_S):
@@ -144,13 +145,10 @@ class TraceWriter:
         with self._lock:
             queue = self._queue
             while queue:
-                msg, timestamp, is_rx, channel = queue.popleft()
+                msg = queue.popleft()
                 writer = self.writer
                 if writer is None:
                     continue
-                if (msg.timestamp, msg.is_rx, msg.channel) != (timestamp, is_rx, channel):
-                    msg = copy.copy(msg)
-                    msg.timestamp, msg.is_rx, msg.channel = timestamp, is_rx, channel
                 if (err := write_frame(writer, msg)) is not None:
                     self.error, self.writer = err, None
                     close_writer(writer)
