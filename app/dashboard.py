@@ -48,6 +48,7 @@ from controller.config import (
     OscillatorParams,
     Params,
     TransparencyParams,
+    hip_joint,
 )
 from controller.loop_process import ControlProcessError
 from controller.safety import EnableRefused
@@ -799,11 +800,11 @@ class Dashboard:
 
 def hip_torque_factor(params: Params, leg: str) -> float:
     """Motor-side torque to torque at the hip: the joint's gear ratio (configured, else
-    the unit's 448:3) times the gear efficiency in the config (`sim.gear_efficiency`,
-    the maxon gearhead's datasheet value, which the simulator uses too)."""
-    joint = next((j for j in params.hardware.joints if j.side == leg and j.role == "hip"), None)
+    the unit's 448:3) times its gearhead's efficiency (the datasheet value in
+    `hardware.joints`)."""
+    joint = hip_joint(params, leg)
     ratio = joint.gear_ratio if joint is not None and joint.gear_ratio else GEAR_RATIO
-    return ratio * params.sim.gear_efficiency
+    return ratio * (joint.gear_efficiency if joint is not None else 1.0)
 
 
 def _readout(hist: _History, leg: str, hip: float) -> str:

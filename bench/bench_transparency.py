@@ -1,6 +1,6 @@
 """Transparency, assistance and the user's effort on the honest simulator: the targets.
 
-    .venv/bin/python bench/bench_transparency.py [--duration S] [--quick]
+    .venv/bin/python bench/bench_transparency.py [--duration S] [--quick] [--set K=V ...]
 
 Runs the real loop against the simulated EPOS4 drives (one period measurement to
 actuation) through app/commands/evaluate.py: passive, transparent and transparent +
@@ -64,8 +64,11 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=20.0, help="seconds per run")
     ap.add_argument("--quick", action="store_true", help="the 1.0 m/s walk only")
+    ap.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="config override"
+    )
     args = ap.parse_args()
-    base = load_params()
+    base = load_params(overrides=args.set)
     cases = CASES[:1] if args.quick else CASES
     for label, scenario, patch in cases:
         params = apply_patch(base, patch)

@@ -78,6 +78,13 @@ class TransparencyParams(_Section):
     ff_friction: float = Field(
         0.004, ge=0.0, le=0.05, description="rotor coulomb friction fed forward (0: off), Nm"
     )
+    ff_gear_loss: bool = Field(
+        True,
+        description="the gear's loss on the assistance fed forward (joints' gear_efficiency)",
+    )
+    loss_sign_velocity: float = Field(
+        0.2, gt=0.0, le=5.0, description="link speed over which the loss feedforward turns, rad/s"
+    )
     assist_shift: bool = Field(
         True, description="damped: the set-point moves to the edge the assistance pushes on"
     )
@@ -97,6 +104,9 @@ class AssistanceParams(_Section):
     # p_max and epsilon: tuned with the oscillator (docs/oscillators.md)
     p_max: float = Field(0.0627, gt=0.0, le=0.5, description="|p| below which w_A > 0.5, rad")
     epsilon: float = Field(0.0104, gt=0.0, le=0.2, description="width of the w_A transition, rad")
+    smoothing_tau: float = Field(
+        0.03, ge=0.0, le=0.2, description="low-pass of the applied assistance w_A tau_A, s"
+    )
     right: bool = True
     left: bool = True
 
@@ -251,6 +261,12 @@ class JointParams(_Section):
         None, ge=4, description="absolute encoder at the output (2^single-turn bits, 0x3012:02)"
     )
     rated_torque: float | None = Field(None, gt=0.0, description="0x6076 motor rated torque, Nm")
+    # Not in the drive's dictionary: the gearhead's datasheet value (maxon GP 42 C, three
+    # stages: 72 % maximum efficiency, P_out / P_in while the motor drives). The hip
+    # torque on screen and the assistance's loss feedforward use it.
+    gear_efficiency: float = Field(
+        0.72, gt=0.2, le=1.0, description="gearhead efficiency while driving (datasheet)"
+    )
     # how the encoders are mounted: not the drive's to know
     motor_sign: Literal[-1, 1] = 1
     output_sign: Literal[-1, 1] = 1
@@ -502,6 +518,11 @@ def load_params(path: str | Path | None = None, overrides: list[str] | None = No
         except ValidationError as exc:
             raise ConfigError(f"--set {text}: {format_validation_error(exc)}") from None
     raise ConfigError(f"{cfg_path}: {format_validation_error(problem)}")  # not reached
+
+
+def hip_joint(params: Params, side: str) -> JointParams | None:
+    """The hip joint of a side (right or left), present or not; None if there is none."""
+    return next((j for j in params.hardware.joints if j.side == side and j.role == "hip"), None)
 
 
 def hip_legs(params: Params) -> list[str]:

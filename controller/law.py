@@ -6,7 +6,7 @@ Nm on the motor side.
     tau_T = K_T * (q - q_M)                                   transparency ("paper")
     tau_A = K_A * (qpred - qhat)                              assistance
     w_A   = 0.5 * (1 - tanh((|p| - p_max) / epsilon))         weight
-    tau   = sat(tau_T + w_A * tau_A, ±torque_limit)           command
+    tau   = sat(tau_T + u, ±torque_limit)                     command, u = w_A * tau_A
 
 The "damped" transparency (the default; TransparencyLaw, derivation in
 docs/control-loop.md) adds what a drive with one period of delay needs:
@@ -15,6 +15,9 @@ docs/control-loop.md) adds what a drive with one period of delay needs:
     e     = q - q_M + a b                                     set-point at that edge
     e     = e (1 - |a|)      if a e < 0                       gear wind-up: not undone
     tau_T = K_T e + D (q'_f - q'_M) + J_ff N q''_f + F_ff tanh(N q'_f)
+            + (1/eta - 1) |u| tanh(q'_f / v_s)                 the gear's loss on u
+
+with u = w_A tau_A low-passed by assistance.smoothing_tau (the assistance as applied).
 
 q'_f is the output velocity low-passed with velocity_tau, q'_M the motor's (its
 encoder is finer) by backward difference; after a late cycle's jump the gap's own
@@ -31,7 +34,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from controller.config import GEAR_RATIO, Params
+from controller.config import GEAR_RATIO, Params, hip_joint
 from controller.oscillators import OscillatorPool
 
 MAX_ANGLE = 2.0 * math.pi  # rad: |q| beyond this is a sensor fault, not a hip angle
@@ -53,8 +56,10 @@ def assistance_weight(p_abs: float, p_max: float, epsilon: float) -> float:
 class TransparencyLaw:
     """The transparency torque of one joint, with the velocity filters' state."""
 
-    def __init__(self, params: Params, dt: float) -> None:
+    def __init__(self, params: Params, dt: float, joint_name: str | None = None) -> None:
+        """`joint_name`: the joint whose gear it drives (default: the config's first)."""
         self.dt = dt
+        self.joint_name = joint_name
         self.set_params(params)
         self.reset()
 
@@ -66,11 +71,24 @@ class TransparencyLaw:
         self.shift = t.backlash if t.assist_shift else 0.0
         self.shift_torque = t.shift_torque
         self.spike_rate = t.spike_rate
+        self.velocity_tau = t.velocity_tau
         self.alpha = self.dt / (t.velocity_tau + self.dt)  # backward-Euler first order
         # the gear ratio only scales the feedforward (the rotor turns N times the link);
         # a joint without one in the config takes the drive's, this unit's 448/3
         joints = params.hardware.joints
-        self.n = (joints[0].gear_ratio if joints else None) or GEAR_RATIO
+        joint = next((j for j in joints if j.name == self.joint_name), None)
+        if joint is None and joints:
+            joint = joints[0]
+        self.n = (joint.gear_ratio if joint else None) or GEAR_RATIO
+        # The gear loses (1/eta - 1) of the torque it transmits while the motor drives
+        # (eta = P_out / P_in, the datasheet's definition) and gives it back as drag when
+        # the link drives the motor: friction that grows with the transmitted torque and
+        # opposes the rotor's motion. What the assistance transmits is known, w_A tau_A,
+        # so its loss is fed forward on the sign of the motion (the same smooth sign as
+        # the coulomb feedforward), and the link gets the assistance as commanded.
+        eta = joint.gear_efficiency if joint else 1.0
+        self.loss = (1.0 / eta - 1.0) if t.ff_gear_loss else 0.0
+        self.loss_sign_velocity = t.loss_sign_velocity
 
     def reset(self) -> None:
         """Forget the previous sample (after bad feedback: no velocity spike)."""
@@ -80,30 +98,38 @@ class TransparencyLaw:
         self.a_f = 0.0  # q''_f, rad/s^2
         self.v_gap = 0.0  # d(q - q_M)/dt low-passed, rad/s
 
-    def torque(self, q: float, q_motor: float, assist: float) -> float:
-        """tau_T (Nm motor side) from the angles and the assistance w_A tau_A applied."""
+    def torque(
+        self, q: float, q_motor: float, assist: float, interval: float | None = None
+    ) -> float:
+        """tau_T (Nm motor side) from the angles, the assistance u applied and the time
+        since the previous sample (s; None or not positive: one period)."""
         k_t = self.k_t
         if k_t is None:
             self.reset()
             return 0.0
         if not self.damped:
             return k_t * (q - q_motor)
-        dt = self.dt
+        dt, alpha = self.dt, self.alpha
+        if interval is not None and interval > 0.0 and interval != dt:
+            # a late SYNC: the samples are further apart, and the velocities say so
+            dt = interval
+            alpha = dt / (self.velocity_tau + dt)
         if self.q_prev is None:
             v_rel = v_f = a_f = 0.0
         else:
             v_m = (q_motor - self.qm_prev) / dt
-            v_f = self.v_f + self.alpha * ((q - self.q_prev) / dt - self.v_f)
-            a_f = self.a_f + self.alpha * ((v_f - self.v_f) / dt - self.a_f)
+            v_f = self.v_f + alpha * ((q - self.q_prev) / dt - self.v_f)
+            a_f = self.a_f + alpha * ((v_f - self.v_f) / dt - self.a_f)
             # Two estimates of the relative velocity: v_f - v_m is fine (the motor's
-            # encoder) but a late cycle, whose longer interval the law cannot see, makes
-            # both angles jump and v_m spike; the gap's own rate is immune to that (the
-            # rotor moves with the link) but carries the output encoder's coarseness.
-            # Where they disagree by more than spike_rate, the jump is taken for such an
-            # artefact and the gap's rate, low-passed like q'_f, stands in.
+            # encoder) but an interval longer than the one measured (a SYNC delayed on
+            # the bus, a drive's own jitter) makes both angles jump and v_m spike; the
+            # gap's own rate is immune to that (the rotor moves with the link) but
+            # carries the output encoder's coarseness. Where they disagree by more than
+            # spike_rate, the jump is taken for such an artefact and the gap's rate,
+            # low-passed like q'_f, stands in.
             v_a = v_f - v_m
             gap_rate = ((q - q_motor) - (self.q_prev - self.qm_prev)) / dt
-            self.v_gap += self.alpha * (gap_rate - self.v_gap)
+            self.v_gap += alpha * (gap_rate - self.v_gap)
             v_rel = v_a if abs(v_a - gap_rate) < self.spike_rate else self.v_gap
         self.q_prev, self.qm_prev, self.v_f, self.a_f = q, q_motor, v_f, a_f
         e = q - q_motor
@@ -117,6 +143,10 @@ class TransparencyLaw:
             tau += self.ff_inertia * self.n * a_f
         if self.ff_friction:
             tau += self.ff_friction * _tanh(self.n * v_f)
+        if self.loss and assist:
+            # on a wider sign than the coulomb term's: up to a third of the assistance
+            # switched at each reversal of the hip would be chatter
+            tau += self.loss * abs(assist) * _tanh(v_f / self.loss_sign_velocity)
         return tau
 
 
@@ -160,14 +190,21 @@ class JointLaw:
     through set_params() or an assignment to `params`, never an in-place change.
     """
 
-    def __init__(self, params: Params, side: str, hip: bool = True) -> None:
+    def __init__(
+        self, params: Params, side: str, hip: bool = True, joint_name: str | None = None
+    ) -> None:
+        """`joint_name`: the joint in the config (default: the hip of `side`)."""
         self.side = side
         self.dt = 1.0 / params.control.rate_hz
         self.pool = OscillatorPool(params.oscillator, self.dt) if hip else None
-        self.transparency = TransparencyLaw(params, self.dt)
+        if joint_name is None:
+            joint = hip_joint(params, side)
+            joint_name = joint.name if joint else None
+        self.transparency = TransparencyLaw(params, self.dt, joint_name)
         self.params = params
         self.assist_enabled = bool(getattr(params.assistance, side, False)) and hip
         self.nan_state = False  # the last step() found NaN in the estimator's state
+        self.u = 0.0  # the assistance as applied, w_A tau_A low-passed (Nm motor side)
 
     @property
     def params(self) -> Params:
@@ -181,6 +218,8 @@ class JointLaw:
         self.transparency.set_params(params)
         self._horizon, self._k_a = a.horizon, a.k_a
         self._p_max, self._epsilon = a.p_max, a.epsilon
+        # first-order low-pass of the applied assistance (backward Euler; 0: off)
+        self._smooth = self.dt / (a.smoothing_tau + self.dt)
 
     def set_params(self, params: Params) -> None:
         if self.pool is not None:
@@ -192,8 +231,9 @@ class JointLaw:
         if self.pool is not None:
             self.pool.reset()
         self.transparency.reset()
+        self.u = 0.0
 
-    def step(self, q: float, q_motor: float) -> JointOutput:
+    def step(self, q: float, q_motor: float, interval: float | None = None) -> JointOutput:
         # The formulas are those of assistance_weight and assistance_torque, written out
         # (the same expressions in the same order, so the same floats): this runs per
         # joint every cycle; the transparency is TransparencyLaw's. The command
@@ -203,11 +243,12 @@ class JointLaw:
             # Bad feedback (NaN, inf, beyond any joint's travel): command nothing and
             # keep the learned state unpoisoned.
             self.transparency.reset()
+            self.u = 0.0
             return self._idle(q, q_motor)
         limit = self._limit
         pool = self.pool
         if pool is None:
-            tau_t = self.transparency.torque(q, q_motor, 0.0)
+            tau_t = self.transparency.torque(q, q_motor, 0.0, interval)
             tau = saturate(tau_t, limit)
             return JointOutput(q, q_motor, q, q, 0.0, 0.0, 0.0, (), tau_t, 0.0, tau, False)
         # ω and α as they were when qhat and qpred were computed (the row is coherent)
@@ -229,12 +270,18 @@ class JointLaw:
             # state diverged; start again from the initial conditions, no torque now
             pool.reset()
             self.transparency.reset()
+            self.u = 0.0
             return self._idle(q, q_motor)
         w = 0.5 * (1.0 - _tanh((p_weight - self._p_max) / self._epsilon)) * gate
         tau_a = self._k_a * (qpred - qhat)
         assist = self.assist_enabled
-        tau_t = self.transparency.torque(q, q_motor, w * tau_a if assist else 0.0)
-        tau = saturate(tau_t + w * tau_a if assist else tau_t, limit)
+        # The estimator's weight flickers above the gait's band (< 5 Hz): the applied
+        # assistance u is w_A tau_A low-passed, so that the flicker is not felt (nor
+        # shaken out of the play by the set-point shift). Switched off, it stops at once.
+        u = self.u + self._smooth * (w * tau_a - self.u) if assist else 0.0
+        self.u = u
+        tau_t = self.transparency.torque(q, q_motor, u, interval)
+        tau = saturate(tau_t + u, limit)
         return JointOutput(
             q, q_motor, qhat, qpred, p, w, omega, alpha,
             tau_t, tau_a, tau, assist,
@@ -261,7 +308,7 @@ class ControlLaw:
         for j in params.hardware.joints:
             if not j.present:
                 continue
-            law = JointLaw(params, j.side, hip=j.role == "hip")
+            law = JointLaw(params, j.side, hip=j.role == "hip", joint_name=j.name)
             self.joints[j.name] = law
             if j.role == "hip":
                 self.legs[j.side] = law
@@ -275,13 +322,16 @@ class ControlLaw:
         for law in self.joints.values():
             law.reset()
 
-    def step(self, q: dict[str, float], q_motor: dict[str, float]) -> dict[str, JointOutput]:
-        """q, q_motor by joint name -> output by joint name. `nan_states` then names the
-        joints whose estimator held NaN before this step (a fault for the supervisor)."""
+    def step(
+        self, q: dict[str, float], q_motor: dict[str, float], interval: float | None = None
+    ) -> dict[str, JointOutput]:
+        """q, q_motor by joint name -> output by joint name; `interval`: the time since
+        the previous sample (s; default one period). `nan_states` then names the joints
+        whose estimator held NaN before this step (a fault for the supervisor)."""
         out = {}  # a plain loop: a dict comprehension is a function call per cycle
         nan_states: list[str] = []
         for name, law in self.joints.items():
-            out[name] = law.step(q[name], q_motor[name])
+            out[name] = law.step(q[name], q_motor[name], interval)
             if law.nan_state:
                 nan_states.append(name)
         self.nan_states = nan_states

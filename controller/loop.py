@@ -50,6 +50,9 @@ SWITCH_INTERVAL_S = float(os.environ.get("EXOASSIST_SWITCH_INTERVAL", "0.0001"))
 class DriveNetworkLike(Protocol):
     """What the loop needs from controller/canopen's DriveNetwork (or a stand-in)."""
 
+    # s between the last two SYNCs (feedback samples): one period, or more when late
+    sync_interval: float
+
     def bring_up(self) -> None: ...
     def cycle(self, torques: dict[str, float]) -> dict[str, Any]: ...
     def events(self) -> list[Any]: ...
@@ -498,7 +501,7 @@ class ControlLoop:
                 # its last good value so that the estimates stay finite
                 q_in[name], qm_in[name] = last_q[name], nan
         law = self.law
-        outputs = law.step(q_in, qm_in)
+        outputs = law.step(q_in, qm_in, self.network.sync_interval)
         for name in law.nan_states:
             self.safety.trip(t, "nan", name, f"NaN in the estimator state: {name}")
         for name, o in outputs.items():

@@ -64,7 +64,9 @@ def test_paper_variant_matches_the_spec_equations(n):
     patch = {
         "oscillator": {"variant": "paper", "n": n, "k_phi": 25.0, "k_omega": 18.0,
                        "k_alpha": 2.5, "omega_init": 5.0},
-        "assistance": {"k_a": 0.8, "horizon": 0.1, "p_max": 0.06, "epsilon": 0.02},
+        # the paper's command: w_A tau_A as it comes (no smoothing)
+        "assistance": {"k_a": 0.8, "horizon": 0.1, "p_max": 0.06, "epsilon": 0.02,
+                       "smoothing_tau": 0.0},
         # tau_T = K_T (q - q_M): the paper's transparency term
         "transparency": {"variant": "paper"},
     }  # fmt: skip

@@ -222,3 +222,19 @@ def test_torque_driven_user_pays_for_dragging_the_device() -> None:
     # the extra moment follows the cuff torque (the leg's own inertia is the rest)
     # (the rest, I (q''_u - q''_ref), is the leg's own inertia deviating from the gait)
     assert np.corrcoef(e, c)[0, 1] > 0.6
+
+
+
+def test_a_driving_motor_delivers_the_gears_efficiency_of_its_torque() -> None:
+    # the datasheet's efficiency is P_out / P_in while the motor drives: a rotor pushing a
+    # heavy link forward through the gear gets eta of its torque to the link
+    sim = SimParams(friction_coulomb=0.0, friction_viscous=0.0, link_inertia=1e3, link_mass=1e-3)
+    plant = JointPlant(sim, GEAR_RATIO)
+    plant.output_velocity = 0.2  # rad/s: the rotor at 30 rad/s, far beyond the smoothing
+    plant.motor_velocity = 0.2 * GEAR_RATIO
+    plant.motor_angle = (sim.backlash + 1e-4) * GEAR_RATIO  # on the pushing edge
+    delivered = []
+    for _ in range(2000):
+        plant.step(0.1, 0.001)
+        delivered.append(plant.contact_torque / GEAR_RATIO)
+    assert np.mean(delivered[-1000:]) == pytest.approx(sim.gear_efficiency * 0.1, rel=0.02)

@@ -113,7 +113,13 @@ def test_q_motor_columns_single_leg_and_rate_from_t(tmp_path, walk):
     # with motor angles the configured (damped) transparency runs on them
     law = TransparencyLaw(params, 1.0 / params.control.rate_hz)
     cmd = data["w_left"] * data["tau_a_left"] * data["assist_left"]
-    rows = zip(data["q_left"], data["q_motor_left"], cmd, strict=True)
+    # the assistance as applied: w_A tau_A through the first-order smoothing
+    dt = 1.0 / params.control.rate_hz
+    gain, u, applied = dt / (params.assistance.smoothing_tau + dt), 0.0, []
+    for c in cmd:
+        u += gain * (c - u)
+        applied.append(u)
+    rows = zip(data["q_left"], data["q_motor_left"], applied, strict=True)
     expected = [law.torque(a, b, c) for a, b, c in rows]
     assert np.allclose(data["tau_t_left"], expected, atol=1e-8)
     assert meta["config"]["control"]["rate_hz"] == pytest.approx(500.0)

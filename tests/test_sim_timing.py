@@ -133,3 +133,19 @@ def test_the_wall_clock_advances_by_the_elapsed_time(monkeypatch) -> None:
     got = [clock.interval(0.001) for _ in range(4)]
     # first SYNC: nothing to measure from; a late one; a stopped host is capped
     assert got == pytest.approx([0.001, 0.001, 0.0035, timing.MAX_INTERVAL_S])
+
+
+def test_the_master_knows_each_late_syncs_interval_and_hands_it_to_the_law() -> None:
+    # a synchronous run's SYNCs go out on the simulator's schedule: the network reports
+    # the interval the drives stepped by, which the transparency's velocities use
+    params = apply_patch(Params(), {"sim": {"late_fraction": 0.05, "seed": 3}})
+    loop, hw = build_controller(params, scenario="walk", duration=2.0)
+    seen: list[float] = []
+    try:
+        loop.run_for(2.0, on_cycle=lambda k: seen.append(loop.network.sync_interval))
+    finally:
+        loop.close()
+    period = 1.0 / params.control.rate_hz
+    late = [x for x in seen if x > period * 1.001]
+    assert len(late) == hw.sim.bus.clock.late_syncs > 50
+    assert all(period + 0.001 <= x <= period + 0.003 + 1e-12 for x in late)

@@ -56,6 +56,39 @@ def test_a_late_cycle_jump_of_both_angles_is_no_velocity_spike() -> None:
     assert law.torque(q, q, 0.0) == 0.0
 
 
+def test_a_late_interval_that_the_master_measured_reads_the_true_velocity() -> None:
+    # the rotor moves 1 rad/s against a standing link; a SYNC 3 ms late is 4 ms of it,
+    # told to the law: the damper sees the same 1 rad/s, not 4 (nor the gap's fallback)
+    d = 0.2
+    law = _law({"transparency": {"k_t": 0.0, "ff_friction": 0.0, "d_t": d}})
+    for k in range(300):
+        law.torque(0.0, k * 0.001, 0.0)
+    tau = law.torque(0.0, 299 * 0.001 + 0.004, 0.0, 0.004)
+    assert tau == pytest.approx(-d * 1.0, rel=1e-6)
+    # the link's own velocity filter steps by the longer interval too
+    law = _law({"transparency": {"k_t": 0.0, "d_t": 0.0, "ff_friction": 0.0, "ff_inertia": 1e-5}})
+    for k in range(300):
+        law.torque(k * 0.001, k * 0.001, 0.0)
+    assert abs(law.torque(0.299 + 0.004, 0.299 + 0.004, 0.0, 0.004)) < 1e-9  # no acceleration
+
+
+def test_the_gears_loss_on_the_assistance_is_fed_forward_on_the_motion() -> None:
+    eta = Params().hardware.joints[0].gear_efficiency
+    patch = {"transparency": {"k_t": 0.0, "d_t": 0.0, "ff_friction": 0.0,
+                              "assist_shift": False}}  # fmt: skip
+    law = _law(patch)
+    for k in range(200):  # the link moves forward at 1 rad/s, >> loss_sign_velocity
+        tau = law.torque(k * 0.001, k * 0.001, 0.1)
+    assert tau == pytest.approx((1.0 / eta - 1.0) * 0.1, rel=1e-3)
+    law.reset()
+    for k in range(200):  # backwards: the gear's loss now helps the assistance along
+        tau = law.torque(-k * 0.001, -k * 0.001, 0.1)
+    assert tau == pytest.approx(-(1.0 / eta - 1.0) * 0.1, rel=1e-3)
+    off = _law({"transparency": {**patch["transparency"], "ff_gear_loss": False}})
+    for k in range(200):
+        assert off.torque(k * 0.001, k * 0.001, 0.1) == 0.0
+
+
 def test_assistance_at_the_pushing_edge_is_not_cancelled() -> None:
     p = Params()
     b, k_t = p.transparency.backlash, p.transparency.k_t
@@ -128,9 +161,9 @@ def test_assistance_reaches_the_link_and_lowers_the_users_positive_work(tmp_path
     )
     for leg in ("right", "left"):
         a, t, u = assist[leg], transparent[leg], unshifted[leg]
-        # without the shift the transparency term cancels much of it (the known cancellation);
-        # with it the gear's own efficiency (72 %: at most ~0.78 arrives) is the bound
-        assert a["delivered_fraction"] > 0.6
+        # without the shift the transparency term cancels much of it (the known
+        # cancellation); with it and the gear's loss fed forward most of it arrives
+        assert a["delivered_fraction"] > 0.75
         assert a["delivered_fraction"] > u["delivered_fraction"] + 0.2
         assert a["positive_work_j"] < 0.85 * t["positive_work_j"]
         assert a["metabolic_proxy_w"] < t["metabolic_proxy_w"]

@@ -86,7 +86,11 @@ class DriveNetwork:
         joints: list[JointParams],
         settings: NetworkSettings,
         after_sync: Callable[[], None] | None = None,
+        sync_interval: Callable[[], float] | None = None,
     ) -> None:
+        """`sync_interval`: the time since the previous SYNC, where the master's own
+        clock is not the drives' (a synchronous simulator's schedule of SYNCs, late
+        ones included); else it is measured with time.perf_counter at each SYNC sent."""
         self.bus = bus
         self.trace: can.Listener | None = None
         if settings.trace:
@@ -96,6 +100,12 @@ class DriveNetwork:
         self.settings = settings
         self.after_sync = after_sync
         self.period = settings.period_s
+        # The drives sample their encoders at each SYNC: the interval between two SYNCs
+        # is the one between two feedback samples, which the law's velocities need (a
+        # late cycle is a longer one). One period until two SYNCs have gone out.
+        self._sync_interval_source = sync_interval
+        self.sync_interval = self.period
+        self._last_sync: float | None = None
         self.host_node_id = settings.host_node_id
         self.heartbeat_period = settings.heartbeat_ms / 1000.0
         self.heartbeat_timeout = HEARTBEAT_TOLERANCE * self.heartbeat_period
@@ -269,8 +279,15 @@ class DriveNetwork:
                 send(frame(od.SYNC_COB_ID))
             except can.CanError as exc:
                 self._bus_error(f"SYNC send failed: {exc}")
+            if self._sync_interval_source is None:
+                now = time.perf_counter()
+                last, self._last_sync = self._last_sync, now
+                if last is not None:
+                    self.sync_interval = now - last
             if self.after_sync is not None:
                 self.after_sync()
+            if self._sync_interval_source is not None:
+                self.sync_interval = self._sync_interval_source()
             if self._collect():
                 self._bus_failing = False
             heartbeats = self.heartbeats

@@ -70,6 +70,9 @@ class SimulatedBus:
         self.by_node = {d.node: d for d in self.drives.values()}
         self._drive_list = list(self.by_node.values())
         self.frames_received = 0
+        # the drive time between the last two SYNCs: the master's clock in a synchronous
+        # run, whose late SYNCs are injected here (controller/sim/timing.py)
+        self.last_interval = period
         # None: every SYNC is one drive period after the previous one
         self.clock = (
             SyncClock(params.sim, wall=wall_clock)
@@ -162,6 +165,7 @@ class SimulatedBus:
                             d.tick(d.period, True)
                     elif drives:
                         interval = clock.interval(drives[0].period)
+                        self.last_interval = interval
                         for d in drives:
                             d.tick(interval, True)
                     continue
@@ -209,7 +213,19 @@ class SimulatedBus:
         bus = open_virtual(self.channel)
         self._master_buses.append(bus)
         joints = joints if joints is not None else self.params.hardware.joints
-        return DriveNetwork(bus, joints, NetworkSettings.of(self.params), after_sync=self.pump)
+        # a synchronous run's SYNCs go out on the simulator's schedule; a paced one's
+        # (wall clock) on the master's own, which it measures
+        interval = None if self.clock is not None and self.clock.wall else self._interval
+        return DriveNetwork(
+            bus,
+            joints,
+            NetworkSettings.of(self.params),
+            after_sync=self.pump,
+            sync_interval=interval,
+        )
+
+    def _interval(self) -> float:
+        return self.last_interval
 
     def close(self) -> None:
         for bus in self._master_buses:

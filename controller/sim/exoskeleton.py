@@ -128,6 +128,7 @@ class PlantNetwork:
     def __init__(self, params: Params, joints: dict[str, SimJoint]) -> None:
         self.joints = joints
         self.dt = 1.0 / params.control.rate_hz
+        self.sync_interval = self.dt  # every step is one period
 
     def bring_up(self) -> None:
         pass

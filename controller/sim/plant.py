@@ -8,9 +8,11 @@
                          (e = penetration beyond the play b, q_M = theta_m / N;
                           inside the play nothing is transmitted, and the contact only
                           pushes: a separating damper must not pull)
-    gear friction        F(w) = (F_c + (1 - eta) |tau_c| / N) tanh(w / w_s) + c_v w
-                         (losses grow with the transmitted torque; tanh smooths the
-                          coulomb step so that the integrator stays stable at w = 0)
+    gear friction        F(w) = (F_c + (1/eta - 1) |tau_c| / N) tanh(w / w_s) + c_v w
+                         (losses grow with the transmitted torque: a driving motor
+                          delivers eta of its torque, P_out / P_in = eta as the
+                          datasheet defines it; tanh smooths the coulomb step so that
+                          the integrator stays stable at w = 0)
 
 Semi-implicit Euler with `substeps` steps per call; the friction is linearised about
 the current speed and taken implicitly, so the light rotor (J_m ~ 1e-5 kg m^2) does not
@@ -95,7 +97,7 @@ class JointPlant:
             sim.friction_coulomb,
             sim.friction_viscous,
             sim.friction_smoothing,
-            1.0 - sim.gear_efficiency,  # the share of the transmitted torque lost
+            1.0 / sim.gear_efficiency - 1.0,  # loss per unit of transmitted torque
             sim.com_angle,
             sim.motor_torque_limit,
             sim.current_lag_s,
