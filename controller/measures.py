@@ -16,8 +16,10 @@ same wherever it is printed. Per leg, from sampled signals at a fixed period dt:
 - assist_power_w: mean power from the device into the user through the cuff (W; < 0
   when the user drags the device along).
 - interaction_rms: RMS cuff torque (Nm, output side; simulator).
-- the user's effort (simulator, torque-driven hip): moment_rms and moment_peak of the
-  biological hip moment (Nm), positive_work_j and negative_work_j per stride (J),
+- the user's effort (simulator, torque-driven hip): moment_rms of the biological hip
+  moment and moment_peak, its peak per stride averaged over the complete strides (as
+  gait studies report it; the run's single largest sample swung by ±10 % with the
+  run's length) (Nm), positive_work_j and negative_work_j per stride (J),
   metabolic_proxy_w = (W+ / 0.25 + |W-| / 1.2) / stride period (muscle efficiencies of
   positive and negative work, Margaria 1968), and exo_timing_s: the lag of the exo's
   torque on the user behind the normative hip moment (cross-correlation peak, s; > 0:
@@ -83,6 +85,21 @@ def strides(phase: np.ndarray) -> float:
     """Completed strides in an unwrapped stride phase (strides)."""
     p = np.asarray(phase, dtype=float)
     return float(p[-1] - p[0]) if len(p) else 0.0
+
+
+def stride_peak(x: np.ndarray, phase: np.ndarray) -> float:
+    """Mean over the complete strides (integer steps of the unwrapped stride phase) of
+    max |x| within each; the run's max |x| if not one stride is complete."""
+    x, p = np.abs(np.asarray(x, dtype=float)), np.asarray(phase, dtype=float)
+    if not len(x):
+        return math.nan
+    stride = np.floor(p - p[0]).astype(int)
+    complete = stride < stride[-1]  # the last, unfinished stride is left out
+    if not complete.any():
+        return float(np.max(x))
+    peaks = np.zeros(stride[-1])
+    np.maximum.at(peaks, stride[complete], x[complete])
+    return float(np.mean(peaks))
 
 
 def hip_work(moment: np.ndarray, velocity: np.ndarray, dt: float) -> tuple[float, float]:
@@ -156,7 +173,7 @@ def leg_measures(
         w_pos, w_neg = hip_work(m, v, dt)
         seconds = len(m) * dt
         out["moment_rms"] = _f(rms(m))
-        out["moment_peak"] = _f(float(np.max(np.abs(m))))
+        out["moment_peak"] = _f(stride_peak(m, effort["phase"]))
         per = n_strides if n_strides > 0 else math.nan
         out["positive_work_j"] = _f(w_pos / per)
         out["negative_work_j"] = _f(w_neg / per)

@@ -69,3 +69,28 @@ def test_the_report_figure_shows_the_recordings_measures(tmp_path) -> None:
     texts = [t.get_text() for ax in fig.axes for t in ax.texts]
     plt.close(fig)
     assert sum("chatter" in t and "play usage" in t for t in texts) == 2  # one per leg
+
+
+def test_evaluate_grid_runs_every_combination(tmp_path, capsys) -> None:
+    js = tmp_path / "grid.json"
+    argv = ["evaluate", "--duration", "3", "--json", str(js),
+            "--grid", "assistance.k_a=0,0.5", "--grid", "transparency.d_t=0.1,0.2"]  # fmt: skip
+    rc, text = _main(*argv)
+    assert rc == 0
+    rows = json.loads(js.read_text())["grid"]
+    assert [r["set"] for r in rows] == [
+        ["assistance.k_a=0", "transparency.d_t=0.1"],
+        ["assistance.k_a=0", "transparency.d_t=0.2"],
+        ["assistance.k_a=0.5", "transparency.d_t=0.1"],
+        ["assistance.k_a=0.5", "transparency.d_t=0.2"],
+    ]
+    for r in rows:
+        assert r["faults"] == [] and r["summary"]["chatter_transparent"] < 0.05
+    # no assistance, nothing delivered; with it, most of it
+    assert rows[0]["summary"]["delivered_fraction"] is None
+    assert rows[2]["summary"]["delivered_fraction"] > 0.6
+    assert "assistance.k_a=0.5 transparency.d_t=0.2" in text and "lower is better" in text
+    # a value the config refuses: one line naming it, nothing run
+    capsys.readouterr()
+    assert main(["evaluate", "--grid", "assistance.k_a=0.5,11"]) == 2
+    assert "--grid assistance.k_a=11" in capsys.readouterr().err

@@ -224,7 +224,6 @@ def test_torque_driven_user_pays_for_dragging_the_device() -> None:
     assert np.corrcoef(e, c)[0, 1] > 0.6
 
 
-
 def test_a_driving_motor_delivers_the_gears_efficiency_of_its_torque() -> None:
     # the datasheet's efficiency is P_out / P_in while the motor drives: a rotor pushing a
     # heavy link forward through the gear gets eta of its torque to the link

@@ -169,3 +169,16 @@ def test_assistance_reaches_the_link_and_lowers_the_users_positive_work(tmp_path
         assert a["metabolic_proxy_w"] < t["metabolic_proxy_w"]
         assert a["assist_power_w"] > 0.0 > t["assist_power_w"]
         assert a["chatter_rms"] < 0.03
+
+
+def test_the_peak_moment_is_the_mean_of_each_strides_peak() -> None:
+    from controller.measures import stride_peak
+
+    t = np.arange(0.0, 3.5, 0.001)  # 3.5 strides at 1 Hz, the peaks 10, 20, 30 (and 40)
+    amp = 10.0 * (1.0 + np.floor(t))
+    x = amp * np.sin(2.0 * np.pi * t)
+    # the last, unfinished stride is left out; one sample of 99 moves the mean by 23
+    assert stride_peak(x, t) == pytest.approx(20.0, rel=1e-4)
+    x[1500] = 99.0
+    assert stride_peak(x, t) == pytest.approx((10.0 + 99.0 + 30.0) / 3.0, rel=1e-4)
+    assert stride_peak(x[:500], t[:500]) == pytest.approx(10.0, rel=1e-4)  # < 1 stride

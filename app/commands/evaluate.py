@@ -3,6 +3,7 @@ walking side by side, and the paper's pendulum check.
 
     exoassist evaluate [--scenario NAME] [--duration S] [--json OUT.json]
                        [--figure FIG.png] [--recording REC.csv ...]
+                       [--grid KEY=V1,V2,... ...]
 
 On the simulator (the default) it runs the scenario three times through the real loop
 and the simulated drives: drive passive (zero torque, backdriven), transparent, and
@@ -10,7 +11,10 @@ transparent + assistance on both legs; then the pendulum released 20° from its
 equilibrium, passive and transparent (the paper's Fig. 1b). With --recording it takes
 recordings instead (from real drives: what needs no cuff sensor). The measures are
 controller/measures.py's; one table on stdout, the same figures as JSON with --json,
-and a figure with --figure. Exit 1 if a run faulted.
+and a figure with --figure. With --grid (repeatable, e.g. `--grid transparency.k_t=10,20,40
+--grid assistance.k_a=0.3,0.5`) it runs transparent and assisted walking for every
+combination of the values (passive once) and prints one row per combination with the
+targets' figures. Exit 1 if a run faulted.
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from controller.config import ConfigError, Params, apply_patch
+from controller.config import ConfigError, Params, apply_patch, deep_merge, parse_override
 from controller.measures import run_measures
 from controller.sim.exoskeleton import PENDULUM_DEFLECTION, SCENARIOS, drive_mode_patch
 
@@ -57,6 +61,51 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--recording", type=Path, action="append", default=[], metavar="REC.csv",
         help="evaluate recordings instead of simulating (repeatable)",
     )  # fmt: skip
+    parser.add_argument(
+        "--grid", action="append", default=[], metavar="KEY=V1,V2,...",
+        help="simulate every combination of these config values (repeatable)",
+    )  # fmt: skip
+
+
+# the grid's columns: (summary key or measure, label, format)
+GRID_COLUMNS = (
+    ("chatter_transparent", "chatter T (Nm)", "{:.4f}"),
+    ("chatter_assist", "chatter A (Nm)", "{:.4f}"),
+    ("cuff_transparent_over_passive", "cuff T/P", "{:.3f}"),
+    ("delivered_fraction", "delivered", "{:.3f}"),
+    ("positive_work_change", "pos. work", "{:+.1%}"),
+    ("peak_moment_change", "peak moment", "{:+.1%}"),
+    ("metabolic_assist_w", "metab. A (W)", "{:.1f}"),
+)
+
+
+def parse_grid(specs: list[str], params: Params) -> list[dict[str, Any]]:
+    """`KEY=V1,V2,...` options -> every combination as a list of --set patches, each
+    checked against the config's validation before anything runs."""
+    import itertools
+
+    axes: list[list[tuple[str, dict[str, Any]]]] = []
+    for spec in specs:
+        key, sep, values = spec.partition("=")
+        if not sep or not key.strip() or not values.strip():
+            raise ConfigError(f"--grid {spec}: expected KEY=V1,V2,...")
+        axis = []
+        for v in values.split(","):
+            text = f"{key.strip()}={v.strip()}"
+            try:
+                patch = parse_override(text)
+                apply_patch(params, patch)
+            except ConfigError as exc:
+                raise ConfigError(f"--grid {text}: {exc}") from None
+            axis.append((text, patch))
+        axes.append(axis)
+    combos = []
+    for choice in itertools.product(*axes):
+        patch: dict[str, Any] = {}
+        for _text, p in choice:
+            patch = deep_merge(patch, p)
+        combos.append({"set": [text for text, _ in choice], "patch": patch})
+    return combos
 
 
 def simulate(params: Params, scenario: str, duration: float, mode: str) -> dict[str, Any]:
@@ -183,6 +232,10 @@ def run(args: argparse.Namespace, params: Params) -> int:
         out["recordings"] = {k: _jsonable(v) for k, v in recs.items()}
         print(_table({k: v["measures"] for k, v in recs.items()}))
         results = recs
+    elif args.grid:
+        if params.hardware.kind != "sim":
+            raise ConfigError("evaluate simulates: --hardware sim, or give --recording")
+        results = _run_grid(args, params, out)
     else:
         if params.hardware.kind != "sim":
             raise ConfigError("evaluate simulates: --hardware sim, or give --recording")
@@ -200,11 +253,52 @@ def run(args: argparse.Namespace, params: Params) -> int:
         from controller.recording import write_json_atomic
 
         write_json_atomic(args.json, out)
-    if args.figure is not None:
+    if args.figure is not None and not args.grid:
         _figure(args.figure, results, pend if not args.recording else None, params)
         print(f"wrote {args.figure}")
     faults = [f for r in results.values() for f in r["faults"]]
     return 1 if faults else 0
+
+
+def _run_grid(args: argparse.Namespace, params: Params, out: dict[str, Any]) -> dict[str, Any]:
+    """Every combination, transparent and assisted (passive once): one row each."""
+    from app.progress import progress_bar
+
+    combos = parse_grid(args.grid, params)
+    rows: list[dict[str, Any]] = []
+    results: dict[str, dict[str, Any]] = {}
+    with progress_bar("evaluate", total=1 + 2 * len(combos)) as bar:
+        with contextlib.redirect_stdout(io.StringIO()):
+            passive = simulate(params, args.scenario, args.duration, "passive")
+        bar.advance(1)
+        results["passive"] = passive
+        for c in combos:
+            p = apply_patch(params, c["patch"])
+            runs = {"passive": passive}
+            for mode in ("transparent", "assist"):
+                with contextlib.redirect_stdout(io.StringIO()):
+                    runs[mode] = simulate(p, args.scenario, args.duration, mode)
+                bar.advance(1)
+            figures = summary(runs)
+            figures["metabolic_assist_w"] = _mean_legs(
+                runs["assist"]["measures"], "metabolic_proxy_w"
+            )
+            label = " ".join(c["set"])
+            results[label] = {"faults": runs["transparent"]["faults"] + runs["assist"]["faults"]}
+            rows.append({"set": c["set"], "summary": figures, "faults": results[label]["faults"]})
+    out["grid"] = rows
+    width = max(len(" ".join(r["set"])) for r in rows)
+    print("".ljust(width) + "".join(f"{label:>15}" for _, label, _ in GRID_COLUMNS))
+    for r in rows:
+        cells = []
+        for key, _, fmt in GRID_COLUMNS:
+            v = r["summary"].get(key)
+            cells.append(f"{fmt.format(v) if v is not None else '-':>15}")
+        flag = "  FAULT" if r["faults"] else ""
+        print(" ".join(r["set"]).ljust(width) + "".join(cells) + flag)
+    print("lower is better but for delivered (higher); targets: chatter T <= 0.01, A <= 0.02,")
+    print("cuff T/P <= 0.25, delivered >= 0.8, pos. work <= -15 %, peak moment <= 0")
+    return results
 
 
 def _figure(
