@@ -101,10 +101,10 @@ def parse_grid(specs: list[str], params: Params) -> list[dict[str, Any]]:
         axes.append(axis)
     combos = []
     for choice in itertools.product(*axes):
-        patch: dict[str, Any] = {}
+        merged: dict[str, Any] = {}
         for _text, p in choice:
-            patch = deep_merge(patch, p)
-        combos.append({"set": [text for text, _ in choice], "patch": patch})
+            merged = deep_merge(merged, p)
+        combos.append({"set": [text for text, _ in choice], "patch": merged})
     return combos
 
 
