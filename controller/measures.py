@@ -24,6 +24,8 @@ same wherever it is printed. Per leg, from sampled signals at a fixed period dt:
   positive and negative work, Margaria 1968), and exo_timing_s: the lag of the exo's
   torque on the user behind the normative hip moment (cross-correlation peak, s; > 0:
   the exo comes later).
+- saturated_share: the share of cycles whose command sat on the torque limit (what the
+  limit kept from the leg is missing from delivered_fraction too).
 - play_usage: RMS of (q - q_M) over the half-play b (recordings: how much of the play
   the transparency uses; 1 = riding on an edge); tau_actual_rms_error: RMS of the
   drive's reported torque minus the command two cycles earlier (sent before SYNC k + 1,
@@ -148,6 +150,7 @@ def leg_measures(
     q_motor: np.ndarray | None = None,
     backlash: float | None = None,
     tau_actual: np.ndarray | None = None,
+    torque_limit: float | None = None,
 ) -> dict[str, Any]:
     """The per-leg `measures` object; what the data cannot give is left out.
 
@@ -163,6 +166,9 @@ def leg_measures(
     source = delivered if delivered is not None else tau
     out["delivered_fraction"] = _f(delivered_fraction(assist_cmd, source))
     out["assist_rms"] = _f(rms(assist_cmd))
+    if torque_limit and len(tau):
+        at_limit = np.abs(np.asarray(tau, dtype=float)) >= torque_limit * (1.0 - 1e-9)
+        out["saturated_share"] = _f(float(np.mean(at_limit)))
     if cuff is not None:
         out["interaction_rms"] = _f(rms(cuff))
     if cuff_power is not None and len(cuff_power):
@@ -213,7 +219,12 @@ def run_measures(
         c = {k[: -len(leg) - 1]: np.asarray(v)[start:] for k, v in cols.items() if k.endswith(leg)}
         assist = c.get("assist")
         cmd = c["w"] * c["tau_a"] * (assist if assist is not None else 1.0)
-        kw: dict[str, Any] = {"q": c.get("q"), "q_motor": c.get("q_motor"), "backlash": backlash}
+        kw: dict[str, Any] = {
+            "q": c.get("q"),
+            "q_motor": c.get("q_motor"),
+            "backlash": backlash,
+            "torque_limit": params.control.torque_limit,
+        }
         if "tau_actual" in c and np.any(np.isfinite(c["tau_actual"])):
             kw["tau_actual"] = c["tau_actual"]
         s = sim.get(leg) if sim else None

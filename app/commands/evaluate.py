@@ -49,6 +49,7 @@ ROWS = (
     ("metabolic_proxy_w", "metabolic proxy (W)", "{:.2f}"),
     ("exo_timing_s", "exo vs normative lag (s)", "{:.3f}"),
     ("play_usage", "play usage (RMS/b)", "{:.2f}"),
+    ("saturated_share", "at the torque limit", "{:.1%}"),
 )
 
 
