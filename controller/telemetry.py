@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from controller.recording import pid_alive
+from controller.recording import remove_orphans
 
 # After the recording's columns: the user's cuff torque per leg (sim only, else 0) and
 # the cycle's period error.
@@ -43,23 +43,7 @@ def remove_stale_segments(directory: Path = SHM_DIR) -> list[str]:
     """Remove the shared telemetry segments whose owner process is gone (killed with its
     whole process group); returns their names. Segments of live owners stay, whoever
     they are. Nothing to do where there is no such directory (not Linux)."""
-    removed: list[str] = []
-    try:
-        names = os.listdir(directory)
-    except OSError:
-        return removed
-    for name in names:
-        m = _SHM_NAME.fullmatch(name)
-        if m is None or pid_alive(int(m.group(1))):
-            continue
-        try:
-            os.unlink(directory / name)
-        except FileNotFoundError:
-            continue  # another starting process took it first
-        except OSError as exc:
-            log.warning("stale shared memory %s: %s", name, exc.strerror)
-            continue
-        removed.append(name)
+    removed = [path.name for path in remove_orphans(directory, _SHM_NAME)]
     if removed:
         log.info("removed %d stale shared memory segment(s): %s", len(removed), removed)
     return removed

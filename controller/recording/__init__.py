@@ -40,6 +40,7 @@ from controller.recording.csvformat import format_rows
 from controller.recording.files import (
     json_text,
     pid_alive,
+    remove_orphans,
     remove_stale_temps,
     temp_prefix,
     write_json_atomic,
@@ -75,6 +76,6 @@ __all__ = [
     "RecordingError", "RecordingWriter", "columns", "format_rows", "gunzip_members",
     "is_compressed", "json_text", "leg_signals", "leg_view", "load_numeric",
     "parse_columns", "pid_alive", "read_header", "read_meta", "read_recording",
-    "remove_stale_temps", "sidecar_path", "software_version", "temp_prefix",
+    "remove_orphans", "remove_stale_temps", "sidecar_path", "software_version", "temp_prefix",
     "write_json_atomic", "write_temp",
 ]  # fmt: skip

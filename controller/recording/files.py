@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import math
 import os
 import re
@@ -15,6 +16,8 @@ from typing import Any
 import numpy as np
 
 from controller.recording.schema import FILE_MODE
+
+log = logging.getLogger("exoassist.recording")
 
 
 def _json_default(obj: Any) -> Any:
@@ -59,18 +62,30 @@ _TEMP_NAME = re.compile(r"\..+\.(\d+)\.[^.]+\.tmp")
 def remove_stale_temps(directory: Path) -> list[Path]:
     """Remove the temporary files (temp_prefix) in `directory` whose writer process is
     gone: what a kill left between the write and the rename. Returns them."""
+    return remove_orphans(directory, _TEMP_NAME)
+
+
+def remove_orphans(directory: Path, owned: re.Pattern[str]) -> list[Path]:
+    """Remove the files of `directory` whose whole name matches `owned`, with the owning
+    process's pid as its first group, where that process is gone; returns them. Files
+    of live owners stay, whoever they are; nothing happens where `directory` is not."""
     removed: list[Path] = []
     try:
         names = os.listdir(directory)
     except OSError:
         return removed
     for name in names:
-        m = _TEMP_NAME.fullmatch(name)
+        m = owned.fullmatch(name)
         if m is None or pid_alive(int(m.group(1))):
             continue
-        with contextlib.suppress(FileNotFoundError):
+        try:
             os.unlink(directory / name)
-            removed.append(directory / name)
+        except FileNotFoundError:
+            continue  # another starting process took it first
+        except OSError as exc:
+            log.warning("stale file %s: %s", directory / name, exc.strerror)
+            continue
+        removed.append(directory / name)
     return removed
 
 
