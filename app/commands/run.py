@@ -151,6 +151,13 @@ def run(args: argparse.Namespace, params: Params) -> int:
 
     if args.rt_priority is not None and not 1 <= args.rt_priority <= 99:
         raise ConfigError("--rt-priority must be within 1..99")
+    # With --rt-priority the whole run (and the threads started in it: the recorder's
+    # flusher, the CAN trace's writer, started with the network) is SCHED_FIFO just
+    # below the paced loop: a normal-priority thread preempted while holding the GIL
+    # would stall the loop (priority inversion).
+    background_prio = max(1, args.rt_priority - 1) if args.realtime and args.rt_priority else None
+    scheduling = contextlib.ExitStack()
+    scheduling.enter_context(fifo_scheduling(background_prio))
     try:
         loop, _hw = build_controller(
             params,
@@ -161,7 +168,11 @@ def run(args: argparse.Namespace, params: Params) -> int:
             rt_priority=args.rt_priority,
         )
     except DriveError as exc:
+        scheduling.close()
         raise CommandError(str(exc), code=1) from None
+    except BaseException:
+        scheduling.close()
+        raise
     collector = RunCollector(loop)
     probe = _hw.sim.probe() if _hw.sim is not None else None
 
@@ -173,12 +184,6 @@ def run(args: argparse.Namespace, params: Params) -> int:
     # app/cli.py turns SIGINT and SIGTERM into Interrupted: the run stops, the recording
     # is closed and the metrics of what ran are written, then it exits 130 or 143
     stopped_by: int | None = None
-    # With --rt-priority the whole run (and the recorder's flush thread started in it)
-    # is SCHED_FIFO just below the paced loop: a normal-priority thread preempted while
-    # holding the GIL would stall the loop (priority inversion).
-    background_prio = max(1, args.rt_priority - 1) if args.realtime and args.rt_priority else None
-    scheduling = contextlib.ExitStack()
-    scheduling.enter_context(fifo_scheduling(background_prio))
     # Not with --realtime: the bar writes to the terminal from the loop's thread, and a
     # terminal that blocks (scrolled back, paused with Ctrl-S) must not stall paced cycles.
     if not args.realtime and args.duration >= LONG_RUN_S:
