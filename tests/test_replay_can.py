@@ -417,3 +417,15 @@ def test_a_config_with_other_node_ids_is_named_not_replayed_silently(tmp_path) -
     s = json.loads(text)
     assert rc == 2
     assert s["errors"][0].startswith("node 7 (hip_right) has no frame in the trace")
+
+
+def test_a_recording_named_like_the_session_trace_is_one_line_not_a_clobbered_file(
+    tmp_path, capsys
+) -> None:
+    trace, rec = tmp_path / "same.blf", tmp_path / "same.csv"
+    rc = main(["run", "--duration", "0.2", "--set", f"hardware.can.trace={trace}",
+               "--record", str(rec)])  # fmt: skip
+    err = capsys.readouterr().err
+    assert rc == 2 and "trial trace" in err and "is hardware.can.trace" in err, err
+    assert "Traceback" not in err
+    assert len(list(can.LogReader(str(trace)))) > 100  # the session trace is whole

@@ -440,7 +440,8 @@ class DriveNetwork:
             return None
         with self._lock:  # the copy only changes under it (bring-up, fault reset)
             preamble = list(self._preamble)
-        return TrialTrace.open(path, preamble, len(preamble) < PREAMBLE_LIMIT)
+        complete = len(preamble) < PREAMBLE_LIMIT
+        return TrialTrace.open(path, preamble, complete, self.settings.trace)
 
     def attach_trial_trace(self, trial: TrialTrace) -> dict[str, Any]:
         """From the next cycle on every frame also goes to `trial` (call between two

@@ -28,14 +28,16 @@ import can
 
 from controller.canopen import od
 from controller.canopen.frames import TraceWriter, close_writer, write_frame
+from controller.config import ConfigError
 
 # A bring-up of two drives is about 600 frames, a fault reset a few dozen: this bounds a
 # session with thousands of enables without bounding an ordinary one.
 PREAMBLE_LIMIT = 100_000
 
 
-class TraceError(RuntimeError):
-    """A trial trace that cannot be written; the message names the file and why."""
+class TraceError(ConfigError):
+    """A trial trace that cannot be written; the message names the file and why (one
+    line, as a command reports a ConfigError)."""
 
 
 @dataclass
@@ -46,9 +48,17 @@ class TrialTrace:
     complete_preamble: bool  # False: the bring-up copy hit PREAMBLE_LIMIT
 
     @classmethod
-    def open(cls, path: Path, preamble: list[can.Message], complete: bool) -> TrialTrace:
+    def open(
+        cls, path: Path, preamble: list[can.Message], complete: bool, session: str | None
+    ) -> TrialTrace:
         """The writer for `path` (python-can picks it from the suffix) with `preamble`
-        written into it; TraceError if the file cannot be written."""
+        written into it; TraceError if the file cannot be written or is the session
+        trace's (`session`, which the second writer would overwrite)."""
+        if session and Path(session).resolve() == Path(path).resolve():
+            raise TraceError(
+                f"trial trace {path} is hardware.can.trace: name the recording or the "
+                "session trace differently"
+            )
         try:
             writer = can.Logger(str(path))
         except (OSError, ValueError) as exc:
