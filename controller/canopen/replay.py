@@ -265,6 +265,8 @@ class _Replay:
                 continue
             if cob & 0x780 == 0x200:
                 self._rpdo(msg)
+            elif cob == self.host_heartbeat:
+                pass  # sent with the RPDOs: what came before is this cycle's drain
             else:  # SDO, NMT: the master handled what it had received between cycles
                 while pending:
                     self.net._handle_frame(pending.popleft())
