@@ -429,3 +429,61 @@ def test_a_recording_named_like_the_session_trace_is_one_line_not_a_clobbered_fi
     assert rc == 2 and "trial trace" in err and "is hardware.can.trace" in err, err
     assert "Traceback" not in err
     assert len(list(can.LogReader(str(trace)))) > 100  # the session trace is whole
+
+
+def test_the_replayed_master_is_the_recorded_one_cycle_for_cycle(tmp_path) -> None:
+    """In process, against the drives answering from their own thread: the master's
+    feedback at every SYNC (bring-up included) and its heartbeat watch at the end are
+    the replay's, with TPDOs dropped (timeouts) and a heartbeat lost on the way."""
+    from controller.canopen.network import DriveNetwork, NetworkSettings
+    from controller.canopen.replay import replay_trace
+    from controller.config import apply_patch
+
+    channel, trace = f"test-state-{uuid.uuid4()}", tmp_path / "state.blf"
+    p = apply_patch(Params(), {"hardware": {"kind": "can", "can": {
+        "interface": "virtual", "channel": channel, "trace": str(trace)}}})  # fmt: skip
+    seen: dict[int, dict] = {}
+    with drives_on_a_bus(p, channel) as sim:
+        bus = can.Bus(interface="virtual", channel=channel)
+        net = DriveNetwork(bus, p.hardware.joints, NetworkSettings.of(p))
+        cycle = net.cycle
+
+        def recorded(torques):
+            out = cycle(torques)
+            seen[net.cycles] = {
+                n: None if f is None else (f.q, f.q_motor, f.torque_actual, f.statusword, f.fresh)
+                for n, f in out.items()
+            }
+            return out
+
+        net.cycle = recorded  # bring-up's cycles too
+        try:
+            net.bring_up()
+            for k in range(700):
+                if k == 100:
+                    sim.drive("hip_left").drop_tpdos(cycles=4, pdo=1)
+                if k == 200:
+                    sim.drive("hip_right").stop_heartbeat()
+                net.cycle({"hip_right": 0.02, "hip_left": -0.02})
+                time.sleep(0.001)
+            watch = {d.name: (d.last_heartbeat, d.heartbeat_lost) for d in net.drives}
+            events_lost = net.heartbeats.lost
+        finally:
+            assert net.trace is not None
+            net.trace.close()  # the file whole, before close() adds its own frames
+            net.close()
+            bus.shutdown()
+    result = replay_trace(trace, p)
+    assert result.errors == [] and result.network is not None
+    rows = {r.sync: r for r in result.rows}
+    stale = 0
+    for sync, fb in seen.items():
+        got = {
+            n: None if f is None else (f.q, f.q_motor, f.torque_actual, f.statusword, f.fresh)
+            for n, f in rows[sync].feedback.items()
+        }
+        assert got == fb, sync
+        stale += sum(1 for f in fb.values() if f is not None and not f[4])
+    assert stale >= 4  # the dropped TPDOs
+    replayed = {d.name: (d.last_heartbeat, d.heartbeat_lost) for d in result.network.drives}
+    assert replayed == watch and events_lost == result.network.heartbeats.lost == 1

@@ -123,6 +123,7 @@ class ReplayResult:
     faults: list[ReplayFault] = field(default_factory=list)
     errors: list[str] = field(default_factory=list)  # the trace or config problems
     truncated: str | None = None  # why reading stopped before the end of the file
+    network: DriveNetwork | None = None  # the master replayed through, as it ended
 
     def summary(self) -> dict[str, Any]:
         return {
@@ -428,6 +429,7 @@ def replay_trace(path: Path, params: Params) -> ReplayResult:
     frames, stopped = read_trace(path)
     result = ReplayResult(str(path))
     replay = _Replay(params, result)
+    result.network = replay.net
     replay.run(_answers_too(frames, replay))
     if stopped:
         result.truncated = stopped[0]
