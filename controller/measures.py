@@ -16,12 +16,16 @@ same wherever it is printed. Per leg, from sampled signals at a fixed period dt:
 - assist_power_w: mean power from the device into the user through the cuff (W; < 0
   when the user drags the device along).
 - interaction_rms: RMS cuff torque (Nm, output side; simulator).
-- the user's effort (simulator, torque-driven hip): moment_rms and moment_peak of the
-  biological hip moment (Nm), positive_work_j and negative_work_j per stride (J),
+- the user's effort (simulator, torque-driven hip): moment_rms of the biological hip
+  moment and moment_peak, its peak per stride averaged over the complete strides (as
+  gait studies report it; the run's single largest sample swung by ±10 % with the
+  run's length) (Nm), positive_work_j and negative_work_j per stride (J),
   metabolic_proxy_w = (W+ / 0.25 + |W-| / 1.2) / stride period (muscle efficiencies of
   positive and negative work, Margaria 1968), and exo_timing_s: the lag of the exo's
   torque on the user behind the normative hip moment (cross-correlation peak, s; > 0:
   the exo comes later).
+- saturated_share: the share of cycles whose command sat on the torque limit (what the
+  limit kept from the leg is missing from delivered_fraction too).
 - play_usage: RMS of (q - q_M) over the half-play b (recordings: how much of the play
   the transparency uses; 1 = riding on an edge); tau_actual_rms_error: RMS of the
   drive's reported torque minus the command two cycles earlier (sent before SYNC k + 1,
@@ -85,6 +89,21 @@ def strides(phase: np.ndarray) -> float:
     return float(p[-1] - p[0]) if len(p) else 0.0
 
 
+def stride_peak(x: np.ndarray, phase: np.ndarray) -> float:
+    """Mean over the complete strides (integer steps of the unwrapped stride phase) of
+    max |x| within each; the run's max |x| if not one stride is complete."""
+    x, p = np.abs(np.asarray(x, dtype=float)), np.asarray(phase, dtype=float)
+    if not len(x):
+        return math.nan
+    stride = np.floor(p - p[0]).astype(int)
+    complete = stride < stride[-1]  # the last, unfinished stride is left out
+    if not complete.any():
+        return float(np.max(x))
+    peaks = np.zeros(stride[-1])
+    np.maximum.at(peaks, stride[complete], x[complete])
+    return float(np.mean(peaks))
+
+
 def hip_work(moment: np.ndarray, velocity: np.ndarray, dt: float) -> tuple[float, float]:
     """(positive, negative) work of a joint moment on the joint's motion (J)."""
     power = np.asarray(moment, dtype=float) * np.asarray(velocity, dtype=float)
@@ -131,6 +150,7 @@ def leg_measures(
     q_motor: np.ndarray | None = None,
     backlash: float | None = None,
     tau_actual: np.ndarray | None = None,
+    torque_limit: float | None = None,
 ) -> dict[str, Any]:
     """The per-leg `measures` object; what the data cannot give is left out.
 
@@ -146,6 +166,9 @@ def leg_measures(
     source = delivered if delivered is not None else tau
     out["delivered_fraction"] = _f(delivered_fraction(assist_cmd, source))
     out["assist_rms"] = _f(rms(assist_cmd))
+    if torque_limit and len(tau):
+        at_limit = np.abs(np.asarray(tau, dtype=float)) >= torque_limit * (1.0 - 1e-9)
+        out["saturated_share"] = _f(float(np.mean(at_limit)))
     if cuff is not None:
         out["interaction_rms"] = _f(rms(cuff))
     if cuff_power is not None and len(cuff_power):
@@ -156,7 +179,7 @@ def leg_measures(
         w_pos, w_neg = hip_work(m, v, dt)
         seconds = len(m) * dt
         out["moment_rms"] = _f(rms(m))
-        out["moment_peak"] = _f(float(np.max(np.abs(m))))
+        out["moment_peak"] = _f(stride_peak(m, effort["phase"]))
         per = n_strides if n_strides > 0 else math.nan
         out["positive_work_j"] = _f(w_pos / per)
         out["negative_work_j"] = _f(w_neg / per)
@@ -196,7 +219,12 @@ def run_measures(
         c = {k[: -len(leg) - 1]: np.asarray(v)[start:] for k, v in cols.items() if k.endswith(leg)}
         assist = c.get("assist")
         cmd = c["w"] * c["tau_a"] * (assist if assist is not None else 1.0)
-        kw: dict[str, Any] = {"q": c.get("q"), "q_motor": c.get("q_motor"), "backlash": backlash}
+        kw: dict[str, Any] = {
+            "q": c.get("q"),
+            "q_motor": c.get("q_motor"),
+            "backlash": backlash,
+            "torque_limit": params.control.torque_limit,
+        }
         if "tau_actual" in c and np.any(np.isfinite(c["tau_actual"])):
             kw["tau_actual"] = c["tau_actual"]
         s = sim.get(leg) if sim else None

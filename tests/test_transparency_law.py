@@ -56,6 +56,39 @@ def test_a_late_cycle_jump_of_both_angles_is_no_velocity_spike() -> None:
     assert law.torque(q, q, 0.0) == 0.0
 
 
+def test_a_late_interval_that_the_master_measured_reads_the_true_velocity() -> None:
+    # the rotor moves 1 rad/s against a standing link; a SYNC 3 ms late is 4 ms of it,
+    # told to the law: the damper sees the same 1 rad/s, not 4 (nor the gap's fallback)
+    d = 0.2
+    law = _law({"transparency": {"k_t": 0.0, "ff_friction": 0.0, "d_t": d}})
+    for k in range(300):
+        law.torque(0.0, k * 0.001, 0.0)
+    tau = law.torque(0.0, 299 * 0.001 + 0.004, 0.0, 0.004)
+    assert tau == pytest.approx(-d * 1.0, rel=1e-6)
+    # the link's own velocity filter steps by the longer interval too
+    law = _law({"transparency": {"k_t": 0.0, "d_t": 0.0, "ff_friction": 0.0, "ff_inertia": 1e-5}})
+    for k in range(300):
+        law.torque(k * 0.001, k * 0.001, 0.0)
+    assert abs(law.torque(0.299 + 0.004, 0.299 + 0.004, 0.0, 0.004)) < 1e-9  # no acceleration
+
+
+def test_the_gears_loss_on_the_assistance_is_fed_forward_on_the_motion() -> None:
+    eta = Params().hardware.joints[0].gear_efficiency
+    patch = {"transparency": {"k_t": 0.0, "d_t": 0.0, "ff_friction": 0.0,
+                              "assist_shift": False}}  # fmt: skip
+    law = _law(patch)
+    for k in range(200):  # the link moves forward at 1 rad/s, >> loss_sign_velocity
+        tau = law.torque(k * 0.001, k * 0.001, 0.1)
+    assert tau == pytest.approx((1.0 / eta - 1.0) * 0.1, rel=1e-3)
+    law.reset()
+    for k in range(200):  # backwards: the gear's loss now helps the assistance along
+        tau = law.torque(-k * 0.001, -k * 0.001, 0.1)
+    assert tau == pytest.approx(-(1.0 / eta - 1.0) * 0.1, rel=1e-3)
+    off = _law({"transparency": {**patch["transparency"], "ff_gear_loss": False}})
+    for k in range(200):
+        assert off.torque(k * 0.001, k * 0.001, 0.1) == 0.0
+
+
 def test_assistance_at_the_pushing_edge_is_not_cancelled() -> None:
     p = Params()
     b, k_t = p.transparency.backlash, p.transparency.k_t
@@ -128,11 +161,24 @@ def test_assistance_reaches_the_link_and_lowers_the_users_positive_work(tmp_path
     )
     for leg in ("right", "left"):
         a, t, u = assist[leg], transparent[leg], unshifted[leg]
-        # without the shift the transparency term cancels much of it (the known cancellation);
-        # with it the gear's own efficiency (72 %: at most ~0.78 arrives) is the bound
-        assert a["delivered_fraction"] > 0.6
+        # without the shift the transparency term cancels much of it (the known
+        # cancellation); with it and the gear's loss fed forward most of it arrives
+        assert a["delivered_fraction"] > 0.75
         assert a["delivered_fraction"] > u["delivered_fraction"] + 0.2
         assert a["positive_work_j"] < 0.85 * t["positive_work_j"]
         assert a["metabolic_proxy_w"] < t["metabolic_proxy_w"]
         assert a["assist_power_w"] > 0.0 > t["assist_power_w"]
         assert a["chatter_rms"] < 0.03
+
+
+def test_the_peak_moment_is_the_mean_of_each_strides_peak() -> None:
+    from controller.measures import stride_peak
+
+    t = np.arange(0.0, 3.5, 0.001)  # 3.5 strides at 1 Hz, the peaks 10, 20, 30 (and 40)
+    amp = 10.0 * (1.0 + np.floor(t))
+    x = amp * np.sin(2.0 * np.pi * t)
+    # the last, unfinished stride is left out; one sample of 99 moves the mean by 23
+    assert stride_peak(x, t) == pytest.approx(20.0, rel=1e-4)
+    x[1500] = 99.0
+    assert stride_peak(x, t) == pytest.approx((10.0 + 99.0 + 30.0) / 3.0, rel=1e-4)
+    assert stride_peak(x[:500], t[:500]) == pytest.approx(10.0, rel=1e-4)  # < 1 stride
