@@ -21,15 +21,17 @@ from typing import Any, Protocol
 from app import models
 from app.exports import export, export_current, export_targets
 from app.models import tunable_params, without_restart_keys
+from app.session import LiveSession
 from app.storage import NotFound, Store
 from app.summary import summarize_file
+from app.summary_view import summary_view
 from controller.config import LEGS, ConfigError, Params, apply_patch
 from controller.interface import ControlInterface
 from controller.loop_process import (
     ControlProcess,
     ControlProcessError,
 )
-from controller.recording import remove_stale_temps, sidecar_path
+from controller.recording import remove_stale_temps, sidecar_path, trace_path
 
 log = logging.getLogger("exoassist.clinic")
 
@@ -66,6 +68,7 @@ class Clinic:
         self.store = store
         self._lock = threading.RLock()
         self._recording: models.Recording | None = None
+        self._live: LiveSession | None = None  # the running trial's summary so far
         self._changes_seen = 0
         self._listeners: list[Callable[[], None]] = []
         self._stop = threading.Event()
@@ -156,6 +159,7 @@ class Clinic:
             if self._recording is None or self._recording.id != rec.id:
                 return  # stopped meanwhile
             self._recording = None
+            self._set_live(None)
             self.recording_failure = (rec.id, str(error))
             try:
                 self.control.stop_recording()
@@ -207,9 +211,10 @@ class Clinic:
         the background."""
         with self._lock:
             rec, self._recording = self._recording, None
+            self._set_live(None)
         if rec is not None:
             csv_path = Path(rec.files.csv or "")
-            files = models.RecordingFiles(csv=str(csv_path), json_sidecar=_sidecar(csv_path))
+            files = _files(csv_path)  # the trace too: readable up to its last container
             self.store.finish_trial(rec.id, files, None, "interrupted", reason)
             log.error("recording %s interrupted: %s", rec.id, reason)
             self._in_background(self._finish_cut_short, rec.id, csv_path)
@@ -361,12 +366,22 @@ class Clinic:
                 if isinstance(exc, ControlProcessError):
                     raise  # 503 with the reason, like every control route
                 raise Busy(f"the recorder refused to start: {exc}") from exc
-            trial = self.store.set_trial_files(
-                trial.id, models.RecordingFiles(csv=str(csv_path), json_sidecar=_sidecar(csv_path))
-            )
+            trial = self.store.set_trial_files(trial.id, _files(csv_path))
             self._recording = trial
+            self._set_live(LiveSession(csv_path).start())
         self._notify()
         return trial
+
+    def _set_live(self, live: LiveSession | None) -> None:
+        old, self._live = self._live, live
+        if old is not None:
+            old.stop()
+
+    def live_summary(self) -> models.Summary | None:
+        """The running trial's summary of the rows written so far (app/session.py),
+        refreshed every few seconds; None without a running trial or before the first."""
+        live = self._live
+        return None if live is None or self._recording is None else live.summary
 
     def stop_recording(self, rec_id: int | None = None, source: str = "api") -> models.Recording:
         with self._lock:
@@ -377,8 +392,10 @@ class Clinic:
                 raise Busy("no such recording is running")
             path = self.control.stop_recording()
             self._recording = None
+            live = self._live
+            self._set_live(None)
         csv_path = Path(path) if path is not None else Path(current.files.csv or "")
-        files, summary = _closed_files(csv_path)
+        files, summary = _closed_files(csv_path, live)
         trial = self.store.finish_trial(current.id, files, summary)
         self.flush_changes()
         self._in_background(self._export, trial.id, csv_path)
@@ -400,10 +417,19 @@ class Clinic:
             self._notify()
 
     def get_recording(self, rec_id: int) -> models.Recording:
-        return public_recording(self.store.get_trial(rec_id))
+        return self._with_live(public_recording(self.store.get_trial(rec_id)))
 
     def list_recordings(self) -> list[models.Recording]:
-        return [public_recording(t) for t in self.store.list_trials()]
+        return [self._with_live(public_recording(t)) for t in self.store.list_trials()]
+
+    def _with_live(self, trial: models.Recording) -> models.Recording:
+        """The running trial with its summary so far (`complete` false)."""
+        rec = self._recording
+        if trial.status != "recording" or rec is None or rec.id != trial.id:
+            return trial
+        live = self.live_summary()
+        view = None if live is None else summary_view(live)
+        return trial.model_copy(update={"summary": live, "summary_view": view})
 
 
 def _sidecar(csv_path: Path) -> str | None:
@@ -411,10 +437,27 @@ def _sidecar(csv_path: Path) -> str | None:
     return str(side) if side.exists() else None
 
 
-def _closed_files(csv_path: Path) -> tuple[models.RecordingFiles, models.Summary | None]:
-    """A closed recording's files and its summary (None, logged, if it cannot be read)."""
-    files = models.RecordingFiles(csv=str(csv_path), json_sidecar=_sidecar(csv_path))
+def _files(csv_path: Path) -> models.RecordingFiles:
+    """A recording's CSV, sidecar and CAN trace (REC.blf, written beside it by a
+    tracing master: controller/canopen/trace.py), those that exist."""
+    trace = trace_path(csv_path)
+    return models.RecordingFiles(
+        csv=str(csv_path),
+        json_sidecar=_sidecar(csv_path),
+        trace=str(trace) if trace.exists() else None,
+    )
+
+
+def _closed_files(
+    csv_path: Path, live: LiveSession | None = None
+) -> tuple[models.RecordingFiles, models.Summary | None]:
+    """A closed recording's files and its summary (None, logged, if it cannot be read):
+    from the live summary's reader if it followed the trial (it reads only the last
+    rows), else from the file."""
+    files = _files(csv_path)
     try:
+        if live is not None:
+            return files, live.final()
         return files, summarize_file(csv_path, files.json_sidecar)
     except (OSError, ValueError) as exc:
         log.warning("summary of %s: %s", csv_path, exc)
@@ -426,6 +469,7 @@ DOWNLOADS = {
     "json_sidecar": ("meta.json", "application/json"),
     "mcap": ("data.mcap", "application/octet-stream"),
     "report_png": ("report.png", "image/png"),
+    "trace": ("trace.blf", "application/octet-stream"),
 }
 
 
@@ -434,4 +478,5 @@ def public_recording(trial: models.Recording) -> models.Recording:
     present = {kind: path for kind, path in trial.files.model_dump().items() if path}
     urls = {kind: f"/api/recordings/{trial.id}/{DOWNLOADS[kind][0]}" for kind in present}
     names = models.RecordingFiles(**{kind: Path(path).name for kind, path in present.items()})
-    return trial.model_copy(update={"files": names, "urls": urls})
+    view = None if trial.summary is None else summary_view(trial.summary)
+    return trial.model_copy(update={"files": names, "urls": urls, "summary_view": view})

@@ -34,11 +34,13 @@ import viser.uplot as uplot
 from pydantic import BaseModel
 from pydantic.fields import FieldInfo
 
+from app.chatter import CHATTER_BAR_NM, LiveChatter
 from app.clinic import Busy, Clinic
 from app.dashboard_guard import guarded_viser
-from app.models import RecordingStart, Summary
+from app.models import RecordingStart
 from app.security import TrustPolicy
 from app.storage import Conflict, NotFound
+from app.summary_view import summary_html, summary_view
 from controller.config import (
     GEAR_RATIO,
     LEGS,
@@ -48,6 +50,7 @@ from controller.config import (
     OscillatorParams,
     Params,
     TransparencyParams,
+    hip_joint,
 )
 from controller.loop_process import ControlProcessError
 from controller.safety import EnableRefused
@@ -55,9 +58,15 @@ from controller.safety import EnableRefused
 log = logging.getLogger("exoassist.dashboard")
 
 SOURCE = "gui"
-UPDATE_HZ = 20.0  # plots and controls; the 3D legs every other tick
+UPDATE_HZ = 20.0  # readouts, health and controls
+# The plots and the 3D legs every other tick (10 Hz). Every plot update resends its whole
+# window, of both leg tabs (viser cannot tell which tab a browser shows): at 20 Hz and
+# 25 samples/s that was about 1 MB/s per browser, which a software-rendered browser was
+# still working through seconds after it opened the page (bench/bench_first_data.py).
+PLOT_EVERY_TICKS = 2
+CHATTER_EVERY_TICKS = 5  # the smooth / vibrating indicator, 4 times a second
 WINDOW_S = 6.0  # seconds of history in the plots
-PLOT_HZ = 25.0  # plot samples per second (decimated from the control rate): 150 per window
+PLOT_HZ = 20.0  # plot samples per second (decimated from the control rate): 120 per window
 LEG_COLOR = {"right": (214, 69, 65), "left": (47, 110, 186)}
 THIGH_M = 0.42
 HIP_HALF_WIDTH_M = 0.12
@@ -231,6 +240,8 @@ class Dashboard:
         self._session_dirty = threading.Event()
         self._session_lock = threading.RLock()  # GUI callbacks and the update thread
         self._subject_ids: dict[str, int] = {}
+        self._chatter: dict[str, LiveChatter] = {}
+        self._live_shown: object = None  # the live summary on screen
         self._preset_ids: dict[str, int] = {}
         self.ticks = 0  # update-thread iterations (tests and the bench read it)
         self.busy_s = 0.0  # wall time spent in those iterations
@@ -243,6 +254,8 @@ class Dashboard:
         self.port = self.server.get_port()
         params = self.clinic.params()
         self._history = self._make_history(params)
+        # the full-rate command (the frames the dashboard reads are every cycle's)
+        self._chatter = {leg: LiveChatter(params.control.rate_hz) for leg in LEGS}
         self._build(params)
         self.clinic.on_change(self._session_dirty.set)
         self._thread = threading.Thread(target=self._run, name="dashboard", daemon=True)
@@ -279,16 +292,22 @@ class Dashboard:
             self._controls_panel(gui, params)
         with gui.add_folder("Subject and preset", expand_by_default=True):
             self._session_panel(gui)
-        # filled once both panels exist: the session refresh also shows the newest
-        # trial's summary, which lives in the recording panel
-        self._refresh_session()
         # one panel, a tab per leg: two side by side covered the 3D view below 1600 px
         panel = gui.add_panel()
         panel.dock_right()
         for leg in LEGS:
             self._plots_panel(panel, gui, leg, params)
+        # the session as a whole: a tab of its own, so that a summary never pushes the
+        # controls of the left panel off a laptop's screen
+        with panel.add_tab("Session", icon=viser.Icon.REPORT):
+            self._summary = gui.add_html(
+                '<div style="color:#666">No trial yet: start a recording on the left.</div>'
+            )
         panel.set_width(PANEL_WIDTH_PX)
         self._scene_panel(self.server.scene)
+        # filled once the panels exist: the session refresh also shows the newest trial's
+        # summary, in the Session tab
+        self._refresh_session()
         # every browser starts with the camera beside the legs: flexion swings across the view
         self.server.initial_camera.position = (0.9, -2.4, 0.0)
         self.server.initial_camera.look_at = (0.0, 0.0, -0.5)
@@ -299,6 +318,8 @@ class Dashboard:
         self._status = gui.add_html(
             _health_html("amber", "STARTING", "waiting for the loop", "", "")
         )
+        # is the device smooth? per leg, in words, the figure beside them (app/chatter.py)
+        self._smooth = gui.add_html(_chatter_html({}))
         estop = gui.add_button(
             "EMERGENCY STOP  (Esc)",
             color="red",
@@ -375,12 +396,12 @@ class Dashboard:
         load.on_click(lambda event: self._act(event, self._load_preset))
 
     def _recording_panel(self, gui: viser.GuiApi) -> None:
-        """Start/stop a trial (for the selected subject and preset) and its summary."""
+        """Start/stop a trial (for the selected subject and preset); its summary is in the
+        Session tab of the plot panel."""
         self._rec_notes = gui.add_text("Trial notes", "")
         self._rec_button = gui.add_button("Start recording", color="blue", icon=viser.Icon.CIRCLE)
         self._rec_status = gui.add_markdown("Not recording.")
         self._rec_error = gui.add_html("", visible=False)  # the last trial's write error
-        self._summary = gui.add_markdown("")
         self._rec_button.on_click(lambda event: self._act(event, self._toggle_recording))
 
     def _plots_panel(
@@ -443,6 +464,9 @@ class Dashboard:
     def _scene_panel(self, scene: viser.SceneApi) -> None:
         """Pelvis and two thighs that swing with the measured hip angles."""
         scene.set_up_direction("+z")
+        # no shadow pass: in a browser without a GPU (software WebGL) it doubles the cost
+        # of every frame, and a shadow under the legs tells the clinician nothing
+        scene.configure_default_lights(cast_shadow=False)
         scene.add_grid("/floor", width=2.0, height=2.0, cell_size=0.1, position=(0, 0, -0.9))
         scene.add_box("/pelvis", color=(120, 120, 120), dimensions=(0.16, 0.3, 0.1))
         for leg in LEGS:
@@ -630,6 +654,9 @@ class Dashboard:
             _, self._seq = self.clinic.control.telemetry(1 << 62)
             return
         frames, self._seq = self.clinic.control.telemetry(self._seq)
+        for f in frames:
+            for leg, live in self._chatter.items():
+                live.add(int(f.get("seq", 0)), float(f.get(f"tau_{leg}", math.nan)))
         hist = self._history
         d = self._decimate
         rows = [
@@ -641,10 +668,13 @@ class Dashboard:
         with self.server.atomic():
             self._update_status(state)
             self._mirror_params(params)
-            if rows:
+            if rows and self.ticks % PLOT_EVERY_TICKS == 0:
                 self._update_plots(params)
-                if self.ticks % 2 == 0:  # 10 Hz is smooth enough and spares the renderers
-                    self._update_scene(frames[-1])
+                self._update_scene(frames[-1])
+            if self.ticks % CHATTER_EVERY_TICKS == 0:
+                text = _chatter_html({leg: c.reading() for leg, c in self._chatter.items()})
+                if self._smooth.content != text:
+                    self._smooth.content = text
             self._update_recording()
         if self._session_dirty.is_set():
             self._session_dirty.clear()
@@ -737,7 +767,9 @@ class Dashboard:
         if rec is not None:
             label, color = "Stop recording", "red"
             elapsed = time.time() - rec.started_at.timestamp()
-            status = f"● **Recording trial {rec.id}** · {elapsed:.0f} s"
+            status = (
+                f"● **Recording trial {rec.id}** · {elapsed:.0f} s · figures so far: Session tab"
+            )
         else:
             label, color = "Start recording", "blue"
             status = "Not recording."
@@ -746,6 +778,10 @@ class Dashboard:
             self._rec_button.color = color
         if self._rec_status.content != status:
             self._rec_status.content = status
+        live = self.clinic.live_summary() if rec is not None else None
+        if rec is not None and live is not None and live is not self._live_shown:
+            self._live_shown = live
+            self._summary.content = summary_html(f"Trial {rec.id} (recording)", summary_view(live))
         failure = self.clinic.recording_failure
         if failure is None:
             self._rec_error.visible = False
@@ -762,9 +798,13 @@ class Dashboard:
     def _refresh_session(self) -> None:
         """Subjects, presets and the newest trial's summary, from the database."""
         self._refresh_subjects()
-        done = [t for t in self.clinic.store.list_trials() if t.summary is not None]
+        if self.clinic.recording is not None:
+            return  # the running trial's summary so far is on screen (_update_recording)
+        done = [(t.id, t.summary) for t in self.clinic.store.list_trials() if t.summary]
         if done:
-            self._summary.content = summary_markdown(done[0].id, done[0].summary)
+            rec_id, summary = done[0]
+            text = summary_html(f"Session summary, trial {rec_id}", summary_view(summary))
+            self._summary.content = text
 
     def _refresh_subjects(self, select: int | None = None) -> None:
         with self._session_lock:
@@ -801,11 +841,11 @@ class Dashboard:
 
 def hip_torque_factor(params: Params, leg: str) -> float:
     """Motor-side torque to torque at the hip: the joint's gear ratio (configured, else
-    the unit's 448:3) times the gear efficiency in the config (`sim.gear_efficiency`,
-    the maxon gearhead's datasheet value, which the simulator uses too)."""
-    joint = next((j for j in params.hardware.joints if j.side == leg and j.role == "hip"), None)
+    the unit's 448:3) times its gearhead's efficiency (the datasheet value in
+    `hardware.joints`)."""
+    joint = hip_joint(params, leg)
     ratio = joint.gear_ratio if joint is not None and joint.gear_ratio else GEAR_RATIO
-    return ratio * params.sim.gear_efficiency
+    return ratio * (joint.gear_efficiency if joint is not None else 1.0)
 
 
 def _readout(hist: _History, leg: str, hip: float) -> str:
@@ -903,35 +943,34 @@ def _health_html(light: str, headline: str, reason: str, action: str, timing: st
     )
 
 
-def summary_markdown(rec_id: int, s: Summary | None) -> str:
-    """The session summary as a small table (also what the trials page shows)."""
-    if s is None:
-        return ""
-
-    def f(x: float | None, fmt: str = "{:.1f}") -> str:
-        return "–" if x is None else fmt.format(x)
-
-    lines = [
-        f"**Session summary, trial {rec_id}**",
-        "",
-        f"Walking {f(s.walking_time_s)} s of {f(s.duration_s)} s · {s.strides} strides · "
-        f"cadence {f(s.cadence_steps_per_min)} steps/min",
-        "",
-        "| | right | left |",
-        "|---|---|---|",
-    ]
-    legs = s.legs
-    r, left = legs.get("right"), legs.get("left")
-    lines.append(
-        f"| hip ROM (deg) | {f(r.rom_deg if r else None)} | {f(left.rom_deg if left else None)} |"
+def _chatter_html(readings: dict[str, Any]) -> str:
+    """One line: per leg smooth or vibrating in words (coloured by the bar), the figure
+    beside them in small type, the frequency in the tooltip (one line: at 1280x800 the
+    controls below must stay on screen with a fault banner showing)."""
+    parts, tips = [], []
+    for leg in LEGS:
+        r = readings.get(leg)
+        if r is None or r.rms is None:
+            colour, words, figure = "#868e96", "measuring…", ""
+        else:
+            colour = HEALTH_COLOR["green" if r.rms <= CHATTER_BAR_NM else "amber"]
+            words = r.words.removeprefix("device ")
+            figure = f"{r.rms:.3f}"
+            hz = f" at {r.hz:.0f} Hz" if r.hz is not None else ""
+            tips.append(f"{leg} {r.rms:.4f} Nm{hz}")
+        parts.append(
+            f'<span style="color:{colour};font-weight:700">● {leg.capitalize()} '
+            f'{_escape(words)}</span> <span style="color:#666;font-size:11px">{figure}</span>'
+        )
+    tip = (
+        f"vibration: commanded torque above 5 Hz over the last 4 s, RMS (Nm, motor side); "
+        f"bar {CHATTER_BAR_NM} Nm" + (": " + ", ".join(tips) if tips else "")
     )
-    lines.append(
-        f"| assistance active (s) | {f(r.assist_active_s if r else None)} | "
-        f"{f(left.assist_active_s if left else None)} |"
+    return (
+        f'<div style="padding:0 10px;font-size:14px;white-space:nowrap" title="{tip}">'
+        "Device: " + " · ".join(parts) + ' <span style="color:#666;font-size:11px">Nm</span>'
+        "</div>"
     )
-    lines.append("")
-    lines.append(f"ROM symmetry index {f(s.rom_symmetry_index_pct)} % · faults: {len(s.faults)}")
-    return "\n".join(lines)
 
 
 def _red_banner(title: str, detail: str, action: str) -> str:

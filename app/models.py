@@ -255,6 +255,11 @@ class LegSummary(BaseModel):
     strides: int
     assist_enabled_s: float = Field(description="time with the leg's assistance switched on")
     assist_active_s: float = Field(description="... and its weight w_A above 0.5")
+    measures: dict[str, float | None] = Field(
+        default_factory=dict,
+        description="objective measures of the leg (controller/measures.py, as in the "
+        "metrics' `measures`): chatter_rms, chatter_hz, play_usage, ...",
+    )
 
 
 class Summary(BaseModel):
@@ -272,6 +277,34 @@ class Summary(BaseModel):
     assist_active_s: float = Field(description="time with assistance active on any leg")
     max_abs_tau: float
     faults: list[Any]
+    complete: bool = Field(
+        True, description="false while the trial is still recording (a live summary)"
+    )
+
+
+class SummaryRow(BaseModel):
+    """A figure of the session as a whole, in words and units (app/summary_view.py)."""
+
+    label: str
+    value: str
+    hint: str = ""
+
+
+class LegRow(BaseModel):
+    """A per-leg figure: the right and the left column."""
+
+    label: str
+    right: str
+    left: str
+    hint: str = ""
+
+
+class SummaryView(BaseModel):
+    """A session summary as the clinician reads it."""
+
+    live: bool = Field(description="the trial is still recording: figures so far")
+    session: list[SummaryRow] = Field(description="figures of the session as a whole")
+    legs: list[LegRow] = Field(description="per-leg figures: right and left")
 
 
 class RecordingFiles(BaseModel):
@@ -281,6 +314,7 @@ class RecordingFiles(BaseModel):
     json_sidecar: str | None = None
     mcap: str | None = None
     report_png: str | None = None
+    trace: str | None = None  # REC.blf: the trial's CAN trace, when the master traces
 
 
 class Recording(BaseModel):
@@ -296,6 +330,9 @@ class Recording(BaseModel):
     stopped_at: datetime | None
     files: RecordingFiles
     summary: Summary | None
+    summary_view: SummaryView | None = Field(
+        None, description="the summary in the clinician's words and units, as the pages show it"
+    )
     urls: dict[str, str] = Field(default_factory=dict, description="downloads of this trial")
 
 

@@ -629,6 +629,9 @@ def search_normalised(
 
 
 def normalised_sections(params: Params) -> dict[str, Any]:
-    """The normalised variant's tuned keys, three significant figures, TOML-ready."""
+    """The normalised variant's tuned keys (three significant figures) and the variant
+    itself, TOML-ready: the file selects what it was tuned for."""
     o = params.oscillator
-    return {"oscillator": {k: float(f"{getattr(o, k):.3g}") for k in NORMALISED_SPACE}}
+    body: dict[str, Any] = {"variant": "normalised"}
+    body |= {k: float(f"{getattr(o, k):.3g}") for k in NORMALISED_SPACE}
+    return {"oscillator": body}

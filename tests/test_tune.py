@@ -76,20 +76,21 @@ def test_tune_jobs_on_the_command_line(tmp_path, capsys):
 
 
 def test_normalised_search_is_the_same_in_parallel_and_writes_a_config(tmp_path, capsys):
-    start = Params()
-    assert start.oscillator.variant == "normalised"  # the default
+    start = apply_patch(Params(), {"oscillator": {"variant": "normalised"}})
     fams = ["steady"]
     serial = search_normalised(start, 3, 4, fams, jobs=1)
     parallel = search_normalised(start, 3, 4, fams, jobs=2)
     assert [r.total for r in serial] == [r.total for r in parallel]
     assert [r.params for r in serial] == [r.params for r in parallel]
     out = tmp_path / "n.toml"
-    argv = ["tune", "--quick", "--candidates", "2", "--jobs", "2", "--out", str(out)]
+    argv = ["tune", "--quick", "--candidates", "2", "--jobs", "2", "--out", str(out),
+            "--set", "oscillator.variant=normalised"]  # fmt: skip
     assert main(argv) == 0
     text = capsys.readouterr().out
     assert "lower is better" in text and "written" in text
     data = tomllib.loads(out.read_text())
     assert set(data) == {"oscillator"} and set(data["oscillator"]) == {
+        "variant",
         "lock_strides",
         "shape_strides",
         "periodicity_max",
@@ -98,3 +99,4 @@ def test_normalised_search_is_the_same_in_parallel_and_writes_a_config(tmp_path,
     }
     loaded = load_params(out)
     assert loaded.oscillator.lock_strides == data["oscillator"]["lock_strides"]
+    assert loaded.oscillator.variant == "normalised"  # the file selects what it tuned

@@ -20,8 +20,9 @@ import struct
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import can
@@ -29,11 +30,12 @@ import can
 from controller.canopen import bringup, cia402, od
 from controller.canopen.emcy import EmcyFormatError, parse_emcy
 from controller.canopen.errors import DriveError
-from controller.canopen.frames import FrameBus, TracedBus, frame
+from controller.canopen.frames import FrameBus, TracedBus, TraceWriter, frame
 from controller.canopen.heartbeat import HEARTBEAT_TOLERANCE, HeartbeatWatch
 from controller.canopen.nmt import NmtCommand, NmtState
 from controller.canopen.node import DriveEvent, DriveNode, EventKind, JointFeedback
 from controller.canopen.sdo import SdoClient, SdoError
+from controller.canopen.trace import PREAMBLE_LIMIT, TrialTrace
 from controller.config import JointParams, Params
 
 __all__ = ["DriveError", "DriveEvent", "DriveNetwork", "JointFeedback", "NetworkSettings"]
@@ -86,20 +88,37 @@ class DriveNetwork:
         joints: list[JointParams],
         settings: NetworkSettings,
         after_sync: Callable[[], None] | None = None,
+        sync_interval: Callable[[], float] | None = None,
     ) -> None:
+        """`sync_interval`: the time since the previous SYNC, where the master's own
+        clock is not the drives' (a synchronous simulator's schedule of SYNCs, late
+        ones included); else it is measured with time.perf_counter at each SYNC sent."""
         self.bus = bus
-        self.trace: can.Listener | None = None
+        self.trace: TraceWriter | None = None
         if settings.trace:
-            self.trace = can.Logger(settings.trace)
+            self.trace = TraceWriter(can.Logger(settings.trace), "can-trace")
         # every frame goes through _io: the bus itself, or the bus plus the trace file
-        self._io: FrameBus = bus if self.trace is None else TracedBus(bus, self.trace)
+        self.tpdo_timeout = settings.tpdo_timeout_periods * settings.period_s
+        self._traced: TracedBus | None = None
+        if self.trace is not None:
+            self._traced = TracedBus(bus, self.trace, self.tpdo_timeout)
+        self._io: FrameBus = bus if self._traced is None else self._traced
+        # what bring_up() and fault_reset() sent and received: the start of each trial
+        # trace (controller/canopen/trace.py)
+        self._preamble: list[can.Message] = []
+        self._trial: TrialTrace | None = None
         self.settings = settings
         self.after_sync = after_sync
         self.period = settings.period_s
+        # The drives sample their encoders at each SYNC: the interval between two SYNCs
+        # is the one between two feedback samples, which the law's velocities need (a
+        # late cycle is a longer one). One period until two SYNCs have gone out.
+        self._sync_interval_source = sync_interval
+        self.sync_interval = self.period
+        self._last_sync: float | None = None
         self.host_node_id = settings.host_node_id
         self.heartbeat_period = settings.heartbeat_ms / 1000.0
         self.heartbeat_timeout = HEARTBEAT_TOLERANCE * self.heartbeat_period
-        self.tpdo_timeout = settings.tpdo_timeout_periods * self.period
         self.drives = [DriveNode(j) for j in joints if j.present]
         if not self.drives:
             raise DriveError(0, "no present joint in the config")
@@ -269,10 +288,19 @@ class DriveNetwork:
                 send(frame(od.SYNC_COB_ID))
             except can.CanError as exc:
                 self._bus_error(f"SYNC send failed: {exc}")
+            if self._sync_interval_source is None:
+                now = time.perf_counter()
+                last, self._last_sync = self._last_sync, now
+                if last is not None:
+                    self.sync_interval = now - last
             if self.after_sync is not None:
                 self.after_sync()
+            if self._sync_interval_source is not None:
+                self.sync_interval = self._sync_interval_source()
             if self._collect():
                 self._bus_failing = False
+            if self._traced is not None:
+                self._traced.answered()
             heartbeats = self.heartbeats
             if self.time > heartbeats.quiet_until:
                 heartbeats.check(self.time)
@@ -374,7 +402,7 @@ class DriveNetwork:
         Raises DriveError naming the node and the step that failed; the drives are
         then left disabled (zero torque, controlword disable voltage).
         """
-        with self._lock:
+        with self._lock, self._capturing(restart=True):
             bringup.bring_up(self)
 
     def enable(self) -> None:
@@ -387,8 +415,62 @@ class DriveNetwork:
         Operation enabled for all; a drive that rebooted is configured again first.
         Raises DriveError if a drive answers and its fault persists; a silent drive is
         reported as an event and left to the loop's stale-feedback check."""
-        with self._lock:
+        with self._lock, self._capturing(restart=False):
             bringup.fault_reset(self)
+
+    # --- trial traces (controller/canopen/trace.py) -------------------------------------
+    @contextlib.contextmanager
+    def _capturing(self, restart: bool) -> Iterator[None]:
+        io = self._io
+        if not isinstance(io, TracedBus):
+            yield
+            return
+        if restart:
+            self._preamble = []
+        io.capture, io.capture_limit = self._preamble, PREAMBLE_LIMIT
+        try:
+            yield
+        finally:
+            io.capture = None
+
+    def open_trial_trace(self, path: Path) -> TrialTrace | None:
+        """A trial trace at `path`, the bring-up already in it; None when this network
+        does not trace (hardware.can.trace unset). Any thread; raises TraceError."""
+        if not isinstance(self._io, TracedBus):
+            return None
+        with self._lock:  # the copy only changes under it (bring-up, fault reset)
+            preamble = list(self._preamble)
+        complete = len(preamble) < PREAMBLE_LIMIT
+        return TrialTrace.open(path, preamble, complete, self.settings.trace)
+
+    def attach_trial_trace(self, trial: TrialTrace) -> dict[str, Any]:
+        """From the next cycle on every frame also goes to `trial` (call between two
+        cycles, in the cycling thread). Returns the sidecar's "trace" entry."""
+        with self._lock:
+            io = self._io
+            assert isinstance(io, TracedBus), "open_trial_trace() gave this trace"
+            io.trial, self._trial = trial.writer, trial
+            return {
+                "file": trial.path.name,
+                "first_sync": trial.preamble_syncs + 1,
+                "complete_bring_up": trial.complete_preamble,
+                "session_trace": self.settings.trace,
+                "session_first_sync": self.cycles + 1,
+            }
+
+    def detach_trial_trace(self) -> TrialTrace | None:
+        """Stop writing the trial trace (between two cycles); the caller closes it."""
+        with self._lock:
+            trial, self._trial = self._trial, None
+            if isinstance(self._io, TracedBus):
+                self._io.trial = None
+            return trial
+
+    @property
+    def trial_trace_error(self) -> str | None:
+        """Why the running trial's trace stopped, if it did."""
+        trial = self._trial
+        return trial.writer.error if trial is not None else None
 
     # --- shutdown ------------------------------------------------------------------
     def disable_all(self) -> None:
@@ -441,9 +523,13 @@ class DriveNetwork:
             with contextlib.suppress(Exception):
                 self._service()
             self.closed = True
+            # every exit path comes through here (stop, a fault's end of run, SIGTERM's
+            # unwinding): the files get their last container and their header
+            trial, self._trial = self._trial, None
+            if trial is not None:
+                trial.close()
             if self.trace is not None:
-                with contextlib.suppress(Exception):
-                    self.trace.stop()
+                self.trace.close()
 
     # --- introspection -------------------------------------------------------------
     @property
