@@ -99,13 +99,13 @@ class TransparencyParams(_Section):
 class AssistanceParams(_Section):
     # K_A and Δt: chosen on the simulated 1.0 m/s walk for the user's effort (docs/
     # control-loop.md, "Assistance that reaches the link"; bench/bench_transparency.py)
-    k_a: float = Field(0.5, ge=0.0, le=10.0, description="K_A, Nm (motor side) per rad")
+    k_a: float = Field(0.35, ge=0.0, le=10.0, description="K_A, Nm (motor side) per rad")
     horizon: float = Field(0.2, ge=0.0, le=0.5, description="prediction horizon Δt, s")
     # p_max and epsilon: tuned with the oscillator (docs/oscillators.md)
     p_max: float = Field(0.0627, gt=0.0, le=0.5, description="|p| below which w_A > 0.5, rad")
     epsilon: float = Field(0.0104, gt=0.0, le=0.2, description="width of the w_A transition, rad")
     smoothing_tau: float = Field(
-        0.03, ge=0.0, le=0.2, description="low-pass of the applied assistance w_A tau_A, s"
+        0.0, ge=0.0, le=0.2, description="low-pass of the applied assistance w_A tau_A, s"
     )
     right: bool = True
     left: bool = True
