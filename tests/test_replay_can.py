@@ -27,10 +27,11 @@ import pytest
 from canopen_rig import drives_on_a_bus
 
 from app.cli import main
-from controller.canopen import od
+from controller.canopen import cia402, od
 from controller.config import Params
 from controller.recording import read_recording
-from tests.conftest import ROOT
+from controller.safety import STATUSWORD_FAULT
+from tests.conftest import ROOT, TEST_SET
 
 # the code path, not the timing of a shared machine (tests/test_can_hardware.py)
 LENIENT = ["--set", "safety.stale_cycles=50", "--set", "safety.overrun_streak=10000"]
@@ -93,27 +94,53 @@ def _main_stdout(args: list[str]) -> tuple[int, str]:
     return rc, buf.getvalue()
 
 
-def _assert_rows_equal(cols: dict, rows: list[dict[str, str]], first_sync: int) -> int:
-    """The replayed feedback is the recorded one, row k against SYNC first_sync + k: the
-    same cycles without fresh feedback (the loop recorded q_M as NaN there and kept the
-    last q; in a run without faults nothing else makes feedback unusable), and the same
-    q, q_M and tau_actual in every other; returns how many rows had fresh feedback."""
+def _why_unusable(r: dict[str, str], leg: str) -> str | None:
+    """Why the loop's supervisor would not take this replayed feedback (its rule,
+    controller/safety.py), or None: no fresh TPDOs, a fault in the statusword, a drive
+    out of Operation enabled (the simulated drives fault on their own when a loaded
+    machine stalls the loop past their heartbeat watch of the host: EMCY 0x8130)."""
+    if r[f"fresh_{leg}"] != "1":
+        return "not fresh"
+    if int(r[f"statusword_{leg}"]) & STATUSWORD_FAULT:
+        return "fault"
+    if r[f"state_{leg}"] != cia402.OPERATION_ENABLED:
+        return r[f"state_{leg}"]
+    return None
+
+
+def _assert_rows_equal(
+    cols: dict, rows: list[dict[str, str]], first_sync: int, t0: float = 0.0
+) -> int:
+    """The replayed feedback is the recorded one, row k against SYNC first_sync + k, as
+    the loop used it. Where the loop took the feedback (q_M recorded), the replay has it
+    usable and the same q, q_M and tau_actual; where it did not (the loop recorded q_M
+    as NaN and kept the last q), the replay shows why (_why_unusable). tau_actual is
+    what the drive reported whenever a TPDO2 came, used or not. The replay counts loop
+    time from the SYNC after the bring-up: row k at its t - t0. Returns how many rows x
+    legs were compared value for value."""
     by_sync = {int(r["sync"]): r for r in rows}
     compared = 0
     for k in range(len(cols["t"])):
         r = by_sync[first_sync + k]
         for leg in LEGS:
             usable = math.isfinite(cols[f"q_motor_{leg}"][k])
-            assert (r[f"fresh_{leg}"] == "1") == usable, (k, leg, r)
+            why = _why_unusable(r, leg)
+            assert (why is None) == usable, (k, leg, why, r)
+            tau = cols[f"tau_actual_{leg}"][k]
+            if r[f"tau_actual_{leg}"] == "":  # no feedback at all: none recorded
+                assert not math.isfinite(tau), (k, leg, r)
+            else:
+                assert float(r[f"tau_actual_{leg}"]) == pytest.approx(tau, abs=6e-10), (k, leg)
             if not usable:
+                if k > 0:  # the loop held the last q (the estimates stay finite)
+                    assert cols[f"q_{leg}"][k] == cols[f"q_{leg}"][k - 1], (k, leg)
                 continue
-            for c in ("q", "q_motor", "tau_actual"):
+            for c in ("q", "q_motor"):
                 recorded = float(cols[f"{c}_{leg}"][k])
                 # the recording keeps 9 decimals (controller/recording/csvformat.py)
                 assert float(r[f"{c}_{leg}"]) == pytest.approx(recorded, abs=6e-10), (k, leg, c)
             compared += 1
-        # the loop's time of the row, as the replay counts loop cycles (a run: from 0)
-        assert float(r["t"]) == pytest.approx(cols["t"][k], abs=1e-9)
+        assert float(r["t"]) == pytest.approx(cols["t"][k] - t0, abs=1e-9)
     return compared
 
 
@@ -180,12 +207,14 @@ def _same_fault(meta: dict, summary: dict, first_sync: int, kind: str) -> dict:
 
 
 def test_an_emcy_fault_replays_as_the_same_fault_at_the_same_sync(tmp_path) -> None:
-    rc, _cols, meta, _ = _can_run(
+    rc, cols, meta, _ = _can_run(
         tmp_path, 0.8, inject=lambda sim: sim.drive("hip_left").raise_emcy(0x2310), at=0.3
     )
     assert rc == 1
-    rc_r, summary, _ = _replay(tmp_path / meta["trace"]["file"])
+    rc_r, summary, rows = _replay(tmp_path / meta["trace"]["file"])
     assert rc_r == 1  # a trace that holds a fault exits non-zero, like the run
+    # the rows after the fault too: hip_left in Fault (its feedback unused, q held)
+    assert 0 < _assert_rows_equal(cols, rows, meta["trace"]["first_sync"]) < 2 * len(cols["t"])
     f = _same_fault(meta, summary, meta["trace"]["first_sync"], "emcy")
     assert "0x2310" in f["reason"] and f["joint"] == "hip_left"
     # and everything the run latched, in the same order
@@ -359,7 +388,9 @@ def test_serve_links_each_trials_trace_and_serves_it(serve, tmp_path) -> None:
     from tests.conftest import wait_for
 
     session = tmp_path / "session.blf"
-    server = serve("--set", f"hardware.can.trace={session}")
+    # a lenient heartbeat: the drives must not fault because a loaded machine stalled
+    # the loop (the code path, not the timing of a shared machine)
+    server = serve("--set", f"hardware.can.trace={session}", "--set", SERVE_HEARTBEAT)
     with httpx.Client(base_url=server.api, timeout=10) as api:
         got = []
         for _ in range(2):  # two trials: each its own trace, from its own first row
@@ -386,28 +417,69 @@ def test_serve_links_each_trials_trace_and_serves_it(serve, tmp_path) -> None:
         (server.data_dir / "recordings" / got[0][2]["trace"]["file"]).unlink()
         gone = api.get(f"/api/recordings/{got[0][2]['recording_id']}/trace.blf")
         assert gone.status_code == 404 and "trace.blf is not available" in gone.text
+    # the serve's config: TEST_SET (500 Hz, ...) and the heartbeat; the simulator: the
+    # exact split
+    sets = [a for s in (*TEST_SET, SERVE_HEARTBEAT) for a in ("--set", s)]
     for trace, csv_path, meta in got:
-        # the serve's config: TEST_SET (500 Hz, ...); the simulator: the exact split
-        from tests.conftest import TEST_SET
-
-        sets = [a for s in TEST_SET for a in ("--set", s)]
         out = tmp_path / "fb.csv"
         rc, text = _main_stdout(["replay-can", str(trace), *sets, "--json", "--out", str(out)])
         s = json.loads(text)
         assert s["errors"] == [] and s["truncated"] is None, s
-        rows = {int(r["sync"]): r for r in csv.DictReader(out.open())}
-        data = list(csv.DictReader(csv_path.open()))
-        assert len(data) > 200
-        first = meta["trace"]["first_sync"]
-        for k, row in enumerate(data):
-            r = rows[first + k]
-            for leg in LEGS:
-                assert r[f"fresh_{leg}"] == "1"
-                for c in ("q", "q_motor", "tau_actual"):
-                    assert float(r[f"{c}_{leg}"]) == pytest.approx(
-                        float(row[f"{c}_{leg}"]), abs=6e-10
-                    )
+        cols = _csv_columns(csv_path)
+        assert len(cols["t"]) > 200
+        # the trial's replay counts loop time from its first row
+        compared = _assert_rows_equal(
+            cols, list(csv.DictReader(out.open())), meta["trace"]["first_sync"], cols["t"][0]
+        )
         assert rc == (1 if s["faults"] else 0)
+        if not s["faults"]:  # the drives ran throughout: every row, value for value
+            assert compared == 2 * len(cols["t"])
+    # Rows whose feedback the loop did not use (the drives faulted all the same: a
+    # machine that stalled the loop for seconds) say nothing of the alignment; the
+    # session trace does, faults or not:
+
+    # The same rows in the session trace, frame for frame from session_first_sync on,
+    # and at the loop's own time there (its t is the loop's cycle count since the start)
+    server.stop()  # the session trace closed
+    out = tmp_path / "session.feedback.csv"
+    rc, text = _main_stdout(["replay-can", str(session), *sets, "--json", "--out", str(out)])
+    s = json.loads(text)
+    assert s["errors"] == [] and s["truncated"] is None, s
+    by_sync = {int(r["sync"]): r for r in csv.DictReader(out.open())}
+    session_frames = list(can.LogReader(str(session)))
+    for trace, csv_path, meta in got:
+        cols = _csv_columns(csv_path)
+        first = meta["trace"]["session_first_sync"]
+        for k, t in enumerate(cols["t"]):
+            assert float(by_sync[first + k]["t"]) == pytest.approx(t, abs=1e-9), k
+        trial = _from_sync(list(can.LogReader(str(trace))), meta["trace"]["first_sync"])
+        ours = _from_sync(session_frames, first)[: len(trial)]
+        assert len(trial) > 3 * len(cols["t"])
+        assert [_key(m) for m in trial] == [_key(m) for m in ours]
+        # stamped once, on the frame both files got (times relative to that first SYNC:
+        # each file keeps its own start)
+        for a, b in zip(trial, ours, strict=True):
+            assert a.timestamp - trial[0].timestamp == pytest.approx(
+                b.timestamp - ours[0].timestamp, abs=1e-6
+            )
+
+
+SERVE_HEARTBEAT = "hardware.heartbeat_ms=1000"  # the drives' watch of the host: 3 s
+
+
+def _csv_columns(path: Path) -> dict[str, list[float]]:
+    rows = list(csv.DictReader(path.open()))
+    return {c: [float(r[c]) for r in rows] for c in rows[0]}
+
+
+def _from_sync(frames: list[can.Message], n: int) -> list[can.Message]:
+    """The frames from the n-th SYNC (counted from 1) on."""
+    syncs = [i for i, m in enumerate(frames) if m.arbitration_id == od.SYNC_COB_ID]
+    return frames[syncs[n - 1] :]
+
+
+def _key(m: can.Message) -> tuple[int, bytes, bool]:
+    return m.arbitration_id, bytes(m.data), m.is_rx
 
 
 def test_a_config_with_other_node_ids_is_named_not_replayed_silently(tmp_path) -> None:
