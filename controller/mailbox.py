@@ -29,7 +29,7 @@ class Command:
     """One request to the loop: `kind`, its argument, who asked; `arg` carries the
     result back, `error` what went wrong."""
 
-    __slots__ = ("arg", "done", "error", "kind", "source")
+    __slots__ = ("_claim", "arg", "done", "error", "kind", "source")
 
     def __init__(self, kind: str, arg: Any, source: str) -> None:
         self.kind = kind
@@ -37,6 +37,14 @@ class Command:
         self.source = source
         self.done = threading.Event()
         self.error: BaseException | None = None
+        # taken by the loop (to run it) or by a caller that gave up (so that it never
+        # runs), whichever comes first: a recording whose files the caller closed
+        # again, or an enable it reported as failed, must not start afterwards
+        self._claim = threading.Lock()
+
+    def claim(self) -> bool:
+        """True for the one party (loop or caller) that gets this command."""
+        return self._claim.acquire(blocking=False)
 
 
 class Mailbox:
@@ -50,14 +58,18 @@ class Mailbox:
 
     def submit(self, kind: str, arg: Any, source: str) -> Command:
         """Run a command between two cycles (or now, if nothing cycles or the caller is
-        the cycling thread); raise what it raised. TimeoutError if the loop stalls."""
+        the cycling thread); raise what it raised. TimeoutError if the loop stalls: the
+        command then never runs (not later, when the loop catches up)."""
         cmd = Command(kind, arg, source)
         cycling = self.cycling_thread
         if cycling is not None and threading.current_thread() is not cycling:
             self._queue.put(cmd)
             if not cmd.done.wait(APPLY_TIMEOUT_S):
-                raise TimeoutError(f"the control loop did not take the {kind} command")
+                if cmd.claim():  # it stays in the queue; drain() skips it
+                    raise TimeoutError(f"the control loop did not take the {kind} command")
+                cmd.done.wait()  # the loop took it meanwhile and is running it: its outcome
         else:
+            cmd.claim()
             self.run(cmd)
         if cmd.error is not None:
             raise cmd.error
@@ -79,7 +91,8 @@ class Mailbox:
                 cmd = q.get_nowait()
             except queue.Empty:
                 break
-            blocked |= self.run(cmd)
+            if cmd.claim():  # else its caller timed out and was told it did not run
+                blocked |= self.run(cmd)
         return blocked
 
 
