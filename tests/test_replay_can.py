@@ -559,3 +559,44 @@ def test_the_replayed_master_is_the_recorded_one_cycle_for_cycle(tmp_path) -> No
     assert stale >= 4  # the dropped TPDOs
     replayed = {d.name: (d.last_heartbeat, d.heartbeat_lost) for d in result.network.drives}
     assert replayed == watch and events_lost == result.network.heartbeats.lost == 1
+
+
+def test_a_trial_recorded_after_a_drive_faulted_replays_row_for_row(tmp_path) -> None:
+    """The serve test's flake, deterministic: a drive that faulted before the recording
+    started (there a loaded machine had stalled the loop past the drives' heartbeat
+    watch). Every row of the trial then has that drive's q_M NaN and its last usable q
+    held; its trial trace replays with the fault in each of those rows, on the same
+    SYNCs, and the other drive's feedback value for value."""
+    from controller.config import apply_patch
+    from controller.hardware import build_controller
+
+    session, rec = tmp_path / "s.blf", tmp_path / "trial.csv"
+    p = apply_patch(Params(), {"hardware": {"can": {"trace": str(session)}}})
+    loop, hw = build_controller(p, scenario="walk", duration=1.0)
+
+    def on_cycle(k: int) -> None:
+        if k == 50:
+            hw.sim.drive("hip_left").raise_emcy(0x2310)
+        elif k == 100:  # between two cycles, as the mailbox takes a "record"
+            loop.start_recording(rec, {"source": "test"})
+        elif k == 700:
+            loop.stop_recording()
+
+    try:
+        loop.run_for(0.8, on_cycle=on_cycle)
+    finally:
+        loop.close()
+    cols, meta = read_recording(rec)
+    assert len(cols["t"]) == 600 and cols["t"][0] == pytest.approx(0.101, abs=1e-9)
+    assert not any(math.isfinite(x) for x in cols["q_motor_left"])  # faulted throughout
+    trace = meta["trace"]
+    out = tmp_path / "fb.csv"
+    rc, text = _main_stdout(["replay-can", str(tmp_path / trace["file"]), "--json",
+                             "--out", str(out)])  # fmt: skip
+    assert json.loads(text)["errors"] == [] and rc == 1  # the fault, in the trace
+    rows = list(csv.DictReader(out.open()))
+    assert _assert_rows_equal(cols, rows, trace["first_sync"], cols["t"][0]) == 600  # right
+    # and in the session trace, at the loop's own time
+    rc, text = _main_stdout(["replay-can", str(session), "--json", "--out", str(out)])
+    rows = list(csv.DictReader(out.open()))
+    assert _assert_rows_equal(cols, rows, trace["session_first_sync"]) == 600
