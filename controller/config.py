@@ -332,6 +332,18 @@ class SimParams(_Section):
         150.0, ge=0.0, le=5000.0, description="the user's feedback around the gait, Nm/rad"
     )
     hip_damping: float = Field(15.0, ge=0.0, le=500.0, description="... and its damping, Nm s/rad")
+    # The simulated subject of the "walk" scenario (docs/simulator.md, "Subjects"): its
+    # speed, how much smaller the left hip's range of motion is, and its leg length,
+    # which sets cadence, range and hip moment by dynamic similarity (equal Froude
+    # number v^2 / (g L), Alexander & Jayes 1983) around the normative data's 0.9 m.
+    # The person's leg inertia is `leg_inertia` (it grows with m L^2: set both).
+    walk_speed: float = Field(1.0, gt=0.0, le=2.5, description="walking speed (walk), m/s")
+    asymmetry: float = Field(
+        0.0, ge=0.0, le=0.6, description="left hip range of motion 1 - this of the right's (walk)"
+    )
+    leg_length: float = Field(
+        0.9, ge=0.5, le=1.3, description="the subject's leg length (hip height), m"
+    )
     seed: int = 1
     # How the simulated drive times a cycle (docs/simulator.md). "epos4": as a real
     # EPOS4 in CST, the encoders sampled at the SYNC and the torque of the RPDO before

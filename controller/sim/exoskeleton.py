@@ -81,7 +81,14 @@ def build_joints(
     spec = None
     if scenario != "pendulum":
         # a little longer than the run, so the reference never runs out mid-cycle
-        spec = gait_scenario(scenario, duration + (0.0 if repeat else 1.0), seed=sim.seed)
+        spec = gait_scenario(
+            scenario,
+            duration + (0.0 if repeat else 1.0),
+            seed=sim.seed,
+            speed=sim.walk_speed,
+            asymmetry=sim.asymmetry,
+            leg_length=sim.leg_length,
+        )
     for j in params.hardware.joints:
         if not j.present:
             continue

@@ -34,6 +34,17 @@ WALKING_OFFSET = math.radians(12.0)  # mean hip flexion while walking
 STANDING_ANGLE = 0.0
 
 _CADENCE_POINTS = ((1.0, 96.0), (1.3, 110.0))  # (m/s, steps/min)
+# The leg length (hip height, m) of the normative data's adults. Another walker's gait
+# is the normative one at the same Froude number v^2 / (g L) (dynamic similarity,
+# Alexander & Jayes 1983, J. Zool. 201:135): at speed v with leg length L it walks as
+# the reference does at v sqrt(L0 / L), with its stride frequency times sqrt(L0 / L)
+# and the same joint angles.
+REFERENCE_LEG_LENGTH = 0.9
+
+
+def similar_speed(speed: np.ndarray | float, leg_length: float) -> np.ndarray:
+    """The reference walker's speed at the Froude number of `speed` with `leg_length`."""
+    return np.asarray(speed, dtype=float) * math.sqrt(REFERENCE_LEG_LENGTH / leg_length)
 _ROM_POINTS = ((0.5, 32.5), (1.3, 42.5), (1.8, 52.5))  # (m/s, deg)
 
 
@@ -89,6 +100,8 @@ class GaitSpec:
     quantum: float = 2 * math.pi / 16384  # encoder resolution, rad (0 = none)
     asymmetry: float = 0.0  # left ROM = (1 - asymmetry) * right ROM
     seed: int = 0
+    # the walker's leg length (m): cadence and range follow dynamic similarity
+    leg_length: float = REFERENCE_LEG_LENGTH
 
     @property
     def duration(self) -> float:
@@ -160,12 +173,12 @@ def synthesize(spec: GaitSpec, rate_hz: float) -> GaitTrace:
     t = np.arange(n) * dt
     rng = np.random.default_rng(spec.seed)
     speed, env = _profile(spec, t)
-    f_nominal = np.array(
-        [stride_frequency(v) if v > 0 else 0.0 for v in speed[:: max(1, n // 2000)]]
-    )
+    coarse = similar_speed(speed[:: max(1, n // 2000)], spec.leg_length)
+    time_scale = math.sqrt(REFERENCE_LEG_LENGTH / spec.leg_length)
+    f_nominal = np.array([stride_frequency(v) * time_scale if v > 0 else 0.0 for v in coarse])
     freq = np.interp(t, t[:: max(1, n // 2000)], f_nominal) if n else t.copy()
     freq = freq * _ar1(rng, t, spec.freq_cv, 1.0)
-    rom = np.interp(t, t[:: max(1, n // 2000)], [hip_rom(v) for v in speed[:: max(1, n // 2000)]])
+    rom = np.interp(t, t[:: max(1, n // 2000)], [hip_rom(v) for v in coarse])
     amp = rom * _ar1(rng, t, spec.amp_cv, 1.0)
     phase_r = np.cumsum(freq) * dt
     phases = {"right": phase_r, "left": phase_r + 0.5}
@@ -193,12 +206,22 @@ def synthesize(spec: GaitSpec, rate_hz: float) -> GaitTrace:
 # ---- named scenarios (also used by `exoassist run` for the simulated human) ----
 
 
-def scenario(name: str, duration: float, seed: int = 0) -> GaitSpec:
-    """A named gait scenario stretched to `duration` seconds."""
+def scenario(
+    name: str,
+    duration: float,
+    seed: int = 0,
+    *,
+    speed: float = 1.0,
+    asymmetry: float = 0.0,
+    leg_length: float = REFERENCE_LEG_LENGTH,
+) -> GaitSpec:
+    """A named gait scenario stretched to `duration` seconds. `speed` and `asymmetry`
+    make the subject of "walk"; `leg_length` is the walker's in every scenario."""
     d = duration
     segs: tuple[Segment, ...]
     if name == "walk":
-        segs = (Segment(0.5, 0.0), Segment(max(d - 0.5, 0.0), 1.0))
+        segs = (Segment(0.5, 0.0), Segment(max(d - 0.5, 0.0), speed))
+        return GaitSpec(segs, asymmetry=asymmetry, seed=seed, leg_length=leg_length)
     elif name == "speed-change":
         third = max(d - 0.5, 0.0) / 3
         segs = (Segment(0.5, 0.0), Segment(third, 1.0), Segment(third, 1.4), Segment(third, 0.7))
@@ -215,11 +238,14 @@ def scenario(name: str, duration: float, seed: int = 0) -> GaitSpec:
         segs = (Segment(d, 0.0),)
     elif name == "asymmetric":
         return GaitSpec(
-            (Segment(0.5, 0.0), Segment(max(d - 0.5, 0.0), 0.9)), asymmetry=0.2, seed=seed
+            (Segment(0.5, 0.0), Segment(max(d - 0.5, 0.0), 0.9)),
+            asymmetry=0.2,
+            seed=seed,
+            leg_length=leg_length,
         )
     else:
         raise ValueError(f"unknown gait scenario {name!r}; known: {', '.join(SCENARIOS)}")
-    return GaitSpec(segs, seed=seed)
+    return GaitSpec(segs, seed=seed, leg_length=leg_length)
 
 
 SCENARIOS = ("walk", "speed-change", "stop-go", "stand", "asymmetric")

@@ -30,7 +30,7 @@ import math
 import numpy as np
 
 from controller.config import SimParams
-from controller.sim.gait import GaitSpec, synthesize
+from controller.sim.gait import REFERENCE_LEG_LENGTH, GaitSpec, similar_speed, synthesize
 from controller.sim.hip_moment import normative_flexion_moment
 
 
@@ -86,7 +86,11 @@ class Human:
             dt = 1.0 / rate_hz
             dq = np.asarray(human._dq)
             human._ddq = (np.gradient(dq, dt) if len(dq) > 1 else np.zeros(1)).tolist()
-            m = sim.body_mass * normative_flexion_moment(phase, trace.speed)
+            # per body mass the moment scales with g L at equal Froude number
+            # (controller/sim/gait.py similar_speed)
+            scale = spec.leg_length / REFERENCE_LEG_LENGTH
+            v = similar_speed(trace.speed, spec.leg_length)
+            m = sim.body_mass * scale * normative_flexion_moment(phase, v)
             human._m_norm = m.tolist()
             human.torque_driven = True
             human.leg_inertia = sim.leg_inertia
