@@ -32,6 +32,7 @@ COMMANDS = {
     "report": ("app.commands.report", "draw a recording like the paper's figures"),
     "export": ("app.commands.export", "export a recording as MCAP (Foxglove, PlotJuggler)"),
     "evaluate": ("app.commands.evaluate", "objective measures: passive, transparent, assisted"),
+    "optimise": ("app.commands.optimise", "optimise the assistance per subject, in the loop"),
     "drives": ("app.commands.drives", "scan the CAN bus: each drive checked against the config"),
 }
 COMMON_FLAGS = ("config", "set", "hardware")  # what a command honours unless it says

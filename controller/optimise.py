@@ -11,8 +11,9 @@ continuous walk: for each candidate the run
 3. lets `settle_strides` strides pass, then measures the cost over `measure_strides`,
 4. tells the sampler and asks for the next candidate.
 
-The first evaluation is the starting parameters themselves (the `default_cost`); they
-count toward the budget only if they lie in the box.
+The first evaluation is the starting parameters themselves (the `default_cost`); the
+budget counts the candidates after it. If the starting point lies in the box the
+sampler learns from it too.
 
 Safe by construction: no candidate outside the box reaches the loop (`Box.check`
 raises, whoever proposed it, optuna included); a fault, an e-stop, the subject stopping
@@ -72,6 +73,9 @@ DEFAULT_BOX: dict[str, tuple[float, float]] = {
 }
 LOCK_W = 0.5  # w_A at or above this on every assisted leg: the estimator has locked
 LOCK_HOLD_STRIDES = 1.0
+# the walk's first lock: the oscillators are still learning the subject's frequency and
+# w_A comes and goes for a few strides
+FIRST_LOCK_STRIDES = 4.0
 SPEED_TAU_S = 0.5  # low-pass of the hip's speed for "the subject walks"
 
 
@@ -209,7 +213,7 @@ class OptimiseSettings:
         seed: int = 0,
         settle_strides: float = 2.0,
         measure_strides: float = 5.0,
-        lock_timeout_s: float = 15.0,
+        lock_timeout_s: float = 10.0,
         lost_lock_s: float = 1.0,
     ) -> None:
         if not isinstance(box, Box):
@@ -230,8 +234,8 @@ class OptimiseSettings:
                 raise ConfigError(f"{name}: {v} is not between {lo} and 1000")
         self.box = box
         self.budget = budget
-        self.cost: Cost = cost  # type: ignore[assignment]
-        self.sampler: Sampler = sampler  # type: ignore[assignment]
+        self.cost: Cost = cost
+        self.sampler: Sampler = sampler
         self.seed = int(seed)
         self.settle_strides = float(settle_strides)
         self.measure_strides = float(measure_strides)
@@ -255,15 +259,17 @@ def make_sampler(name: str, seed: int, n_startup: int = 5) -> Any:
 class Proposer:
     """optuna's ask/tell over the box; every point it hands out is checked in the box."""
 
-    def __init__(self, box: Box, sampler: str, seed: int) -> None:
+    def __init__(self, box: Box, sampler: str | Any, seed: int = 0) -> None:
+        """`sampler`: a name of SAMPLERS, or an optuna sampler (the bench's grid)."""
         import optuna
 
         optuna.logging.set_verbosity(optuna.logging.WARNING)
         self.box = box
-        self._dists = {
+        self._dists: dict[str, Any] = {
             k: optuna.distributions.FloatDistribution(lo, hi) for k, (lo, hi) in box.ranges.items()
         }
-        self.study = optuna.create_study(direction="minimize", sampler=make_sampler(sampler, seed))
+        chosen = make_sampler(sampler, seed) if isinstance(sampler, str) else sampler
+        self.study = optuna.create_study(direction="minimize", sampler=chosen)
         self._trial: Any = None
 
     def ask(self) -> dict[str, float]:
@@ -391,6 +397,7 @@ class OptimiseRun:
         meter: Meter,
         *,
         on_evaluation: Callable[[Evaluation, OptimiseRun], None] | None = None,
+        proposer: Proposer | None = None,
     ) -> None:
         self.control = control
         self.settings = settings
@@ -413,7 +420,7 @@ class OptimiseRun:
         self._stride_step = 0.0
         # what an end restores: the optimised keys as they were
         self.start_point = {k: get_value(params, k) for k in self.box.keys}
-        self.proposer = Proposer(self.box, settings.sampler, settings.seed)
+        self.proposer = proposer or Proposer(self.box, settings.sampler, settings.seed)
         self.state = RunState()
         self._lock = threading.Lock()
         self._abort: str | None = None
@@ -512,15 +519,16 @@ class OptimiseRun:
             # a lock counts once it has held for LOCK_HOLD_STRIDES (the first ones of a
             # walk come and go while the oscillators learn)
             self._held = self._held + self._stride_step if locked else 0.0
-            if self._held >= LOCK_HOLD_STRIDES:
+            hold = LOCK_HOLD_STRIDES if self._ever_locked else FIRST_LOCK_STRIDES
+            if self._held >= hold:
                 self._ever_locked = True
                 if self._phase == "recover":
                     self._begin_candidate(t)
                 else:
                     self._enter("settle", t)
-            elif t - self._phase_t > s.lock_timeout_s:
+            elif t - self._phase_t > s.lock_timeout_s * (1 if self._ever_locked else 3):
                 if self._phase == "recover" or not self._ever_locked:
-                    self._stop(f"no gait lock within {s.lock_timeout_s:g} s")
+                    self._stop(f"no gait lock within {t - self._phase_t:.0f} s")
                     return True
                 self._fail(t, f"no gait lock within {s.lock_timeout_s:g} s")
             return False
@@ -598,11 +606,10 @@ class OptimiseRun:
             self.proposer.tell(told)
             self._budget_used += 1
         elif in_box and math.isfinite(cost):
-            self.proposer.add(ev.params, cost)
-            self._budget_used += 1
+            self.proposer.add(ev.params, cost)  # the sampler learns from it: no budget
         self.state.evaluations.append(ev)
         self._baseline = False
-        log.info("evaluation %d: %s cost %.4g", len(self.state.evaluations), ev.params, cost)
+        log.debug("evaluation %d: %s cost %.4g", len(self.state.evaluations), ev.params, cost)
         if self.on_evaluation is not None:
             self.on_evaluation(ev, self)
         if self._budget_used >= self.settings.budget:
@@ -631,7 +638,8 @@ class OptimiseRun:
 
 # ---------------------------------------------------------------- on the simulator
 STARTUP_S = 10.0  # the walk's first lock: standing 0.5 s, then the oscillators learn
-CHUNK_S = 0.5  # run_for() slices between which an abort from another thread is seen
+CHUNK_S = 0.5
+WALK_END_MARGIN_S = 5.0  # run_for() slices between which an abort from another thread is seen
 
 
 def walk_duration(params: Params, settings: OptimiseSettings) -> float:
@@ -651,18 +659,24 @@ def optimise_sim(
     *,
     on_evaluation: Callable[[Evaluation, OptimiseRun], None] | None = None,
     on_cycle: Callable[[OptimiseRun, ControlInterface], None] | None = None,
+    proposer: Proposer | None = None,
+    scenario: str = "walk",
+    duration: float | None = None,
 ) -> OptimiseRun:
     """A whole run on the simulated subject of `params.sim` walking ("walk"), headless
     and deterministic (the loop unpaced, SYNC-driven). `on_cycle(run, loop)` is called
-    after every cycle (tests inject faults and aborts there)."""
+    after every cycle (tests inject faults and aborts there); `scenario` and
+    `duration` (default: walk_duration()) choose another gait (stop-go: the subject
+    stops)."""
     from controller.hardware import build_controller
 
     if params.hardware.kind != "sim":
         raise ConfigError("optimise on the simulator needs hardware.kind = sim")
     if settings.cost == "rating":
         raise ConfigError("the rating cost needs a clinician: start the run from the dashboard")
-    duration = walk_duration(params, settings)
-    loop, hw = build_controller(params, scenario="walk", duration=duration, drive_mode="config")
+    if duration is None:
+        duration = walk_duration(params, settings)
+    loop, hw = build_controller(params, scenario=scenario, duration=duration, drive_mode="config")
     try:
         if settings.cost in SIM_COSTS:
             meter: Meter = SimEffortMeter(hw.sim, settings.cost)
@@ -670,7 +684,7 @@ def optimise_sim(
             meter = InteractionMeter(
                 [leg for leg in loop.leg_order if getattr(params.assistance, leg)]
             )
-        run = OptimiseRun(loop, settings, meter, on_evaluation=on_evaluation)
+        run = OptimiseRun(loop, settings, meter, on_evaluation=on_evaluation, proposer=proposer)
         seq = 0
 
         def cycle(_k: int) -> None:
@@ -682,7 +696,8 @@ def optimise_sim(
                 on_cycle(run, loop)
 
         while not run.finished:
-            if loop.t >= duration:
+            # the subject stands still once the gait ends: the run sees it stop first
+            if loop.t >= duration + WALK_END_MARGIN_S:
                 run.abort("the simulated walk ended before the budget")
                 run.step(loop.t, None, loop.mode)
                 break

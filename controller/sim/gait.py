@@ -45,6 +45,8 @@ REFERENCE_LEG_LENGTH = 0.9
 def similar_speed(speed: np.ndarray | float, leg_length: float) -> np.ndarray:
     """The reference walker's speed at the Froude number of `speed` with `leg_length`."""
     return np.asarray(speed, dtype=float) * math.sqrt(REFERENCE_LEG_LENGTH / leg_length)
+
+
 _ROM_POINTS = ((0.5, 32.5), (1.3, 42.5), (1.8, 52.5))  # (m/s, deg)
 
 

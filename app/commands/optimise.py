@@ -1,0 +1,128 @@
+"""`exoassist optimise`: per-subject optimisation of the assistance on the simulator.
+
+    exoassist optimise --budget N [--seed S] [--out PRESET.toml]
+                       [--box KEY=LOW:HIGH ...] [--cost NAME] [--sampler NAME]
+                       [--strides N] [--settle N]
+
+One continuous simulated walk of the subject in the config's `sim` section
+(`sim.walk_speed`, `sim.asymmetry`, `sim.leg_length`, ...), through the real loop and
+the simulated drives (controller/optimise.py). One line per evaluation on stdout, then
+the JSON summary on one line: {"best": {"params", "cost"}, "default_cost",
+"evaluations": [{"params", "cost"}, ...], ...}. `--out` writes the best candidate as a
+preset TOML (a [preset] table and the parameter sections, as the dashboard exports
+them). Deterministic for a given config and --seed. Exit 1 if the run stopped early (a
+fault, the lock lost with the starting parameters).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import tomli_w
+
+from app.commands import CommandError
+from app.progress import progress_bar
+from controller.config import ConfigError, Params
+from controller.optimise import (
+    COST_UNITS,
+    COSTS,
+    DEFAULT_BOX,
+    SAMPLERS,
+    Box,
+    Evaluation,
+    OptimiseRun,
+    OptimiseSettings,
+    nested,
+    optimise_sim,
+)
+from controller.recording import write_temp
+
+DEFAULT_SAMPLER = "gp"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--budget", type=int, required=True, help="evaluations (candidates)")
+    parser.add_argument("--seed", type=int, default=0, help="the sampler's seed")
+    parser.add_argument("--out", type=Path, default=None, metavar="PRESET.toml")
+    parser.add_argument(
+        "--box", action="append", default=[], metavar="KEY=LOW:HIGH",
+        help="a parameter's range (repeatable; default "
+        + ", ".join(f"{k}={lo:g}:{hi:g}" for k, (lo, hi) in DEFAULT_BOX.items()) + ")",
+    )  # fmt: skip
+    parser.add_argument("--cost", choices=[c for c in COSTS if c != "rating"], default="metabolic")
+    parser.add_argument("--sampler", choices=SAMPLERS, default=DEFAULT_SAMPLER)
+    parser.add_argument("--strides", type=float, default=5.0, help="strides measured per candidate")
+    parser.add_argument("--settle", type=float, default=2.0, help="strides before measuring")
+
+
+def preset_toml(point: dict[str, float], name: str, notes: str) -> str:
+    """A preset file of `point` (the format of the dashboard's preset export)."""
+    return tomli_w.dumps({"preset": {"name": name, "notes": notes}, **nested(point)})
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    tmp = write_temp(path, text)
+    try:
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def _line(ev: Evaluation, n: int, budget: int, unit: str, best: Evaluation | None) -> str:
+    what = "default" if ev.baseline else f"{n}/{budget}"
+    params = " ".join(f"{k.split('.')[1]}={v:.4g}" for k, v in ev.params.items())
+    cost = f"{ev.cost:.4g} {unit}".strip() if math.isfinite(ev.cost) else f"failed: {ev.failed}"
+    tail = f"  (best {best.cost:.4g})" if best is not None else ""
+    return f"eval {what:>7}  {params}  cost {cost}{tail}"
+
+
+def run(args: argparse.Namespace, params: Params) -> int:
+    if params.hardware.kind != "sim":
+        raise ConfigError("optimise runs on the simulator: --hardware sim")
+    if args.out is not None and not args.out.parent.is_dir():
+        raise ConfigError(f"folder does not exist: {args.out.parent}")
+    box = Box.parse(args.box) if args.box else Box(DEFAULT_BOX)
+    settings = OptimiseSettings(
+        box,
+        args.budget,
+        cost=args.cost,
+        sampler=args.sampler,
+        seed=args.seed,
+        settle_strides=args.settle,
+        measure_strides=args.strides,
+    )
+    unit = COST_UNITS[settings.cost]
+    count = 0
+    with progress_bar("optimising", total=settings.budget + 1) as bar:
+
+        def on_evaluation(ev: Evaluation, run: OptimiseRun) -> None:
+            nonlocal count
+            count += 0 if ev.baseline else 1
+            print(_line(ev, count, settings.budget, unit, run.best()), flush=True)
+            bar.advance(1)
+
+        try:
+            result = optimise_sim(params, settings, on_evaluation=on_evaluation)
+        except ImportError as exc:
+            raise CommandError(f"the {args.sampler} sampler needs {exc.name}: {exc}") from None
+    summary: dict[str, Any] = result.summary()
+    print(json.dumps(summary))
+    best = summary["best"]
+    if args.out is not None:
+        if best is None:
+            raise CommandError("no candidate was measured: nothing to write", code=1)
+        start = summary["default_cost"]
+        notes = (
+            f"exoassist optimise: {settings.cost} cost {best['cost']:.4g} {unit} (starting "
+            f"preset {'-' if start is None else format(start, '.4g')}), "
+            f"{len(summary['evaluations'])} evaluations, sampler {settings.sampler}, "
+            f"seed {settings.seed}"
+        )
+        write_text_atomic(args.out, preset_toml(best["params"], args.out.stem, notes))
+    return 1 if summary["stopped"] else 0

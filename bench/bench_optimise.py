@@ -1,0 +1,159 @@
+"""The optimiser against a grid search on the simulator, for several simulated subjects.
+
+    .venv/bin/python bench/bench_optimise.py [--subject NAME ...] [--budget 20]
+        [--samplers gp,tpe,random] [--strides 4] [--settle 1] [--json OUT.json]
+
+For each subject (leg length, speed, asymmetry in the config's `sim` section; the leg
+inertia grows with the leg length squared), one continuous walk per search through the
+real loop and the simulated drives (controller/optimise.py):
+
+- the grid: GRID_K_A x GRID_HORIZON (optuna's GridSampler through the same run);
+- each sampler with `--budget` candidates in the grid's box.
+
+Printed per subject and sampler: the default preset's cost, the grid's best, the best
+found, the evaluations needed to come within 5 % of the grid's best (candidates, not
+counting the starting point), and the improvement over the default. Figures belong
+in bench/RESULTS.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import numpy as np
+
+from controller.config import apply_patch, load_params
+from controller.optimise import Box, OptimiseSettings, Proposer, optimise_sim
+
+GRID_K_A = (0.1, 0.3, 0.5, 0.7, 0.9)
+GRID_HORIZON = (0.0, 0.1, 0.2, 0.3)
+BOX = {"assistance.k_a": (0.1, 0.9), "assistance.horizon": (0.0, 0.3)}
+REFERENCE_LEG = 0.9
+REFERENCE_INERTIA = 1.5
+# name -> (leg length m, speed m/s, asymmetry)
+SUBJECTS = {
+    "A 0.90 m, 1.0 m/s": (0.90, 1.0, 0.0),
+    "B 1.00 m, 1.3 m/s": (1.00, 1.3, 0.0),
+    "C 0.80 m, 0.8 m/s, asym 0.2": (0.80, 0.8, 0.2),
+}
+
+
+def subject_params(leg: float, speed: float, asym: float) -> Any:
+    inertia = REFERENCE_INERTIA * (leg / REFERENCE_LEG) ** 2
+    patch = {"sim": {"leg_length": leg, "walk_speed": speed, "asymmetry": asym}}
+    patch["sim"]["leg_inertia"] = inertia
+    return apply_patch(load_params(), patch)
+
+
+class GridProposer(Proposer):
+    """The grid's points in order, through the same run (optuna's GridSampler stops
+    its study from inside tell(), which only an optimize() loop may)."""
+
+    def __init__(self, box: Box) -> None:
+        super().__init__(box, "random")
+        self._points = [
+            {"assistance.k_a": k, "assistance.horizon": h} for k in GRID_K_A for h in GRID_HORIZON
+        ]
+
+    def ask(self) -> dict[str, float]:
+        return self.box.check(self._points.pop(0))
+
+    def tell(self, cost: float) -> None:
+        pass
+
+    def add(self, point: Any, cost: float) -> None:
+        pass
+
+
+def search(params: Any, sampler: str, budget: int, seed: int, args: argparse.Namespace) -> Any:
+    box = Box(BOX)
+    proposer = None
+    if sampler == "grid":
+        proposer = GridProposer(box)
+        budget = len(GRID_K_A) * len(GRID_HORIZON)
+    settings = OptimiseSettings(
+        box,
+        budget,
+        sampler="random" if sampler == "grid" else sampler,
+        seed=seed,
+        settle_strides=args.settle,
+        measure_strides=args.strides,
+    )
+    return optimise_sim(params, settings, proposer=proposer)
+
+
+def within(costs: list[float], target: float) -> int | None:
+    """Candidates needed until the best so far is within 5 % of `target`."""
+    best = math.inf
+    for i, c in enumerate(costs, start=1):
+        if math.isfinite(c):
+            best = min(best, c)
+        if best <= 1.05 * target:
+            return i
+    return None
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--subject", action="append", choices=list(SUBJECTS), default=[])
+    ap.add_argument("--budget", type=int, default=20)
+    ap.add_argument("--samplers", default="gp,tpe,random")
+    ap.add_argument("--strides", type=float, default=4.0)
+    ap.add_argument("--settle", type=float, default=1.0)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args()
+    out: dict[str, Any] = {}
+    for name in args.subject or list(SUBJECTS):
+        params = subject_params(*SUBJECTS[name])
+        res: dict[str, Any] = {}
+        for sampler in ["grid", *args.samplers.split(",")]:
+            t0 = time.perf_counter()
+            run = search(params, sampler, args.budget, args.seed, args)
+            costs = [e.cost for e in run.evaluations if not e.baseline]
+            best = run.best()
+            res[sampler] = {
+                "costs": [c if math.isfinite(c) else None for c in costs],
+                "params": [e.params for e in run.evaluations if not e.baseline],
+                "default_cost": run.default_cost(),
+                "best_cost": None if best is None else best.cost,
+                "best_params": None if best is None else best.params,
+                "failed": sum(1 for c in costs if not math.isfinite(c)),
+                "stopped": run.state.stopped_reason,
+                "wall_s": time.perf_counter() - t0,
+            }
+            r = res[sampler]
+            print(f"{name} {sampler}: {json.dumps(r['best_params'])} {r['best_cost']}", flush=True)
+        grid_best = res["grid"]["best_cost"]
+        default = float(np.mean([d for r in res.values() if (d := r["default_cost"]) is not None]))
+        for sampler, r in res.items():
+            costs = [c if c is not None else math.nan for c in r["costs"]]
+            r["evals_to_5pct"] = within(costs, grid_best) if sampler != "grid" else None
+            r["vs_default"] = None if r["best_cost"] is None else r["best_cost"] / default - 1
+        out[name] = {"grid_best": grid_best, "default_mean": default, "runs": res}
+    print()
+    print(f"{'subject':30} {'search':7} {'default':>8} {'grid best':>9} {'found':>8} "
+          f"{'n to 5%':>7} {'vs def':>7} {'failed':>6}")  # fmt: skip
+    for name, o in out.items():
+        for sampler, r in o["runs"].items():
+            n = r["evals_to_5pct"]
+            print(
+                f"{name:30} {sampler:7} {r['default_cost']:8.2f} {o['grid_best']:9.2f} "
+                f"{r['best_cost']:8.2f} {('-' if n is None else str(n)):>7} "
+                f"{100 * r['vs_default']:+6.1f}% {r['failed']:6d}"
+            )
+    if args.json is not None:
+        args.json.write_text(json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

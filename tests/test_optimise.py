@@ -1,0 +1,266 @@
+"""The optimiser in the loop: the box, the restore on every way a run ends, the CLI."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from app.storage import Store
+from controller.config import ConfigError, Params, load_params
+from controller.optimise import (
+    OPTIMISABLE,
+    Box,
+    OptimiseRun,
+    OptimiseSettings,
+    Proposer,
+    get_value,
+    hard_bounds,
+    optimise_sim,
+)
+
+REPO = Path(__file__).resolve().parent.parent
+BOX = Box({"assistance.k_a": (0.2, 0.7), "assistance.horizon": (0.05, 0.3)})
+SHORT = {"settle_strides": 0.5, "measure_strides": 2.0}
+
+
+# ---------------------------------------------------------------- the box
+def test_hard_bounds_are_the_config_fields() -> None:
+    field = Params.model_fields["assistance"].annotation.model_fields["k_a"]  # type: ignore[union-attr]
+    lo, hi, lo_open, hi_open = hard_bounds("assistance.k_a")
+    assert (lo, hi) == (field.metadata[0].ge, field.metadata[1].le)
+    assert not lo_open and not hi_open
+    # p_max > 0 in the config: an open bound
+    assert hard_bounds("assistance.p_max")[2] is True
+
+
+@pytest.mark.parametrize(
+    ("ranges", "message"),
+    [
+        ({"assistance.k_a": (0.0, 10.5)}, "above the safety bound 10"),
+        ({"assistance.p_max": (0.0, 0.1)}, "below the safety bound 0"),
+        ({"assistance.k_a": (0.8, 0.2)}, "must be below"),
+        ({"assistance.k_a": (0.2, math.inf)}, "finite"),
+        ({"control.torque_limit": (0.1, 0.2)}, "cannot be optimised"),
+        ({}, "empty"),
+    ],
+)
+def test_a_box_outside_the_safety_bounds_is_refused(ranges: Any, message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        Box(ranges)
+
+
+def test_box_parse_and_check() -> None:
+    box = Box.parse(["assistance.k_a=0.2:1.5", "assistance.horizon=0:0.3"])
+    assert box.ranges == {"assistance.k_a": (0.2, 1.5), "assistance.horizon": (0.0, 0.3)}
+    with pytest.raises(ConfigError, match="key=low:high"):
+        Box.parse(["assistance.k_a=0.2"])
+    with pytest.raises(RuntimeError, match="outside the box"):
+        box.check({"assistance.k_a": 1.6, "assistance.horizon": 0.1})
+    with pytest.raises(RuntimeError, match="outside the box"):
+        box.check({"assistance.k_a": 0.5})  # a key missing
+
+
+@st.composite
+def boxes(draw: Any) -> Box:
+    keys = draw(st.lists(st.sampled_from(OPTIMISABLE), min_size=1, max_size=4, unique=True))
+    ranges = {}
+    for key in keys:
+        lo, hi, lo_open, _ = hard_bounds(key)
+        a = draw(st.floats(lo, hi, exclude_min=lo_open))
+        b = draw(st.floats(lo, hi, exclude_min=lo_open))
+        if a == b:
+            b = min(hi, a + 1e-3) if a < hi else a - 1e-3
+        ranges[key] = (min(a, b), max(a, b))
+    return Box(ranges)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(box=boxes(), sampler=st.sampled_from(["tpe", "random"]), seed=st.integers(0, 2**16))
+def test_no_candidate_ever_leaves_the_box(box: Box, sampler: str, seed: int) -> None:
+    proposer = Proposer(box, sampler, seed)
+    for i in range(12):
+        point = proposer.ask()
+        assert box.contains(point)
+        # costs that pull the sampler toward the edges, and a failed one
+        cost = sum(v for v in point.values()) if i % 5 else -1e6
+        proposer.tell(cost)
+
+
+def test_the_gp_sampler_keeps_to_the_box() -> None:
+    pytest.importorskip("torch")
+    box = Box({"assistance.k_a": (0.2, 0.7), "assistance.horizon": (0.0, 0.3)})
+    proposer = Proposer(box, "gp", 3)
+    for _ in range(9):
+        point = proposer.ask()
+        assert box.contains(point)
+        # the best lies beyond the box's corner: the GP is pulled against its edges
+        proposer.tell(-point["assistance.k_a"] - point["assistance.horizon"])
+
+
+def test_settings_are_validated() -> None:
+    with pytest.raises(ConfigError, match="budget"):
+        OptimiseSettings(BOX, 0)
+    with pytest.raises(ConfigError, match="unknown cost"):
+        OptimiseSettings(BOX, 3, cost="happiness")
+    with pytest.raises(ConfigError, match="measured strides"):
+        OptimiseSettings(BOX, 3, measure_strides=0.0)
+
+
+def test_no_assistance_no_run() -> None:
+    from controller.hardware import build_controller
+
+    params = load_params(overrides=["assistance.right=false", "assistance.left=false"])
+    loop, _hw = build_controller(params, scenario="walk", duration=1.0)
+    try:
+        with pytest.raises(ConfigError, match="switch the assistance on"):
+            OptimiseRun(loop, OptimiseSettings(BOX, 2), meter=None)  # type: ignore[arg-type]
+    finally:
+        loop.close()
+
+
+# ---------------------------------------------------------------- the restore
+def _run_with(action: Any, **kw: Any) -> tuple[OptimiseRun, Any]:
+    """A run whose on_cycle calls action(run, loop) once the first candidate is in."""
+    params = load_params()
+    box_start = {k: get_value(params, k) for k in BOX.keys}
+    holder: dict[str, Any] = {}
+
+    def on_cycle(run: OptimiseRun, loop: Any) -> None:
+        holder["loop"] = loop
+        cand = run.state.candidate
+        if cand not in (None, box_start) and "done" not in holder and run.state.phase == "settle":
+            holder["done"] = True
+            holder["candidate"] = dict(cand or {})
+            holder["in_effect"] = {k: get_value(loop.params(), k) for k in BOX.keys}
+            action(run, loop)
+
+    settings_ = OptimiseSettings(BOX, 5, sampler="random", seed=2, **SHORT)
+    run = optimise_sim(params, settings_, on_cycle=on_cycle, **kw)
+    holder["start"] = box_start
+    return run, holder
+
+
+def _assert_restored(run: OptimiseRun, holder: dict[str, Any]) -> None:
+    loop = holder["loop"]
+    # the candidate was in effect when the run was ended
+    assert holder["in_effect"] == holder["candidate"] != holder["start"]
+    assert {k: get_value(loop.params(), k) for k in BOX.keys} == holder["start"]
+    changes = [c for c in loop.changes(0) if c.source == "optimise"]
+    # the last changes of the log: the candidate's keys back to their starting values
+    last = {c.key: c for c in changes[-len(BOX.keys) :]}
+    assert set(last) == set(BOX.keys)
+    for key, c in last.items():
+        assert c.new == holder["start"][key] and c.old == holder["candidate"][key]
+    # within one cycle of the end
+    t_end = max(c.t for c in last.values())
+    assert run.state.stopped_reason is not None
+    assert t_end - holder["t_stop"] <= loop.dt + 1e-9
+
+
+@pytest.mark.parametrize("how", ["abort", "fault", "estop"])
+def test_every_end_restores_the_starting_values_within_one_cycle(how: str) -> None:
+    actions = {
+        "abort": lambda run, loop: run.abort(),
+        "fault": lambda run, loop: loop.request_fault("drive", "injected by the test"),
+        "estop": lambda run, loop: loop.estop("test"),
+    }
+    holder_ref: dict[str, Any] = {}
+
+    def action(run: OptimiseRun, loop: Any) -> None:
+        actions[how](run, loop)
+        holder_ref["t_stop"] = loop.t
+
+    run, holder = _run_with(action)
+    holder.update(holder_ref)
+    _assert_restored(run, holder)
+    loop = holder["loop"]
+    if how == "abort":
+        assert run.state.stopped_reason == "aborted by the clinician"
+        assert loop.params().assistance.right  # the clinician's abort leaves it on
+    else:
+        assert loop.mode in ("fault", "estop")
+        # the loop switched the assistance off; the restore did not switch it on again
+        assert not loop.params().assistance.right and not loop.params().assistance.left
+    assert len([e for e in run.evaluations if not e.baseline]) == 0
+
+
+def test_the_subject_stopping_ends_the_run_and_restores() -> None:
+    # stop-go: the subject walks a quarter of the duration (after 0.5 s standing),
+    # then stands: the baseline and the first candidate's start fit into the walk
+    params = load_params()
+    start = {k: get_value(params, k) for k in BOX.keys}
+    seen: dict[str, Any] = {}
+
+    def on_cycle(run: OptimiseRun, loop: Any) -> None:
+        seen["loop"] = loop
+        if run.state.candidate not in (None, start):
+            seen["candidate"] = dict(run.state.candidate)
+
+    settings_ = OptimiseSettings(BOX, 20, sampler="random", seed=1, **SHORT)
+    run = optimise_sim(params, settings_, on_cycle=on_cycle, scenario="stop-go", duration=90.0)
+    loop = seen["loop"]
+    assert run.state.stopped_reason == "the subject stopped walking"
+    assert "candidate" in seen
+    assert {k: get_value(loop.params(), k) for k in BOX.keys} == start
+    last = [c for c in loop.changes(0) if c.source == "optimise"][-len(BOX.keys) :]
+    assert {c.key: c.new for c in last} == start
+    assert run.default_cost() is not None and math.isfinite(run.default_cost() or math.nan)
+
+
+# ---------------------------------------------------------------- the command
+def _cli(tmp_path: Path, name: str, *extra: str) -> tuple[list[str], dict[str, Any]]:
+    out = tmp_path / f"{name}.toml"
+    proc = subprocess.run(
+        [sys.executable, "-m", "app.cli", "optimise", "--budget", "2", "--seed", "7",
+         "--sampler", "tpe", "--strides", "2", "--settle", "0.5", "--out", str(out),
+         "--box", "assistance.k_a=0.2:0.7", "--box", "assistance.horizon=0.05:0.3", *extra],
+        cwd=REPO, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.strip().splitlines()
+    return lines[:-1], json.loads(lines[-1])
+
+
+def test_cli_json_is_the_spec_shape_deterministic_and_out_is_a_preset(tmp_path: Path) -> None:
+    lines, summary = _cli(tmp_path, "first")
+    assert set(summary) >= {"best", "default_cost", "evaluations"}
+    assert set(summary["best"]) == {"params", "cost"}
+    assert len(summary["evaluations"]) == 2
+    for ev in summary["evaluations"]:
+        assert set(ev) >= {"params", "cost"}
+        assert BOX.contains(ev["params"])
+    assert isinstance(summary["default_cost"], float) and summary["default_cost"] > 0
+    assert len(lines) == 3  # the starting preset, then one line per candidate
+    assert lines[0].startswith("eval default") and "1/2" in lines[1]
+    costs = [e["cost"] for e in summary["evaluations"] if e["cost"] is not None]
+    assert summary["best"]["cost"] == min([*costs, summary["default_cost"]])
+
+    _, again = _cli(tmp_path, "second")
+    assert again == summary  # the same seed, the same walk: the same figures
+
+    store = Store(tmp_path / "db")
+    subject = store.create_subject("S1")
+    preset = store.import_preset_toml(subject.id, (tmp_path / "first.toml").read_text())
+    assert preset.name == "first"
+    best = summary["best"]["params"]
+    assert preset.params["assistance"]["k_a"] == pytest.approx(best["assistance.k_a"])
+    assert preset.params["assistance"]["horizon"] == pytest.approx(best["assistance.horizon"])
+
+
+def test_cli_refuses_a_box_beyond_the_safety_bounds(tmp_path: Path) -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "app.cli", "optimise", "--budget", "2",
+         "--box", "assistance.k_a=0.2:12"],
+        cwd=REPO, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert proc.returncode == 2
+    assert "above the safety bound 10" in proc.stderr
+    assert proc.stdout == ""
