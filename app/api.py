@@ -27,7 +27,7 @@ from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse, Red
 from fastapi.staticfiles import StaticFiles
 from fastapi_offline import FastAPIOffline
 
-from app import models
+from app import models, optimise_routes
 from app.clinic import DOWNLOADS, Busy, Clinic, Heartbeat, public_recording
 from app.models import Leg, ParamsPatch, patch_dict
 from app.security import (
@@ -406,6 +406,7 @@ def create_app(
     app.include_router(people_routes)
     app.include_router(trial_routes)
     app.include_router(access_routes)
+    optimise_routes.install(app)
     app.add_api_websocket_route("/api/stream", stream)
     for kind in ERROR_STATUS:
         app.add_exception_handler(kind, _mapped_error)

@@ -37,6 +37,7 @@ from pydantic.fields import FieldInfo
 from app.clinic import Busy, Clinic
 from app.dashboard_guard import guarded_viser
 from app.models import RecordingStart, Summary
+from app.optimise_panel import OptimisePanel
 from app.security import TrustPolicy
 from app.storage import Conflict, NotFound
 from controller.config import (
@@ -279,6 +280,10 @@ class Dashboard:
             self._controls_panel(gui, params)
         with gui.add_folder("Subject and preset", expand_by_default=True):
             self._session_panel(gui)
+        with gui.add_folder("Optimise", expand_by_default=False):
+            self._optimise = OptimisePanel(
+                self.clinic, gui, lambda: self._subject_ids.get(self._subject.value)
+            )
         # filled once both panels exist: the session refresh also shows the newest
         # trial's summary, which lives in the recording panel
         self._refresh_session()
@@ -644,6 +649,7 @@ class Dashboard:
                 if self.ticks % 2 == 0:  # 10 Hz is smooth enough and spares the renderers
                     self._update_scene(frames[-1])
             self._update_recording()
+            self._optimise.update()
         if self._session_dirty.is_set():
             self._session_dirty.clear()
             self._refresh_session()

@@ -489,6 +489,8 @@ class OptimiseRun:
         if abort is not None:
             self._stop(abort)
             return True
+        if row is None:
+            return False
         if paused:
             if self._phase != "paused":
                 self._restore()
@@ -497,8 +499,6 @@ class OptimiseRun:
             return False
         if self._phase == "paused":
             self._begin_candidate(t)
-            return False
-        if row is None:
             return False
         if self.state.phase == "starting":
             self._begin_candidate(t, apply=False)

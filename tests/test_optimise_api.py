@@ -1,0 +1,112 @@
+"""The optimiser through HTTP: start, rating, pause/resume, abort, status, the saved
+preset and its evidence, on a real loop walking the simulated user in real time."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+from fastapi.testclient import TestClient
+
+from tests.conftest import wait_for
+from tests.test_api import client, store  # noqa: F401  (the fixtures)
+
+BOX = {"assistance.k_a": [0.2, 0.7], "assistance.horizon": [0.05, 0.3]}
+FAST = {"settle_strides": 0.5, "measure_strides": 1.0, "sampler": "random", "seed": 3}
+
+
+def _status(c: TestClient) -> dict[str, Any]:
+    r = c.get("/api/optimise")
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+def _rate(c: TestClient, value: float) -> dict[str, Any]:
+    n = len(_status(c)["evaluations"])
+    wait_for(lambda: _status(c)["waiting_for_rating"], timeout=40.0)
+    r = c.post("/api/optimise/rating", json={"value": value})
+    assert r.status_code == 200, r.text
+    # the rated evaluation is recorded (the baseline as the default cost)
+    wait_for(lambda: not _status(c)["waiting_for_rating"] or len(_status(c)["evaluations"]) > n)
+    return _status(c)
+
+
+def _k_a_and_horizon(c: TestClient) -> tuple[float, float]:
+    p = c.get("/api/params").json()["assistance"]
+    return p["k_a"], p["horizon"]
+
+
+def test_bad_starts_are_refused_and_change_nothing(client: TestClient) -> None:  # noqa: F811
+    before = _k_a_and_horizon(client)
+    for body, code, text in (
+        ({"box": {"assistance.k_a": [0.2, 12.0]}}, 422, "above the safety bound"),
+        ({"box": {"control.torque_limit": [0.1, 0.2]}}, 422, "cannot be optimised"),
+        ({"cost": "metabolic"}, 422, "exoassist optimise"),
+        ({"budget": 0}, 422, "budget"),
+        ({"subject_id": 99}, 404, "subject 99"),
+        ({"surprise": 1}, 422, "surprise"),
+    ):
+        r = client.post("/api/optimise", json=body)
+        assert r.status_code == code, (body, r.text)
+        assert text in r.json()["detail"], r.text
+    assert _status(client)["phase"] == "idle"
+    assert _k_a_and_horizon(client) == before
+    r = client.post("/api/optimise/abort")
+    assert r.status_code == 422 and "no optimisation is running" in r.json()["detail"]
+
+
+def test_a_rated_run_saves_the_best_as_a_preset_with_its_evidence(
+    client: TestClient,  # noqa: F811
+) -> None:
+    clinic = client.app.state.clinic  # type: ignore[attr-defined]
+    start = _k_a_and_horizon(client)
+    subject = client.post("/api/subjects", json={"name": "S-opt"}).json()
+    body = {"box": BOX, "budget": 2, "cost": "rating", "subject_id": subject["id"], **FAST}
+    r = client.post("/api/optimise", json={**body, "preset_name": "tuned"})
+    assert r.status_code == 201, r.text
+    assert client.post("/api/optimise", json=body).status_code == 409  # one run at a time
+    _rate(client, 5.0)  # the starting parameters
+    s = _rate(client, 3.0)
+    s = _rate(client, 4.0)
+    wait_for(lambda: not _status(client)["active"], timeout=10.0)
+    s = _status(client)
+    assert s["phase"] == "done" and s["stopped"] is None
+    assert s["default_cost"] == 5.0
+    assert [e["cost"] for e in s["evaluations"]] == [3.0, 4.0]
+    best = s["evaluations"][0]["params"]
+    assert s["best"] == {"params": best, "cost": 3.0}
+    for key, (lo, hi) in BOX.items():
+        assert all(lo <= e["params"][key] <= hi for e in s["evaluations"])
+    # the loop is back at the starting values; every change went through the one path
+    assert _k_a_and_horizon(client) == start
+    changes = [c for c in clinic.control.changes(0) if c.source == "optimise"]
+    assert {c.key for c in changes} == {"assistance.k_a", "assistance.horizon"}
+    # the preset: the parameters in effect with the best candidate
+    preset = client.get(f"/api/presets/{s['preset_id']}").json()
+    assert preset["name"] == "tuned" and preset["subject_id"] == subject["id"]
+    assert preset["params"]["assistance"]["k_a"] == best["assistance.k_a"]
+    assert preset["params"]["assistance"]["horizon"] == best["assistance.horizon"]
+    # the evidence: every evaluation, the starting one too
+    evidence = json.loads((clinic.store.data_dir / "optimise" / s["evidence"]).read_text())
+    assert [e["cost"] for e in evidence["all"]] == [5.0, 3.0, 4.0]
+    assert evidence["preset_id"] == s["preset_id"]
+
+
+def test_pause_resume_and_abort_restore_the_start(client: TestClient) -> None:  # noqa: F811
+    start = _k_a_and_horizon(client)
+    r = client.post("/api/optimise", json={"box": BOX, "budget": 5, "cost": "rating", **FAST})
+    assert r.status_code == 201, r.text
+    _rate(client, 5.0)
+    wait_for(lambda: _status(client)["candidate"] not in (None,), timeout=10.0)
+    cand = _status(client)["candidate"]
+    wait_for(
+        lambda: _k_a_and_horizon(client) == (cand["assistance.k_a"], cand["assistance.horizon"])
+    )
+    assert client.post("/api/optimise/pause").json()["paused"] is True
+    wait_for(lambda: _k_a_and_horizon(client) == start)
+    assert client.post("/api/optimise/resume").json()["paused"] is False
+    wait_for(lambda: _k_a_and_horizon(client) != start)
+    s = client.post("/api/optimise/abort").json()
+    assert s["phase"] == "stopped" and s["stopped"] == "aborted by the clinician"
+    assert not s["active"]
+    assert _k_a_and_horizon(client) == start
