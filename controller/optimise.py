@@ -526,8 +526,11 @@ class OptimiseRun:
                     self._begin_candidate(t)
                 else:
                     self._enter("settle", t)
-            elif t - self._phase_t > s.lock_timeout_s * (1 if self._ever_locked else 3):
-                if self._phase == "recover" or not self._ever_locked:
+            # the walk's first lock and one after a lost lock take the oscillators longer
+            elif t - self._phase_t > s.lock_timeout_s * (
+                3 if self._phase == "recover" or not self._ever_locked else 1
+            ):
+                if self._phase == "recover" or self._baseline:
                     self._stop(f"no gait lock within {t - self._phase_t:.0f} s")
                     return True
                 self._fail(t, f"no gait lock within {s.lock_timeout_s:g} s")

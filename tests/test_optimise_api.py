@@ -31,6 +31,12 @@ def _rate(c: TestClient, value: float) -> dict[str, Any]:
     return _status(c)
 
 
+def _assist_on(c: TestClient) -> None:
+    for leg in ("right", "left"):
+        r = c.put(f"/api/legs/{leg}/assist", json={"enabled": True})
+        assert r.status_code == 200, r.text
+
+
 def _k_a_and_horizon(c: TestClient) -> tuple[float, float]:
     p = c.get("/api/params").json()["assistance"]
     return p["k_a"], p["horizon"]
@@ -59,6 +65,7 @@ def test_a_rated_run_saves_the_best_as_a_preset_with_its_evidence(
     client: TestClient,  # noqa: F811
 ) -> None:
     clinic = client.app.state.clinic  # type: ignore[attr-defined]
+    _assist_on(client)
     start = _k_a_and_horizon(client)
     subject = client.post("/api/subjects", json={"name": "S-opt"}).json()
     body = {"box": BOX, "budget": 2, "cost": "rating", "subject_id": subject["id"], **FAST}
@@ -93,6 +100,7 @@ def test_a_rated_run_saves_the_best_as_a_preset_with_its_evidence(
 
 
 def test_pause_resume_and_abort_restore_the_start(client: TestClient) -> None:  # noqa: F811
+    _assist_on(client)
     start = _k_a_and_horizon(client)
     r = client.post("/api/optimise", json={"box": BOX, "budget": 5, "cost": "rating", **FAST})
     assert r.status_code == 201, r.text
