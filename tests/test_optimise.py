@@ -264,3 +264,30 @@ def test_cli_refuses_a_box_beyond_the_safety_bounds(tmp_path: Path) -> None:
     assert proc.returncode == 2
     assert "above the safety bound 10" in proc.stderr
     assert proc.stdout == ""
+
+
+# ---------------------------------------------------------------- the simulated subjects
+def test_subjects_walk_by_dynamic_similarity() -> None:
+    import numpy as np
+
+    from controller.sim.gait import scenario, similar_speed, stride_frequency, synthesize
+
+    ref = synthesize(scenario("walk", 12.0, seed=2), 1000.0)
+    same = synthesize(scenario("walk", 12.0, seed=2, speed=1.0, leg_length=0.9), 1000.0)
+    assert np.array_equal(ref.q_true["right"], same.q_true["right"])  # the defaults: unchanged
+    tall = synthesize(scenario("walk", 12.0, seed=2, leg_length=1.2), 1000.0)
+    expected = stride_frequency(float(similar_speed(1.0, 1.2))) * math.sqrt(0.9 / 1.2)
+    walking = tall.walking
+    assert float(np.mean(tall.freq[walking])) == pytest.approx(expected, rel=0.03)
+    assert expected < stride_frequency(1.0)  # longer legs, slower strides at one speed
+    asym = synthesize(scenario("walk", 12.0, seed=2, asymmetry=0.2), 1000.0)
+    rom = {leg: np.ptp(asym.q_true[leg][walking]) for leg in ("right", "left")}
+    assert rom["left"] / rom["right"] == pytest.approx(0.8, rel=0.05)
+    # and the config's sim section reaches the simulated subject
+    from controller.sim.exoskeleton import build_joints
+
+    params = load_params(overrides=["sim.walk_speed=1.3", "sim.leg_length=1.0"])
+    joints = build_joints(params, "walk", 5.0)
+    human = joints["hip_right"].human
+    f = stride_frequency(float(similar_speed(1.3, 1.0))) * math.sqrt(0.9 / 1.0)
+    assert (human.phase(4.5) - human.phase(2.5)) / 2.0 == pytest.approx(f, rel=0.05)
