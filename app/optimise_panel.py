@@ -33,7 +33,6 @@ PHASES = {
     "idle": "Not running.",
     "starting": "Starting…",
     "lock": "Waiting for the gait to be recognised (w_A up)…",
-    "recover": "Gait lost with the last setting: back to the start, waiting…",
     "settle": "Settling into the new setting…",
     "measure": "Measuring…",
     "rating": "Waiting for your rating of this round.",

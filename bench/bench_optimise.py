@@ -19,6 +19,8 @@ in bench/RESULTS.md.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import json
 import math
 import sys
@@ -30,13 +32,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import numpy as np
 
+from app.commands.evaluate import simulate
 from controller.config import apply_patch, load_params
-from controller.optimise import Box, OptimiseSettings, Proposer, optimise_sim
+from controller.measures import run_measures
+from controller.optimise import Box, OptimiseSettings, Proposer, nested, optimise_sim
 
 GRID_K_A = (0.1, 0.3, 0.5, 0.7, 0.9)
 GRID_HORIZON = (0.0, 0.1, 0.2, 0.3)
 BOX = {"assistance.k_a": (0.1, 0.9), "assistance.horizon": (0.0, 0.3)}
 REFERENCE_LEG = 0.9
+CONFIRM_SKIP_S = 8.0  # the first lock and its settling left out of a confirmation
 REFERENCE_INERTIA = 1.5
 # name -> (leg length m, speed m/s, asymmetry)
 SUBJECTS = {
@@ -90,6 +95,21 @@ def search(params: Any, sampler: str, budget: int, seed: int, args: argparse.Nam
     return optimise_sim(params, settings, proposer=proposer)
 
 
+def confirm(params: Any, point: dict[str, float] | None, seconds: float) -> float | None:
+    """The cost of `point` (None: the preset as it is) re-measured on a fresh walk of
+    `seconds`, from CONFIRM_SKIP_S on: the best of a search is the least of noisy
+    measurements, so it is measured again, longer, before it is compared."""
+    p = params if point is None else apply_patch(params, nested(point))
+    with contextlib.redirect_stdout(io.StringIO()):
+        res = simulate(p, "walk", seconds, "config")
+    if res["faults"]:
+        return None
+    cols, sim = res["series"]["cols"], res["series"]["sim"]
+    m = run_measures(p, cols, sim, skip_s=CONFIRM_SKIP_S)
+    vals = [leg["metabolic_proxy_w"] for leg in m.values() if leg.get("metabolic_proxy_w")]
+    return float(np.mean(vals)) if vals else None
+
+
 def within(costs: list[float], target: float) -> int | None:
     """Candidates needed until the best so far is within 5 % of `target`."""
     best = math.inf
@@ -101,15 +121,20 @@ def within(costs: list[float], target: float) -> int | None:
     return None
 
 
+def _num(x: float | None) -> str:
+    return "-" if x is None else f"{x:.2f}"
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--subject", action="append", choices=list(SUBJECTS), default=[])
     ap.add_argument("--budget", type=int, default=20)
     ap.add_argument("--samplers", default="gp,tpe,random")
-    ap.add_argument("--strides", type=float, default=4.0)
-    ap.add_argument("--settle", type=float, default=1.0)
+    ap.add_argument("--strides", type=float, default=5.0)
+    ap.add_argument("--settle", type=float, default=2.0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--confirm-s", type=float, default=20.0, help="fresh walk per confirmation")
     args = ap.parse_args()
     out: dict[str, Any] = {}
     for name in args.subject or list(SUBJECTS):
@@ -132,23 +157,33 @@ def main() -> int:
             }
             r = res[sampler]
             print(f"{name} {sampler}: {json.dumps(r['best_params'])} {r['best_cost']}", flush=True)
+        for r in res.values():
+            r["confirmed"] = confirm(params, r["best_params"], args.confirm_s)
+        default_confirmed = confirm(params, None, args.confirm_s)
         grid_best = res["grid"]["best_cost"]
         default = float(np.mean([d for r in res.values() if (d := r["default_cost"]) is not None]))
         for sampler, r in res.items():
             costs = [c if c is not None else math.nan for c in r["costs"]]
             r["evals_to_5pct"] = within(costs, grid_best) if sampler != "grid" else None
             r["vs_default"] = None if r["best_cost"] is None else r["best_cost"] / default - 1
-        out[name] = {"grid_best": grid_best, "default_mean": default, "runs": res}
+        out[name] = {
+            "grid_best": grid_best,
+            "default_mean": default,
+            "default_confirmed": default_confirmed,
+            "runs": res,
+        }
     print()
     print(f"{'subject':30} {'search':7} {'default':>8} {'grid best':>9} {'found':>8} "
-          f"{'n to 5%':>7} {'vs def':>7} {'failed':>6}")  # fmt: skip
+          f"{'n to 5%':>7} {'vs def':>7} {'failed':>6} {'confirmed':>9} "
+          f"{'conf def':>8}")  # fmt: skip
     for name, o in out.items():
         for sampler, r in o["runs"].items():
             n = r["evals_to_5pct"]
             print(
                 f"{name:30} {sampler:7} {r['default_cost']:8.2f} {o['grid_best']:9.2f} "
                 f"{r['best_cost']:8.2f} {('-' if n is None else str(n)):>7} "
-                f"{100 * r['vs_default']:+6.1f}% {r['failed']:6d}"
+                f"{100 * r['vs_default']:+6.1f}% {r['failed']:6d} "
+                f"{_num(r['confirmed']):>9} {_num(o['default_confirmed']):>8}"
             )
     if args.json is not None:
         args.json.write_text(json.dumps(out, indent=1))

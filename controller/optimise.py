@@ -415,6 +415,7 @@ class OptimiseRun:
         self._speed = 1.0  # rad/s, low-passed |dq/dt| of the first assisted hip
         self._q_last: float | None = None
         self._ever_locked = False  # the first lock of the walk has been seen
+        self._t_begin: float | None = None  # the first step's time
         self._measured = 0.0  # strides the last measurement covered
         self._held = 0.0  # strides the lock has held in the lock phase
         self._stride_step = 0.0
@@ -459,7 +460,7 @@ class OptimiseRun:
         return min(pool, key=lambda e: e.cost) if pool else None
 
     def default_cost(self) -> float | None:
-        base = [e for e in self.state.evaluations if e.baseline]
+        base = [e for e in self.state.evaluations if e.baseline and math.isfinite(e.cost)]
         return base[0].cost if base else None
 
     def summary(self) -> dict[str, Any]:
@@ -512,34 +513,27 @@ class OptimiseRun:
         walking = self._speed >= self._standing_speed
         locked = all(row[f"w_{leg}"] >= LOCK_W for leg in self.legs)
         s = self.settings
-        if not walking and self._ever_locked:
+        if self._t_begin is None:
+            self._t_begin = t
+        # once the gait has been recognised, or after the time a first lock may take
+        watching = self._ever_locked or t - self._t_begin > s.lock_timeout_s
+        if not walking and watching:
             self._stop("the subject stopped walking")
             return True
-        if self._phase in ("lock", "recover"):
+        if self._phase == "lock":
             # a lock counts once it has held for LOCK_HOLD_STRIDES (the first ones of a
             # walk come and go while the oscillators learn)
             self._held = self._held + self._stride_step if locked else 0.0
             hold = LOCK_HOLD_STRIDES if self._ever_locked else FIRST_LOCK_STRIDES
+            timeout = s.lock_timeout_s * (1 if self._ever_locked else 3)
             if self._held >= hold:
                 self._ever_locked = True
-                if self._phase == "recover":
-                    self._begin_candidate(t)
-                else:
-                    self._enter("settle", t)
-            # the walk's first lock and one after a lost lock take the oscillators longer
-            elif t - self._phase_t > s.lock_timeout_s * (
-                3 if self._phase == "recover" or not self._ever_locked else 1
-            ):
-                if self._phase == "recover" or self._baseline:
-                    self._stop(f"no gait lock within {t - self._phase_t:.0f} s")
-                    return True
-                self._fail(t, f"no gait lock within {s.lock_timeout_s:g} s")
-            return False
+                self._enter("settle", t)
+            elif t - self._phase_t > timeout:
+                self._fail(t, f"no gait lock within {timeout:g} s")
+            return self.finished
         self._unlocked_s = 0.0 if locked else self._unlocked_s + self.dt
         if self._unlocked_s >= s.lost_lock_s:
-            if self._baseline:
-                self._stop("the gait lock was lost with the starting parameters")
-                return True
             self._fail(t, "the gait lock was lost")
             return self.finished
         if self._phase == "settle":
@@ -581,14 +575,13 @@ class OptimiseRun:
         self._apply(self.start_point)
 
     def _fail(self, t: float, reason: str) -> None:
-        """A candidate with which the estimator does not keep its lock (the subject
-        still walking): recorded without a cost and told to the sampler as the worst
-        cost so far; the starting values go back and the next candidate waits for the
-        lock to come back with them."""
+        """A candidate (or the starting preset) with which the estimator does not keep
+        its lock while the subject walks: recorded without a cost and told to the
+        sampler as the worst cost so far; the next candidate follows (each is inside
+        the box, and w_A keeps fading the assistance out while the lock is missing)."""
         self._finish_evaluation(t, math.nan, failed=reason)
         if not self.finished:
-            self._restore()
-            self._enter("recover", t)
+            self._begin_candidate(t)
 
     def _finish_evaluation(self, t: float, cost: float, failed: str | None = None) -> None:
         ev = Evaluation(
@@ -622,7 +615,7 @@ class OptimiseRun:
             self.state.candidate = None
             return
         if failed is None:
-            self._begin_candidate(t)
+            self._begin_candidate(t)  # (a failed one: _fail goes on)
 
     def _stop(self, reason: str) -> None:
         if self.finished:
