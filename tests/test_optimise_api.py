@@ -4,12 +4,27 @@ preset and its evidence, on a real loop walking the simulated user in real time.
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 from typing import Any
 
+import pytest
 from fastapi.testclient import TestClient
 
+from app.api import create_app
 from tests.conftest import wait_for
-from tests.test_api import client, store  # noqa: F401  (the fixtures)
+from tests.test_api import BASE, store  # noqa: F401  (the fixture)
+
+
+@pytest.fixture
+def client(sim_process: Any, store: Any) -> Iterator[TestClient]:  # noqa: F811
+    """The app around the loop in its own process, as serve runs it: the run's thread
+    and the sampler then share no interpreter with the loop."""
+    app = create_app(sim_process, store)
+    with TestClient(app, base_url=BASE) as c:
+        c.app.state.clinic.start()  # type: ignore[attr-defined]
+        yield c
+        c.app.state.clinic.close()  # type: ignore[attr-defined]
+
 
 BOX = {"assistance.k_a": [0.2, 0.7], "assistance.horizon": [0.05, 0.3]}
 FAST = {"settle_strides": 0.5, "measure_strides": 1.0, "sampler": "random", "seed": 3}
@@ -23,7 +38,7 @@ def _status(c: TestClient) -> dict[str, Any]:
 
 def _rate(c: TestClient, value: float) -> dict[str, Any]:
     n = len(_status(c)["evaluations"])
-    wait_for(lambda: _status(c)["waiting_for_rating"], timeout=40.0)
+    wait_for(lambda: _status(c)["waiting_for_rating"], timeout=120.0)
     r = c.post("/api/optimise/rating", json={"value": value})
     assert r.status_code == 200, r.text
     # the rated evaluation is recorded (the baseline as the default cost)
@@ -42,7 +57,7 @@ def _k_a_and_horizon(c: TestClient) -> tuple[float, float]:
     return p["k_a"], p["horizon"]
 
 
-def test_bad_starts_are_refused_and_change_nothing(client: TestClient) -> None:  # noqa: F811
+def test_bad_starts_are_refused_and_change_nothing(client: TestClient) -> None:
     before = _k_a_and_horizon(client)
     for body, code, text in (
         ({"box": {"assistance.k_a": [0.2, 12.0]}}, 422, "above the safety bound"),
@@ -62,7 +77,7 @@ def test_bad_starts_are_refused_and_change_nothing(client: TestClient) -> None: 
 
 
 def test_a_rated_run_saves_the_best_as_a_preset_with_its_evidence(
-    client: TestClient,  # noqa: F811
+    client: TestClient,
 ) -> None:
     clinic = client.app.state.clinic  # type: ignore[attr-defined]
     _assist_on(client)
@@ -99,7 +114,7 @@ def test_a_rated_run_saves_the_best_as_a_preset_with_its_evidence(
     assert evidence["preset_id"] == s["preset_id"]
 
 
-def test_pause_resume_and_abort_restore_the_start(client: TestClient) -> None:  # noqa: F811
+def test_pause_resume_and_abort_restore_the_start(client: TestClient) -> None:
     _assist_on(client)
     start = _k_a_and_horizon(client)
     r = client.post("/api/optimise", json={"box": BOX, "budget": 5, "cost": "rating", **FAST})
