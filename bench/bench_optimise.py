@@ -19,8 +19,6 @@ in bench/RESULTS.md.
 from __future__ import annotations
 
 import argparse
-import contextlib
-import io
 import json
 import math
 import sys
@@ -32,16 +30,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import numpy as np
 
-from app.commands.evaluate import simulate
 from controller.config import apply_patch, load_params
-from controller.measures import run_measures
-from controller.optimise import Box, OptimiseSettings, Proposer, nested, optimise_sim
+from controller.optimise import Box, OptimiseSettings, Proposer, optimise_sim
 
 GRID_K_A = (0.1, 0.3, 0.5, 0.7, 0.9)
 GRID_HORIZON = (0.0, 0.1, 0.2, 0.3)
 BOX = {"assistance.k_a": (0.1, 0.9), "assistance.horizon": (0.0, 0.3)}
 REFERENCE_LEG = 0.9
-CONFIRM_SKIP_S = 8.0  # the first lock and its settling left out of a confirmation
+CONFIRM_N = 3  # measurements of a confirmation
 REFERENCE_INERTIA = 1.5
 # name -> (leg length m, speed m/s, asymmetry)
 SUBJECTS = {
@@ -78,6 +74,31 @@ class GridProposer(Proposer):
         pass
 
 
+class RepeatProposer(GridProposer):
+    """One point, again and again: the spread of the cost measured at a fixed setting."""
+
+    def __init__(self, box: Box, point: dict[str, float], n: int) -> None:
+        super().__init__(box)
+        self._points = [dict(point) for _ in range(n)]
+
+
+def noise(params: Any, n: int, args: argparse.Namespace) -> dict[str, Any]:
+    """The default preset evaluated n times in one walk, as a search would measure it."""
+    box = Box(BOX)
+    point = {k: float(getattr(getattr(params, k.split(".")[0]), k.split(".")[1])) for k in BOX}
+    settings = OptimiseSettings(
+        box, n, settle_strides=args.settle, measure_strides=args.strides, sampler="random"
+    )
+    run = optimise_sim(params, settings, proposer=RepeatProposer(box, point, n))
+    costs = np.array([e.cost for e in run.evaluations if not e.baseline])
+    ok = costs[np.isfinite(costs)]
+    return {
+        "costs": [float(c) if math.isfinite(c) else None for c in costs],
+        "mean": float(np.mean(ok)) if len(ok) else None,
+        "sd": float(np.std(ok, ddof=1)) if len(ok) > 1 else None,
+    }
+
+
 def search(params: Any, sampler: str, budget: int, seed: int, args: argparse.Namespace) -> Any:
     box = Box(BOX)
     proposer = None
@@ -95,19 +116,21 @@ def search(params: Any, sampler: str, budget: int, seed: int, args: argparse.Nam
     return optimise_sim(params, settings, proposer=proposer)
 
 
-def confirm(params: Any, point: dict[str, float] | None, seconds: float) -> float | None:
-    """The cost of `point` (None: the preset as it is) re-measured on a fresh walk of
-    `seconds`, from CONFIRM_SKIP_S on: the best of a search is the least of noisy
-    measurements, so it is measured again, longer, before it is compared."""
-    p = params if point is None else apply_patch(params, nested(point))
-    with contextlib.redirect_stdout(io.StringIO()):
-        res = simulate(p, "walk", seconds, "config")
-    if res["faults"]:
-        return None
-    cols, sim = res["series"]["cols"], res["series"]["sim"]
-    m = run_measures(p, cols, sim, skip_s=CONFIRM_SKIP_S)
-    vals = [leg["metabolic_proxy_w"] for leg in m.values() if leg.get("metabolic_proxy_w")]
-    return float(np.mean(vals)) if vals else None
+def confirm(params: Any, point: dict[str, float] | None, args: argparse.Namespace) -> Any:
+    """The cost of `point` (None: the default preset) measured again, CONFIRM_N times on
+    a new walk, as a clinician would switch it on: the default preset locks first, then
+    the point is applied and measured like a candidate. The best of a search is the
+    least of many measurements, so it is measured again before it is compared."""
+    box = Box(BOX)
+    if point is None:
+        point = {k: float(getattr(getattr(params, k.split(".")[0]), k.split(".")[1])) for k in BOX}
+    settings = OptimiseSettings(
+        box, CONFIRM_N, settle_strides=args.settle, measure_strides=args.strides, sampler="random"
+    )
+    run = optimise_sim(params, settings, proposer=RepeatProposer(box, point, CONFIRM_N))
+    costs = [e.cost for e in run.evaluations if not e.baseline]
+    ok = [c for c in costs if math.isfinite(c)]
+    return {"mean": float(np.mean(ok)) if ok else None, "failed": len(costs) - len(ok)}
 
 
 def within(costs: list[float], target: float) -> int | None:
@@ -134,9 +157,22 @@ def main() -> int:
     ap.add_argument("--settle", type=float, default=2.0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, default=None)
-    ap.add_argument("--confirm-s", type=float, default=20.0, help="fresh walk per confirmation")
+    ap.add_argument(
+        "--noise", type=int, default=0, metavar="N",
+        help="only measure the default preset N times in one walk per subject (the noise)",
+    )  # fmt: skip
     args = ap.parse_args()
     out: dict[str, Any] = {}
+    if args.noise:
+        for name in args.subject or list(SUBJECTS):
+            r = noise(subject_params(*SUBJECTS[name]), args.noise, args)
+            sd = "-" if r["sd"] is None else f"{r['sd']:.2f}"
+            print(f"{name}: default preset x{args.noise}: mean {_num(r['mean'])} sd {sd} "
+                  f"costs {[None if c is None else round(c, 2) for c in r['costs']]}")  # fmt: skip
+            out[name] = r
+        if args.json is not None:
+            args.json.write_text(json.dumps(out, indent=1))
+        return 0
     for name in args.subject or list(SUBJECTS):
         params = subject_params(*SUBJECTS[name])
         res: dict[str, Any] = {}
@@ -158,8 +194,9 @@ def main() -> int:
             r = res[sampler]
             print(f"{name} {sampler}: {json.dumps(r['best_params'])} {r['best_cost']}", flush=True)
         for r in res.values():
-            r["confirmed"] = confirm(params, r["best_params"], args.confirm_s)
-        default_confirmed = confirm(params, None, args.confirm_s)
+            c = confirm(params, r["best_params"], args)
+            r["confirmed"], r["confirm_failed"] = c["mean"], c["failed"]
+        default_confirmed = confirm(params, None, args)["mean"]
         grid_best = res["grid"]["best_cost"]
         default = float(np.mean([d for r in res.values() if (d := r["default_cost"]) is not None]))
         for sampler, r in res.items():
@@ -180,8 +217,8 @@ def main() -> int:
         for sampler, r in o["runs"].items():
             n = r["evals_to_5pct"]
             print(
-                f"{name:30} {sampler:7} {r['default_cost']:8.2f} {o['grid_best']:9.2f} "
-                f"{r['best_cost']:8.2f} {('-' if n is None else str(n)):>7} "
+                f"{name:30} {sampler:7} {_num(r['default_cost']):>8} {_num(o['grid_best']):>9} "
+                f"{_num(r['best_cost']):>8} {('-' if n is None else str(n)):>7} "
                 f"{100 * r['vs_default']:+6.1f}% {r['failed']:6d} "
                 f"{_num(r['confirmed']):>9} {_num(o['default_confirmed']):>8}"
             )
