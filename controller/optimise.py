@@ -492,6 +492,11 @@ class OptimiseRun:
             return True
         if row is None:
             return False
+        if not all(row[f"assist_{leg}"] for leg in self.legs):
+            # switched off elsewhere (a clinician, the web side's watchdog): what would
+            # be measured is no longer the candidate's assistance
+            self._stop("the assistance was switched off")
+            return True
         if paused:
             if self._phase != "paused":
                 self._restore()

@@ -11,19 +11,29 @@ import pytest
 from fastapi.testclient import TestClient
 
 from app.api import create_app
+from controller.config import Params, apply_patch
+from controller.loop_process import ControlProcess
 from tests.conftest import wait_for
 from tests.test_api import BASE, store  # noqa: F401  (the fixture)
 
 
 @pytest.fixture
-def client(sim_process: Any, store: Any) -> Iterator[TestClient]:  # noqa: F811
+def client(sim_params: Params, store: Any) -> Iterator[TestClient]:  # noqa: F811
     """The app around the loop in its own process, as serve runs it: the run's thread
-    and the sampler then share no interpreter with the loop."""
-    app = create_app(sim_process, store)
-    with TestClient(app, base_url=BASE) as c:
-        c.app.state.clinic.start()  # type: ignore[attr-defined]
-        yield c
-        c.app.state.clinic.close()  # type: ignore[attr-defined]
+    and the sampler then share no interpreter with the loop. The web side's watchdog
+    waits its longest (a loaded test machine leaves this process unscheduled for a
+    second at times, and the watchdog would switch the assistance off)."""
+    params = apply_patch(sim_params, {"safety": {"web_timeout_s": 2.0}})
+    proc = ControlProcess(params, scenario="walk", duration=60.0, repeat=True)
+    proc.start()
+    try:
+        app = create_app(proc, store)
+        with TestClient(app, base_url=BASE) as c:
+            c.app.state.clinic.start()  # type: ignore[attr-defined]
+            yield c
+            c.app.state.clinic.close()  # type: ignore[attr-defined]
+    finally:
+        proc.close()
 
 
 BOX = {"assistance.k_a": [0.2, 0.7], "assistance.horizon": [0.05, 0.3]}
@@ -38,7 +48,8 @@ def _status(c: TestClient) -> dict[str, Any]:
 
 def _rate(c: TestClient, value: float) -> dict[str, Any]:
     n = len(_status(c)["evaluations"])
-    wait_for(lambda: _status(c)["waiting_for_rating"], timeout=120.0)
+    ready = wait_for(lambda: (s := _status(c))["waiting_for_rating"] or not s["active"], 120.0)
+    assert _status(c)["waiting_for_rating"], (ready, c.get("/api/state").json()["faults"])
     r = c.post("/api/optimise/rating", json={"value": value})
     assert r.status_code == 200, r.text
     # the rated evaluation is recorded (the baseline as the default cost)
