@@ -165,12 +165,13 @@ def _assert_restored(run: OptimiseRun, holder: dict[str, Any]) -> None:
     assert t_end - holder["t_stop"] <= loop.dt + 1e-9
 
 
-@pytest.mark.parametrize("how", ["abort", "fault", "estop"])
+@pytest.mark.parametrize("how", ["abort", "fault", "estop", "assistance off"])
 def test_every_end_restores_the_starting_values_within_one_cycle(how: str) -> None:
     actions = {
         "abort": lambda run, loop: run.abort(),
         "fault": lambda run, loop: loop.request_fault("drive", "injected by the test"),
         "estop": lambda run, loop: loop.estop("test"),
+        "assistance off": lambda run, loop: loop.set_assist("left", False, "gui"),
     }
     holder_ref: dict[str, Any] = {}
 
@@ -185,6 +186,9 @@ def test_every_end_restores_the_starting_values_within_one_cycle(how: str) -> No
     if how == "abort":
         assert run.state.stopped_reason == "aborted by the clinician"
         assert loop.params().assistance.right  # the clinician's abort leaves it on
+    elif how == "assistance off":
+        assert run.state.stopped_reason == "the assistance was switched off"
+        assert loop.params().assistance.right and not loop.params().assistance.left
     else:
         assert loop.mode in ("fault", "estop")
         # the loop switched the assistance off; the restore did not switch it on again
