@@ -295,3 +295,12 @@ def test_subjects_walk_by_dynamic_similarity() -> None:
     human = joints["hip_right"].human
     f = stride_frequency(float(similar_speed(1.3, 1.0))) * math.sqrt(0.9 / 1.0)
     assert (human.phase(4.5) - human.phase(2.5)) / 2.0 == pytest.approx(f, rel=0.05)
+
+
+def test_the_device_cost_is_the_transparency_torque() -> None:
+    # the interaction effort, computable on real drives: RMS of tau_T over the strides
+    settings_ = OptimiseSettings(BOX, 1, cost="interaction", sampler="random", seed=4, **SHORT)
+    run = optimise_sim(load_params(), settings_)
+    assert run.state.stopped_reason is None
+    costs = [e.cost for e in run.evaluations]
+    assert len(costs) == 2 and all(math.isfinite(c) and 0.0 < c < 0.3 for c in costs), costs
