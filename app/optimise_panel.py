@@ -29,6 +29,14 @@ GOALS = {
     "Interaction effort (measured by the device)": "interaction",
     "My rating after each round (lower is better)": "rating",
 }
+# per searchable gain: the tick box's and the range's label (the sliders' symbols, so
+# that the two panels meet, without repeating the sliders' own labels)
+SEARCH_LABELS = {
+    "assistance.k_a": ("Search strength K_A", "K_A range (Nm/rad)"),
+    "assistance.horizon": ("Search look-ahead Δt", "Δt range (ms)"),
+    "assistance.p_max": ("Search window p_max", "p_max range (deg)"),
+    "transparency.k_t": ("Search transparency K_T", "K_T range (Nm/rad)"),
+}
 PHASES = {
     "idle": "Not running.",
     "starting": "Starting…",
@@ -73,9 +81,10 @@ class OptimisePanel:
                 if box is not None
                 else (max(lo, current * 0.5), min(hi, current * 1.5 or hi))
             )
-            self._use[key] = gui.add_checkbox(f"Search {knob.label}", box is not None)
+            use_label, range_label = SEARCH_LABELS[key]
+            self._use[key] = gui.add_checkbox(use_label, box is not None)
             self._range[key] = gui.add_multi_slider(
-                f"range of {knob.label.split(' (')[0]}",
+                range_label,
                 min=lo,
                 max=hi,
                 step=knob.step,
@@ -189,7 +198,7 @@ class OptimisePanel:
             knob = self._knobs[key]
             shown = np.array([knob.to_gui(v) for v in gains[order]])
             self._landscape.data = (shown, np.array(costs)[order])
-            self._landscape.title = f"Explored: cost against {knob.label}"
+            self._landscape.title = f"Explored: cost against {SEARCH_LABELS[key][1]}"
 
     def _markdown(self, s: OptimiseStatus) -> str:
         lines = [PHASES.get(s.phase, s.phase)]
@@ -201,7 +210,7 @@ class OptimisePanel:
             lines.append(f"Starting gains: cost {s.default_cost:.3g}.")
         if s.best is not None:
             shown = ", ".join(
-                f"{self._knobs[k].label.split(' (')[0]} {self._knobs[k].show(v):g}"
+                f"{SEARCH_LABELS[k][1].split(' ')[0]} {self._knobs[k].show(v):g}"
                 for k, v in s.best["params"].items()
             )
             lines.append(f"**Best so far: {s.best['cost']:.3g}** with {shown}.")
