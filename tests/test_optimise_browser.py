@@ -40,19 +40,31 @@ def test_the_optimise_panel_starts_and_aborts_a_search(server: ServeProcess) -> 
         page.get_by_text("Optimise", exact=True).first.click()  # the folder opens
         page.get_by_text("Finds the gains that make walking easiest").wait_for()
         page.get_by_text("Cost of each round").wait_for()
-        state = api.get("/api/state").json()
-        if state["mode"] != "running":  # a loaded machine can trip a fault at start
-            assert api.post("/api/enable").status_code == 200, state["faults"]
-        for leg in ("right", "left"):  # the search needs the assistance on
-            assert api.put(f"/api/legs/{leg}/assist", json={"enabled": True}).status_code == 200
-        page.get_by_role("button", name="Start search").click()
-        # the first start imports the GP sampler's torch: seconds on a loaded machine
         refused = page.locator(".mantine-Notification-root", has_text="Not done")
-        status = wait_for(
-            lambda: ((s := api.get("/api/optimise").json())["active"] and s) or refused.count(),
-            timeout=60.0,
-        )
-        assert isinstance(status, dict), refused.first.inner_text()
+        status: object = None
+        for _ in range(3):
+            # the search needs the drives running and the assistance on; a loaded machine
+            # can trip a fault (or the web side's watchdog switch the assistance off)
+            # between these calls and the click: then the panel says so, and we try again
+            state = api.get("/api/state").json()
+            if state["mode"] != "running":
+                assert api.post("/api/enable").status_code == 200, state["faults"]
+            for leg in ("right", "left"):
+                r = api.put(f"/api/legs/{leg}/assist", json={"enabled": True})
+                assert r.status_code == 200, r.text
+            seen = refused.count()
+            page.get_by_role("button", name="Start search").click()
+            # the first start imports the GP sampler's torch: seconds on a loaded machine
+            status = wait_for(
+                lambda seen=seen: (
+                    ((s := api.get("/api/optimise").json())["active"] and s)
+                    or refused.count() > seen
+                ),
+                timeout=60.0,
+            )
+            if isinstance(status, dict):
+                break
+        assert isinstance(status, dict), refused.last.inner_text()
         # the panel's box: the default ranges of K_A and Δt, in SI
         assert set(status["box"]) == {"assistance.k_a", "assistance.horizon"}
         assert status["cost"] == "interaction"
