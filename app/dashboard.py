@@ -38,6 +38,7 @@ from app.chatter import CHATTER_BAR_NM, LiveChatter
 from app.clinic import Busy, Clinic
 from app.dashboard_guard import guarded_viser
 from app.models import RecordingStart
+from app.optimise_panel import OptimisePanel
 from app.security import TrustPolicy
 from app.storage import Conflict, NotFound
 from app.summary_view import summary_html, summary_view
@@ -292,6 +293,10 @@ class Dashboard:
             self._controls_panel(gui, params)
         with gui.add_folder("Subject and preset", expand_by_default=True):
             self._session_panel(gui)
+        with gui.add_folder("Optimise", expand_by_default=False):
+            self._optimise = OptimisePanel(
+                self.clinic, gui, lambda: self._subject_ids.get(self._subject.value)
+            )
         # one panel, a tab per leg: two side by side covered the 3D view below 1600 px
         panel = gui.add_panel()
         panel.dock_right()
@@ -676,6 +681,7 @@ class Dashboard:
                 if self._smooth.content != text:
                     self._smooth.content = text
             self._update_recording()
+            self._optimise.update()
         if self._session_dirty.is_set():
             self._session_dirty.clear()
             self._refresh_session()
