@@ -36,7 +36,9 @@ def client(sim_params: Params, store: Any) -> Iterator[TestClient]:  # noqa: F81
         proc.close()
 
 
-BOX = {"assistance.k_a": [0.2, 0.7], "assistance.horizon": [0.05, 0.3]}
+# K_A up to 0.45: stronger assistance can lose the estimator's lock on the simulated
+# walk, and a candidate without a lock is recorded as failed without waiting for a rating
+BOX = {"assistance.k_a": [0.2, 0.45], "assistance.horizon": [0.05, 0.3]}
 FAST = {"settle_strides": 0.5, "measure_strides": 1.0, "sampler": "random", "seed": 3}
 
 

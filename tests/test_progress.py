@@ -88,7 +88,9 @@ def test_tune_keeps_its_table_on_stdout_and_its_diagnostics_on_stderr(tmp_path, 
     args = ["tune", "--quick", "--candidates", "4", "--generations", "1", "--duration", "4"]
     assert main([*args, "--out", str(out)]) == 0
     captured = capsys.readouterr()
-    assert captured.out.splitlines()[0].split()[:2] == ["score", "onset"]
+    lines = captured.out.splitlines()
+    assert lines[0].startswith("every column: lower is better")  # the legend, then the table
+    assert any(line.split()[:2] == ["score", "onset"] for line in lines)
     assert "start" in captured.out and "[oscillator]" in captured.out
     err = captured.err.splitlines()
     assert err and all(line.startswith("exoassist tune: ") for line in err)
