@@ -307,3 +307,14 @@ def test_the_device_cost_is_the_transparency_torque() -> None:
     assert run.state.stopped_reason is None
     costs = [e.cost for e in run.evaluations]
     assert len(costs) == 2 and all(math.isfinite(c) and 0.0 < c < 0.3 for c in costs), costs
+
+
+def test_without_the_gp_extra_tpe_is_the_default_and_gp_a_clear_error(monkeypatch) -> None:
+    import controller.optimise as optimise
+
+    monkeypatch.setattr(optimise, "gp_available", lambda: False)
+    assert OptimiseSettings(BOX, 1).sampler == "tpe"
+    with pytest.raises(ConfigError, match=r"exoassist\[gp\]"):
+        OptimiseSettings(BOX, 1, sampler="gp")
+    monkeypatch.setattr(optimise, "gp_available", lambda: True)
+    assert OptimiseSettings(BOX, 1).sampler == "gp"
