@@ -123,15 +123,25 @@ def test_other_scenarios_run_without_fault(tmp_path, scenario, drive) -> None:
     assert m["interaction_rms"] > 0.0 and m["max_abs_tau"] <= Params().control.torque_limit
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known defect: the estimator takes a free pendulum's swing for gait and the "
-    "assistance pumps it (to ±130° within 5 s, over the top with smoothing); gait "
-    "detection must keep assistance off on motion that is not walking",
+@pytest.mark.parametrize(
+    "variant",
+    [
+        pytest.param(
+            "robust",
+            marks=pytest.mark.xfail(
+                strict=True,
+                reason="known defect: the robust estimator (the default) takes a free "
+                "pendulum's swing for gait and the assistance pumps it (to ±130° within 5 s); "
+                "the normalised variant's walking mode keeps assistance off",
+            ),
+        ),
+        "normalised",
+    ],
 )
-def test_assistance_does_not_pump_a_free_pendulum(tmp_path) -> None:
+def test_assistance_does_not_pump_a_free_pendulum(tmp_path, variant) -> None:
     rec = tmp_path / "r.csv"
-    main(["run", "--scenario", "pendulum", "--duration", "8", "--record", str(rec)])
+    args = ["--scenario", "pendulum", "--duration", "8", "--record", str(rec)]
+    main(["run", *args, "--set", f"oscillator.variant={variant}"])
     data, _ = read_recording(rec)
     swing = np.degrees(np.max(np.abs(data["q_right"] - Params().sim.com_angle)))
     assert swing < 45.0  # released 20° beyond the equilibrium: it may only decay
