@@ -450,7 +450,11 @@ class ControlProcess:
             self._status_cache = None
 
     def _status(self) -> dict[str, Any]:
-        # several dashboards poll at 30-50 Hz each: ask the child at most every 20 ms
+        # several dashboards poll at 30-50 Hz each: ask the child at most every 20 ms;
+        # but never answer from the cache for a process known dead (a status cached
+        # moments before its death would say it runs)
+        if self._down is not None:
+            raise ControlProcessGone(self._down)
         now = time.monotonic()
         cached = self._status_cache
         if cached is not None and now - cached[0] < STATUS_MAX_AGE_S:
