@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 from pathlib import Path
 from typing import Any
 
@@ -40,7 +39,7 @@ from controller.optimise import (
     nested,
     optimise_sim,
 )
-from controller.recording import write_temp
+from controller.recording import write_text_atomic
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -64,15 +63,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def preset_toml(point: dict[str, float], name: str, notes: str) -> str:
     """A preset file of `point` (the format of the dashboard's preset export)."""
     return tomli_w.dumps({"preset": {"name": name, "notes": notes}, **nested(point)})
-
-
-def write_text_atomic(path: Path, text: str) -> None:
-    tmp = write_temp(path, text)
-    try:
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 def _line(ev: Evaluation, n: int, budget: int, unit: str, best: Evaluation | None) -> str:

@@ -86,7 +86,7 @@ def _num(x: float | None) -> str:
 
 
 def _write_csv(path: Path, result: Any, params: Params) -> None:
-    from controller.recording import write_temp
+    from controller.recording import write_text_atomic
 
     cols, joints = columns(params)
     lines = [",".join(cols)]
@@ -101,12 +101,7 @@ def _write_csv(path: Path, result: Any, params: Params) -> None:
                           str(fb.statusword), fb.state, "1" if fb.fresh else "0"]  # fmt: skip
             cells += ["", ""] if cmd is None else [str(cmd.controlword), _num(cmd.torque)]
         lines.append(",".join(cells))
-    tmp = write_temp(path, "\n".join(lines))
-    try:
-        tmp.replace(path)  # atomic: a reader never sees half a file
-    except OSError:
-        tmp.unlink(missing_ok=True)
-        raise
+    write_text_atomic(path, "\n".join(lines))
 
 
 def _print(s: dict[str, Any]) -> None:

@@ -24,6 +24,7 @@ import tomli_w
 from app.commands import CommandError
 from app.progress import progress_bar
 from controller.config import Params, apply_patch, deep_merge, load_params
+from controller.recording import write_text_atomic
 from controller.tuning import (
     SEARCH_SPACE,
     FamilyResult,
@@ -142,7 +143,7 @@ def run(args: argparse.Namespace, params: Params) -> int:
         f"{len(suite)} trials of {duration:g} s; score {written_fig.score:.3f} "
         f"(start {start_fig.score:.3f}). Load with --config or merge into a config.\n"
     )
-    out.write_text(header + tomli_w.dumps(sections))
+    write_text_atomic(out, header + tomli_w.dumps(sections))
     check = load_params(out)  # what a user gets: must validate
     merged = Params.model_validate(deep_merge(params.model_dump(), sections))
     if any(
@@ -220,7 +221,7 @@ def _run_normalised(args: argparse.Namespace, params: Params) -> int:
         f"# seed {args.seed}, {args.candidates} candidates, {len(families)} families; "
         f"score {check.total:.3f} (start {start.total:.3f}). Load with --config or merge.\n"
     )
-    out.write_text(header + tomli_w.dumps(sections))
+    write_text_atomic(out, header + tomli_w.dumps(sections))
     loaded = load_params(out)
     if any(getattr(loaded.oscillator, k) != v for k, v in sections["oscillator"].items()):
         raise CommandError(f"{out} does not load back as written", code=1)

@@ -45,6 +45,7 @@ from controller.recording.files import (
     temp_prefix,
     write_json_atomic,
     write_temp,
+    write_text_atomic,
 )
 from controller.recording.reader import (
     gunzip_members,
@@ -79,5 +80,5 @@ __all__ = [
     "parse_columns", "pid_alive", "read_header", "read_meta", "read_recording",
     "remove_orphans", "remove_stale_temps", "sidecar_path", "software_version", "temp_prefix",
     "trace_path",
-    "write_json_atomic", "write_temp",
+    "write_json_atomic", "write_temp", "write_text_atomic",
 ]  # fmt: skip

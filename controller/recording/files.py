@@ -117,10 +117,11 @@ def write_temp(path: Path, text: str) -> Path:
     return Path(tmp)
 
 
-def write_json_atomic(path: str | Path, data: Any) -> Path:
-    """Write JSON to a temporary file in the same folder, fsync, then os.replace."""
+def write_text_atomic(path: str | Path, text: str) -> Path:
+    """Write `text` to a temporary file in the same folder, fsync, then os.replace: a
+    reader (or a kill) never finds half a file."""
     path = Path(path)
-    tmp = write_temp(path, json_text(data))
+    tmp = write_temp(path, text)
     try:
         os.replace(tmp, path)
     except BaseException:
@@ -128,3 +129,8 @@ def write_json_atomic(path: str | Path, data: Any) -> Path:
             os.unlink(tmp)
         raise
     return path
+
+
+def write_json_atomic(path: str | Path, data: Any) -> Path:
+    """Write JSON atomically (write_text_atomic)."""
+    return write_text_atomic(path, json_text(data))
