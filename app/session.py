@@ -37,6 +37,7 @@ from app.summary import faults_from_sidecar, params_of, summarize
 from controller.config import LEGS, Params
 from controller.recording import (
     RecordingError,
+    header_names,
     is_compressed,
     load_numeric,
     parse_columns,
@@ -94,7 +95,7 @@ class LiveSummary:
             first, newline, rest = new.partition(b"\n")
             if not newline:
                 return {}  # not even a header yet
-            header = [h.strip().strip('"').strip() for h in first.decode("utf-8-sig").split(",")]
+            header = header_names(self.path, first)
             parse_columns(header)  # a RecordingError for a file that is no recording
             self._header, self._cols = header, _wanted(header)
             self._offset += len(first) + 1

@@ -38,11 +38,15 @@ def read_header(path: Path, *, complete: bool = False) -> tuple[list[str], bytes
     if not data.strip():
         raise RecordingError(f"{path}: empty file")
     first, _, rest = data.partition(b"\n")
+    return header_names(path, first), rest
+
+
+def header_names(path: Path, line: bytes) -> list[str]:
+    """The column names of a recording's header line (without its newline)."""
     try:
-        header = [h.strip().strip('"').strip() for h in first.decode("utf-8-sig").split(",")]
+        return [h.strip().strip('"').strip() for h in line.decode("utf-8-sig").split(",")]
     except UnicodeDecodeError:
         raise RecordingError(f"{path}: the header is not text") from None
-    return header, rest
 
 
 def gunzip_members(raw: bytes) -> tuple[bytes, str | None]:
