@@ -421,8 +421,8 @@ class DriveNetwork:
     # --- trial traces (controller/canopen/trace.py) -------------------------------------
     @contextlib.contextmanager
     def _capturing(self, restart: bool) -> Iterator[None]:
-        io = self._io
-        if not isinstance(io, TracedBus):
+        io = self._traced
+        if io is None:
             yield
             return
         if restart:
@@ -436,7 +436,7 @@ class DriveNetwork:
     def open_trial_trace(self, path: Path) -> TrialTrace | None:
         """A trial trace at `path`, the bring-up already in it; None when this network
         does not trace (hardware.can.trace unset). Any thread; raises TraceError."""
-        if not isinstance(self._io, TracedBus):
+        if self._traced is None:
             return None
         with self._lock:  # the copy only changes under it (bring-up, fault reset)
             preamble = list(self._preamble)
@@ -447,8 +447,8 @@ class DriveNetwork:
         """From the next cycle on every frame also goes to `trial` (call between two
         cycles, in the cycling thread). Returns the sidecar's "trace" entry."""
         with self._lock:
-            io = self._io
-            assert isinstance(io, TracedBus), "open_trial_trace() gave this trace"
+            io = self._traced
+            assert io is not None, "open_trial_trace() gave this trace"
             io.trial, self._trial = trial.writer, trial
             return {
                 "file": trial.path.name,
@@ -462,8 +462,8 @@ class DriveNetwork:
         """Stop writing the trial trace (between two cycles); the caller closes it."""
         with self._lock:
             trial, self._trial = self._trial, None
-            if isinstance(self._io, TracedBus):
-                self._io.trial = None
+            if self._traced is not None:
+                self._traced.trial = None
             return trial
 
     @property
@@ -535,7 +535,7 @@ class DriveNetwork:
     @property
     def trace_error(self) -> str | None:
         """Why the hardware.can.trace file stopped, if it did."""
-        return self._io.error if isinstance(self._io, TracedBus) else None
+        return self._traced.error if self._traced is not None else None
 
     def drive_config(self) -> dict[str, dict[str, Any]]:
         """Per joint name, the drive's own motor, sensor and gear configuration as read
