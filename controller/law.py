@@ -17,7 +17,8 @@ docs/control-loop.md) adds what a drive with one period of delay needs:
     tau_T = K_T e + D (q'_f - q'_M) + J_ff N q''_f + F_ff tanh(N q'_f)
             + (1/eta - 1) |u| tanh(q'_f / v_s)                 the gear's loss on u
 
-with u = w_A tau_A low-passed by assistance.smoothing_tau (the assistance as applied).
+with u = w_A tau_A, low-passed by assistance.smoothing_tau where that is set (the
+assistance as applied).
 
 q'_f is the output velocity low-passed with velocity_tau, q'_M the motor's (its
 encoder is finer) by backward difference; after a late cycle's jump the gap's own
@@ -271,16 +272,15 @@ class JointLaw:
         if diverged:
             # gains beyond what explicit Euler at this rate tolerates (k·dt ~ 1): the
             # state diverged; start again from the initial conditions, no torque now
-            pool.reset()
-            self.transparency.reset()
-            self.u = 0.0
+            self.reset()
             return self._idle(q, q_motor)
         w = 0.5 * (1.0 - _tanh((p_weight - self._p_max) / self._epsilon)) * gate
         tau_a = self._k_a * (qpred - qhat)
         assist = self.assist_enabled
         # The estimator's weight flickers above the gait's band (< 5 Hz): the applied
-        # assistance u is w_A tau_A low-passed, so that the flicker is not felt (nor
-        # shaken out of the play by the set-point shift). Switched off, it stops at once.
+        # assistance u can be w_A tau_A low-passed (assistance.smoothing_tau; 0, the
+        # default, passes it as it is), so that the flicker is not felt. Switched off,
+        # it stops at once.
         u = self.u + self._smooth * (w * tau_a - self.u) if assist else 0.0
         self.u = u
         tau_t = self.transparency.torque(q, q_motor, u, interval)
