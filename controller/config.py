@@ -71,8 +71,12 @@ class TransparencyParams(_Section):
         le=100.0,
         description="relative-velocity estimates this far apart: a jump, rad/s",
     )
+    # the rotor's (sim.motor_inertia, docs/simulator.md), where assistance holds an edge
     ff_inertia: float = Field(
-        0.0, ge=0.0, le=1e-3, description="rotor inertia fed forward (0: off), kg m^2"
+        9.3e-6,
+        ge=0.0,
+        le=1e-3,
+        description="rotor inertia fed forward on an edge of the play (0: off), kg m^2",
     )
     # the motor's coulomb friction (docs/simulator.md): fed forward on the link's motion
     ff_friction: float = Field(

@@ -14,7 +14,7 @@ docs/control-loop.md) adds what a drive with one period of delay needs:
     a     = tanh(w_A tau_A / shift_torque)                    where assistance pushes
     e     = q - q_M + a b                                     set-point at that edge
     e     = e (1 - |a|)      if a e < 0                       gear wind-up: not undone
-    tau_T = K_T e + D (q'_f - q'_M) + J_ff N q''_f + F_ff tanh(N q'_f)
+    tau_T = K_T e + D (q'_f - q'_M) + |a| J_ff N q''_f + F_ff tanh(N q'_f)
             + (1/eta - 1) |u| tanh(q'_f / v_s)                 the gear's loss on u
 
 with u = w_A tau_A, low-passed by assistance.smoothing_tau where that is set (the
@@ -134,14 +134,19 @@ class TransparencyLaw:
             v_rel = v_a if abs(v_a - gap_rate) < self.spike_rate else self.v_gap
         self.q_prev, self.qm_prev, self.v_f, self.a_f = q, q_motor, v_f, a_f
         e = q - q_motor
-        if self.shift and assist:
-            a = _tanh(assist / self.shift_torque)
+        # a: how far the assistance holds the rotor on one edge of the play (±1 on it)
+        a = _tanh(assist / self.shift_torque) if assist else 0.0
+        if self.shift and a:
             e += a * self.shift
             if a * e < 0.0:
                 e *= 1.0 - abs(a)
         tau = k_t * e + self.d_t * v_rel
-        if self.ff_inertia:
-            tau += self.ff_inertia * self.n * a_f
+        if self.ff_inertia and a:
+            # On an edge the gear's contact accelerates the rotor along with the link,
+            # out of the assistance (6-7 % of it at walking accelerations); inside the
+            # play the spring K_T does that, and the filtered acceleration's noise would
+            # cost more chatter than the lag it removes (docs/control-loop.md).
+            tau += abs(a) * self.ff_inertia * self.n * a_f
         if self.ff_friction:
             tau += self.ff_friction * _tanh(self.n * v_f)
         if self.loss and assist:

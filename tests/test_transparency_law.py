@@ -66,15 +66,31 @@ def test_a_late_interval_that_the_master_measured_reads_the_true_velocity() -> N
     tau = law.torque(0.0, 299 * 0.001 + 0.004, 0.0, 0.004)
     assert tau == pytest.approx(-d * 1.0, rel=1e-6)
     # the link's own velocity filter steps by the longer interval too
-    law = _law({"transparency": {"k_t": 0.0, "d_t": 0.0, "ff_friction": 0.0, "ff_inertia": 1e-5}})
-    for k in range(300):
-        law.torque(k * 0.001, k * 0.001, 0.0)
-    assert abs(law.torque(0.299 + 0.004, 0.299 + 0.004, 0.0, 0.004)) < 1e-9  # no acceleration
+    patch = {"k_t": 0.0, "d_t": 0.0, "ff_friction": 0.0, "ff_gear_loss": False,
+             "assist_shift": False, "ff_inertia": 1e-5}  # fmt: skip
+    law = _law({"transparency": patch})
+    for k in range(300):  # assistance holds the rotor on an edge: the inertia term is on
+        law.torque(k * 0.001, k * 0.001, 0.1)
+    assert abs(law.torque(0.299 + 0.004, 0.299 + 0.004, 0.1, 0.004)) < 1e-9  # no acceleration
+
+
+def test_the_rotors_inertia_is_fed_forward_where_assistance_holds_an_edge_only() -> None:
+    j = 1e-5
+    patch = {"k_t": 0.0, "d_t": 0.0, "ff_friction": 0.0, "ff_gear_loss": False,
+             "assist_shift": False, "ff_inertia": j}  # fmt: skip
+    law, free = _law({"transparency": patch}), _law({"transparency": patch})
+    acc = 2.0  # rad/s^2 at the link, from rest
+    for k in range(1000):  # 1 s: the filters have long settled on the ramp of velocity
+        q = 0.5 * acc * (k * DT) ** 2
+        tau = law.torque(q, q, 0.1)  # tanh(0.1 / shift_torque) ~ 1: on the edge
+        tau_free = free.torque(q, q, 0.0)
+    assert tau == pytest.approx(j * law.n * acc, rel=0.02)  # J_m N q'' on the motor side
+    assert tau_free == 0.0  # inside the play the spring carries the rotor
 
 
 def test_the_gears_loss_on_the_assistance_is_fed_forward_on_the_motion() -> None:
     eta = Params().hardware.joints[0].gear_efficiency
-    patch = {"transparency": {"k_t": 0.0, "d_t": 0.0, "ff_friction": 0.0,
+    patch = {"transparency": {"k_t": 0.0, "d_t": 0.0, "ff_friction": 0.0, "ff_inertia": 0.0,
                               "assist_shift": False}}  # fmt: skip
     law = _law(patch)
     for k in range(200):  # the link moves forward at 1 rad/s, >> loss_sign_velocity
