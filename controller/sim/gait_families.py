@@ -297,9 +297,9 @@ def synthesize_family(spec: FamilySpec, seed: int, rate_hz: float = 1000.0) -> F
             kt = np.array([k[0] for k in b.keys])
             kd = np.radians([k[1] for k in b.keys])
             # minimum-jerk-like: smoothstep between consecutive key events
-            i = np.clip(np.searchsorted(kt, tm, side="right") - 1, 0, len(kt) - 2)
-            u = _smooth((tm - kt[i]) / (kt[i + 1] - kt[i]))
-            posture[m] = kd[i] + (kd[i + 1] - kd[i]) * u
+            seg = np.clip(np.searchsorted(kt, tm, side="right") - 1, 0, len(kt) - 2)
+            u = _smooth((tm - kt[seg]) / (kt[seg + 1] - kt[seg]))
+            posture[m] = kd[seg] + (kd[seg + 1] - kd[seg]) * u
             phase_r[m] = ph0
             cur = float(kd[-1])
         t0 += dur
