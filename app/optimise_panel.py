@@ -41,6 +41,7 @@ PHASES = {
     "idle": "Not running.",
     "starting": "Starting…",
     "lock": "Waiting for the gait to be recognised (w_A up)…",
+    "relock": "Re-checking the best: the starting gains again, then the candidate…",
     "settle": "Settling into the new setting…",
     "measure": "Measuring…",
     "rating": "Waiting for your rating of this round.",
@@ -205,7 +206,12 @@ class OptimisePanel:
         if s.stopped:
             lines.append(f"Why: {s.stopped}.")
         if s.active or s.evaluations:
-            lines.append(f"Round {len(s.evaluations)} of {s.budget} done.")
+            search = [e for e in s.evaluations if not e.get("confirm")]
+            checks = len(s.evaluations) - len(search)
+            lines.append(
+                f"Round {len(search)} of {s.budget} done."
+                + (f" Re-checks of the best: {checks}." if checks else "")
+            )
         if s.default_cost is not None:
             lines.append(f"Starting gains: cost {s.default_cost:.3g}.")
         if s.best is not None:
@@ -213,7 +219,19 @@ class OptimisePanel:
                 f"{SEARCH_LABELS[k][1].split(' ')[0]} {self._knobs[k].show(v):g}"
                 for k, v in s.best["params"].items()
             )
-            lines.append(f"**Best so far: {s.best['cost']:.3g}** with {shown}.")
+            held = [c for c in s.confirmed if c["held"] and c["params"] == s.best["params"]]
+            if held and not s.active:
+                sd = held[0]["sd"]
+                lines.append(
+                    f"**Best, re-checked: {s.best['cost']:.3g}**"
+                    + (f" (SD {sd:.2g})" if sd is not None else "")
+                    + f" with {shown}."
+                )
+            else:
+                lines.append(f"**Best so far: {s.best['cost']:.3g}** with {shown}.")
+            lost = sum(1 for c in s.confirmed if not c["held"] and c["costs"])
+            if lost:
+                lines.append(f"{lost} of the best lost the gait lock when re-checked: not kept.")
         if s.preset_id is not None:
             lines.append(f"Saved as a preset of the subject (preset {s.preset_id}).")
         return "  \n".join(lines)

@@ -22,6 +22,10 @@ trial), or in the data folder's `optimise/` when none runs.
     GET  /api/optimise          status: phase, evaluations so far, best, default cost
     POST /api/optimise/pause    POST /api/optimise/resume    POST /api/optimise/abort
     POST /api/optimise/rating   {value}: the rating of the evaluation just walked
+
+After the search the best candidates are re-checked (`confirm` times each, switched on
+anew from the starting values): the preset saved is the best of those that held the
+estimator's lock every time, its cost their mean (docs/optimise.md).
 """
 
 from __future__ import annotations
@@ -76,6 +80,10 @@ class OptimiseStart(_Body):
     seed: int = Field(0, ge=0, le=2**31)
     settle_strides: float = Field(2.0, ge=0.0, le=100.0)
     measure_strides: float = Field(5.0, ge=1.0, le=200.0)
+    confirm: int = Field(
+        2, ge=0, le=20, description="re-checks of each of the best candidates after the search"
+    )
+    confirm_top: int = Field(3, ge=1, le=10, description="how many of the best are re-checked")
     subject_id: int | None = Field(None, ge=1, le=models.MAX_ID, description="save the best")
     preset_name: str | None = Field(None, min_length=1, max_length=models.MAX_NAME)
 
@@ -94,6 +102,7 @@ class OptimiseStatus(BaseModel):
     evaluations: list[dict[str, Any]] = Field(default_factory=list)
     best: dict[str, Any] | None = None
     default_cost: float | None = None
+    confirmed: list[dict[str, Any]] = Field(default_factory=list)
     stopped: str | None = None
     waiting_for_rating: bool = False
     paused: bool = False
@@ -140,6 +149,8 @@ class Optimiser:
                 seed=body.seed,
                 settle_strides=body.settle_strides,
                 measure_strides=body.measure_strides,
+                confirm=body.confirm,
+                confirm_top=body.confirm_top,
             )
             control = self.clinic.control
             params = control.params()
@@ -269,6 +280,7 @@ class Optimiser:
             evaluations=summary["evaluations"],
             best=summary["best"],
             default_cost=summary["default_cost"],
+            confirmed=summary["confirmed"],
             stopped=self.error or summary["stopped"],
             waiting_for_rating=self._rating is not None and run.state.phase == "rating",
             paused=self._paused and self.active,

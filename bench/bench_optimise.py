@@ -87,8 +87,9 @@ def noise(params: Any, n: int, args: argparse.Namespace) -> dict[str, Any]:
     box = Box(BOX)
     point = {k: float(getattr(getattr(params, k.split(".")[0]), k.split(".")[1])) for k in BOX}
     settings = OptimiseSettings(
-        box, n, settle_strides=args.settle, measure_strides=args.strides, sampler="random"
-    )
+        box, n, settle_strides=args.settle, measure_strides=args.strides, sampler="random",
+        confirm=0,
+    )  # fmt: skip
     run = optimise_sim(params, settings, proposer=RepeatProposer(box, point, n))
     costs = np.array([e.cost for e in run.evaluations if not e.baseline])
     ok = costs[np.isfinite(costs)]
@@ -102,9 +103,11 @@ def noise(params: Any, n: int, args: argparse.Namespace) -> dict[str, Any]:
 def search(params: Any, sampler: str, budget: int, seed: int, args: argparse.Namespace) -> Any:
     box = Box(BOX)
     proposer = None
+    confirm = args.confirm
     if sampler == "grid":
         proposer = GridProposer(box)
         budget = len(GRID_K_A) * len(GRID_HORIZON)
+        confirm = 0  # the grid is the reference landscape: its least measured cost
     settings = OptimiseSettings(
         box,
         budget,
@@ -112,6 +115,8 @@ def search(params: Any, sampler: str, budget: int, seed: int, args: argparse.Nam
         seed=seed,
         settle_strides=args.settle,
         measure_strides=args.strides,
+        confirm=confirm,
+        confirm_top=args.confirm_top,
     )
     return optimise_sim(params, settings, proposer=proposer)
 
@@ -125,12 +130,18 @@ def confirm(params: Any, point: dict[str, float] | None, args: argparse.Namespac
     if point is None:
         point = {k: float(getattr(getattr(params, k.split(".")[0]), k.split(".")[1])) for k in BOX}
     settings = OptimiseSettings(
-        box, CONFIRM_N, settle_strides=args.settle, measure_strides=args.strides, sampler="random"
-    )
+        box, CONFIRM_N, settle_strides=args.settle, measure_strides=args.strides,
+        sampler="random", confirm=0,
+    )  # fmt: skip
     run = optimise_sim(params, settings, proposer=RepeatProposer(box, point, CONFIRM_N))
-    costs = [e.cost for e in run.evaluations if not e.baseline]
-    ok = [c for c in costs if math.isfinite(c)]
-    return {"mean": float(np.mean(ok)) if ok else None, "failed": len(costs) - len(ok)}
+    evs = [e for e in run.evaluations if not e.baseline]
+    ok = [e.cost for e in evs if math.isfinite(e.cost)]
+    return {
+        "mean": float(np.mean(ok)) if ok else None,
+        "sd": float(np.std(ok, ddof=1)) if len(ok) > 1 else None,
+        "failed": len(evs) - len(ok),
+        "lock": [e.lock for e in evs],
+    }
 
 
 def within(costs: list[float], target: float) -> int | None:
@@ -148,6 +159,10 @@ def _num(x: float | None) -> str:
     return "-" if x is None else f"{x:.2f}"
 
 
+def _pct(x: float | None, ref: float | None) -> str:
+    return "-" if x is None or ref is None else f"{100 * (x / ref - 1):+.1f}%"
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--subject", action="append", choices=list(SUBJECTS), default=[])
@@ -157,6 +172,8 @@ def main() -> int:
     ap.add_argument("--settle", type=float, default=2.0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--confirm", type=int, default=2, help="the run's re-checks per candidate")
+    ap.add_argument("--confirm-top", type=int, default=3, help="candidates the run re-checks")
     ap.add_argument(
         "--noise", type=int, default=0, metavar="N",
         help="only measure the default preset N times in one walk per subject (the noise)",
@@ -179,23 +196,43 @@ def main() -> int:
         for sampler in ["grid", *args.samplers.split(",")]:
             t0 = time.perf_counter()
             run = search(params, sampler, args.budget, args.seed, args)
-            costs = [e.cost for e in run.evaluations if not e.baseline]
-            best = run.best()
+            evs = [e for e in run.evaluations if not e.baseline and not e.confirm]
+            costs = [e.cost for e in evs]
+            best = run.search_best()
+            rec = run.best()
             res[sampler] = {
                 "costs": [c if math.isfinite(c) else None for c in costs],
-                "params": [e.params for e in run.evaluations if not e.baseline],
+                "params": [e.params for e in evs],
+                "lock": [e.lock for e in evs],
                 "default_cost": run.default_cost(),
                 "best_cost": None if best is None else best.cost,
                 "best_params": None if best is None else best.params,
+                # the run's recommendation: the best re-checked candidate (confirm > 0)
+                "rec_cost": None if rec is None else rec.cost,
+                "rec_params": None if rec is None else rec.params,
+                "checks": run.confirmations(),
+                "check_lock": [e.lock for e in run.evaluations if e.confirm],
+                "n_checks": sum(1 for e in run.evaluations if e.confirm),
                 "failed": sum(1 for c in costs if not math.isfinite(c)),
                 "stopped": run.state.stopped_reason,
                 "wall_s": time.perf_counter() - t0,
             }
             r = res[sampler]
-            print(f"{name} {sampler}: {json.dumps(r['best_params'])} {r['best_cost']}", flush=True)
+            found = f"{json.dumps(r['best_params'])} {r['best_cost']}"
+            recommended = f"{json.dumps(r['rec_params'])} {r['rec_cost']}"
+            print(f"{name} {sampler}: search {found}; recommended {recommended}", flush=True)
         for r in res.values():
+            # on a new walk, switched on after the default has locked (as a clinician
+            # would): the search's best and, where it differs, the recommendation
             c = confirm(params, r["best_params"], args)
             r["confirmed"], r["confirm_failed"] = c["mean"], c["failed"]
+            r["confirmed_sd"], r["confirm_lock"] = c["sd"], c["lock"]
+            if r["rec_params"] == r["best_params"]:
+                c2 = c
+            else:
+                c2 = confirm(params, r["rec_params"], args)
+            r["rec_confirmed"], r["rec_confirm_failed"] = c2["mean"], c2["failed"]
+            r["rec_confirmed_sd"], r["rec_confirm_lock"] = c2["sd"], c2["lock"]
         default_confirmed = confirm(params, None, args)["mean"]
         grid_best = res["grid"]["best_cost"]
         default = float(np.mean([d for r in res.values() if (d := r["default_cost"]) is not None]))
@@ -212,7 +249,8 @@ def main() -> int:
     print()
     print(f"{'subject':30} {'search':7} {'default':>8} {'grid best':>9} {'found':>8} "
           f"{'n to 5%':>7} {'vs def':>7} {'failed':>6} {'confirmed':>9} "
-          f"{'conf def':>8}")  # fmt: skip
+          f"{'conf def':>8} {'checks':>6} {'rec':>8} {'rec conf':>8} {'rec lost':>8} "
+          f"{'rec vs conf def':>15}")  # fmt: skip
     for name, o in out.items():
         for sampler, r in o["runs"].items():
             n = r["evals_to_5pct"]
@@ -220,7 +258,10 @@ def main() -> int:
                 f"{name:30} {sampler:7} {_num(r['default_cost']):>8} {_num(o['grid_best']):>9} "
                 f"{_num(r['best_cost']):>8} {('-' if n is None else str(n)):>7} "
                 f"{100 * r['vs_default']:+6.1f}% {r['failed']:6d} "
-                f"{_num(r['confirmed']):>9} {_num(o['default_confirmed']):>8}"
+                f"{_num(r['confirmed']):>9} {_num(o['default_confirmed']):>8} "
+                f"{r['n_checks']:6d} {_num(r['rec_cost']):>8} {_num(r['rec_confirmed']):>8} "
+                f"{r['rec_confirm_failed']:8d} "
+                f"{_pct(r['rec_confirmed'], o['default_confirmed']):>15}"
             )
     if args.json is not None:
         args.json.write_text(json.dumps(out, indent=1))

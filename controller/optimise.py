@@ -91,6 +91,10 @@ LOCK_HOLD_STRIDES = 1.0
 # w_A comes and goes for a few strides
 FIRST_LOCK_STRIDES = 4.0
 SPEED_TAU_S = 0.5  # low-pass of the hip's speed for "the subject walks"
+# the hip angle's slow mean and mean deviation, for counting strides from the angle
+# itself (LockStats.omega_ratio): a few strides long, so that one stride barely moves it
+CADENCE_TAU_S = 2.0
+CADENCE_HYSTERESIS = 0.5  # x the mean deviation: a crossing must pass this far each way
 
 
 class RunStopped(Exception):
@@ -203,6 +207,16 @@ class Evaluation:
     strides: float  # strides measured
     baseline: bool = False  # the starting parameters
     failed: str | None = None  # why no cost could be measured (the lock lost)
+    confirm: bool = False  # a re-check of a candidate, after the search (not told)
+    lock: dict[str, float | None] = field(default_factory=dict)  # LockStats.to_json()
+
+    @property
+    def marginal(self) -> bool:
+        """Measured, but w_A fell below LOCK_W at some moment while settling or measuring
+        (a lock nearly lost): part of the cost is then that of faded-out assistance, and
+        such a setting is the one that loses the lock when switched on anew."""
+        below = self.lock.get("below_s")
+        return below is not None and below > 0.0
 
     def to_json(self) -> dict[str, Any]:
         out: dict[str, Any] = {
@@ -211,7 +225,63 @@ class Evaluation:
         }
         if self.failed is not None:
             out["failed"] = self.failed
+        if self.confirm:
+            out["confirm"] = True
+        if self.marginal:
+            out["marginal"] = True
+        if self.lock:
+            out["lock"] = self.lock
         return out
+
+
+class LockStats:
+    """How firmly the estimator held its lock while a setting was measured (settle and
+    measure phases), from telemetry any device has:
+
+    - w_min, w_mean: the assistance weight w_A (the least of the assisted legs);
+    - below_s: time with w_A below LOCK_W (the lost-lock rule needs lost_lock_s of it
+      in one piece; this adds up the short dips as well);
+    - p_rms: the estimation error p = q - qhat, RMS over the legs, rad;
+    - omega_ratio: the oscillators' stride frequency (ω / 2π) over the stride frequency
+      counted from the hip angle itself (its upward crossings of its slow mean), on the
+      first assisted leg: a lock on a harmonic or a drifting ω departs from 1.
+
+    None where not measured (no cycle, or fewer than three crossings)."""
+
+    def __init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        self._n = 0
+        self._w_min = math.inf
+        self._w_sum = 0.0
+        self._below = 0.0
+        self._p2 = 0.0
+        self._crossings: list[float] = []  # the ω phase (strides) at each crossing
+
+    def sample(self, w: float, p2: float, dt: float) -> None:
+        self._n += 1
+        self._w_min = min(self._w_min, w)
+        self._w_sum += w
+        self._p2 += p2
+        if w < LOCK_W:
+            self._below += dt
+
+    def crossing(self, omega_strides: float) -> None:
+        self._crossings.append(omega_strides)
+
+    def to_json(self) -> dict[str, float | None]:
+        if self._n == 0:
+            return {}
+        c = self._crossings
+        ratio = (c[-1] - c[0]) / (len(c) - 1) if len(c) >= 3 else None
+        return {
+            "w_min": self._w_min,
+            "w_mean": self._w_sum / self._n,
+            "below_s": self._below,
+            "p_rms": math.sqrt(self._p2 / self._n),
+            "omega_ratio": ratio,
+        }
 
 
 class OptimiseSettings:
@@ -229,6 +299,8 @@ class OptimiseSettings:
         measure_strides: float = 5.0,
         lock_timeout_s: float = 10.0,
         lost_lock_s: float = 1.0,
+        confirm: int = 2,
+        confirm_top: int = 3,
     ) -> None:
         if not isinstance(box, Box):
             raise ConfigError("the box must be a Box")
@@ -245,6 +317,10 @@ class OptimiseSettings:
                 "the gp sampler needs torch and scipy: pip install 'exoassist[gp]', "
                 "or choose the tpe sampler"
             )
+        if not (isinstance(confirm, int) and 0 <= confirm <= 20):
+            raise ConfigError("confirm: re-checks per candidate, a whole number 0 to 20")
+        if not (isinstance(confirm_top, int) and 1 <= confirm_top <= 10):
+            raise ConfigError("confirm top: candidates re-checked, a whole number 1 to 10")
         for name, v, lo in (
             ("settle strides", settle_strides, 0.0),
             ("measured strides", measure_strides, 1.0),
@@ -262,6 +338,8 @@ class OptimiseSettings:
         self.measure_strides = float(measure_strides)
         self.lock_timeout_s = float(lock_timeout_s)
         self.lost_lock_s = float(lost_lock_s)
+        self.confirm = confirm
+        self.confirm_top = confirm_top
 
 
 def make_sampler(name: str, seed: int, n_startup: int = 5) -> Any:
@@ -456,6 +534,16 @@ class OptimiseRun:
         self._unlocked_s = 0.0
         self._budget_used = 0
         self.finished = False
+        # after the search: the best candidates re-checked, each switched on anew from
+        # the starting values (what a clinician does with a recommended preset)
+        self._confirming = False
+        self._queue: list[dict[str, float]] = []
+        self._checked: list[dict[str, float]] = []  # the candidates queued for re-checks
+        self._stats = LockStats()
+        self._omega_strides = 0.0  # strides counted from ω since the run began
+        self._q_mean: float | None = None
+        self._q_dev = 0.0
+        self._armed = False
 
     # ---- from any thread ----
     def abort(self, reason: str = "aborted by the clinician") -> None:
@@ -471,14 +559,81 @@ class OptimiseRun:
 
     # ---- results ----
     @property
+    def confirming(self) -> bool:
+        """The search is over and its best candidates are being re-checked."""
+        return self._confirming
+
+    @property
     def evaluations(self) -> list[Evaluation]:
         return list(self.state.evaluations)
 
-    def best(self) -> Evaluation | None:
-        cands = [e for e in self.state.evaluations if not e.baseline and math.isfinite(e.cost)]
+    def search_best(self) -> Evaluation | None:
+        """The least cost measured in the search (the starting preset included when it
+        lies in the box): the least of many noisy measurements, some of them on the
+        edge of the lock, so a candidate to re-check rather than a result."""
+        cands = [
+            e
+            for e in self.state.evaluations
+            if not e.baseline and not e.confirm and math.isfinite(e.cost)
+        ]
         in_box = [e for e in self.state.evaluations if e.baseline and self.box.contains(e.params)]
         pool = cands + [e for e in in_box if math.isfinite(e.cost)]
         return min(pool, key=lambda e: e.cost) if pool else None
+
+    def confirmations(self) -> list[dict[str, Any]]:
+        """Per re-checked candidate: its search cost, the re-checks' costs (None: the
+        lock lost), their mean and SD, how many were marginal (w_A dipped below LOCK_W),
+        and whether every re-check held the lock without a dip."""
+        out: list[dict[str, Any]] = []
+        for point in self._checked:
+            checks = [e for e in self.state.evaluations if e.confirm and e.params == point]
+            search = [
+                e.cost
+                for e in self.state.evaluations
+                if not e.confirm and not e.baseline and e.params == point
+            ]
+            ok = [e.cost for e in checks if math.isfinite(e.cost)]
+            out.append(
+                {
+                    "params": dict(point),
+                    "search_cost": search[0] if search else None,
+                    "costs": [e.cost if math.isfinite(e.cost) else None for e in checks],
+                    "mean": float(np.mean(ok)) if ok else None,
+                    "sd": float(np.std(ok, ddof=1)) if len(ok) > 1 else None,
+                    "marginal": sum(1 for e in checks if e.marginal),
+                    "held": bool(checks)
+                    and all(math.isfinite(e.cost) and not e.marginal for e in checks),
+                }
+            )
+        return out
+
+    def best(self) -> Evaluation | None:
+        """The recommendation. While the search runs, and without re-checks
+        (`confirm` 0), the search's best. Once the re-checks are in: the re-checked
+        candidate with the least mean cost among those that held the lock in every
+        re-check without a dip of w_A below LOCK_W, its cost that mean (the search's
+        own figure is biased low: it is a minimum); if none held, the starting preset
+        (when in the box)."""
+        if not self._checked or not self.finished or self.state.stopped_reason is not None:
+            return self.search_best()
+        held = [c for c in self.confirmations() if c["held"]]
+        if held:
+            c = min(held, key=lambda c: c["mean"])
+            checks = [e for e in self.state.evaluations if e.confirm and e.params == c["params"]]
+            return Evaluation(
+                dict(c["params"]),
+                float(c["mean"]),
+                checks[0].t_start,
+                checks[-1].t_end,
+                sum(e.strides for e in checks),
+                confirm=True,
+            )
+        base = [
+            e
+            for e in self.state.evaluations
+            if e.baseline and self.box.contains(e.params) and math.isfinite(e.cost)
+        ]
+        return base[0] if base else None
 
     def default_cost(self) -> float | None:
         base = [e for e in self.state.evaluations if e.baseline and math.isfinite(e.cost)]
@@ -488,13 +643,14 @@ class OptimiseRun:
         """The SPEC's summary: best, default_cost, evaluations (candidates)."""
         best = self.best()
         return {
-            "best": best.to_json() if best is not None else None,
+            "best": None if best is None else {"params": best.params, "cost": best.cost},
             "default_cost": self.default_cost(),
             "evaluations": [e.to_json() for e in self.state.evaluations if not e.baseline],
             "box": self.box.to_json(),
             "cost": self.settings.cost,
             "sampler": self.settings.sampler,
             "stopped": self.state.stopped_reason,
+            "confirmed": self.confirmations(),
         }
 
     # ---- in the cycling thread (or the host's) ----
@@ -520,6 +676,8 @@ class OptimiseRun:
             return True
         if paused:
             if self._phase != "paused":
+                if self._confirming:
+                    self._queue.insert(0, dict(self._point))  # re-checked after the resume
                 self._restore()
                 self._phase = "paused"
                 self.state.phase = "paused"
@@ -532,10 +690,12 @@ class OptimiseRun:
         leg = self.legs[0]
         self._stride_step = max(row[f"omega_{leg}"], 0.0) * self.dt / (2 * math.pi)
         self._strides += self._stride_step
+        self._omega_strides += self._stride_step
         q = row[f"q_{leg}"]
         if self._q_last is not None:
             self._speed += (abs(q - self._q_last) / self.dt - self._speed) * self.dt / SPEED_TAU_S
         self._q_last = q
+        crossed = self._cadence(q)
         walking = self._speed >= self._standing_speed
         locked = all(row[f"w_{leg}"] >= LOCK_W for leg in self.legs)
         s = self.settings
@@ -546,6 +706,15 @@ class OptimiseRun:
         if not walking and watching:
             self._stop("the subject stopped walking")
             return True
+        if self._phase == "relock":
+            # a re-check starts from the starting values, locked again (or after the
+            # lock timeout: the candidate is then switched on as it is)
+            self._held = self._held + self._stride_step if locked else 0.0
+            if self._held >= LOCK_HOLD_STRIDES or t - self._phase_t > s.lock_timeout_s:
+                self._apply(self._point)
+                self._t0 = t
+                self._enter("lock", t)
+            return self.finished
         if self._phase == "lock":
             # a lock counts once it has held for LOCK_HOLD_STRIDES (the first ones of a
             # walk come and go while the oscillators learn)
@@ -555,10 +724,17 @@ class OptimiseRun:
             if self._held >= hold:
                 self._ever_locked = True
                 self._enter("settle", t)
+                self._stats.reset()
             elif t - self._phase_t > timeout:
                 self._fail(t, f"no gait lock within {timeout:g} s")
             return self.finished
         self._unlocked_s = 0.0 if locked else self._unlocked_s + self.dt
+        if self._phase in ("settle", "measure"):
+            w = min(row[f"w_{leg}"] for leg in self.legs)
+            p2 = float(np.mean([row[f"p_{leg}"] ** 2 for leg in self.legs]))
+            self._stats.sample(w, p2, self.dt)
+            if crossed:
+                self._stats.crossing(self._omega_strides)
         if self._unlocked_s >= s.lost_lock_s:
             self._fail(t, "the gait lock was lost")
             return self.finished
@@ -577,6 +753,24 @@ class OptimiseRun:
                 self._finish_evaluation(t, cost)
         return self.finished
 
+    def _cadence(self, q: float) -> bool:
+        """Whether the hip angle has just crossed its slow mean upwards (one a stride,
+        with a hysteresis of half its mean deviation): strides counted without the
+        oscillators, for LockStats.omega_ratio."""
+        if self._q_mean is None:
+            self._q_mean = q
+        a = self.dt / CADENCE_TAU_S
+        self._q_mean += (q - self._q_mean) * a
+        dev = q - self._q_mean
+        self._q_dev += (abs(dev) - self._q_dev) * a
+        h = CADENCE_HYSTERESIS * self._q_dev
+        if dev < -h:
+            self._armed = True
+        elif dev > h and self._armed:
+            self._armed = False
+            return True
+        return False
+
     def _enter(self, phase: str, t: float) -> None:
         self._held = 0.0
         self._phase = phase
@@ -585,14 +779,55 @@ class OptimiseRun:
         self._strides = 0.0
 
     def _begin_candidate(self, t: float, apply: bool = True) -> None:
+        self._unlocked_s = 0.0
+        self._t0 = t
+        if self._confirming:
+            # the starting values first, locked again; then the candidate ("relock")
+            self._point = self._queue.pop(0)
+            self.state.candidate = dict(self._point)
+            self._restore()
+            self._enter("relock", t)
+            return
         if not self._baseline:
-            self._point = self.proposer.ask()
+            # checked here too, whoever the proposer is: nothing outside the box is
+            # applied, and the run ends as on an abort (the starting values back)
+            try:
+                self._point = self.box.check(self.proposer.ask())
+            except RuntimeError as exc:
+                self._stop(str(exc))
+                return
         if apply:
             self._apply(self._point)
         self.state.candidate = dict(self._point)
-        self._t0 = t
-        self._unlocked_s = 0.0
         self._enter("lock", t)
+
+    def _start_confirming(self) -> bool:
+        """Queue the re-checks of the best candidates (interleaved, so that a slow drift
+        of the walk does not favour one); False when there is nothing to re-check.
+        Candidates whose search measurement was marginal are not re-checked: their cost
+        is partly that of faded-out assistance, and they are the ones that lose the
+        lock when switched on anew (bench/RESULTS.md)."""
+        s = self.settings
+        cands = sorted(
+            (
+                e
+                for e in self.state.evaluations
+                if not e.baseline and not e.confirm and math.isfinite(e.cost) and not e.marginal
+            ),
+            key=lambda e: e.cost,
+        )
+        top: list[dict[str, float]] = []
+        for e in cands:
+            if e.params not in top:
+                top.append(dict(e.params))
+            if len(top) == s.confirm_top:
+                break
+        if s.confirm == 0 or not top:
+            return False
+        self._checked = top
+        self._queue = [dict(p) for _ in range(s.confirm) for p in top]
+        self._confirming = True
+        return True
 
     def _apply(self, point: Mapping[str, float]) -> None:
         self.control.update_params(nested(point), SOURCE)
@@ -618,29 +853,36 @@ class OptimiseRun:
             self._measured if failed is None else 0.0,
             baseline=self._baseline,
             failed=failed,
+            confirm=self._confirming,
+            lock=self._stats.to_json(),
         )
+        self._stats.reset()
         # a candidate without a cost must not look good to the sampler: it is told as
         # the worst cost measured so far (documented in docs/optimise.md)
         finite = [e.cost for e in self.state.evaluations if math.isfinite(e.cost)]
         told = cost if math.isfinite(cost) else (max(finite) if finite else 1e9)
         in_box = self.box.contains(ev.params)
-        if not self._baseline:
+        if ev.confirm:
+            pass  # a re-check: the sampler has this point already
+        elif not self._baseline:
             self.proposer.tell(told)
             self._budget_used += 1
         elif in_box and math.isfinite(cost):
             self.proposer.add(ev.params, cost)  # the sampler learns from it: no budget
         self.state.evaluations.append(ev)
         self._baseline = False
-        log.debug("evaluation %d: %s cost %.4g", len(self.state.evaluations), ev.params, cost)
-        if self.on_evaluation is not None:
-            self.on_evaluation(ev, self)
-        if self._budget_used >= self.settings.budget:
+        done = self._budget_used >= self.settings.budget and (
+            not self._queue if self._confirming else not self._start_confirming()
+        )
+        if done:
             self._restore()
             self.finished = True
             self.state.phase = "done"
             self.state.candidate = None
-            return
-        if failed is None:
+        log.debug("evaluation %d: %s cost %.4g", len(self.state.evaluations), ev.params, cost)
+        if self.on_evaluation is not None:
+            self.on_evaluation(ev, self)
+        if not done and failed is None:
             self._begin_candidate(t)  # (a failed one: _fail goes on)
 
     def _stop(self, reason: str) -> None:
@@ -672,7 +914,10 @@ def walk_duration(params: Params, settings: OptimiseSettings) -> float:
     scale = math.sqrt(REFERENCE_LEG_LENGTH / sim.leg_length)
     period = 1.0 / (stride_frequency(float(similar_speed(sim.walk_speed, sim.leg_length))) * scale)
     per_eval = (settings.settle_strides + settings.measure_strides + 1.0) * period
-    return STARTUP_S + 1.3 * (settings.budget + 1) * per_eval
+    # a re-check also locks the starting values again first (a stride or two)
+    checks = settings.confirm * min(settings.confirm_top, settings.budget)
+    per_check = per_eval + 2.0 * period
+    return STARTUP_S + 1.3 * ((settings.budget + 1) * per_eval + checks * per_check)
 
 
 def optimise_sim(

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -127,8 +128,40 @@ def test_no_assistance_no_run() -> None:
 
 
 # ---------------------------------------------------------------- the restore
-def _run_with(action: Any, **kw: Any) -> tuple[OptimiseRun, Any]:
-    """A run whose on_cycle calls action(run, loop) once the first candidate is in."""
+class Scripted(Proposer):
+    """Hands out the given points in order, unchecked (the run must check them), and
+    keeps what it was told."""
+
+    def __init__(self, box: Box, points: list[dict[str, float]]) -> None:
+        super().__init__(box, "random")
+        self.points = [dict(p) for p in points]
+        self.told: list[float] = []
+
+    def ask(self) -> dict[str, float]:
+        return dict(self.points.pop(0))
+
+    def tell(self, cost: float) -> None:
+        self.told.append(cost)
+
+    def add(self, point: Any, cost: float) -> None:
+        pass
+
+
+# K_A and Δt near the default (0.35, 0.2 s): the estimator keeps its lock with them
+HOLDS = [
+    {"assistance.k_a": 0.3, "assistance.horizon": 0.18},
+    {"assistance.k_a": 0.25, "assistance.horizon": 0.15},
+]
+
+
+def _run_with(
+    action: Any,
+    when: Any = lambda run: True,
+    settings_: OptimiseSettings | None = None,
+    **kw: Any,
+) -> tuple[OptimiseRun, Any]:
+    """A run whose on_cycle calls action(run, loop) once a candidate is in and settling
+    (and when(run) holds)."""
     params = load_params()
     box_start = {k: get_value(params, k) for k in BOX.keys}
     holder: dict[str, Any] = {}
@@ -136,13 +169,19 @@ def _run_with(action: Any, **kw: Any) -> tuple[OptimiseRun, Any]:
     def on_cycle(run: OptimiseRun, loop: Any) -> None:
         holder["loop"] = loop
         cand = run.state.candidate
-        if cand not in (None, box_start) and "done" not in holder and run.state.phase == "settle":
+        if (
+            cand not in (None, box_start)
+            and "done" not in holder
+            and run.state.phase == "settle"
+            and when(run)
+        ):
             holder["done"] = True
             holder["candidate"] = dict(cand or {})
             holder["in_effect"] = {k: get_value(loop.params(), k) for k in BOX.keys}
             action(run, loop)
 
-    settings_ = OptimiseSettings(BOX, 5, sampler="random", seed=2, **SHORT)
+    if settings_ is None:
+        settings_ = OptimiseSettings(BOX, 5, sampler="random", seed=2, **SHORT)
     run = optimise_sim(params, settings_, on_cycle=on_cycle, **kw)
     holder["start"] = box_start
     return run, holder
@@ -196,6 +235,103 @@ def test_every_end_restores_the_starting_values_within_one_cycle(how: str) -> No
     assert len([e for e in run.evaluations if not e.baseline]) == 0
 
 
+def test_an_abort_while_re_checking_restores_within_one_cycle() -> None:
+    holder_ref: dict[str, Any] = {}
+
+    def action(run: OptimiseRun, loop: Any) -> None:
+        run.abort()
+        holder_ref["t_stop"] = loop.t
+
+    settings_ = OptimiseSettings(BOX, 1, sampler="random", confirm=1, confirm_top=1, **SHORT)
+    run, holder = _run_with(
+        action,
+        when=lambda run: run.confirming,
+        settings_=settings_,
+        proposer=Scripted(BOX, HOLDS[:1]),
+    )
+    assert "t_stop" in holder_ref, "the re-check never reached its settling phase"
+    holder.update(holder_ref)
+    _assert_restored(run, holder)
+    assert run.state.stopped_reason == "aborted by the clinician"
+    # stopped before its re-check: the recommendation is the search's, and says so
+    assert run.summary()["confirmed"][0]["costs"] == []
+
+
+def test_a_candidate_outside_the_box_never_reaches_the_loop() -> None:
+    # a proposer that hands out a point beyond the box (K_A 0.9 > 0.7): the run checks
+    # every point itself, refuses it, and ends with the starting values back
+    params = load_params()
+    start = {k: get_value(params, k) for k in BOX.keys}
+    seen: dict[str, Any] = {}
+    rogue = {"assistance.k_a": 0.9, "assistance.horizon": 0.1}
+    proposer = Scripted(BOX, [HOLDS[0], rogue])
+    settings_ = OptimiseSettings(BOX, 3, sampler="random", confirm=0, **SHORT)
+    run = optimise_sim(
+        params, settings_, proposer=proposer, on_cycle=lambda r, lp: seen.update(loop=lp)
+    )
+    assert run.state.stopped_reason is not None
+    assert "outside the box" in run.state.stopped_reason
+    loop = seen["loop"]
+    k_a = [c.new for c in loop.changes(0) if c.source == "optimise" and c.key == "assistance.k_a"]
+    assert k_a == [HOLDS[0]["assistance.k_a"], start["assistance.k_a"]]  # 0.9 never applied
+    assert {k: get_value(loop.params(), k) for k in BOX.keys} == start
+    assert [e.params for e in run.evaluations if not e.baseline] == [HOLDS[0]]
+
+
+def test_the_best_candidates_are_re_checked_from_the_starting_values() -> None:
+    params = load_params()
+    start = {k: get_value(params, k) for k in BOX.keys}
+    seen: dict[str, Any] = {}
+    proposer = Scripted(BOX, HOLDS)
+    settings_ = OptimiseSettings(BOX, 2, sampler="random", confirm=2, confirm_top=2, **SHORT)
+    run = optimise_sim(
+        params, settings_, proposer=proposer, on_cycle=lambda r, lp: seen.update(loop=lp)
+    )
+    assert run.state.stopped_reason is None and run.state.phase == "done"
+    search = [e for e in run.evaluations if not e.baseline and not e.confirm]
+    checks = [e for e in run.evaluations if e.confirm]
+    assert [e.params for e in search] == HOLDS
+    assert len(proposer.told) == 2  # the re-checks are not told to the sampler
+    # re-checked: the best non-marginal candidates by search cost, interleaved
+    ranked = [e.params for e in sorted(search, key=lambda e: e.cost) if not e.marginal]
+    assert ranked, [e.lock for e in search]
+    assert [e.params for e in checks] == ranked * 2
+    # each re-check switched on anew: the starting values back, then the candidate
+    loop = seen["loop"]
+    k_a = [c.new for c in loop.changes(0) if c.source == "optimise" and c.key == "assistance.k_a"]
+    s0 = start["assistance.k_a"]
+    expected = [p["assistance.k_a"] for p in HOLDS]
+    for p in ranked * 2:
+        expected += [s0, p["assistance.k_a"]]
+    assert k_a == [*expected, s0]
+    for c in loop.changes(0):
+        if c.source == "optimise":
+            lo, hi = BOX.ranges[c.key]
+            assert lo <= c.new <= hi
+    # every measurement carries how firmly the lock held
+    for e in search + checks:
+        if math.isfinite(e.cost):
+            assert 0.0 <= e.lock["w_min"] <= e.lock["w_mean"] <= 1.0  # type: ignore[operator]
+            assert e.lock["below_s"] >= 0.0 and e.lock["p_rms"] > 0.0  # type: ignore[operator]
+    # the recommendation: the held candidate with the least mean of its re-checks
+    confirmed = run.confirmations()
+    held = [c for c in confirmed if c["held"]]
+    best = run.best()
+    assert best is not None
+    if held:
+        top = min(held, key=lambda c: c["mean"])
+        assert best.params == top["params"] and best.cost == pytest.approx(top["mean"])
+        assert top["mean"] == pytest.approx(
+            np.mean([e.cost for e in checks if e.params == top["params"]])
+        )
+    else:
+        assert best.baseline
+    summary = run.summary()
+    assert set(summary["best"]) == {"params", "cost"}
+    assert summary["confirmed"] == confirmed
+    assert sum(1 for e in summary["evaluations"] if e.get("confirm")) == len(checks)
+
+
 def test_the_subject_stopping_ends_the_run_and_restores() -> None:
     # stop-go: the subject walks a quarter of the duration (after 0.5 s standing),
     # then stands: the baseline and the first candidate's start fit into the walk
@@ -225,7 +361,8 @@ def _cli(tmp_path: Path, name: str, *extra: str) -> tuple[list[str], dict[str, A
     proc = subprocess.run(
         [sys.executable, "-m", "app.cli", "optimise", "--budget", "2", "--seed", "7",
          "--sampler", "tpe", "--strides", "2", "--settle", "0.5", "--out", str(out),
-         "--box", "assistance.k_a=0.2:0.7", "--box", "assistance.horizon=0.05:0.3", *extra],
+         "--box", "assistance.k_a=0.2:0.7", "--box", "assistance.horizon=0.05:0.3",
+        "--confirm", "1", "--confirm-top", "2", *extra],
         cwd=REPO, capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
@@ -237,15 +374,25 @@ def test_cli_json_is_the_spec_shape_deterministic_and_out_is_a_preset(tmp_path: 
     lines, summary = _cli(tmp_path, "first")
     assert set(summary) >= {"best", "default_cost", "evaluations"}
     assert set(summary["best"]) == {"params", "cost"}
-    assert len(summary["evaluations"]) == 2
+    search = [e for e in summary["evaluations"] if not e.get("confirm")]
+    checks = [e for e in summary["evaluations"] if e.get("confirm")]
+    assert len(search) == 2
     for ev in summary["evaluations"]:
         assert set(ev) >= {"params", "cost"}
         assert BOX.contains(ev["params"])
     assert isinstance(summary["default_cost"], float) and summary["default_cost"] > 0
-    assert len(lines) == 3  # the starting preset, then one line per candidate
+    # the starting preset, one line per candidate, then one per re-check
+    assert len(lines) == 3 + len(checks)
     assert lines[0].startswith("eval default") and "1/2" in lines[1]
-    costs = [e["cost"] for e in summary["evaluations"] if e["cost"] is not None]
-    assert summary["best"]["cost"] == min([*costs, summary["default_cost"]])
+    assert all(line.startswith("check") for line in lines[3:])
+    # the best: a candidate that held its lock when re-checked, at its re-checks' mean;
+    # else the starting preset
+    held = [c for c in summary["confirmed"] if c["held"]]
+    if held:
+        top = min(held, key=lambda c: c["mean"])
+        assert summary["best"] == {"params": top["params"], "cost": top["mean"]}
+    else:
+        assert summary["best"]["cost"] == summary["default_cost"]
 
     _, again = _cli(tmp_path, "second")
     assert again == summary  # the same seed, the same walk: the same figures
@@ -272,8 +419,6 @@ def test_cli_refuses_a_box_beyond_the_safety_bounds(tmp_path: Path) -> None:
 
 # ---------------------------------------------------------------- the simulated subjects
 def test_subjects_walk_by_dynamic_similarity() -> None:
-    import numpy as np
-
     from controller.sim.gait import scenario, similar_speed, stride_frequency, synthesize
 
     ref = synthesize(scenario("walk", 12.0, seed=2), 1000.0)

@@ -8,7 +8,10 @@ One continuous simulated walk of the subject in the config's `sim` section
 (`sim.walk_speed`, `sim.asymmetry`, `sim.leg_length`, ...), through the real loop and
 the simulated drives (controller/optimise.py). One line per evaluation on stdout, then
 the JSON summary on one line: {"best": {"params", "cost"}, "default_cost",
-"evaluations": [{"params", "cost"}, ...], ...}. `--out` writes the best candidate as a
+"evaluations": [{"params", "cost"}, ...], ...}. After the search the `--confirm-top` best
+candidates are re-checked `--confirm` times each, switched on anew from the starting
+preset; the best is the one with the least mean re-checked cost among those that held
+the estimator's lock every time (the starting preset if none did). `--out` writes it as a
 preset TOML (a [preset] table and the parameter sections, as the dashboard exports
 them). Deterministic for a given config and --seed. Exit 1 if the run stopped early (a
 fault, the lock lost with the starting parameters).
@@ -58,6 +61,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     parser.add_argument("--strides", type=float, default=5.0, help="strides measured per candidate")
     parser.add_argument("--settle", type=float, default=2.0, help="strides before measuring")
+    parser.add_argument(
+        "--confirm", type=int, default=2, metavar="N",
+        help="re-checks of each of the best candidates after the search, each switched on "
+        "anew from the starting preset (0: none; the best of the search is then the result)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--confirm-top", type=int, default=3, metavar="K", help="how many of the best to re-check"
+    )
 
 
 def preset_toml(point: dict[str, float], name: str, notes: str) -> str:
@@ -65,12 +76,14 @@ def preset_toml(point: dict[str, float], name: str, notes: str) -> str:
     return tomli_w.dumps({"preset": {"name": name, "notes": notes}, **nested(point)})
 
 
-def _line(ev: Evaluation, n: int, budget: int, unit: str, best: Evaluation | None) -> str:
+def _line(
+    ev: Evaluation, n: int, budget: int, unit: str, best: Evaluation | None, kind: str = "eval"
+) -> str:
     what = "default" if ev.baseline else f"{n}/{budget}"
     params = " ".join(f"{k.split('.')[1]}={v:.4g}" for k, v in ev.params.items())
     cost = f"{ev.cost:.4g} {unit}".strip() if math.isfinite(ev.cost) else f"failed: {ev.failed}"
     tail = f"  (best {best.cost:.4g})" if best is not None else ""
-    return f"eval {what:>7}  {params}  cost {cost}{tail}"
+    return f"{kind:5}{what:>7}  {params}  cost {cost}{tail}"
 
 
 def run(args: argparse.Namespace, params: Params) -> int:
@@ -87,15 +100,22 @@ def run(args: argparse.Namespace, params: Params) -> int:
         seed=args.seed,
         settle_strides=args.settle,
         measure_strides=args.strides,
+        confirm=args.confirm,
+        confirm_top=args.confirm_top,
     )
     unit = COST_UNITS[settings.cost]
-    count = 0
-    with progress_bar("optimising", total=settings.budget + 1) as bar:
+    count = checks = 0
+    n_checks = settings.confirm * min(settings.confirm_top, settings.budget)
+    with progress_bar("optimising", total=settings.budget + 1 + n_checks) as bar:
 
         def on_evaluation(ev: Evaluation, run: OptimiseRun) -> None:
-            nonlocal count
-            count += 0 if ev.baseline else 1
-            print(_line(ev, count, settings.budget, unit, run.best()), flush=True)
+            nonlocal count, checks
+            if ev.confirm:
+                checks += 1
+                print(_line(ev, checks, n_checks, unit, run.best(), "check"), flush=True)
+            else:
+                count += 0 if ev.baseline else 1
+                print(_line(ev, count, settings.budget, unit, run.best()), flush=True)
             bar.advance(1)
 
         try:
@@ -107,10 +127,21 @@ def run(args: argparse.Namespace, params: Params) -> int:
     best = summary["best"]
     if args.out is not None:
         if best is None:
-            raise CommandError("no candidate was measured: nothing to write", code=1)
+            raise CommandError(
+                "no candidate was measured (or none held the lock when re-checked): "
+                "nothing to write",
+                code=1,
+            )
         start = summary["default_cost"]
+        held = [c for c in summary["confirmed"] if c["params"] == best["params"] and c["held"]]
+        spread = (
+            f" over {len(held[0]['costs'])} re-checks"
+            + (f", SD {held[0]['sd']:.2g}" if held[0]["sd"] is not None else "")
+            if held
+            else ""
+        )
         notes = (
-            f"exoassist optimise: {settings.cost} cost {best['cost']:.4g} {unit} (starting "
+            f"exoassist optimise: {settings.cost} cost {best['cost']:.4g} {unit}{spread} (starting "
             f"preset {'-' if start is None else format(start, '.4g')}), "
             f"{len(summary['evaluations'])} evaluations, sampler {settings.sampler}, "
             f"seed {settings.seed}"
