@@ -178,13 +178,14 @@ def test_assistance_reaches_the_link_and_lowers_the_users_positive_work(tmp_path
     for leg in ("right", "left"):
         a, t, u = assist[leg], transparent[leg], unshifted[leg]
         # without the shift the transparency term cancels much of it (the known
-        # cancellation); with it and the gear's loss fed forward most of it arrives
-        assert a["delivered_fraction"] > 0.75
+        # cancellation); with it, the gear's loss and the rotor's inertia fed forward,
+        # the bar of 0.8 arrives
+        assert a["delivered_fraction"] >= 0.8
         assert a["delivered_fraction"] > u["delivered_fraction"] + 0.2
         assert a["positive_work_j"] < 0.85 * t["positive_work_j"]
         assert a["metabolic_proxy_w"] < t["metabolic_proxy_w"]
         assert a["assist_power_w"] > 0.0 > t["assist_power_w"]
-        assert a["chatter_rms"] < 0.03
+        assert a["chatter_rms"] <= 0.02  # the bar with assistance
 
 
 def test_the_peak_moment_is_the_mean_of_each_strides_peak() -> None:
