@@ -94,3 +94,14 @@ def test_evaluate_grid_runs_every_combination(tmp_path, capsys) -> None:
     capsys.readouterr()
     assert main(["evaluate", "--grid", "assistance.k_a=0.5,11"]) == 2
     assert "--grid assistance.k_a=11" in capsys.readouterr().err
+
+
+def test_a_grid_over_the_plant_runs_passive_for_each_plant(tmp_path) -> None:
+    # a heavier rotor is harder to backdrive: the passive cuff torque, and with it the
+    # transparent/passive ratio, must come from each plant's own passive run
+    js = tmp_path / "grid.json"
+    rc, _ = _main("evaluate", "--duration", "3", "--json", str(js),
+                  "--grid", "sim.motor_inertia=6e-6,14e-6")  # fmt: skip
+    assert rc == 0
+    light, heavy = (r["summary"] for r in json.loads(js.read_text())["grid"])
+    assert heavy["cuff_transparent_over_passive"] < 0.8 * light["cuff_transparent_over_passive"]

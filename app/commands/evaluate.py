@@ -262,19 +262,26 @@ def run(args: argparse.Namespace, params: Params) -> int:
 
 
 def _run_grid(args: argparse.Namespace, params: Params, out: dict[str, Any]) -> dict[str, Any]:
-    """Every combination, transparent and assisted (passive once): one row each."""
+    """Every combination, transparent and assisted, one row each; passive once per
+    plant (a zero-torque drive runs no law: only the simulator's settings and the
+    rate change it, so a grid over gains shares one passive run)."""
     from app.progress import progress_bar
 
     combos = parse_grid(args.grid, params)
     rows: list[dict[str, Any]] = []
     results: dict[str, dict[str, Any]] = {}
-    with progress_bar("evaluate", total=1 + 2 * len(combos)) as bar:
-        with contextlib.redirect_stdout(io.StringIO()):
-            passive = simulate(params, args.scenario, args.duration, "passive")
-        bar.advance(1)
-        results["passive"] = passive
+    plants = {_plant_key(apply_patch(params, c["patch"])) for c in combos}
+    passives: dict[str, dict[str, Any]] = {}
+    with progress_bar("evaluate", total=len(plants) + 2 * len(combos)) as bar:
         for c in combos:
             p = apply_patch(params, c["patch"])
+            key = _plant_key(p)
+            if key not in passives:
+                with contextlib.redirect_stdout(io.StringIO()):
+                    passives[key] = simulate(p, args.scenario, args.duration, "passive")
+                bar.advance(1)
+            passive = passives[key]
+            results.setdefault("passive", passive)
             runs = {"passive": passive}
             for mode in ("transparent", "assist"):
                 with contextlib.redirect_stdout(io.StringIO()):
@@ -300,6 +307,11 @@ def _run_grid(args: argparse.Namespace, params: Params, out: dict[str, Any]) -> 
     print("lower is better but for delivered (higher); targets: chatter T <= 0.01, A <= 0.02,")
     print("cuff T/P <= 0.25, delivered >= 0.8, pos. work <= -15 %, peak moment <= 0")
     return results
+
+
+def _plant_key(p: Params) -> str:
+    """What a passive run depends on: the simulated plant and user, and the rate."""
+    return f"{p.control.rate_hz}|{p.sim.model_dump_json()}"
 
 
 def _figure(
