@@ -13,7 +13,7 @@ recordings instead (from real drives: what needs no cuff sensor). The measures a
 controller/measures.py's; one table on stdout, the same figures as JSON with --json,
 and a figure with --figure. With --grid (repeatable, e.g. `--grid transparency.k_t=10,20,40
 --grid assistance.k_a=0.3,0.5`) it runs transparent and assisted walking for every
-combination of the values (passive once) and prints one row per combination with the
+combination of the values (passive once per plant) and prints one row per combination with the
 targets' figures. Exit 1 if a run faulted.
 """
 
