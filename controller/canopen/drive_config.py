@@ -203,40 +203,28 @@ def mismatches(joint: JointParams, drive: DriveConfiguration) -> list[str]:
     values and the config key (None in the config: the drive's value, no check)."""
     key = f"hardware.joints.{joint.name}"
     remedy = "set it to the drive's value or remove it"
+    v = drive.values
+    # (config key, the drive's value, relative tolerance (0: exact), what the drive
+    # says, how the config's value reads)
+    checks: tuple[tuple[str, float, float, str, str], ...] = (
+        ("rated_torque", drive.rated_torque, RATED_TORQUE_TOLERANCE,
+         f"{od.MOTOR_RATED_TORQUE} is {drive.rated_torque:.4f} Nm", "{:.4f} Nm"),
+        ("gear_ratio", drive.gear_ratio, GEAR_RATIO_TOLERANCE,
+         f"0x3003 gear reduction is {v[od.GEAR_REDUCTION_NUMERATOR]}/"
+         f"{v[od.GEAR_REDUCTION_DENOMINATOR]} = {drive.gear_ratio:.4f}", "{:.4f}"),
+        ("motor_counts_per_rev", drive.motor_counts_per_rev, 0.0,
+         f"{od.INCREMENTAL_ENCODER_1_PULSES} is {v[od.INCREMENTAL_ENCODER_1_PULSES]} pulses"
+         f" = {drive.motor_counts_per_rev} counts per turn", "{}"),
+        ("output_counts_per_rev", drive.output_counts_per_rev, 0.0,
+         f"{od.SSI_NUMBER_OF_DATA_BITS} has {drive.single_turn_bits} single-turn bits = "
+         f"{drive.output_counts_per_rev} counts per turn", "{}"),
+    )  # fmt: skip
     out = []
-    if joint.rated_torque is not None and abs(
-        drive.rated_torque - joint.rated_torque
-    ) > RATED_TORQUE_TOLERANCE * max(joint.rated_torque, drive.rated_torque):
+    for name, on_drive, tolerance, says, reads in checks:
+        mine = getattr(joint, name)
+        if mine is None or abs(on_drive - mine) <= tolerance * max(abs(mine), abs(on_drive)):
+            continue
         out.append(
-            f"{od.MOTOR_RATED_TORQUE} is {drive.rated_torque:.4f} Nm on the drive, "
-            f"{joint.rated_torque:.4f} Nm in the config ({key}.rated_torque: {remedy})"
-        )
-    if joint.gear_ratio is not None and abs(
-        drive.gear_ratio - joint.gear_ratio
-    ) > GEAR_RATIO_TOLERANCE * max(joint.gear_ratio, drive.gear_ratio):
-        num = drive.values[od.GEAR_REDUCTION_NUMERATOR]
-        den = drive.values[od.GEAR_REDUCTION_DENOMINATOR]
-        out.append(
-            f"0x3003 gear reduction is {num}/{den} = {drive.gear_ratio:.4f} on the drive, "
-            f"{joint.gear_ratio:.4f} in the config ({key}.gear_ratio: {remedy})"
-        )
-    if (
-        joint.motor_counts_per_rev is not None
-        and joint.motor_counts_per_rev != drive.motor_counts_per_rev
-    ):
-        out.append(
-            f"{od.INCREMENTAL_ENCODER_1_PULSES} is {drive.values[od.INCREMENTAL_ENCODER_1_PULSES]}"
-            f" pulses = {drive.motor_counts_per_rev} counts per turn on the drive, "
-            f"{joint.motor_counts_per_rev} in the config ({key}.motor_counts_per_rev: {remedy})"
-        )
-    if (
-        joint.output_counts_per_rev is not None
-        and joint.output_counts_per_rev != drive.output_counts_per_rev
-    ):
-        out.append(
-            f"{od.SSI_NUMBER_OF_DATA_BITS} has {drive.single_turn_bits} single-turn bits = "
-            f"{drive.output_counts_per_rev} counts per turn on the drive, "
-            f"{joint.output_counts_per_rev} in the config "
-            f"({key}.output_counts_per_rev: {remedy})"
+            f"{says} on the drive, {reads.format(mine)} in the config ({key}.{name}: {remedy})"
         )
     return out
