@@ -67,10 +67,28 @@ function when(iso) {
   return iso ? new Date(iso).toLocaleString() : "–";
 }
 
-// The status strip every page has: mode, emergency stop (also the Esc key), enable; and
-// a red banner with a restart button while the control process is down (503).
+// The pages of the clinic, in the order of the navigation every page shows.
+const PAGES = [
+  ["index.html", "Live"],
+  ["subjects.html", "Subjects & presets"],
+  ["session.html", "Session"],
+  ["trials.html", "Trials"],
+  ["/docs", "API"],
+];
+
+// The status strip every page has, built into its <header>: the navigation (this page
+// marked), mode, enable, emergency stop (also the Esc key); and a red banner with a
+// restart button while the control process is down (503).
 function statusStrip() {
-  const mode = document.getElementById("mode");
+  const here = location.pathname.split("/").pop() || "index.html";
+  const nav = el("nav", {}, ...PAGES.map(([href, label]) =>
+    el("a", href === here ? { href, class: "here" } : { href }, label)));
+  const mode = el("span", { id: "mode" }, "…");
+  document.querySelector("header").replaceChildren(
+    el("h1", {}, "exoassist"), nav, el("span", { class: "spacer" }), mode,
+    el("button", { id: "enable", class: "ok" }, "Enable"),
+    el("button", { id: "estop", class: "estop", title: "zero torque, assistance off (Esc)" },
+      "EMERGENCY STOP"));
   const banner = el("div", { id: "control-down", class: "banner", role: "alert" });
   const reason = el("span", {});
   const restart = el("button", { id: "restart", class: "ok" }, "Restart control process");

@@ -219,6 +219,25 @@ def test_the_live_page_shows_live_data(browser, server: ServeProcess):
     page.close()
 
 
+def test_every_page_has_the_navigation_and_the_emergency_stop(browser, server: ServeProcess, api):
+    """The header comes from one place (statusStrip in app.js): on every page the
+    navigation marks that page, and the mode, Enable and the emergency stop work. (The
+    Live page moves on to the dashboard's tab: test_the_live_page_shows_live_data.)"""
+    labels = ["Live", "Subjects & presets", "Session", "Trials", "API"]
+    for name, label in (("subjects.html", "Subjects & presets"), ("session.html", "Session"),
+                        ("trials.html", "Trials")):  # fmt: skip
+        page = _open(browser, f"{server.api}/static/{name}")
+        page.locator("header nav a.here", has_text=label).wait_for()
+        assert page.locator("header nav a").all_inner_texts() == labels
+        page.locator("#mode.running").wait_for()
+        page.locator("#estop").click()
+        wait_for(lambda: api.get("/api/state").json()["mode"] == "estop")
+        page.locator("#mode.estop").wait_for()
+        page.locator("#enable").click()
+        wait_for(lambda: api.get("/api/state").json()["mode"] == "running")
+        page.close()
+
+
 def test_pages_subjects_presets_trials(browser, server: ServeProcess, api):
     page = _open(browser, server.api + "/static/subjects.html")
 
