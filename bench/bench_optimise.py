@@ -67,10 +67,10 @@ class GridProposer(Proposer):
     def ask(self) -> dict[str, float]:
         return self.box.check(self._points.pop(0))
 
-    def tell(self, cost: float) -> None:
+    def tell(self, cost: float, lock: float | None = None) -> None:
         pass
 
-    def add(self, point: Any, cost: float) -> None:
+    def add(self, point: Any, cost: float, lock: float | None = None) -> None:
         pass
 
 
@@ -117,6 +117,7 @@ def search(params: Any, sampler: str, budget: int, seed: int, args: argparse.Nam
         measure_strides=args.strides,
         confirm=confirm,
         confirm_top=args.confirm_top,
+        lock_constraint=not args.no_lock_constraint,
     )
     return optimise_sim(params, settings, proposer=proposer)
 
@@ -172,8 +173,17 @@ def main() -> int:
     ap.add_argument("--settle", type=float, default=2.0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument(
+        "--grid-from", type=Path, default=None, metavar="JSON",
+        help="take each subject's grid from an earlier --json of this bench (the same "
+        "config: the grid does not depend on the samplers' settings) instead of walking it",
+    )  # fmt: skip
     ap.add_argument("--confirm", type=int, default=2, help="the run's re-checks per candidate")
     ap.add_argument("--confirm-top", type=int, default=3, help="candidates the run re-checks")
+    ap.add_argument(
+        "--no-lock-constraint", action="store_true",
+        help="the samplers see only the cost (failed candidates as the worst so far)",
+    )  # fmt: skip
     ap.add_argument(
         "--noise", type=int, default=0, metavar="N",
         help="only measure the default preset N times in one walk per subject (the noise)",
@@ -193,7 +203,11 @@ def main() -> int:
     for name in args.subject or list(SUBJECTS):
         params = subject_params(*SUBJECTS[name])
         res: dict[str, Any] = {}
+        if args.grid_from is not None:
+            res["grid"] = json.loads(args.grid_from.read_text())[name]["runs"]["grid"]
         for sampler in ["grid", *args.samplers.split(",")]:
+            if sampler in res:
+                continue
             t0 = time.perf_counter()
             run = search(params, sampler, args.budget, args.seed, args)
             evs = [e for e in run.evaluations if not e.baseline and not e.confirm]
@@ -222,6 +236,8 @@ def main() -> int:
             recommended = f"{json.dumps(r['rec_params'])} {r['rec_cost']}"
             print(f"{name} {sampler}: search {found}; recommended {recommended}", flush=True)
         for r in res.values():
+            if "confirmed" in r:
+                continue  # the grid taken from an earlier run, its confirmation with it
             # on a new walk, switched on after the default has locked (as a clinician
             # would): the search's best and, where it differs, the recommendation
             c = confirm(params, r["best_params"], args)

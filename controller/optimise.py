@@ -234,6 +234,16 @@ class Evaluation:
         return out
 
 
+def lock_constraint(ev: Evaluation) -> float:
+    """LOCK_W - w_min of an evaluation: at or below 0 (feasible) where w_A never fell
+    below LOCK_W while it settled and was measured (not marginal); LOCK_W where it
+    failed or nothing was measured."""
+    w_min = ev.lock.get("w_min")
+    if ev.failed is not None or w_min is None:
+        return LOCK_W
+    return LOCK_W - float(w_min)
+
+
 class LockStats:
     """How firmly the estimator held its lock while a setting was measured (settle and
     measure phases), from telemetry any device has:
@@ -301,6 +311,7 @@ class OptimiseSettings:
         lost_lock_s: float = 1.0,
         confirm: int = 2,
         confirm_top: int = 3,
+        lock_constraint: bool = True,
     ) -> None:
         if not isinstance(box, Box):
             raise ConfigError("the box must be a Box")
@@ -340,6 +351,10 @@ class OptimiseSettings:
         self.lost_lock_s = float(lost_lock_s)
         self.confirm = confirm
         self.confirm_top = confirm_top
+        # the samplers model the lock (lock_constraint()) as a constraint apart from the
+        # cost, so that the search learns where the edge lies instead of only a cliff of
+        # "worst so far" costs (docs/optimise.md)
+        self.lock_constraint = bool(lock_constraint)
 
 
 def make_sampler(name: str, seed: int, n_startup: int = 5) -> Any:
@@ -375,17 +390,25 @@ class Proposer:
         self._trial = self.study.ask(self._dists)
         return self.box.check(self._trial.params)
 
-    def tell(self, cost: float) -> None:
+    def tell(self, cost: float, lock: float | None = None) -> None:
+        """The cost of the last point asked; `lock`: its lock constraint (feasible at or
+        below 0: lock_constraint()), which optuna's GP and TPE samplers model apart from
+        the cost (the random sampler ignores it)."""
+        if lock is not None:
+            self._trial.set_constraint("lock", lock)
         self.study.tell(self._trial, cost)
         self._trial = None
 
-    def add(self, point: Mapping[str, float], cost: float) -> None:
+    def add(self, point: Mapping[str, float], cost: float, lock: float | None = None) -> None:
         """A point measured outside ask() (the starting parameters, if in the box)."""
         import optuna
 
         self.study.add_trial(
             optuna.trial.create_trial(
-                params=dict(self.box.check(point)), distributions=self._dists, value=cost
+                params=dict(self.box.check(point)),
+                distributions=self._dists,
+                value=cost,
+                constraints=None if lock is None else {"lock": lock},
             )
         )
 
@@ -862,13 +885,14 @@ class OptimiseRun:
         finite = [e.cost for e in self.state.evaluations if math.isfinite(e.cost)]
         told = cost if math.isfinite(cost) else (max(finite) if finite else 1e9)
         in_box = self.box.contains(ev.params)
+        lock = lock_constraint(ev) if self.settings.lock_constraint else None
         if ev.confirm:
             pass  # a re-check: the sampler has this point already
         elif not self._baseline:
-            self.proposer.tell(told)
+            self.proposer.tell(told, lock)
             self._budget_used += 1
         elif in_box and math.isfinite(cost):
-            self.proposer.add(ev.params, cost)  # the sampler learns from it: no budget
+            self.proposer.add(ev.params, cost, lock)  # the sampler learns from it: no budget
         self.state.evaluations.append(ev)
         self._baseline = False
         done = self._budget_used >= self.settings.budget and (

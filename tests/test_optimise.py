@@ -140,10 +140,10 @@ class Scripted(Proposer):
     def ask(self) -> dict[str, float]:
         return dict(self.points.pop(0))
 
-    def tell(self, cost: float) -> None:
+    def tell(self, cost: float, lock: float | None = None) -> None:
         self.told.append(cost)
 
-    def add(self, point: Any, cost: float) -> None:
+    def add(self, point: Any, cost: float, lock: float | None = None) -> None:
         pass
 
 

@@ -97,19 +97,39 @@ def test_a_rated_run_saves_the_best_as_a_preset_with_its_evidence(
     start = _k_a_and_horizon(client)
     subject = client.post("/api/subjects", json={"name": "S-opt"}).json()
     body = {"box": BOX, "budget": 2, "cost": "rating", "subject_id": subject["id"], **FAST}
+    body |= {"confirm": 1, "confirm_top": 1}
     r = client.post("/api/optimise", json={**body, "preset_name": "tuned"})
     assert r.status_code == 201, r.text
     assert client.post("/api/optimise", json=body).status_code == 409  # one run at a time
     _rate(client, 5.0)  # the starting parameters
     s = _rate(client, 3.0)
     s = _rate(client, 4.0)
+    # the search is over: its best-rated candidate is re-checked (switched on anew from
+    # the starting values) unless w_A dipped below 0.5 while it was measured
+    wait_for(lambda: (st := _status(client))["waiting_for_rating"] or not st["active"], 120.0)
+    s = _status(client)
+    search = s["evaluations"][:2]
+    assert [e["cost"] for e in search] == [3.0, 4.0]
+    eligible = [e for e in search if not e.get("marginal")]
+    if eligible:
+        assert s["phase"] == "rating" and s["candidate"] == eligible[0]["params"]
+        _rate(client, 3.5)
     wait_for(lambda: not _status(client)["active"], timeout=10.0)
     s = _status(client)
     assert s["phase"] == "done" and s["stopped"] is None
     assert s["default_cost"] == 5.0
-    assert [e["cost"] for e in s["evaluations"]] == [3.0, 4.0]
-    best = s["evaluations"][0]["params"]
-    assert s["best"] == {"params": best, "cost": 3.0}
+    if eligible:
+        best = eligible[0]["params"]
+        check = s["evaluations"][2]
+        assert (check["params"], check["cost"], check["confirm"]) == (best, 3.5, True)
+        assert s["confirmed"][0]["held"] is (not s["evaluations"][2].get("marginal"))
+        if s["confirmed"][0]["held"]:
+            assert s["best"] == {"params": best, "cost": 3.5}  # the re-check's rating
+        else:
+            assert s["best"]["cost"] == 5.0  # nothing held: the starting preset
+    else:
+        assert len(s["evaluations"]) == 2 and s["best"]["cost"] == 5.0
+    best = s["best"]["params"]
     for key, (lo, hi) in BOX.items():
         assert all(lo <= e["params"][key] <= hi for e in s["evaluations"])
     # the loop is back at the starting values; every change went through the one path
@@ -123,7 +143,7 @@ def test_a_rated_run_saves_the_best_as_a_preset_with_its_evidence(
     assert preset["params"]["assistance"]["horizon"] == best["assistance.horizon"]
     # the evidence: every evaluation, the starting one too
     evidence = json.loads((clinic.store.data_dir / "optimise" / s["evidence"]).read_text())
-    assert [e["cost"] for e in evidence["all"]] == [5.0, 3.0, 4.0]
+    assert [e["cost"] for e in evidence["all"]] == [5.0, 3.0, 4.0] + [3.5] * bool(eligible)
     assert evidence["preset_id"] == s["preset_id"]
 
 
