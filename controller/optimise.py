@@ -546,6 +546,7 @@ class OptimiseRun:
         self.proposer = proposer or Proposer(self.box, settings.sampler, settings.seed)
         self.state = RunState()
         self._lock = threading.Lock()
+        self._step_lock = threading.RLock()  # held by step(); abort() restores outside one
         self._abort: str | None = None
         self._pause = False
         self._point: dict[str, float] = dict(self.start_point)
@@ -570,9 +571,18 @@ class OptimiseRun:
 
     # ---- from any thread ----
     def abort(self, reason: str = "aborted by the clinician") -> None:
+        """End the run and put the starting values back now, from the caller's thread:
+        the loop takes the restore at the top of its next cycle, whatever the pace of
+        the thread that steps the run (the web side polls every 20 ms). While a step is
+        under way (a sampler thinking) the step's thread ends the run at its next call."""
         with self._lock:
             if self._abort is None:
                 self._abort = reason
+        if self._step_lock.acquire(blocking=False):
+            try:
+                self._stop(reason)
+            finally:
+                self._step_lock.release()
 
     def pause(self, paused: bool) -> None:
         """Pause: the current evaluation is thrown away, the starting values restored at
@@ -679,6 +689,10 @@ class OptimiseRun:
     # ---- in the cycling thread (or the host's) ----
     def step(self, t: float, row: Mapping[str, float] | None, mode: str) -> bool:
         """One cycle's update; True once the run has ended (done or stopped)."""
+        with self._step_lock:
+            return self._step(t, row, mode)
+
+    def _step(self, t: float, row: Mapping[str, float] | None, mode: str) -> bool:
         if self.finished:
             return True
         with self._lock:

@@ -24,6 +24,7 @@ from controller.optimise import (
     Proposer,
     get_value,
     hard_bounds,
+    lock_constraint,
     optimise_sim,
 )
 
@@ -106,6 +107,17 @@ def test_the_gp_sampler_keeps_to_the_box() -> None:
         proposer.tell(-point["assistance.k_a"] - point["assistance.horizon"])
 
 
+def test_the_lock_constraint_reaches_the_sampler() -> None:
+    # optuna's GP and TPE samplers read a trial's constraints (feasible at <= 0)
+    proposer = Proposer(BOX, "tpe", 1)
+    proposer.add({"assistance.k_a": 0.35, "assistance.horizon": 0.2}, 28.0, -0.5)
+    proposer.ask()
+    proposer.tell(25.0, 0.5)
+    proposer.ask()
+    proposer.tell(26.0)  # without: no constraint (the lock_constraint setting off)
+    assert [t.constraints for t in proposer.study.trials] == [{"lock": -0.5}, {"lock": 0.5}, {}]
+
+
 def test_settings_are_validated() -> None:
     with pytest.raises(ConfigError, match="budget"):
         OptimiseSettings(BOX, 0)
@@ -113,6 +125,10 @@ def test_settings_are_validated() -> None:
         OptimiseSettings(BOX, 3, cost="happiness")
     with pytest.raises(ConfigError, match="measured strides"):
         OptimiseSettings(BOX, 3, measure_strides=0.0)
+    with pytest.raises(ConfigError, match="re-checks per candidate"):
+        OptimiseSettings(BOX, 3, confirm=-1)
+    with pytest.raises(ConfigError, match="confirm top"):
+        OptimiseSettings(BOX, 3, confirm_top=0)
 
 
 def test_no_assistance_no_run() -> None:
@@ -136,12 +152,14 @@ class Scripted(Proposer):
         super().__init__(box, "random")
         self.points = [dict(p) for p in points]
         self.told: list[float] = []
+        self.locks: list[float | None] = []
 
     def ask(self) -> dict[str, float]:
         return dict(self.points.pop(0))
 
     def tell(self, cost: float, lock: float | None = None) -> None:
         self.told.append(cost)
+        self.locks.append(lock)
 
     def add(self, point: Any, cost: float, lock: float | None = None) -> None:
         pass
@@ -292,6 +310,10 @@ def test_the_best_candidates_are_re_checked_from_the_starting_values() -> None:
     checks = [e for e in run.evaluations if e.confirm]
     assert [e.params for e in search] == HOLDS
     assert len(proposer.told) == 2  # the re-checks are not told to the sampler
+    # with each cost, the lock constraint: feasible (<= 0) exactly where not marginal
+    assert proposer.locks == [lock_constraint(e) for e in search]
+    for e, lock in zip(search, proposer.locks, strict=True):
+        assert (lock is not None and lock <= 0.0) is (e.failed is None and not e.marginal)
     # re-checked: the best non-marginal candidates by search cost, interleaved
     ranked = [e.params for e in sorted(search, key=lambda e: e.cost) if not e.marginal]
     assert ranked, [e.lock for e in search]
