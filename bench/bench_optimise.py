@@ -203,10 +203,11 @@ def main() -> int:
     for name in args.subject or list(SUBJECTS):
         params = subject_params(*SUBJECTS[name])
         res: dict[str, Any] = {}
-        if args.grid_from is not None:
-            res["grid"] = json.loads(args.grid_from.read_text())[name]["runs"]["grid"]
-        for sampler in ["grid", *args.samplers.split(",")]:
-            if sampler in res:
+        # the samplers first: an earlier run's grid (--grid-from) is read once they are
+        # done, so that the earlier run may still be finishing when this one starts
+        for sampler in [*args.samplers.split(","), "grid"]:
+            if sampler == "grid" and args.grid_from is not None:
+                res["grid"] = json.loads(args.grid_from.read_text())[name]["runs"]["grid"]
                 continue
             t0 = time.perf_counter()
             run = search(params, sampler, args.budget, args.seed, args)
@@ -235,6 +236,7 @@ def main() -> int:
             found = f"{json.dumps(r['best_params'])} {r['best_cost']}"
             recommended = f"{json.dumps(r['rec_params'])} {r['rec_cost']}"
             print(f"{name} {sampler}: search {found}; recommended {recommended}", flush=True)
+        res = {"grid": res.pop("grid"), **res}
         for r in res.values():
             if "confirmed" in r:
                 continue  # the grid taken from an earlier run, its confirmation with it
