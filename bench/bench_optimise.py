@@ -207,7 +207,16 @@ def main() -> int:
         # done, so that the earlier run may still be finishing when this one starts
         for sampler in [*args.samplers.split(","), "grid"]:
             if sampler == "grid" and args.grid_from is not None:
-                res["grid"] = json.loads(args.grid_from.read_text())[name]["runs"]["grid"]
+                g = res["grid"] = json.loads(args.grid_from.read_text())[name]["runs"]["grid"]
+                # a grid has no re-checks: its recommendation is its best (as walked here)
+                g.setdefault("n_checks", 0)
+                for key, of in (("rec_cost", "best_cost"), ("rec_params", "best_params")):
+                    g.setdefault(key, g[of])
+                for key, of in (
+                    ("rec_confirmed", "confirmed"),
+                    ("rec_confirm_failed", "confirm_failed"),
+                ):
+                    g.setdefault(key, g[of])
                 continue
             t0 = time.perf_counter()
             run = search(params, sampler, args.budget, args.seed, args)
