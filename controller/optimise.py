@@ -645,13 +645,20 @@ class OptimiseRun:
         (`confirm` 0), the search's best. Once the re-checks are in: the re-checked
         candidate with the least mean cost among those that held the lock in every
         re-check without a dip of w_A below LOCK_W, its cost that mean (the search's
-        own figure is biased low: it is a minimum); if none held, the starting preset
-        (when in the box)."""
+        own figure is biased low: it is a minimum), where that mean is below the
+        starting preset's cost; else the starting preset (when in the box)."""
         if not self._checked or not self.finished or self.state.stopped_reason is not None:
             return self.search_best()
+        base = [
+            e
+            for e in self.state.evaluations
+            if e.baseline and self.box.contains(e.params) and math.isfinite(e.cost)
+        ]
         held = [c for c in self.confirmations() if c["held"]]
         if held:
             c = min(held, key=lambda c: c["mean"])
+            if base and base[0].cost <= c["mean"]:
+                return base[0]  # the re-checks did not beat the starting preset
             checks = [e for e in self.state.evaluations if e.confirm and e.params == c["params"]]
             return Evaluation(
                 dict(c["params"]),
@@ -661,11 +668,6 @@ class OptimiseRun:
                 sum(e.strides for e in checks),
                 confirm=True,
             )
-        base = [
-            e
-            for e in self.state.evaluations
-            if e.baseline and self.box.contains(e.params) and math.isfinite(e.cost)
-        ]
         return base[0] if base else None
 
     def default_cost(self) -> float | None:
@@ -843,13 +845,24 @@ class OptimiseRun:
         of the walk does not favour one); False when there is nothing to re-check.
         Candidates whose search measurement was marginal are not re-checked: their cost
         is partly that of faded-out assistance, and they are the ones that lose the
-        lock when switched on anew (bench/RESULTS.md)."""
+        lock when switched on anew (bench/RESULTS.md); nor are those that did not beat
+        the starting preset (when it lies in the box)."""
         s = self.settings
+        base = [
+            e.cost
+            for e in self.state.evaluations
+            if e.baseline and self.box.contains(e.params) and math.isfinite(e.cost)
+        ]
+        bar = base[0] if base else math.inf
         cands = sorted(
             (
                 e
                 for e in self.state.evaluations
-                if not e.baseline and not e.confirm and math.isfinite(e.cost) and not e.marginal
+                if not e.baseline
+                and not e.confirm
+                and math.isfinite(e.cost)
+                and not e.marginal
+                and e.cost < bar
             ),
             key=lambda e: e.cost,
         )

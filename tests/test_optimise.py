@@ -165,6 +165,10 @@ class Scripted(Proposer):
         pass
 
 
+# A box without the starting preset (Δt 0.2 s): only candidates that beat the starting
+# preset are re-checked where it lies in the box, and a re-check is what these tests
+# watch, so the starting preset is kept out of the race
+AWAY = Box({"assistance.k_a": (0.2, 0.7), "assistance.horizon": (0.05, 0.19)})
 # K_A and Δt near the default (0.35, 0.2 s): the estimator keeps its lock with them
 HOLDS = [
     {"assistance.k_a": 0.3, "assistance.horizon": 0.18},
@@ -260,12 +264,12 @@ def test_an_abort_while_re_checking_restores_within_one_cycle() -> None:
         run.abort()
         holder_ref["t_stop"] = loop.t
 
-    settings_ = OptimiseSettings(BOX, 1, sampler="random", confirm=1, confirm_top=1, **SHORT)
+    settings_ = OptimiseSettings(AWAY, 1, sampler="random", confirm=1, confirm_top=1, **SHORT)
     run, holder = _run_with(
         action,
         when=lambda run: run.confirming,
         settings_=settings_,
-        proposer=Scripted(BOX, HOLDS[:1]),
+        proposer=Scripted(AWAY, HOLDS[:1]),
     )
     assert "t_stop" in holder_ref, "the re-check never reached its settling phase"
     holder.update(holder_ref)
@@ -300,8 +304,8 @@ def test_the_best_candidates_are_re_checked_from_the_starting_values() -> None:
     params = load_params()
     start = {k: get_value(params, k) for k in BOX.keys}
     seen: dict[str, Any] = {}
-    proposer = Scripted(BOX, HOLDS)
-    settings_ = OptimiseSettings(BOX, 2, sampler="random", confirm=2, confirm_top=2, **SHORT)
+    proposer = Scripted(AWAY, HOLDS)
+    settings_ = OptimiseSettings(AWAY, 2, sampler="random", confirm=2, confirm_top=2, **SHORT)
     run = optimise_sim(
         params, settings_, proposer=proposer, on_cycle=lambda r, lp: seen.update(loop=lp)
     )
@@ -327,9 +331,9 @@ def test_the_best_candidates_are_re_checked_from_the_starting_values() -> None:
         expected += [s0, p["assistance.k_a"]]
     assert k_a == [*expected, s0]
     for c in loop.changes(0):
-        if c.source == "optimise":
-            lo, hi = BOX.ranges[c.key]
-            assert lo <= c.new <= hi
+        if c.source == "optimise":  # a candidate in the box, or the starting value
+            lo, hi = AWAY.ranges[c.key]
+            assert lo <= c.new <= hi or c.new == start[c.key]
     # every measurement carries how firmly the lock held
     for e in search + checks:
         if math.isfinite(e.cost):
@@ -339,15 +343,15 @@ def test_the_best_candidates_are_re_checked_from_the_starting_values() -> None:
     confirmed = run.confirmations()
     held = [c for c in confirmed if c["held"]]
     best = run.best()
-    assert best is not None
     if held:
+        assert best is not None
         top = min(held, key=lambda c: c["mean"])
         assert best.params == top["params"] and best.cost == pytest.approx(top["mean"])
         assert top["mean"] == pytest.approx(
             np.mean([e.cost for e in checks if e.params == top["params"]])
         )
     else:
-        assert best.baseline
+        assert best is None  # nothing held, and the starting preset lies outside the box
     summary = run.summary()
     assert set(summary["best"]) == {"params", "cost"}
     assert summary["confirmed"] == confirmed
@@ -409,9 +413,11 @@ def test_cli_json_is_the_spec_shape_deterministic_and_out_is_a_preset(tmp_path: 
     assert all(line.startswith("check") for line in lines[3:])
     # the best: a candidate that held its lock when re-checked, at its re-checks' mean;
     # else the starting preset
+    # and only where they beat the starting preset; else the starting preset
     held = [c for c in summary["confirmed"] if c["held"]]
-    if held:
-        top = min(held, key=lambda c: c["mean"])
+    assert all(c["search_cost"] < summary["default_cost"] for c in summary["confirmed"])
+    top = min(held, key=lambda c: c["mean"]) if held else None
+    if top is not None and top["mean"] < summary["default_cost"]:
         assert summary["best"] == {"params": top["params"], "cost": top["mean"]}
     else:
         assert summary["best"]["cost"] == summary["default_cost"]
