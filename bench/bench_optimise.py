@@ -117,7 +117,7 @@ def search(params: Any, sampler: str, budget: int, seed: int, args: argparse.Nam
         measure_strides=args.strides,
         confirm=confirm,
         confirm_top=args.confirm_top,
-        lock_constraint=not args.no_lock_constraint,
+        lock_constraint=args.lock_constraint,
     )
     return optimise_sim(params, settings, proposer=proposer)
 
@@ -181,8 +181,8 @@ def main() -> int:
     ap.add_argument("--confirm", type=int, default=2, help="the run's re-checks per candidate")
     ap.add_argument("--confirm-top", type=int, default=3, help="candidates the run re-checks")
     ap.add_argument(
-        "--no-lock-constraint", action="store_true",
-        help="the samplers see only the cost (failed candidates as the worst so far)",
+        "--lock-constraint", action="store_true",
+        help="the samplers also model the lock as a constraint (OptimiseSettings)",
     )  # fmt: skip
     ap.add_argument(
         "--noise", type=int, default=0, metavar="N",

@@ -311,7 +311,7 @@ class OptimiseSettings:
         lost_lock_s: float = 1.0,
         confirm: int = 2,
         confirm_top: int = 3,
-        lock_constraint: bool = True,
+        lock_constraint: bool = False,
     ) -> None:
         if not isinstance(box, Box):
             raise ConfigError("the box must be a Box")
@@ -351,9 +351,10 @@ class OptimiseSettings:
         self.lost_lock_s = float(lost_lock_s)
         self.confirm = confirm
         self.confirm_top = confirm_top
-        # the samplers model the lock (lock_constraint()) as a constraint apart from the
-        # cost, so that the search learns where the edge lies instead of only a cliff of
-        # "worst so far" costs (docs/optimise.md)
+        # optionally the samplers model the lock (lock_constraint()) as a constraint
+        # apart from the cost. Off: on the bench it gained for one subject what it lost
+        # for another, since the lock that fails is the one switched on anew, which the
+        # search's own measurements do not see (bench/RESULTS.md, docs/optimise.md)
         self.lock_constraint = bool(lock_constraint)
 
 
