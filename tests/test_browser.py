@@ -101,7 +101,7 @@ def test_dashboard_controls_reach_the_controller(browser, server: ServeProcess, 
 
     # the left leg's assistance off
     left = _control(page, "Assistance left leg")
-    assert left.is_checked()
+    wait_for(left.is_checked)  # its state arrives with the dashboard's first sync
     left.uncheck()
     wait_for(lambda: api.get("/api/params").json()["assistance"]["left"] is False)
     wait_for(lambda: api.get("/api/state").json()["legs"]["left"]["assist"] is False)
