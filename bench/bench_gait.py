@@ -5,6 +5,8 @@ leg-sample of the 1 kHz path.
 
     .venv/bin/python bench/bench_gait.py [--seed 0] [--jobs 2] [--candidates 12]
                                          [--families steady,starts] [--no-peer]
+    .venv/bin/python bench/bench_gait.py --closed-loop [--seed 0] [--jobs 2]
+                                         [--families steady,starts]
 
 Families: controller/sim/gait_families.py (published normative data, independent of the
 tuning generator). Scoring: controller/gait_eval.py (prediction at Δt = 0.1 s, both
@@ -23,6 +25,12 @@ Columns (lower is better everywhere; targets in brackets): pred [<= 1.5°] whole
 segments; pred_st steady walking only; assist w_A-weighted prediction error; onset and
 relock [<= 2 strides]; f_err [<= 0.02 Hz]; idle [0°] the largest assistance
 w_A (qpred - qhat) while not walking.
+
+--closed-loop: the same figures with the real loop against the simulated drives, the
+torque-driven user walking each family, assistance on at the config's gains and horizon
+(app/gait_closed_loop.py: judged on the leg as it moved, at the loop's horizon), plus
+the user's positive work per stride against the same family walked transparent, the
+faults, and the free pendulum with assistance on.
 """
 
 from __future__ import annotations
@@ -124,6 +132,76 @@ def table(rows: dict[str, list[Scores]], names: list[str]) -> None:
         print()
 
 
+CLOSED_VARIANTS = ("paper", "robust", "normalised")
+
+
+def _closed_task(v: str | None, name: str, seed: int) -> dict:
+    """One closed-loop run (v None: transparent, the effort baseline) as plain figures."""
+    from app.gait_closed_loop import run_family
+
+    p = Params() if v is None else variant(v)
+    return run_family(p, name, seed, mode="transparent" if v is None else "assist").as_dict()
+
+
+def _pendulum_task(v: str | None, mode: str) -> float:
+    from app.gait_closed_loop import pendulum_swing
+
+    return pendulum_swing(Params() if v is None else variant(v), mode)
+
+
+def closed_loop(args: argparse.Namespace) -> None:
+    from app.gait_closed_loop import CLOSED_LOOP_FAMILIES
+
+    names = [x for x in args.families.split(",") if x in CLOSED_LOOP_FAMILIES]
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(max_workers=args.jobs) as ex:
+        pend = {v: ex.submit(_pendulum_task, v, "assist") for v in CLOSED_VARIANTS}
+        pend_ref = {m: ex.submit(_pendulum_task, None, m) for m in ("passive", "transparent")}
+        base = {f: ex.submit(_closed_task, None, f, args.seed) for f in names}
+        futs = {v: [ex.submit(_closed_task, v, f, args.seed) for f in names]
+                for v in CLOSED_VARIANTS}  # fmt: skip
+        transparent = {f: fu.result() for f, fu in base.items()}
+        rows = {v: [fu.result() for fu in fs] for v, fs in futs.items()}
+        swings = {v: fu.result() for v, fu in pend.items()}
+        swings_ref = {m: fu.result() for m, fu in pend_ref.items()}
+    wall = time.perf_counter() - t0
+    horizon = Params().assistance.horizon
+    print(f"closed loop: gait families {', '.join(names)}; seed {args.seed}; the config's "
+          f"gains (K_A {Params().assistance.k_a:g}, horizon {horizon:g} s); both legs")  # fmt: skip
+    cols = [*COLUMNS, "work", "faults"]
+    print(f"{'estimator':<14} {'family':<14}" + "".join(f"{c:>12}" for c in cols))
+    targets = ("", "", "", "<=2 str", "<=2 str", "<=0.02 Hz", "0°", "vs transp.", "none")
+    print(f"{'(lower better)':<14} {'target':<14}" + "".join(f"{t:>12}" for t in targets))
+
+    def work_change(d: dict, fam: str) -> float | None:
+        w, w0 = d["positive_work_j"], transparent[fam]["positive_work_j"]
+        return None if w is None or not w0 else w / w0 - 1.0
+
+    for v, ds in rows.items():
+        changes = []
+        for fam, d in zip(names, ds, strict=True):
+            wc = work_change(d, fam)
+            changes.append(wc)
+            cells = [f"{d[c]:>12.3f}" for c in COLUMNS]
+            cells.append(f"{wc:>+12.1%}" if wc is not None else f"{'-':>12}")
+            cells.append(f"{len(d['faults']):>12d}")
+            print(f"{v:<14} {fam:<14}" + "".join(cells))
+        w = {c: max(d[c] for d in ds) for c in COLUMNS}
+        known = [c for c in changes if c is not None]
+        cells = [f"{w[c]:>12.3f}" for c in COLUMNS]
+        cells.append(f"{max(known):>+12.1%}" if known else f"{'-':>12}")
+        cells.append(f"{sum(len(d['faults']) for d in ds):>12d}")
+        print(f"{v:<14} {'WORST':<14}" + "".join(cells))
+        print()
+    print("transparent (assistance off): positive work per stride (J) "
+          + ", ".join(f"{f} {d['positive_work_j']:.2f}" for f, d in transparent.items()
+                      if d["positive_work_j"] is not None))  # fmt: skip
+    print("pendulum released 20° beyond its equilibrium, largest excursion (°, < 20: not "
+          "pumped): " + ", ".join(f"{m} {s:.1f}" for m, s in swings_ref.items()) + "; with "
+          "assistance " + ", ".join(f"{v} {s:.1f}" for v, s in swings.items()))  # fmt: skip
+    print(f"wall time {wall:.0f} s with {args.jobs} process(es)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seed", type=int, default=0, help="family seed (and candidate draw)")
@@ -132,7 +210,11 @@ def main() -> None:
     ap.add_argument("--families", default=",".join(FAMILIES))
     ap.add_argument("--rate", type=float, default=1000.0)
     ap.add_argument("--no-peer", action="store_true")
+    ap.add_argument("--closed-loop", action="store_true", help="the loop and the simulator")
     args = ap.parse_args()
+    if args.closed_loop:
+        closed_loop(args)
+        return
     names = [x for x in args.families.split(",") if x]
     t0 = time.perf_counter()
     rows: dict[str, list[Scores]] = {}

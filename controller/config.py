@@ -13,7 +13,7 @@ import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from controller.resources import shipped_dir
 
@@ -391,6 +391,10 @@ class SimParams(_Section):
         0.9, ge=0.5, le=1.3, description="the subject's leg length (hip height), m"
     )
     seed: int = 1
+    # The evaluation family the user of the "family" scenario walks (or stands, sits and
+    # rises) along: controller/sim/gait_families.py, drawn with `seed` at the control
+    # rate; the closed-loop evaluation of the estimators (bench/bench_gait.py).
+    family: str = Field("steady", description="gait family of the family scenario")
     # How the simulated drive times a cycle (docs/simulator.md). "epos4": as a real
     # EPOS4 in CST, the encoders sampled at the SYNC and the torque of the RPDO before
     # it applied from the next SYNC on (one period from measurement to actuation);
@@ -409,6 +413,16 @@ class SimParams(_Section):
     # 2 at 1 kHz: the stiffest mode (gear contact, ~300 rad/s) at 0.15 rad per step; 4
     # gives the same transparency figures within 1 %
     substeps: int = Field(2, ge=1, le=100, description="physics steps per control cycle")
+
+    @field_validator("family")
+    @classmethod
+    def _known_family(cls, name: str) -> str:
+        # imported here: the families module imports this one (LEGS)
+        from controller.sim.gait_families import FAMILIES
+
+        if name not in FAMILIES:
+            raise ValueError(f"unknown gait family {name!r}; known: {', '.join(FAMILIES)}")
+        return name
 
 
 class Params(_Section):

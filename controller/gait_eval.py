@@ -142,9 +142,11 @@ def idle_mask(tr: FamilyTrace) -> np.ndarray:
     return ~tr.walking & ((k - last_walk) > STOP_GRACE * tr.rate_hz)
 
 
-def score_family(tr: FamilyTrace, runs: dict[str, Run]) -> Scores:
+def score_family(tr: FamilyTrace, runs: dict[str, Run], horizon: float = HORIZON) -> Scores:
+    """The figures of `runs` (per leg) against `tr`'s ground truth, the prediction judged
+    `horizon` s ahead (the horizon the estimator predicted at)."""
     rate = tr.rate_hz
-    h = round(HORIZON * rate)
+    h = round(horizon * rate)
     hold = round(SUSTAIN * rate)
     e2 = we2 = w_sum = s2 = 0.0
     n_e = n_s = 0

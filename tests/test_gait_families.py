@@ -66,3 +66,16 @@ def test_starts_ramp_in_over_half_a_stride():
     ph = tr.phase["right"]
     k_full = int(np.searchsorted(ph, ph[k0] + RAMP_STRIDES))
     assert tr.walking[k0 + 1] and not tr.steady[k0:k_full].any()
+
+
+def test_the_labels_a_simulated_user_walks_by_are_consistent():
+    # the family scenario's torque-driven user takes the level-walking moment from these
+    up, steady = family("stairs_up", seed=0), family("steady", seed=0)
+    assert steady.level_only and not up.level_only and not family("sit_stand").level_only
+    for tr in (up, steady):
+        assert np.all(tr.speed[~tr.walking] == 0.0) and np.all((tr.envelope > 0) == tr.walking)
+        assert np.all((tr.envelope >= 0.0) & (tr.envelope <= 1.0))
+    np.testing.assert_allclose(steady.speed[steady.walking], 1.2)
+    on_stairs = (up.t > 12.0) & (up.t < 20.0)
+    assert np.all(up.speed[on_stairs] == 0.0)  # no level-walking speed on stairs
+    assert np.all(up.speed[up.walking & (up.t < 3.0)] == 1.0)  # the level strides first

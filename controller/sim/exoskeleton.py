@@ -10,6 +10,9 @@ baseline that shows what the CAN layer costs (bench/bench_run.py).
 Scenarios (`exoassist run --scenario`):
 - walk, speed-change, stop-go, stand, asymmetric: controller/sim/gait.py's named gaits; the
   user walks the link along them through the cuff
+- family: the user walks the true angles of the evaluation family `sim.family`
+  (controller/sim/gait_families.py, drawn with `sim.seed`): cadence steps, ramps,
+  stairs, stop-and-go, a sit-to-stand, ... (the closed-loop gait evaluation)
 - pendulum: the user holds the link 20° beyond its eccentric equilibrium and lets go at
   0.5 s; the link should swing and settle at `sim.com_angle`
   (see DRIVE_MODES for running it passive, transparent or stiff)
@@ -32,7 +35,7 @@ from controller.sim.plant import JointPlant
 
 PENDULUM_DEFLECTION = math.radians(20.0)
 PENDULUM_RELEASE_S = 0.5
-SCENARIOS = (*GAIT_SCENARIOS, "pendulum")
+SCENARIOS = (*GAIT_SCENARIOS, "family", "pendulum")
 
 # How the drive takes part (`exoassist run --drive`):
 #   config       as configured (transparency, and assistance per leg)
@@ -79,7 +82,14 @@ def build_joints(
     rate = params.control.rate_hz
     out: dict[str, SimJoint] = {}
     spec = None
-    if scenario != "pendulum":
+    trace = None
+    if scenario == "family":
+        from controller.sim.gait_families import family
+
+        # the family has its own length: past its end the user holds the last posture
+        # (every family ends standing), or, with `repeat`, starts it over
+        trace = family(sim.family, seed=sim.seed, rate_hz=rate)
+    elif scenario != "pendulum":
         # a little longer than the run, so the reference never runs out mid-cycle
         spec = gait_scenario(
             scenario,
@@ -95,6 +105,9 @@ def build_joints(
         if scenario == "pendulum":
             q0 = sim.com_angle + PENDULUM_DEFLECTION
             human = Human.holding(sim, q0, release_at=PENDULUM_RELEASE_S)
+        elif j.role == "hip" and trace is not None:
+            human = Human.walking_family(sim, trace, j.side, repeat=repeat)
+            q0 = human.target(0.0)[0]
         elif j.role == "hip" and spec is not None:
             human = Human.walking(sim, spec, j.side, rate, repeat=repeat)
             q0 = human.target(0.0)[0]

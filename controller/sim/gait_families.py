@@ -181,11 +181,18 @@ class FamilyTrace:
     starts: list[float] = field(default_factory=list)  # s: first motion of each start
     steps: list[float] = field(default_factory=list)  # s: cadence steps (a changed target)
     rate_hz: float = 1000.0
+    # what a simulated user needs to walk the family (controller/sim/human.py): the level
+    # walking speed of the stride (m/s; 0 on stairs and while not walking), the gait
+    # envelope (0 standing .. 1 walking) and whether every stride walked is level, where
+    # the normative level-walking hip moment applies (controller/sim/hip_moment.py)
+    speed: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    envelope: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    level_only: bool = True
 
 
 def _stride_rows(spec: FamilySpec, rng: np.random.Generator) -> list[list[tuple]]:
     """Per walking bout, one row per stride: (duration s, flex rad, ext rad, task,
-    target key, on a ramp). Durations and ranges drawn per stride."""
+    target key, on a ramp, level speed m/s or 0). Durations and ranges drawn per stride."""
     bouts = []
     for b in spec.program:
         if not isinstance(b, Walk):
@@ -208,7 +215,10 @@ def _stride_rows(spec: FamilySpec, rng: np.random.Generator) -> list[list[tuple]
             d = (1.0 / f) * max(0.5, 1.0 + spec.stride_cv * rng.normal())
             a = max(0.3, 1.0 + spec.amp_cv * rng.normal())
             mid = 0.5 * (flex + ext)
-            rows.append((d, mid + a * (flex - mid), mid + a * (ext - mid), task, key, ramp))
+            v_level = v if task == "level" else 0.0
+            rows.append(
+                (d, mid + a * (flex - mid), mid + a * (ext - mid), task, key, ramp, v_level)
+            )
         bouts.append(rows)
     return bouts
 
@@ -238,6 +248,7 @@ def synthesize_family(spec: FamilySpec, seed: int, rate_hz: float = 1000.0) -> F
     stand = math.radians(spec.stand_deg)
     posture = np.full(n, stand)  # the non-walking hip angle (standing, sitting, moving)
     env = np.zeros(n)
+    speed = np.zeros(n)
     phase_r = np.zeros(n)
     freq = np.zeros(n)
     steady = np.zeros(n, dtype=bool)
@@ -261,6 +272,7 @@ def synthesize_family(spec: FamilySpec, seed: int, rate_hz: float = 1000.0) -> F
             k = np.minimum(s.astype(np.int64), len(rows) - 1)
             d = np.array([r[0] for r in rows])
             freq[m] = 1.0 / d[k]
+            speed[m] = np.array([r[6] for r in rows])[k]
             # flexion/extension move over the stride from the previous stride's value
             fl = np.array([r[1] for r in rows])
             ex = np.array([r[2] for r in rows])
@@ -297,9 +309,9 @@ def synthesize_family(spec: FamilySpec, seed: int, rate_hz: float = 1000.0) -> F
             kt = np.array([k[0] for k in b.keys])
             kd = np.radians([k[1] for k in b.keys])
             # minimum-jerk-like: smoothstep between consecutive key events
-            i = np.clip(np.searchsorted(kt, tm, side="right") - 1, 0, len(kt) - 2)
-            u = _smooth((tm - kt[i]) / (kt[i + 1] - kt[i]))
-            posture[m] = kd[i] + (kd[i + 1] - kd[i]) * u
+            ki = np.clip(np.searchsorted(kt, tm, side="right") - 1, 0, len(kt) - 2)
+            u = _smooth((tm - kt[ki]) / (kt[ki + 1] - kt[ki]))
+            posture[m] = kd[ki] + (kd[ki + 1] - kd[ki]) * u
             phase_r[m] = ph0
             cur = float(kd[-1])
         t0 += dur
@@ -342,9 +354,12 @@ def synthesize_family(spec: FamilySpec, seed: int, rate_hz: float = 1000.0) -> F
         q_meas[leg] = np.round(noisy / quantum) * quantum
         phases[leg] = ph
     walking = env > 0.0
+    level_only = not any(isinstance(b, Posture) for b in spec.program) and all(
+        r[3] == "level" for rows in stride_bouts for r in rows
+    )
     return FamilyTrace(spec.name, seed, t, q_meas, q_true, phases,
                        np.where(walking, freq, 0.0), walking, steady, starts, steps,
-                       rate_hz)  # fmt: skip
+                       rate_hz, np.where(walking, speed, 0.0), env, level_only)  # fmt: skip
 
 
 # ---- the families ----

@@ -31,6 +31,7 @@ import numpy as np
 
 from controller.config import SimParams
 from controller.sim.gait import REFERENCE_LEG_LENGTH, GaitSpec, similar_speed, synthesize
+from controller.sim.gait_families import FamilyTrace
 from controller.sim.hip_moment import normative_flexion_moment
 
 
@@ -78,20 +79,50 @@ class Human:
     ) -> Human:
         """Walks the link along the noise-free synthetic gait of `leg`."""
         trace = synthesize(spec, rate_hz)
-        q = trace.q_true[leg]
-        human = cls(q, 1.0 / rate_hz, sim.human_stiffness, sim.human_damping, repeat=repeat)
         phase = trace.phase[leg]
-        human._phase = phase.tolist()
+        # per body mass the moment scales with g L at equal Froude number
+        # (controller/sim/gait.py similar_speed)
+        scale = spec.leg_length / REFERENCE_LEG_LENGTH
+        v = similar_speed(trace.speed, spec.leg_length)
+        moment = sim.body_mass * scale * normative_flexion_moment(phase, v)
+        return cls._following(sim, trace.q_true[leg], phase, moment, rate_hz, repeat)
+
+    @classmethod
+    def walking_family(
+        cls, sim: SimParams, trace: FamilyTrace, leg: str, repeat: bool = False
+    ) -> Human:
+        """Walks (or stands, sits, rises) the link along an evaluation family's true
+        angle of `leg` (controller/sim/gait_families.py), at the family's own rate.
+
+        The torque-driven user's normative moment is the level-walking one at the
+        family's stride phase and speed, faded in and out with the gait envelope; on
+        stairs and in postures (sit-to-stand) it is 0. The user's leg follows the
+        reference either way (M_n cancels from its motion: M_bio - M_env = K_p e +
+        K_d de + I ddq_ref), so the kinematics are honest for every family; the effort
+        measures are only meaningful where `trace.level_only`."""
+        phase = trace.phase[leg]
+        moment = sim.body_mass * trace.envelope * normative_flexion_moment(phase, trace.speed)
+        return cls._following(sim, trace.q_true[leg], phase, moment, trace.rate_hz, repeat)
+
+    @classmethod
+    def _following(
+        cls,
+        sim: SimParams,
+        q: np.ndarray,
+        phase: np.ndarray,
+        moment: np.ndarray,
+        rate_hz: float,
+        repeat: bool,
+    ) -> Human:
+        """A user whose limb follows `q` (rad per sample at `rate_hz`), with the stride
+        phase per sample and, torque-driven, the normative moment (Nm)."""
+        human = cls(q, 1.0 / rate_hz, sim.human_stiffness, sim.human_damping, repeat=repeat)
+        human._phase = np.asarray(phase, dtype=float).tolist()
         if sim.human_model == "torque":
             dt = 1.0 / rate_hz
             dq = np.asarray(human._dq)
             human._ddq = (np.gradient(dq, dt) if len(dq) > 1 else np.zeros(1)).tolist()
-            # per body mass the moment scales with g L at equal Froude number
-            # (controller/sim/gait.py similar_speed)
-            scale = spec.leg_length / REFERENCE_LEG_LENGTH
-            v = similar_speed(trace.speed, spec.leg_length)
-            m = sim.body_mass * scale * normative_flexion_moment(phase, v)
-            human._m_norm = m.tolist()
+            human._m_norm = np.asarray(moment, dtype=float).tolist()
             human.torque_driven = True
             human.leg_inertia = sim.leg_inertia
             human.hip_stiffness, human.hip_damping = sim.hip_stiffness, sim.hip_damping

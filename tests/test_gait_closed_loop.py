@@ -1,0 +1,67 @@
+"""The estimators in closed loop: the `family` scenario through `exoassist run` and the
+real loop (app/gait_closed_loop.py) against the simulated drives."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from app.cli import main
+from app.gait_closed_loop import run_family
+from controller.config import Params, apply_patch
+from controller.recording import read_recording
+from controller.sim.gait_families import family
+
+
+def test_the_family_scenario_rises_from_a_chair_without_assistance(tmp_path) -> None:
+    # the first stand-sit-stand of sit_stand (12 s), assistance on both legs: the user
+    # really sits and rises through the simulated drives, and gets no assistance
+    rec = tmp_path / "r.csv"
+    args = ["run", "--scenario", "family", "--drive", "assist", "--duration", "12",
+            "--record", str(rec), "--set", "sim.family=sit_stand",
+            "--set", "oscillator.variant=normalised"]  # fmt: skip
+    assert main(args) == 0
+    data, meta = read_recording(rec)
+    assert meta["faults"] == []
+    ref = family("sit_stand", seed=Params().sim.seed)
+    q = data["q_right"]
+    n = len(q)
+    assert math.degrees(q.max()) > 80.0  # seated and at seat-off
+    # the leg as moved follows the family's angle (the cuff and the user's feedback)
+    assert math.degrees(np.max(np.abs(q - ref.q_true["right"][:n]))) < 5.0
+    assert np.all(data["assist_right"] == 1) and np.all(data["assist_left"] == 1)
+    assert np.max(np.abs(data["tau_a_right"] * data["w_right"])) == 0.0
+    assert np.max(np.abs(data["tau_a_left"] * data["w_left"])) == 0.0
+
+
+def test_an_unknown_family_is_one_error_and_nothing_runs(tmp_path, capsys) -> None:
+    rec = tmp_path / "r.csv"
+    args = ["run", "--scenario", "family", "--duration", "1", "--record", str(rec),
+            "--set", "sim.family=marathon"]  # fmt: skip
+    assert main(args) != 0
+    err = capsys.readouterr().err
+    assert "marathon" in err and "stairs_up" in err
+    assert not rec.exists()
+
+
+def test_closed_loop_steady_walking_is_assisted_and_takes_work_off_the_user() -> None:
+    # the first 12 s of `steady` (about 11 strides at 1.2 m/s), normalised estimator
+    p = apply_patch(Params(), {"oscillator": {"variant": "normalised"}})
+    assisted = run_family(p, "steady", seed=0, duration=12.0)
+    transparent = run_family(p, "steady", seed=0, mode="transparent", duration=12.0)
+    assert assisted.faults == [] and transparent.faults == []
+    s = assisted.scores
+    assert s.onset < 10.0  # assistance came on, and stayed on for 1 s
+    assert s.pred < 8.0 and s.f_err < 0.1  # locked onto the leg as it moved
+    assert s.idle == 0.0  # the quiet stand before the start
+    assert assisted.positive_work_j is not None and transparent.positive_work_j is not None
+    assert assisted.positive_work_j < 0.9 * transparent.positive_work_j
+    # the scores were judged on the leg as it moved, not on the reference: the
+    # assistance (K_A 0.35 Nm/rad motor side, ~52 Nm/rad at the hip) against the user's
+    # 150 Nm/rad feedback moves the leg by up to ~12° off the family's angle
+    ref = family("steady", seed=0)
+    n = len(assisted.walked.t)
+    assert n == 12000
+    moved = assisted.walked.q_true["right"] - ref.q_true["right"][:n]
+    assert math.radians(2.0) < np.max(np.abs(moved)) < math.radians(20.0)
