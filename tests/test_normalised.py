@@ -150,7 +150,7 @@ def test_run_with_the_normalised_variant(tmp_path):
     for leg in ("right", "left"):
         lm = m["legs"][leg]
         assert lm["onset_s"] is not None and lm["onset_s"] < 10.0
-        # closed loop: the assistance moves the simulated leg, whose cadence then departs
-        # from the reference's (ω ends 10-13 % above it here, robust 0-5 % below): locked
-        # to the stride, not to a harmonic of it
+        # closed loop: the assistance moves the simulated leg; at the default K_A 0.35 ω
+        # ends within 1 % of the reference's cadence (at K_A 0.5 it ended 10-13 % above):
+        # locked to the stride, not to a harmonic of it
         assert lm["omega_final"] == pytest.approx(2 * math.pi * stride_frequency(1.0), rel=0.15)
