@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from app.cli import main
 from app.gait_closed_loop import run_family
@@ -65,3 +66,27 @@ def test_closed_loop_steady_walking_is_assisted_and_takes_work_off_the_user() ->
     assert n == 12000
     moved = assisted.walked.q_true["right"] - ref.q_true["right"][:n]
     assert math.radians(2.0) < np.max(np.abs(moved)) < math.radians(20.0)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="known defect (docs/oscillators.md, closed loop): once the assistance moves the "
+    "leg, the normalised variant's periodicity test compares an assisted stride with an "
+    "unassisted one and shuts the assistance off for 2-4 strides; what keeps it from "
+    "being the default",
+)
+def test_closed_loop_normalised_assistance_holds_once_it_is_on(tmp_path) -> None:
+    rec = tmp_path / "r.csv"
+    args = ["run", "--scenario", "family", "--drive", "assist", "--duration", "10",
+            "--record", str(rec), "--set", "sim.family=steady",
+            "--set", "oscillator.variant=normalised"]  # fmt: skip
+    assert main(args) == 0
+    data, _ = read_recording(rec)
+    for leg in ("right", "left"):
+        w = data[f"w_{leg}"]
+        on = int(np.argmax(w > 0.5))
+        assert 0 < on < 6000  # assistance came on within the first 6 s (a 1 s stand first)
+        # once on it may dip (the RMS innovation), but a locked estimator keeps it on:
+        # open loop, or closed loop with the assistance off, w_A stays at 1 from here
+        # (closed loop here: 26-45 % of the time off after the onset, depending on the leg)
+        assert np.mean(w[on:] <= 0.5) < 0.1
