@@ -118,7 +118,7 @@ class AssistanceParams(_Section):
 class OscillatorParams(_Section):
     """The adaptive-oscillator pool; defaults from `exoassist tune` (docs/oscillators.md)."""
 
-    variant: Literal["paper", "robust", "normalised"] = "robust"
+    variant: Literal["paper", "robust", "normalised"] = "normalised"
     n: int = Field(4, ge=1, le=8, description="number of oscillators (harmonics)")
     # with scale_gains (robust) the three gains apply at ω = gain_omega_ref
     k_phi: float = Field(28.5, ge=0.0, le=1000.0, description="phase coupling gain, 1/(rad s)")

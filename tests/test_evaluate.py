@@ -73,7 +73,9 @@ def test_the_report_figure_shows_the_recordings_measures(tmp_path) -> None:
 
 def test_evaluate_grid_runs_every_combination(tmp_path, capsys) -> None:
     js = tmp_path / "grid.json"
-    argv = ["evaluate", "--duration", "3", "--json", str(js),
+    # 5 s: the default (normalised) estimator assists once the angle has repeated for
+    # about two strides, which 3 s (0.5 s standing, a 0.8 s start) do not hold
+    argv = ["evaluate", "--duration", "5", "--json", str(js),
             "--grid", "assistance.k_a=0,0.5", "--grid", "transparency.d_t=0.1,0.2"]  # fmt: skip
     rc, text = _main(*argv)
     assert rc == 0

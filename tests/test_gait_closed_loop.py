@@ -72,8 +72,8 @@ def test_closed_loop_steady_walking_is_assisted_and_takes_work_off_the_user() ->
     strict=True,
     reason="known defect (docs/oscillators.md, closed loop): once the assistance moves the "
     "leg, the normalised variant's periodicity test compares an assisted stride with an "
-    "unassisted one and shuts the assistance off for 2-4 strides; what keeps it from "
-    "being the default",
+    "unassisted one and shuts the assistance off for 2-4 strides (a failure to assist, "
+    "not a torque that should not be there: it is the default all the same)",
 )
 def test_closed_loop_normalised_assistance_holds_once_it_is_on(tmp_path) -> None:
     rec = tmp_path / "r.csv"

@@ -130,9 +130,10 @@ def test_other_scenarios_run_without_fault(tmp_path, scenario, drive) -> None:
             "robust",
             marks=pytest.mark.xfail(
                 strict=True,
-                reason="known defect: the robust estimator (the default) takes a free "
-                "pendulum's swing for gait and the assistance pumps it (to ±130° within 5 s); "
-                "the normalised variant's walking mode keeps assistance off",
+                reason="known defect of the robust estimator (no longer the default: "
+                "normalised is, docs/oscillators.md): it takes a free pendulum's swing for "
+                "gait and the assistance pumps it (to ±130° within 5 s); the normalised "
+                "variant's walking mode keeps assistance off",
             ),
         ),
         "normalised",
