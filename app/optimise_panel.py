@@ -231,7 +231,10 @@ class OptimisePanel:
                 lines.append(f"**Best so far: {s.best['cost']:.3g}** with {shown}.")
             lost = sum(1 for c in s.confirmed if not c["held"] and c["costs"])
             if lost:
-                lines.append(f"{lost} of the best lost the gait lock when re-checked: not kept.")
+                lines.append(
+                    f"{lost} of the best did not hold the gait lock when re-checked "
+                    "(lost, or w_A dipped): not kept."
+                )
         if s.preset_id is not None:
             lines.append(f"Saved as a preset of the subject (preset {s.preset_id}).")
         return "  \n".join(lines)
