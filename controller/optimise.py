@@ -648,8 +648,10 @@ class OptimiseRun:
         re-check without a dip of w_A below LOCK_W, its cost that mean (the search's
         own figure is biased low: it is a minimum), where that mean is below the
         starting preset's cost; else the starting preset (when in the box)."""
-        if not self._checked or not self.finished or self.state.stopped_reason is not None:
+        if self.settings.confirm == 0 or not self.finished or self.state.stopped_reason is not None:
             return self.search_best()
+        # the re-checks were due: with none queued (every candidate that beat the
+        # starting preset dipped in the search) nothing better was confirmed
         base = [
             e
             for e in self.state.evaluations

@@ -305,7 +305,9 @@ def test_the_best_candidates_are_re_checked_from_the_starting_values() -> None:
     start = {k: get_value(params, k) for k in BOX.keys}
     seen: dict[str, Any] = {}
     proposer = Scripted(AWAY, HOLDS)
-    settings_ = OptimiseSettings(AWAY, 2, sampler="random", confirm=2, confirm_top=2, **SHORT)
+    settings_ = OptimiseSettings(
+        AWAY, 2, sampler="random", confirm=2, confirm_top=2, lock_constraint=True, **SHORT
+    )
     run = optimise_sim(
         params, settings_, proposer=proposer, on_cycle=lambda r, lp: seen.update(loop=lp)
     )
