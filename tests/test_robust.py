@@ -1,4 +1,4 @@
-"""Acceptance of the default (`robust`) oscillator pool on synthetic gait, and its switches.
+"""Acceptance of the robust oscillator pool (the config's robust values) on synthetic gait.
 
 All runs use the real control law (JointLaw, scalar pool) at 1 kHz on controller/sim/gait.py
 traces. Strides are counted with the gait's own stride phase (GaitTrace.phase, in
