@@ -86,7 +86,8 @@ def test_no_bar_when_stderr_is_not_a_terminal(tmp_path, recording, capsys):
 def test_tune_keeps_its_table_on_stdout_and_its_diagnostics_on_stderr(tmp_path, capsys):
     out = tmp_path / "t.toml"
     args = ["tune", "--quick", "--candidates", "4", "--generations", "1", "--duration", "4"]
-    assert main([*args, "--out", str(out)]) == 0
+    # the robust variant's batch search (generations, each with a progress line)
+    assert main([*args, "--out", str(out), "--set", "oscillator.variant=robust"]) == 0
     captured = capsys.readouterr()
     lines = captured.out.splitlines()
     assert lines[0].startswith("every column: lower is better")  # the legend, then the table
@@ -95,9 +96,11 @@ def test_tune_keeps_its_table_on_stdout_and_its_diagnostics_on_stderr(tmp_path, 
     err = captured.err.splitlines()
     assert err and all(line.startswith("exoassist tune: ") for line in err)
     assert any("generation 1/1" in line for line in err)
+    # the default (normalised) variant's search, quiet: the table alone
     assert main([*args, "--out", str(out), "-q"]) == 0
     captured = capsys.readouterr()
     assert captured.err == "" and "[oscillator]" in captured.out
+    assert any(line.split()[:2] == ["score", "pred°"] for line in captured.out.splitlines())
 
 
 def test_verbose_and_quiet_set_what_the_exoassist_loggers_show(
