@@ -144,7 +144,11 @@ def main() -> int:
     params = load_params()
     if params.oscillator.n != 4:
         params = apply_patch(params, {"oscillator": {"n": 4}})
-    paper = apply_patch(params, {"oscillator": {"variant": "paper"}})
+    # the paper's law whole: its oscillators and its transparency K_T (q - q_M), which is
+    # what the numpy implementation below computes (the default "damped" transparency
+    # adds the damper and the feedforward terms)
+    paper = apply_patch(params, {"oscillator": {"variant": "paper"},
+                                 "transparency": {"variant": "paper"}})  # fmt: skip
     rate = params.control.rate_hz
     walk = synthesize(scenario("walk", args.cycles / rate + 1.0), rate)
     q = {leg: walk.q[leg].tolist() for leg in LEGS}
