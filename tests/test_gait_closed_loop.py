@@ -4,6 +4,7 @@ real loop (app/gait_closed_loop.py) against the simulated drives."""
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -15,15 +16,21 @@ from controller.recording import read_recording
 from controller.sim.gait_families import family
 
 
+def _run_assisted(tmp_path, name: str, duration: float) -> tuple[dict[str, Any], dict[str, Any]]:
+    """`exoassist run` of family `name` with assistance on, normalised estimator: the
+    recording's columns and its metadata."""
+    rec = tmp_path / "r.csv"
+    args = ["run", "--scenario", "family", "--drive", "assist", "--duration", f"{duration:g}",
+            "--record", str(rec), "--set", f"sim.family={name}",
+            "--set", "oscillator.variant=normalised"]  # fmt: skip
+    assert main(args) == 0
+    return read_recording(rec)
+
+
 def test_the_family_scenario_rises_from_a_chair_without_assistance(tmp_path) -> None:
     # the first stand-sit-stand of sit_stand (12 s), assistance on both legs: the user
     # really sits and rises through the simulated drives, and gets no assistance
-    rec = tmp_path / "r.csv"
-    args = ["run", "--scenario", "family", "--drive", "assist", "--duration", "12",
-            "--record", str(rec), "--set", "sim.family=sit_stand",
-            "--set", "oscillator.variant=normalised"]  # fmt: skip
-    assert main(args) == 0
-    data, meta = read_recording(rec)
+    data, meta = _run_assisted(tmp_path, "sit_stand", 12.0)
     assert meta["faults"] == []
     ref = family("sit_stand", seed=Params().sim.seed)
     q = data["q_right"]
@@ -76,12 +83,7 @@ def test_closed_loop_steady_walking_is_assisted_and_takes_work_off_the_user() ->
     "not a torque that should not be there: it is the default all the same)",
 )
 def test_closed_loop_normalised_assistance_holds_once_it_is_on(tmp_path) -> None:
-    rec = tmp_path / "r.csv"
-    args = ["run", "--scenario", "family", "--drive", "assist", "--duration", "10",
-            "--record", str(rec), "--set", "sim.family=steady",
-            "--set", "oscillator.variant=normalised"]  # fmt: skip
-    assert main(args) == 0
-    data, _ = read_recording(rec)
+    data, _ = _run_assisted(tmp_path, "steady", 10.0)
     for leg in ("right", "left"):
         w = data[f"w_{leg}"]
         on = int(np.argmax(w > 0.5))
