@@ -601,6 +601,15 @@ class OptimiseRun:
     def evaluations(self) -> list[Evaluation]:
         return list(self.state.evaluations)
 
+    def _start_in_box(self) -> Evaluation | None:
+        """The starting preset's measurement (the run's one baseline evaluation) where it
+        lies in the box and has a cost: the bar a candidate must beat, and a setting the
+        run may recommend (one outside the box never is)."""
+        for e in self.state.evaluations:
+            if e.baseline and self.box.contains(e.params) and math.isfinite(e.cost):
+                return e
+        return None
+
     def search_best(self) -> Evaluation | None:
         """The least cost measured in the search (the starting preset included when it
         lies in the box): the least of many noisy measurements, some of them on the
@@ -610,8 +619,8 @@ class OptimiseRun:
             for e in self.state.evaluations
             if not e.baseline and not e.confirm and math.isfinite(e.cost)
         ]
-        in_box = [e for e in self.state.evaluations if e.baseline and self.box.contains(e.params)]
-        pool = cands + [e for e in in_box if math.isfinite(e.cost)]
+        start = self._start_in_box()
+        pool = cands + ([start] if start is not None else [])
         return min(pool, key=lambda e: e.cost) if pool else None
 
     def confirmations(self) -> list[dict[str, Any]]:
@@ -652,16 +661,12 @@ class OptimiseRun:
             return self.search_best()
         # the re-checks were due: with none queued (every candidate that beat the
         # starting preset dipped in the search) nothing better was confirmed
-        base = [
-            e
-            for e in self.state.evaluations
-            if e.baseline and self.box.contains(e.params) and math.isfinite(e.cost)
-        ]
+        start = self._start_in_box()
         held = [c for c in self.confirmations() if c["held"]]
         if held:
             c = min(held, key=lambda c: c["mean"])
-            if base and base[0].cost <= c["mean"]:
-                return base[0]  # the re-checks did not beat the starting preset
+            if start is not None and start.cost <= c["mean"]:
+                return start  # the re-checks did not beat the starting preset
             checks = [e for e in self.state.evaluations if e.confirm and e.params == c["params"]]
             return Evaluation(
                 dict(c["params"]),
@@ -671,7 +676,7 @@ class OptimiseRun:
                 sum(e.strides for e in checks),
                 confirm=True,
             )
-        return base[0] if base else None
+        return start
 
     def default_cost(self) -> float | None:
         base = [e for e in self.state.evaluations if e.baseline and math.isfinite(e.cost)]
@@ -851,12 +856,8 @@ class OptimiseRun:
         lock when switched on anew (bench/RESULTS.md); nor are those that did not beat
         the starting preset (when it lies in the box)."""
         s = self.settings
-        base = [
-            e.cost
-            for e in self.state.evaluations
-            if e.baseline and self.box.contains(e.params) and math.isfinite(e.cost)
-        ]
-        bar = base[0] if base else math.inf
+        start = self._start_in_box()
+        bar = start.cost if start is not None else math.inf
         cands = sorted(
             (
                 e
