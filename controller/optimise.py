@@ -135,6 +135,9 @@ def nested(point: Mapping[str, float]) -> dict[str, dict[str, float]]:
     return out
 
 
+MIN_RANGE = 1e-6  # a box's range, relative to max(1, |low|, |high|)
+
+
 @dataclass(frozen=True)
 class Box:
     """Per parameter, the closed range [low, high] a candidate must lie in; validated
@@ -151,6 +154,13 @@ class Box:
                 raise ConfigError(f"{key}: the range must be finite numbers")
             if not lo < hi:
                 raise ConfigError(f"{key}: the range's low end {lo} must be below its high {hi}")
+            if hi - lo < MIN_RANGE * max(1.0, abs(lo), abs(hi)):
+                # nothing a drive could tell apart, and optuna's samplers turn a range of
+                # a few denormals into NaN candidates
+                raise ConfigError(
+                    f"{key}: the range {lo}:{hi} is too narrow to search; leave {key} out "
+                    "of the box to hold it at its value"
+                )
             if lo < b_lo or (lo_open and lo <= b_lo):
                 raise ConfigError(f"{key}: {lo} is below the safety bound {b_lo}")
             if hi > b_hi or (hi_open and hi >= b_hi):

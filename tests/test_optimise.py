@@ -68,6 +68,9 @@ def test_box_parse_and_check() -> None:
         box.check({"assistance.k_a": 1.6, "assistance.horizon": 0.1})
     with pytest.raises(RuntimeError, match="outside the box"):
         box.check({"assistance.k_a": 0.5})  # a key missing
+    # a range of a few denormals made optuna's TPE sampler propose NaN
+    with pytest.raises(ConfigError, match="too narrow to search"):
+        Box({"assistance.horizon": (0.0, 5e-324)})
 
 
 @st.composite
@@ -78,8 +81,8 @@ def boxes(draw: Any) -> Box:
         lo, hi, lo_open, _ = hard_bounds(key)
         a = draw(st.floats(lo, hi, exclude_min=lo_open))
         b = draw(st.floats(lo, hi, exclude_min=lo_open))
-        if a == b:
-            b = min(hi, a + 1e-3) if a < hi else a - 1e-3
+        if abs(a - b) < 1e-3:  # a range a box refuses as too narrow to search
+            b = min(hi, a + 1e-3) if a + 1e-3 <= hi else a - 1e-3
         ranges[key] = (min(a, b), max(a, b))
     return Box(ranges)
 
