@@ -367,6 +367,12 @@ class OptimiseSettings:
         # search's own measurements do not see (bench/RESULTS.md, docs/optimise.md)
         self.lock_constraint = bool(lock_constraint)
 
+    @property
+    def max_checks(self) -> int:
+        """The most re-checks a run makes: `confirm` of each of at most `confirm_top`
+        candidates (fewer when fewer beat the starting preset)."""
+        return self.confirm * min(self.confirm_top, self.budget)
+
 
 def make_sampler(name: str, seed: int, n_startup: int = 5) -> Any:
     """An optuna sampler by name; "gp" needs torch and scipy (optuna's GPSampler)."""
@@ -980,9 +986,8 @@ def walk_duration(params: Params, settings: OptimiseSettings) -> float:
     period = 1.0 / (stride_frequency(float(similar_speed(sim.walk_speed, sim.leg_length))) * scale)
     per_eval = (settings.settle_strides + settings.measure_strides + 1.0) * period
     # a re-check also locks the starting values again first (a stride or two)
-    checks = settings.confirm * min(settings.confirm_top, settings.budget)
     per_check = per_eval + 2.0 * period
-    return STARTUP_S + 1.3 * ((settings.budget + 1) * per_eval + checks * per_check)
+    return STARTUP_S + 1.3 * ((settings.budget + 1) * per_eval + settings.max_checks * per_check)
 
 
 def optimise_sim(

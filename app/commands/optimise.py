@@ -105,7 +105,7 @@ def run(args: argparse.Namespace, params: Params) -> int:
     )
     unit = COST_UNITS[settings.cost]
     count = checks = 0
-    n_checks = settings.confirm * min(settings.confirm_top, settings.budget)
+    n_checks = settings.max_checks
     with progress_bar("optimising", total=settings.budget + 1 + n_checks) as bar:
 
         def on_evaluation(ev: Evaluation, run: OptimiseRun) -> None:
