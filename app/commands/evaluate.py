@@ -270,12 +270,11 @@ def _run_grid(args: argparse.Namespace, params: Params, out: dict[str, Any]) -> 
     combos = parse_grid(args.grid, params)
     rows: list[dict[str, Any]] = []
     results: dict[str, dict[str, Any]] = {}
-    plants = {_plant_key(apply_patch(params, c["patch"])) for c in combos}
+    patched = [apply_patch(params, c["patch"]) for c in combos]
+    keys = [_plant_key(p) for p in patched]
     passives: dict[str, dict[str, Any]] = {}
-    with progress_bar("evaluate", total=len(plants) + 2 * len(combos)) as bar:
-        for c in combos:
-            p = apply_patch(params, c["patch"])
-            key = _plant_key(p)
+    with progress_bar("evaluate", total=len(set(keys)) + 2 * len(combos)) as bar:
+        for c, p, key in zip(combos, patched, keys, strict=True):
             if key not in passives:
                 with contextlib.redirect_stdout(io.StringIO()):
                     passives[key] = simulate(p, args.scenario, args.duration, "passive")
