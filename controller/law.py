@@ -211,6 +211,7 @@ class JointLaw:
         self.assist_enabled = bool(getattr(params.assistance, side, False)) and hip
         self.nan_state = False  # the last step() found NaN in the estimator's state
         self.u = 0.0  # the assistance as applied, w_A tau_A low-passed (Nm motor side)
+        self.applied = 0.0  # its share w_A (0 while off): the estimator hears of it
 
     @property
     def params(self) -> Params:
@@ -241,6 +242,7 @@ class JointLaw:
             self.pool.reset()
         self.transparency.reset()
         self.u = 0.0
+        self.applied = 0.0
 
     def step(self, q: float, q_motor: float, interval: float | None = None) -> JointOutput:
         # The formulas are those of assistance_weight and assistance_torque, written out
@@ -253,6 +255,7 @@ class JointLaw:
             # keep the learned state unpoisoned.
             self.transparency.reset()
             self.u = 0.0
+            self.applied = 0.0
             return self._idle(q, q_motor)
         limit = self._limit
         pool = self.pool
@@ -270,7 +273,7 @@ class JointLaw:
             self.nan_state = True
         try:
             # pool.step()'s Estimate as a plain tuple (the same numbers, no NamedTuple)
-            qhat, qpred, p, p_weight, gate = pool.advance(q, self._horizon)
+            qhat, qpred, p, p_weight, gate = pool.advance(q, self._horizon, self.applied)
             diverged = not _isfinite(qhat + qpred + p_weight)
         except (ValueError, OverflowError):  # math domain error of a diverged state
             diverged = True
@@ -288,6 +291,7 @@ class JointLaw:
         # it stops at once.
         u = self.u + self._smooth * (w * tau_a - self.u) if assist else 0.0
         self.u = u
+        self.applied = w if assist else 0.0
         tau_t = self.transparency.torque(q, q_motor, u, interval)
         tau = saturate(tau_t + u, limit)
         return JointOutput(

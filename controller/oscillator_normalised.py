@@ -30,15 +30,23 @@ what makes one set of gains fit 30° of level walking and 60° of stairs alike.
 Walking is a mode, not a threshold on speed: the user walks while the hip angle repeats
 from one estimated stride to the next,
 
-    ρ² = lowpass[(q(t) - q(t - T))²] / (2 lowpass[(q - α_0)²] + 2 meas_noise²)
+    ρ² = lowpass[c (q(t) - q(t - T))²] / (2 lowpass[(q - α_0)²] + 2 meas_noise²)
 
 (0 for a periodic angle, about 1 for one unrelated to the angle a stride ago; low passes
-over RHO_STRIDES), the fundamental carries at least amplitude_min and dominates every
-harmonic (a pool locked to ω_true / j has its harmonic j above the fundamental). Once
-that harmonic carries RESEAT_RATIO x the fundamental after a stride of learning (the fit
-of a partial stride is no evidence) the pool is re-seated: ω x j, oscillator j i becomes
-oscillator i. The gate
-opens only while ρ <= periodicity_max and both hold (over GATE_STRIDES) and closes as
+over RHO_STRIDES), with T a stride as ω times it or as the phase does (the time since
+φ_1 was a cycle behind), whichever repeats better: the assistance shifts the leg's
+timing, which the phase takes up within a fraction of a stride and ω only over
+lock_strides. The assistance changes the leg's path too, and the estimator is told
+the share w_A the law applied: c = 1 - (w_A(t) - w_A(t - T)) where more is applied
+than a stride ago (an onset compared with the unassisted stride before it is no change
+of gait), else 1 (assistance falls when the prediction fails, as at a change of gait:
+that is no excuse). ω learns at the same c, so that the phase the assistance's rise
+adds to the leg goes to φ, not into an overshoot of ω. Walking also needs the
+fundamental to carry at least amplitude_min and to dominate every harmonic (a pool
+locked to ω_true / j has its harmonic j above the fundamental). Once that harmonic
+carries RESEAT_RATIO x the fundamental after a stride of learning (the fit of a partial
+stride is no evidence) the pool is re-seated: ω x j, oscillator j i becomes oscillator
+i. The gate opens only while ρ <= periodicity_max and both hold (over GATE_STRIDES) and closes as
 fast. Standing still, sitting, standing up or sitting down never repeat at a stride's
 lag, so they get no assistance however well the pool follows the angle; while the test
 fails the memory n is back at FASTEST_STRIDES (the pool relearns from scratch), and once
@@ -66,17 +74,24 @@ GATE_STRIDES = 0.25  # the gate opens or closes fully within a quarter stride
 RHO_STRIDES = 0.3  # the periodicity test's low passes, strides
 P_WEIGHT_STRIDES = 0.25  # the RMS innovation for w_A, strides
 FASTEST_STRIDES = 0.5  # the waveform is not learnt from less than half a stride
+# the per-sample forms of the constants above
+OUTLIER_SIGMA2 = OUTLIER_SIGMA**2
+INV_GATE_STRIDES = 1.0 / GATE_STRIDES
+INV_RHO_STRIDES = 1.0 / RHO_STRIDES
+INV_P_WEIGHT_STRIDES = 1.0 / P_WEIGHT_STRIDES
+INV_TWO_PI = 1.0 / TWO_PI
 RESEAT_RATIO = 2.0  # harmonic j above twice the fundamental: locked to ω_true / j (in hip
 # gait the second harmonic is below a third of the fundamental; any fit of a partial
 # stride early in a start can briefly put a harmonic just above it)
 
 
-@dataclass
+@dataclass(slots=True)
 class NormalisedState:
     phi: list[float]
     omega: float
     alpha: list[float]  # alpha[0] the offset, alpha[1..N] the amplitudes
-    num: float = 0.0  # lowpass (q(t) - q(t - T))²
+    num: float = 0.0  # lowpass (q(t) - q(t - T))², T = 2π/ω
+    num_p: float = 0.0  # lowpass (q(t) - q(t - T'))², T' a cycle of φ_1 ago
     den: float = 0.0  # lowpass (q - α_0)²
     e2: float = 1.0  # lowpass p² (rad²); starts large: no assistance at reset
     memory: float = FASTEST_STRIDES  # strides the amplitudes average over
@@ -88,7 +103,12 @@ class NormalisedState:
     active: float = 0.0  # strides with an amplitude of at least amplitude_min
     relocks: int = 0  # re-seats of a pool locked to a fraction of the stride
     history: list[float] = field(default_factory=list)  # ring buffer of q, one per sample
+    applied: list[float] = field(default_factory=list)  # ... and of the assistance's share
+    phases: list[float] = field(default_factory=list)  # ... and of the unwrapped φ_1
     head: int = 0
+    cycle: float = 0.0  # φ_1 unwrapped (rad)
+    count: int = 0  # samples since the start
+    tail: int = 0  # the sample (count) one estimated stride ago: φ_1 then = cycle - 2π
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -115,6 +135,9 @@ class NormalisedPool:
         self.size = math.ceil(TWO_PI / self.omega_min / self.dt) + 2
         self.kk = tuple(float(k) for k in range(1, self.n + 1))
         self.inv_k = tuple(1.0 / k for k in self.kk)
+        # what advance() reads every sample, in one tuple (one load, not ten)
+        self._k = (self.r, self.a_min, self.a_min2, self.wn_t, self.shape_strides,
+                   self.omega_min, self.omega_max, 2.0 * self.rho2_max)  # fmt: skip
         self._sines = [0.0] * self.n  # scratch: sin and cos of the old phases
         self._cosines = [0.0] * self.n
 
@@ -126,6 +149,8 @@ class NormalisedPool:
             omega_walk=om,
             alpha=[0.0] * (self.n + 1),
             history=[0.0] * self.size,
+            applied=[0.0] * self.size,
+            phases=[0.0] * self.size,
         )
 
     def set_params(self, params: OscillatorParams) -> None:
@@ -137,7 +162,9 @@ class NormalisedPool:
         if self.size != size:  # omega_min changed: a longer or shorter memory of q
             s = self.state
             s.history = [s.history[(s.head - 1) % size]] * self.size
-            s.head = 0
+            s.applied = [s.applied[(s.head - 1) % size]] * self.size
+            s.phases = [s.cycle] * self.size
+            s.head = s.count = s.tail = 0
 
     def reset(self) -> None:
         self.state = self._initial()
@@ -153,16 +180,22 @@ class NormalisedPool:
             qpred += a[k] * math.sin(ph + k * w_h)
         return qhat, qpred
 
-    def step(self, q: float, horizon: float) -> tuple[float, float, float, float, float]:
-        return self.advance(q, horizon)
+    def step(
+        self, q: float, horizon: float, applied: float = 0.0
+    ) -> tuple[float, float, float, float, float]:
+        return self.advance(q, horizon, applied)
 
-    def advance(self, q: float, horizon: float) -> tuple[float, float, float, float, float]:
+    def advance(
+        self, q: float, horizon: float, applied: float = 0.0
+    ) -> tuple[float, float, float, float, float]:
         """One sample: (qhat, qpred, p, p_weight, gate) from the current state, then
-        one Euler step."""
+        one Euler step. `applied`: the share of the assistance the law applied at the
+        previous sample (w_A, 0 while assistance is off), 0..1."""
         s = self.state
         dt = self.dt
         sin, cos = math.sin, math.cos
         n = self.n
+        r, a_min, a_min2, wn_t, shape_strides, om_min, om_max, rho2x2 = self._k
         if not s.started:
             s.started = True
             s.alpha[0] = q
@@ -184,54 +217,95 @@ class NormalisedPool:
             qpred += a * sin(ph + kk[k] * w_h)
             a_sum += a
         p = q - qhat
-        period = TWO_PI / om
-        spt = 1.0 / period  # strides per second
+        spt = om * INV_TWO_PI  # strides per second
+        sps = dt * spt  # strides per sample
 
-        # --- the walking mode: does the angle repeat at the estimated stride? ---
-        hist = s.history
+        # --- the walking mode: does the angle repeat from one stride to the next? ---
+        # "A stride ago" twice: as ω times it, and as the phase does (the sample where
+        # φ_1 was a cycle behind). The assistance shifts the leg's timing at once, which
+        # the phase follows within a fraction of a stride and ω only over lock_strides;
+        # the test passes on either reading.
+        hist, shares, phases = s.history, s.applied, s.phases
         size = self.size
-        d = q - hist[(s.head - int(period / dt + 0.5)) % size]
-        hist[s.head] = q
-        s.head = s.head + 1 if s.head + 1 < size else 0
-        a_rho = dt * spt / RHO_STRIDES
-        s.num += a_rho * (d * d - s.num)
+        head = s.head
+        lag_w = head - int(1.0 / sps + 0.5)  # in (-size, size): Python's index wraps
+        count = s.count
+        tail = s.tail
+        if tail <= count - size:
+            tail = count - size + 1
+        cycle = s.cycle
+        target = cycle - TWO_PI
+        while tail + 1 < count and phases[(tail + 1) % size] <= target:
+            tail += 1
+        s.tail = tail
+        lag_p = tail % size
+        # The assistance moves the leg too: where more of it is applied than a stride
+        # ago, part of the difference is the device's own doing (an onset compared with
+        # the unassisted stride before it is no change of gait), and the comparison
+        # counts only for the share that was there then. Less assistance than a stride
+        # ago is no excuse: it falls when the prediction fails, as at a change of gait.
+        rise = applied - shares[lag_p]
+        same = 1.0 - rise if rise > 0.0 else 1.0
+        d = q - hist[lag_w]
+        d_p = q - hist[lag_p]
+        hist[head] = q
+        shares[head] = applied
+        phases[head] = cycle
+        s.head = head + 1 if head + 1 < size else 0
+        s.count = count + 1
+        a_rho = sps * INV_RHO_STRIDES
+        a_same = a_rho * same
+        num = s.num
+        num = s.num = num + a_same * (d * d - num)
+        num_p = s.num_p
+        num_p = s.num_p = num_p + a_same * (d_p * d_p - num_p)
+        if num_p < num:
+            num = num_p
         x0 = q - alpha[0]
         s.den += a_rho * (x0 * x0 - s.den)
         e2 = s.e2
-        spike = s.walking and p * p > OUTLIER_SIGMA * OUTLIER_SIGMA * (e2 + self.r)
+        p2 = p * p
+        spike = s.walking and p2 > OUTLIER_SIGMA2 * (e2 + r)
         if not spike:
-            s.e2 = e2 + dt * spt / P_WEIGHT_STRIDES * (p * p - e2)
-        periodic = s.num <= self.rho2_max * 2.0 * (s.den + self.r)
+            s.e2 = e2 + sps * INV_P_WEIGHT_STRIDES * (p2 - e2)
+        periodic = num <= rho2x2 * (s.den + r)
         a1 = alpha[1]
         # the fundamental dominates hip flexion: a harmonic j carrying more than the
         # fundamental means the pool is locked to ω_true / j (re-seated below)
-        j_lock = 0
-        a_top = a1
-        for k in range(1, n):
-            if alpha[k + 1] > a_top:
-                a_top = alpha[k + 1]
-                j_lock = k + 1
-        walking = periodic and a1 >= self.a_min and not j_lock
+        a_top = max(alpha[2:]) if n > 1 else 0.0
+        if a_top > a1:
+            j_lock = alpha.index(a_top, 2)  # the first of equals, as a loop would take
+        else:
+            j_lock, a_top = 0, a1
+        walking = periodic and a1 >= a_min and not j_lock
         s.walking = walking
-        step_g = dt * spt / GATE_STRIDES
+        step_g = sps * INV_GATE_STRIDES
         gate = s.gate
-        s.gate = min(1.0, gate + step_g) if walking else max(0.0, gate - step_g)
+        if walking:
+            g = gate + step_g
+            s.gate = g if g < 1.0 else 1.0
+        else:
+            g = gate - step_g
+            s.gate = g if g > 0.0 else 0.0
 
         # --- learning, gains from the settling times ---
-        memory = s.memory + dt * spt if periodic else FASTEST_STRIDES
-        if memory > self.shape_strides:
-            memory = self.shape_strides
+        memory = s.memory + sps if periodic else FASTEST_STRIDES
+        if memory > shape_strides:
+            memory = shape_strides
         s.memory = memory
+        phi1 = phi[0]
         if spike:
             s.spikes += 1
             for k in range(n):
                 phi[k] += dt * kk[k] * om
         else:
-            wn = self.wn_t * spt
-            lam = a1 * a1 / (a1 * a1 + self.a_min2) if a1 > 0.0 else 0.0
-            e = p / (a_sum if a_sum > self.a_min else self.a_min)
+            wn = wn_t * spt
+            lam = a1 * a1 / (a1 * a1 + a_min2) if a1 > 0.0 else 0.0
+            e = p / (a_sum if a_sum > a_min else a_min)
             kp = 2.0 * SQRT2 * wn * lam * e
-            om_new = om + dt * 2.0 * wn * wn * lam * e * cosines[0]
+            # ω is the user's cadence: the phase the assistance's rise adds to the leg
+            # is the phase's to take up, not ω's (ω would overshoot and ring for strides)
+            om_new = om + dt * 2.0 * wn * wn * lam * same * e * cosines[0]
             ka = 2.0 * spt / memory * p
             alpha[0] += dt * 0.5 * ka
             d_a = dt * ka
@@ -244,13 +318,14 @@ class NormalisedPool:
                 phi[k] = ph
                 alpha[k + 1] = a
             om = om_new
+        s.cycle = cycle + phi[0] - phi1
         # strides (at the estimated ω) for which the pool has carried a stride's amplitude
-        s.active = s.active + dt * spt if a_top >= self.a_min else 0.0
+        s.active = s.active + sps if a_top >= a_min else 0.0
         if (
             j_lock
             and s.active >= 1.0
-            and a_top > RESEAT_RATIO * max(a1, self.a_min)
-            and j_lock * om <= self.omega_max
+            and a_top > RESEAT_RATIO * max(a1, a_min)
+            and j_lock * om <= om_max
         ):
             # oscillator j*i carries harmonic i of the true stride: it becomes oscillator i
             om = j_lock * om
@@ -264,18 +339,23 @@ class NormalisedPool:
                     phi[k] = (k + 1) * old_phi[j_lock - 1]
                     alpha[k + 1] = 0.0
             s.relocks += 1
+            # φ_1 a stride ago: that of oscillator j, which ran j times faster
+            shift = phi[0] - j_lock * old_phi[0]
+            s.cycle = j_lock * s.cycle + shift
+            for i in range(size):
+                phases[i] = j_lock * phases[i] + shift
         if walking:
-            s.omega_walk += dt * spt * (om - s.omega_walk)  # over a stride
-        elif a_top < self.a_min:
+            s.omega_walk += sps * (om - s.omega_walk)  # over a stride
+        elif a_top < a_min:
             # a still leg: no stride to lock to. The next start is expected at the
             # cadence the user last walked with, not wherever the stop ramp left ω
             om = s.omega_walk
-        if om < self.omega_min:
-            om = self.omega_min
-        elif om > self.omega_max:
-            om = self.omega_max
+        if om < om_min:
+            om = om_min
+        elif om > om_max:
+            om = om_max
         s.omega = om
-        for k in range(n):
-            if phi[k] > TWO_PI:
+        if phi[0] > TWO_PI:  # once a stride: sin and cos keep their precision meanwhile
+            for k in range(n):
                 phi[k] = math.fmod(phi[k], TWO_PI)
         return qhat, qpred, p, math.sqrt(s.e2), gate

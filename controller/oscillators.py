@@ -300,13 +300,16 @@ class OscillatorPool:
             qpred += a[i] * math.sin(ph + i * w_h)
         return qhat, qpred
 
-    def step(self, q: float, horizon: float) -> Estimate:
+    def step(self, q: float, horizon: float, applied: float = 0.0) -> Estimate:
         """One sample: estimate from the current state, then one Euler step."""
-        return _estimate(Estimate, self.advance(q, horizon))
+        return _estimate(Estimate, self.advance(q, horizon, applied))
 
-    def advance(self, q: float, horizon: float) -> tuple[float, float, float, float, float]:
+    def advance(
+        self, q: float, horizon: float, applied: float = 0.0
+    ) -> tuple[float, float, float, float, float]:
         """step() with the estimate as a plain tuple (qhat, qpred, p, p_weight, gate):
-        what the control law calls every cycle."""
+        what the control law calls every cycle. `applied` (the share of the assistance
+        applied at the previous sample) is the normalised variant's; these ignore it."""
         s = self.state
         pp = self._pp
         dt = self._dt

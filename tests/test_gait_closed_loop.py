@@ -7,7 +7,6 @@ import math
 from typing import Any
 
 import numpy as np
-import pytest
 
 from app.cli import main
 from app.gait_closed_loop import run_family
@@ -75,20 +74,14 @@ def test_closed_loop_steady_walking_is_assisted_and_takes_work_off_the_user() ->
     assert math.radians(2.0) < np.max(np.abs(moved)) < math.radians(20.0)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known defect (docs/oscillators.md, closed loop): once the assistance moves the "
-    "leg, the normalised variant's periodicity test compares an assisted stride with an "
-    "unassisted one and shuts the assistance off for 2-4 strides (a failure to assist, "
-    "not a torque that should not be there: it is the default all the same)",
-)
 def test_closed_loop_normalised_assistance_holds_once_it_is_on(tmp_path) -> None:
     data, _ = _run_assisted(tmp_path, "steady", 10.0)
     for leg in ("right", "left"):
         w = data[f"w_{leg}"]
         on = int(np.argmax(w > 0.5))
         assert 0 < on < 6000  # assistance came on within the first 6 s (a 1 s stand first)
-        # once on it may dip (the RMS innovation), but a locked estimator keeps it on:
-        # open loop, or closed loop with the assistance off, w_A stays at 1 from here
-        # (closed loop here: 26-45 % of the time off after the onset, depending on the leg)
+        # once on it may dip (the RMS innovation), but a locked estimator keeps it on: the
+        # periodicity test compares the assisted stride with the unassisted one before
+        # it, and must not take the assistance's own change of the leg for a change of
+        # gait (it did: 26-45 % of the time off after the onset, depending on the leg)
         assert np.mean(w[on:] <= 0.5) < 0.1

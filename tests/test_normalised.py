@@ -112,13 +112,68 @@ def test_spikes_teach_nothing_and_nothing_becomes_nan():
     assert scores.pred_steady < 2.0 and scores.idle < 1e-3
 
 
+def _omega_settling_strides(lock_strides: float) -> float:
+    """Strides until ω is within 1 % of the new cadence after a 5 % step of a clean
+    two-harmonic hip angle (0.90 -> 0.95 Hz), nothing applied."""
+    p = apply_patch(NORMALISED, {"oscillator": {"lock_strides": lock_strides}})
+    pool = NormalisedPool(p.oscillator, 1e-3)
+    th, last_off = 0.0, 0
+    for i in range(50000):
+        f = 0.90 if i < 30000 else 0.95
+        th += 2.0 * math.pi * f * 1e-3
+        pool.advance(0.3 * math.sin(th) + 0.05 * math.sin(2.0 * th + 0.5), 0.1)
+        if i >= 30000 and abs(pool.state.omega / (2.0 * math.pi * 0.95) - 1.0) > 0.01:
+            last_off = i - 30000 + 1
+    return last_off * 1e-3 * 0.95
+
+
 def test_gains_follow_from_the_settling_time():
-    # a longer settling time is a gentler loop: slower re-lock after a cadence step
-    fast = evaluate_params(apply_patch(NORMALISED, {"oscillator": {"lock_strides": 1.5}}),
-                           "cadence_steps", seed=0)  # fmt: skip
-    slow = evaluate_params(apply_patch(NORMALISED, {"oscillator": {"lock_strides": 5.0}}),
-                           "cadence_steps", seed=0)  # fmt: skip
-    assert fast.relock < slow.relock
+    # a longer settling time is a gentler loop: ω takes longer to a new cadence, about in
+    # proportion (the default 2.8 strides against 5.0). Below about two strides the
+    # relearning of the waveform after the periodicity test's reset dominates instead.
+    default = _omega_settling_strides(NORMALISED.oscillator.lock_strides)
+    slow = _omega_settling_strides(5.0)
+    assert 0.0 < default < slow
+    assert 1.3 < slow / default < 3.0
+
+
+def _assisted_change(applied: float, stop: bool = False) -> tuple[list[float], list[bool]]:
+    """A pool walking a clean hip angle at 0.9 Hz; from 15 s the leg's path changes over a
+    quarter stride as a strong assistance would change it (70 % more range, 0.35 rad
+    earlier, a third harmonic) while the law reports `applied` as its share (ramped the
+    same way); with `stop`, the leg stops dead at 20 s. The gate and the walking mode,
+    per sample."""
+    pool = NormalisedPool(NORMALISED.oscillator, 1e-3)
+    th, gates, walking = 0.0, [], []
+    for i in range(25000):
+        t = i * 1e-3
+        th += 2.0 * math.pi * 0.9 * 1e-3
+        ramp = min(1.0, max(0.0, (t - 15.0) / 0.28))
+        q = (0.3 * (1.0 + 0.7 * ramp) * math.sin(th + 0.35 * ramp)
+             + 0.05 * math.sin(2.0 * th + 0.5) + 0.08 * ramp * math.sin(3.0 * th))  # fmt: skip
+        if stop and t >= 20.0:
+            q = 0.0
+        _, _, _, _, gate = pool.advance(q, 0.2, applied * ramp)
+        gates.append(gate)
+        walking.append(pool.state.walking)
+    return gates, walking
+
+
+def test_the_assistances_own_change_of_the_leg_is_no_change_of_gait():
+    before = 14900
+    # the same change of path with no assistance applied is a change of gait: the gate
+    # closes for it
+    gates, _ = _assisted_change(0.0)
+    assert gates[before] == 1.0 and min(gates[15000:20000]) == 0.0
+    # told that the assistance rose with it, the estimator keeps assisting
+    gates, _ = _assisted_change(1.0)
+    assert min(gates[15000:20000]) == 1.0
+    # ... and still sees a stop at once, however much assistance is applied
+    gates, walking = _assisted_change(1.0, stop=True)
+    assert min(gates[15000:20000]) == 1.0
+    stopped = next(i for i in range(20000, 25000) if not walking[i])
+    assert stopped - 20000 < 150  # ms
+    assert max(gates[20400:]) == 0.0
 
 
 def test_parameters_are_validated():
