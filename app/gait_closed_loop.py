@@ -14,7 +14,11 @@ family's. On top of the open-loop figures:
   family walked with the device transparent (-0.10 = 10 % less work); only for families
   that walk on the level throughout (the normative level-walking moment the torque-driven
   user is built on, controller/sim/human.py, says nothing of stairs or a sit-to-stand);
-- faults: what the safety supervisor latched during the run.
+- faults: what the safety supervisor latched during the run;
+- off: the share of walking, from the first assistance of each walking bout (w_A > 0.5)
+  to its end, with w_A <= 0.5, on the worse leg: how much of the walk the estimator,
+  once it has recognised the gait, withholds the assistance (its own change of the
+  leg's path mistaken for a change of gait did so for a third of it).
 
 The pendulum (the paper's free link, released 20° beyond its equilibrium) with assistance
 on: how far it swings beyond the release (an estimator that takes the swing for gait pumps
@@ -49,11 +53,12 @@ class ClosedLoop:
     scores: Scores  # the open-loop figures, judged on the leg as it moved
     positive_work_j: float | None  # per stride, mean of the legs; None: not level walking
     faults: list[str]
+    off: float  # share of each bout after its first assistance with w_A <= 0.5, worse leg
     walked: FamilyTrace  # the family's labels with q_true = the measured angle
 
     def as_dict(self) -> dict[str, Any]:
         return {**self.scores.as_dict(), "positive_work_j": self.positive_work_j,
-                "faults": self.faults}  # fmt: skip
+                "faults": self.faults, "off": self.off}  # fmt: skip
 
 
 def family_params(params: Params, name: str, seed: int) -> Params:
@@ -88,7 +93,20 @@ def run_family(
         vals = [m.get("positive_work_j") for m in r["measures"].values()]
         good = [float(v) for v in vals if v is not None and math.isfinite(v)]
         work = float(np.mean(good)) if good else None
-    return ClosedLoop(scores, work, list(r["faults"]), walked)
+    off = max(assistance_off(cols[f"w_{leg}"][:n], tr.walking[:n]) for leg in LEGS)
+    return ClosedLoop(scores, work, list(r["faults"]), off, walked)
+
+
+def assistance_off(w: np.ndarray, walking: np.ndarray) -> float:
+    """The share of the walking samples, from the first with w > 0.5 of each walking bout
+    to the bout's end, that have w <= 0.5 (0 where no bout was ever assisted)."""
+    edges = np.flatnonzero(np.diff(np.concatenate(([0], walking.astype(np.int8), [0]))))
+    after = np.zeros(len(w), dtype=bool)
+    for b0, b1 in zip(edges[::2], edges[1::2], strict=True):
+        on = np.flatnonzero(w[b0:b1] > 0.5)
+        if len(on):
+            after[b0 + on[0] : b1] = True
+    return float(np.mean(w[after] <= 0.5)) if after.any() else 0.0
 
 
 def _walked(tr: FamilyTrace, cols: dict[str, np.ndarray], n: int) -> FamilyTrace:

@@ -7,6 +7,7 @@ leg-sample of the 1 kHz path.
                                          [--families steady,starts] [--no-peer]
     .venv/bin/python bench/bench_gait.py --closed-loop [--seed 0] [--jobs 2]
                                          [--families steady,starts]
+                                         [--variants normalised]
 
 Families: controller/sim/gait_families.py (published normative data, independent of the
 tuning generator). Scoring: controller/gait_eval.py (prediction at Δt = 0.1 s, both
@@ -29,8 +30,9 @@ w_A (qpred - qhat) while not walking.
 --closed-loop: the same figures with the real loop against the simulated drives, the
 torque-driven user walking each family, assistance on at the config's gains and horizon
 (app/gait_closed_loop.py: judged on the leg as it moved, at the loop's horizon), plus
-the user's positive work per stride against the same family walked transparent, the
-faults, and the free pendulum with assistance on.
+the user's positive work per stride against the same family walked transparent, `off`
+(the share of each walking bout after its first assistance with w_A <= 0.5, worse leg),
+the faults, and the free pendulum with assistance on.
 """
 
 from __future__ import annotations
@@ -155,11 +157,12 @@ def closed_loop(args: argparse.Namespace) -> None:
     names = [x for x in args.families.split(",") if x in CLOSED_LOOP_FAMILIES]
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=args.jobs) as ex:
-        pend = {v: ex.submit(_pendulum_task, v, "assist") for v in CLOSED_VARIANTS}
+        variants = [v for v in args.variants.split(",") if v in CLOSED_VARIANTS]
+        pend = {v: ex.submit(_pendulum_task, v, "assist") for v in variants}
         pend_ref = {m: ex.submit(_pendulum_task, None, m) for m in ("passive", "transparent")}
         base = {f: ex.submit(_closed_task, None, f, args.seed) for f in names}
         futs = {v: [ex.submit(_closed_task, v, f, args.seed) for f in names]
-                for v in CLOSED_VARIANTS}  # fmt: skip
+                for v in variants}  # fmt: skip
         transparent = {f: fu.result() for f, fu in base.items()}
         rows = {v: [fu.result() for fu in fs] for v, fs in futs.items()}
         swings = {v: fu.result() for v, fu in pend.items()}
@@ -168,9 +171,20 @@ def closed_loop(args: argparse.Namespace) -> None:
     horizon = Params().assistance.horizon
     print(f"closed loop: gait families {', '.join(names)}; seed {args.seed}; the config's "
           f"gains (K_A {Params().assistance.k_a:g}, horizon {horizon:g} s); both legs")  # fmt: skip
-    cols = [*COLUMNS, "work", "faults"]
+    cols = [*COLUMNS, "work", "off", "faults"]
     print(f"{'estimator':<14} {'family':<14}" + "".join(f"{c:>12}" for c in cols))
-    targets = ("", "", "", "<=2 str", "<=2 str", "<=0.02 Hz", "0°", "vs transp.", "none")
+    targets = (
+        "",
+        "",
+        "",
+        "<=2 str",
+        "<=2 str",
+        "<=0.02 Hz",
+        "0°",
+        "vs transp.",
+        "w_A<=0.5",
+        "none",
+    )
     print(f"{'(lower better)':<14} {'target':<14}" + "".join(f"{t:>12}" for t in targets))
 
     def work_change(d: dict, fam: str) -> float | None:
@@ -184,12 +198,14 @@ def closed_loop(args: argparse.Namespace) -> None:
             changes.append(wc)
             cells = [f"{d[c]:>12.3f}" for c in COLUMNS]
             cells.append(f"{wc:>+12.1%}" if wc is not None else f"{'-':>12}")
+            cells.append(f"{d['off']:>12.1%}")
             cells.append(f"{len(d['faults']):>12d}")
             print(f"{v:<14} {fam:<14}" + "".join(cells))
         w = {c: max(d[c] for d in ds) for c in COLUMNS}
         known = [c for c in changes if c is not None]
         cells = [f"{w[c]:>12.3f}" for c in COLUMNS]
         cells.append(f"{max(known):>+12.1%}" if known else f"{'-':>12}")
+        cells.append(f"{max(d['off'] for d in ds):>12.1%}")
         cells.append(f"{sum(len(d['faults']) for d in ds):>12d}")
         print(f"{v:<14} {'WORST':<14}" + "".join(cells))
         print()
@@ -211,6 +227,8 @@ def main() -> None:
     ap.add_argument("--rate", type=float, default=1000.0)
     ap.add_argument("--no-peer", action="store_true")
     ap.add_argument("--closed-loop", action="store_true", help="the loop and the simulator")
+    ap.add_argument("--variants", default=",".join(CLOSED_VARIANTS),
+                    help="--closed-loop: the estimators to run")  # fmt: skip
     args = ap.parse_args()
     if args.closed_loop:
         closed_loop(args)
