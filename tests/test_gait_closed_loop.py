@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from app.cli import main
-from app.gait_closed_loop import run_family
+from app.gait_closed_loop import assistance_off, run_family
 from controller.config import Params, apply_patch
 from controller.recording import read_recording
 from controller.sim.gait_families import family
@@ -85,3 +85,12 @@ def test_closed_loop_normalised_assistance_holds_once_it_is_on(tmp_path) -> None
         # it, and must not take the assistance's own change of the leg for a change of
         # gait (it did: 26-45 % of the time off after the onset, depending on the leg)
         assert np.mean(w[on:] <= 0.5) < 0.1
+
+
+def test_assistance_off_counts_each_bout_from_its_first_assistance() -> None:
+    walking = np.array([0, 1, 1, 1, 1, 1, 0, 0, 1, 1, 1, 1], dtype=bool)
+    w = np.array([0.0, 0.0, 0.9, 0.2, 0.9, 0.9, 0.0, 0.0, 0.0, 0.0, 0.8, 0.8])
+    # bout 1 from its sample 2: 4 samples, one off; bout 2 from its sample 10: 2, none off
+    assert assistance_off(w, walking) == 1 / 6
+    # a walk never assisted counts nothing (onset is the figure for that)
+    assert assistance_off(np.zeros(12), walking) == 0.0
