@@ -273,7 +273,7 @@ class JointLaw:
             self.nan_state = True
         try:
             # pool.step()'s Estimate as a plain tuple (the same numbers, no NamedTuple)
-            qhat, qpred, p, p_weight, gate = pool.advance(q, self._horizon, self.applied)
+            qhat, qpred, p, p_weight, gate = pool.advance(q, self._horizon, self.applied, interval)
             diverged = not _isfinite(qhat + qpred + p_weight)
         except (ValueError, OverflowError):  # math domain error of a diverged state
             diverged = True

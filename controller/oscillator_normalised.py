@@ -74,6 +74,7 @@ GATE_STRIDES = 0.25  # the gate opens or closes fully within a quarter stride
 RHO_STRIDES = 0.3  # the periodicity test's low passes, strides
 P_WEIGHT_STRIDES = 0.25  # the RMS innovation for w_A, strides
 FASTEST_STRIDES = 0.5  # the waveform is not learnt from less than half a stride
+MAX_STEP_PERIODS = 4.0  # the longest Euler step, in control periods
 # the per-sample forms of the constants above
 OUTLIER_SIGMA2 = OUTLIER_SIGMA**2
 INV_GATE_STRIDES = 1.0 / GATE_STRIDES
@@ -181,18 +182,24 @@ class NormalisedPool:
         return qhat, qpred
 
     def step(
-        self, q: float, horizon: float, applied: float = 0.0
+        self, q: float, horizon: float, applied: float = 0.0, interval: float | None = None
     ) -> tuple[float, float, float, float, float]:
-        return self.advance(q, horizon, applied)
+        return self.advance(q, horizon, applied, interval)
 
     def advance(
-        self, q: float, horizon: float, applied: float = 0.0
+        self, q: float, horizon: float, applied: float = 0.0, interval: float | None = None
     ) -> tuple[float, float, float, float, float]:
         """One sample: (qhat, qpred, p, p_weight, gate) from the current state, then
         one Euler step. `applied`: the share of the assistance the law applied at the
-        previous sample (w_A, 0 while assistance is off), 0..1."""
+        previous sample (w_A, 0 while assistance is off), 0..1. `interval`: the time
+        since the previous sample (s; None: one period), the step's length."""
         s = self.state
-        dt = self.dt
+        dt = nominal = self.dt
+        if interval is not None and interval != dt and interval > 0.0:
+            # a late SYNC: the estimator's clock is the user's, not the sample count. The
+            # gains were derived for steps far below a stride; a stall beyond
+            # MAX_STEP_PERIODS is a fault for the supervisor, not a step to take whole
+            dt = interval if interval < MAX_STEP_PERIODS * dt else MAX_STEP_PERIODS * dt
         sin, cos = math.sin, math.cos
         n = self.n
         r, a_min, a_min2, wn_t, shape_strides, om_min, om_max, rho2x2 = self._k
@@ -228,7 +235,8 @@ class NormalisedPool:
         hist, shares, phases = s.history, s.applied, s.phases
         size = self.size
         head = s.head
-        lag_w = head - int(1.0 / sps + 0.5)  # in (-size, size): Python's index wraps
+        # in samples of the nominal period; in (-size, size): Python's index wraps
+        lag_w = head - int(1.0 / (nominal * spt) + 0.5)
         count = s.count
         tail = s.tail
         if tail <= count - size:

@@ -300,16 +300,20 @@ class OscillatorPool:
             qpred += a[i] * math.sin(ph + i * w_h)
         return qhat, qpred
 
-    def step(self, q: float, horizon: float, applied: float = 0.0) -> Estimate:
+    def step(
+        self, q: float, horizon: float, applied: float = 0.0, interval: float | None = None
+    ) -> Estimate:
         """One sample: estimate from the current state, then one Euler step."""
-        return _estimate(Estimate, self.advance(q, horizon, applied))
+        return _estimate(Estimate, self.advance(q, horizon, applied, interval))
 
     def advance(
-        self, q: float, horizon: float, applied: float = 0.0
+        self, q: float, horizon: float, applied: float = 0.0, interval: float | None = None
     ) -> tuple[float, float, float, float, float]:
         """step() with the estimate as a plain tuple (qhat, qpred, p, p_weight, gate):
         what the control law calls every cycle. `applied` (the share of the assistance
-        applied at the previous sample) is the normalised variant's; these ignore it."""
+        applied at the previous sample) and `interval` (the time since it) are the
+        normalised variant's; the paper's and robust pools, kept as they were for
+        comparison, ignore both and step on the nominal period."""
         s = self.state
         pp = self._pp
         dt = self._dt

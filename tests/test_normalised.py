@@ -209,3 +209,27 @@ def test_run_with_the_normalised_variant(tmp_path):
         # ends within 1 % of the reference's cadence (at K_A 0.5 it ended 10-13 % above):
         # locked to the stride, not to a harmonic of it
         assert lm["omega_final"] == pytest.approx(2 * math.pi * stride_frequency(1.0), rel=0.15)
+
+
+def test_the_estimators_clock_is_the_measured_interval_not_the_sample_count():
+    # 5 % of the samples 1-3 ms late (a SYNC delayed on the bus): counting samples, the
+    # estimator would read the 0.9 Hz gait ~10 % fast; through the law with the measured
+    # intervals it reads 0.9 Hz
+    import random
+
+    rnd = random.Random(1)
+    law = JointLaw(law_params(NORMALISED), "right", hip=True)
+    nominal = NormalisedPool(NORMALISED.oscillator, 1e-3)
+    t, f_law, f_nominal = 0.0, [], []
+    for i in range(40000):
+        dt = 1e-3 + (rnd.uniform(1e-3, 3e-3) if rnd.random() < 0.05 else 0.0)
+        t += dt
+        th = 2.0 * math.pi * 0.9 * t
+        q = 0.3 * math.sin(th) + 0.05 * math.sin(2.0 * th + 0.5)
+        out = law.step(q, q, dt)
+        nominal.advance(q, 0.2)
+        if i > 20000:
+            f_law.append(out.omega / (2.0 * math.pi))
+            f_nominal.append(nominal.state.omega / (2.0 * math.pi))
+    assert abs(np.mean(f_law) - 0.9) < 0.002
+    assert np.mean(f_nominal) > 0.95  # the sample count's clock, for contrast
