@@ -219,9 +219,9 @@ class OptimisePanel:
                 f"{SEARCH_LABELS[k][1].split(' ')[0]} {self._knobs[k].show(v):g}"
                 for k, v in s.best["params"].items()
             )
-            held = [c for c in s.confirmed if c["held"] and c["params"] == s.best["params"]]
-            if held and not s.active:
-                sd = held[0]["sd"]
+            rechecked = s.best.get("checks")
+            if rechecked and not s.active:
+                sd = rechecked["sd"]
                 lines.append(
                     f"**Best, re-checked: {s.best['cost']:.3g}**"
                     + (f" (SD {sd:.2g})" if sd is not None else "")

@@ -701,15 +701,29 @@ class OptimiseRun:
     def summary(self) -> dict[str, Any]:
         """The SPEC's summary: best, default_cost, evaluations (candidates)."""
         best = self.best()
+        confirmed = self.confirmations()
+        # the re-checks the recommendation rests on (None: the search's best, or the
+        # starting preset): the summary's one place for them
+        held = (
+            None
+            if best is None or not best.confirm
+            else next((c for c in confirmed if c["held"] and c["params"] == best.params), None)
+        )
         return {
-            "best": None if best is None else {"params": best.params, "cost": best.cost},
+            "best": None
+            if best is None
+            else {
+                "params": best.params,
+                "cost": best.cost,
+                "checks": None if held is None else {"costs": held["costs"], "sd": held["sd"]},
+            },
             "default_cost": self.default_cost(),
             "evaluations": [e.to_json() for e in self.state.evaluations if not e.baseline],
             "box": self.box.to_json(),
             "cost": self.settings.cost,
             "sampler": self.settings.sampler,
             "stopped": self.state.stopped_reason,
-            "confirmed": self.confirmations(),
+            "confirmed": confirmed,
         }
 
     # ---- in the cycling thread (or the host's) ----

@@ -358,7 +358,9 @@ def test_the_best_candidates_are_re_checked_from_the_starting_values() -> None:
     else:
         assert best is None  # nothing held, and the starting preset lies outside the box
     summary = run.summary()
-    assert set(summary["best"]) == {"params", "cost"}
+    if held:
+        # the recommendation carries the re-checks it rests on
+        assert summary["best"]["checks"] == {"costs": top["costs"], "sd": top["sd"]}
     assert summary["confirmed"] == confirmed
     assert sum(1 for e in summary["evaluations"] if e.get("confirm")) == len(checks)
 
@@ -404,7 +406,7 @@ def _cli(tmp_path: Path, name: str, *extra: str) -> tuple[list[str], dict[str, A
 def test_cli_json_is_the_spec_shape_deterministic_and_out_is_a_preset(tmp_path: Path) -> None:
     lines, summary = _cli(tmp_path, "first")
     assert set(summary) >= {"best", "default_cost", "evaluations"}
-    assert set(summary["best"]) == {"params", "cost"}
+    assert set(summary["best"]) == {"params", "cost", "checks"}
     search = [e for e in summary["evaluations"] if not e.get("confirm")]
     checks = [e for e in summary["evaluations"] if e.get("confirm")]
     assert len(search) == 2

@@ -124,7 +124,9 @@ def test_a_rated_run_saves_the_best_as_a_preset_with_its_evidence(
         assert (check["params"], check["cost"], check["confirm"]) == (best, 3.5, True)
         assert s["confirmed"][0]["held"] is (not s["evaluations"][2].get("marginal"))
         if s["confirmed"][0]["held"]:
-            assert s["best"] == {"params": best, "cost": 3.5}  # the re-check's rating
+            # the re-check's rating, and the re-checks it rests on
+            assert s["best"] == {"params": best, "cost": 3.5,
+                                 "checks": {"costs": [3.5], "sd": None}}  # fmt: skip
         else:
             assert s["best"]["cost"] == 5.0  # nothing held: the starting preset
     else:

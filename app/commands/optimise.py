@@ -133,11 +133,11 @@ def run(args: argparse.Namespace, params: Params) -> int:
                 code=1,
             )
         start = summary["default_cost"]
-        held = [c for c in summary["confirmed"] if c["params"] == best["params"] and c["held"]]
+        checks = best["checks"]
         spread = (
-            f" over {len(held[0]['costs'])} re-checks"
-            + (f", SD {held[0]['sd']:.2g}" if held[0]["sd"] is not None else "")
-            if held
+            f" over {len(checks['costs'])} re-checks"
+            + (f", SD {checks['sd']:.2g}" if checks["sd"] is not None else "")
+            if checks
             else ""
         )
         notes = (
