@@ -46,14 +46,14 @@ fundamental to carry at least amplitude_min and to dominate every harmonic (a po
 locked to ω_true / j has its harmonic j above the fundamental). Once that harmonic
 carries RESEAT_RATIO x the fundamental after a stride of learning (the fit of a partial
 stride is no evidence) the pool is re-seated: ω x j, oscillator j i becomes oscillator
-i. The gate opens only while ρ <= periodicity_max and both hold (over GATE_STRIDES) and closes as
-fast. Standing still, sitting, standing up or sitting down never repeat at a stride's
-lag, so they get no assistance however well the pool follows the angle; while the test
-fails the memory n is back at FASTEST_STRIDES (the pool relearns from scratch), and once
-the leg is still (no amplitude left) ω is the one averaged over the last stride walked:
-the next start is expected at the user's own cadence. A sample whose |p| exceeds
-OUTLIER_SIGMA x the RMS innovation (with meas_noise) while walking is a sensor spike: it
-teaches nothing. w_A itself is the law's: p_weight is the RMS innovation over
+i. The gate opens only while ρ <= periodicity_max and both hold (over GATE_STRIDES) and
+closes as fast. Standing still, sitting, standing up or sitting down never repeat at a
+stride's lag, so they get no assistance however well the pool follows the angle; while
+the test fails the memory n is back at FASTEST_STRIDES (the pool relearns from scratch),
+and once the leg is still (no amplitude left) ω is the one averaged over the last stride
+walked: the next start is expected at the user's own cadence. A sample whose |p|
+exceeds OUTLIER_SIGMA x the RMS innovation (with meas_noise) while walking is a sensor
+spike: it teaches nothing. w_A itself is the law's: p_weight is the RMS innovation over
 P_WEIGHT_STRIDES, judged against assistance.p_max.
 
 Parameters: n, omega_init, omega_min, omega_max (shared with the other variants),
