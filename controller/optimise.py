@@ -95,6 +95,11 @@ SPEED_TAU_S = 0.5  # low-pass of the hip's speed for "the subject walks"
 # itself (LockStats.omega_ratio): a few strides long, so that one stride barely moves it
 CADENCE_TAU_S = 2.0
 CADENCE_HYSTERESIS = 0.5  # x the mean deviation: a crossing must pass this far each way
+# The candidates re-checked lie at least this share of the box apart in some gain: a
+# search that has converged on the lock's edge measures many near-copies of one setting,
+# and they hold or lose the lock together (three within 1 % of K_A's range all lost it
+# when switched on anew, bench/RESULTS.md), so a second copy re-checks nothing new
+CHECK_SPREAD = 0.05
 
 
 class RunStopped(Exception):
@@ -188,6 +193,11 @@ class Box:
                 f"candidate outside the box, refused: {p} not in {dict(self.ranges)}"
             )
         return p
+
+    def distance(self, a: Mapping[str, float], b: Mapping[str, float]) -> float:
+        """The largest difference of two points in any parameter, as a share of that
+        parameter's range."""
+        return max(abs(a[k] - b[k]) / (hi - lo) for k, (lo, hi) in self.ranges.items())
 
     def to_json(self) -> dict[str, list[float]]:
         return {k: [lo, hi] for k, (lo, hi) in self.ranges.items()}
@@ -884,7 +894,8 @@ class OptimiseRun:
         Candidates whose search measurement was marginal are not re-checked: their cost
         is partly that of faded-out assistance, and they are the ones that lose the
         lock when switched on anew (bench/RESULTS.md); nor are those that did not beat
-        the starting preset (when it lies in the box)."""
+        the starting preset (when it lies in the box); nor one within CHECK_SPREAD of
+        the box of a better one already queued."""
         s = self.settings
         start = self._start_in_box()
         bar = start.cost if start is not None else math.inf
@@ -902,7 +913,7 @@ class OptimiseRun:
         )
         top: list[dict[str, float]] = []
         for e in cands:
-            if e.params not in top:
+            if all(self.box.distance(e.params, p) >= CHECK_SPREAD for p in top):
                 top.append(dict(e.params))
             if len(top) == s.confirm_top:
                 break

@@ -17,6 +17,7 @@ from hypothesis import strategies as st
 from app.storage import Store
 from controller.config import ConfigError, Params, load_params
 from controller.optimise import (
+    CHECK_SPREAD,
     OPTIMISABLE,
     Box,
     OptimiseRun,
@@ -301,6 +302,25 @@ def test_a_candidate_outside_the_box_never_reaches_the_loop() -> None:
     assert k_a == [HOLDS[0]["assistance.k_a"], start["assistance.k_a"]]  # 0.9 never applied
     assert {k: get_value(loop.params(), k) for k in BOX.keys} == start
     assert [e.params for e in run.evaluations if not e.baseline] == [HOLDS[0]]
+
+
+def test_near_copies_of_a_candidate_are_not_re_checked_twice() -> None:
+    # a search converged on one setting measures near-copies of it: they hold or lose
+    # the lock together, so the re-checks go to the next distinct setting instead
+    params = load_params()
+    copy = {"assistance.k_a": HOLDS[0]["assistance.k_a"] + 0.01, "assistance.horizon": 0.18}
+    assert AWAY.distance(copy, HOLDS[0]) < CHECK_SPREAD <= AWAY.distance(HOLDS[0], HOLDS[1])
+    proposer = Scripted(AWAY, [HOLDS[0], copy, HOLDS[1]])
+    settings_ = OptimiseSettings(AWAY, 3, sampler="random", confirm=1, confirm_top=2, **SHORT)
+    run = optimise_sim(params, settings_, proposer=proposer)
+    assert run.state.stopped_reason is None and run.state.phase == "done"
+    search = [e for e in run.evaluations if not e.baseline and not e.confirm]
+    assert all(math.isfinite(e.cost) and not e.marginal for e in search), [e.lock for e in search]
+    checked = [c["params"] for c in run.confirmations()]
+    # the cheaper of the two near-copies, and the other setting
+    near = min((e for e in search if e.params != HOLDS[1]), key=lambda e: e.cost)
+    assert len(checked) == 2 and HOLDS[1] in checked
+    assert [p for p in checked if p != HOLDS[1]] == [near.params]
 
 
 def test_the_best_candidates_are_re_checked_from_the_starting_values() -> None:
