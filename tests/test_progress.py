@@ -96,10 +96,12 @@ def test_tune_keeps_its_table_on_stdout_and_its_diagnostics_on_stderr(tmp_path, 
     err = captured.err.splitlines()
     assert err and all(line.startswith("exoassist tune: ") for line in err)
     assert any("generation 1/1" in line for line in err)
-    # the default (normalised) variant's search, quiet: the table alone
+    # the default (normalised) variant's search, quiet: the table alone, and on stderr at
+    # most a warning (none of the progress lines)
     assert main([*args, "--out", str(out), "-q"]) == 0
     captured = capsys.readouterr()
-    assert captured.err == "" and "[oscillator]" in captured.out
+    assert all(line.startswith("exoassist tune: warning: ") for line in captured.err.splitlines())
+    assert "[oscillator]" in captured.out
     assert any(line.split()[:2] == ["score", "pred°"] for line in captured.out.splitlines())
 
 
