@@ -891,11 +891,12 @@ class OptimiseRun:
     def _start_confirming(self) -> bool:
         """Queue the re-checks of the best candidates (interleaved, so that a slow drift
         of the walk does not favour one); False when there is nothing to re-check.
-        Candidates whose search measurement was marginal are not re-checked: their cost
-        is partly that of faded-out assistance, and they are the ones that lose the
-        lock when switched on anew (bench/RESULTS.md); nor are those that did not beat
-        the starting preset (when it lies in the box); nor one within CHECK_SPREAD of
-        the box of a better one already queued."""
+        Candidates whose search measurement was marginal come last: their cost is
+        partly that of faded-out assistance, and they are the ones that lose the lock
+        when switched on anew (bench/RESULTS.md), so they only take the places the
+        others leave (their re-checks must hold without a dip like any other). Not
+        re-checked: those that did not beat the starting preset (when it lies in the
+        box), and one within CHECK_SPREAD of the box of a better one already queued."""
         s = self.settings
         start = self._start_in_box()
         bar = start.cost if start is not None else math.inf
@@ -903,13 +904,9 @@ class OptimiseRun:
             (
                 e
                 for e in self.state.evaluations
-                if not e.baseline
-                and not e.confirm
-                and math.isfinite(e.cost)
-                and not e.marginal
-                and e.cost < bar
+                if not e.baseline and not e.confirm and math.isfinite(e.cost) and e.cost < bar
             ),
-            key=lambda e: e.cost,
+            key=lambda e: (e.marginal, e.cost),
         )
         top: list[dict[str, float]] = []
         for e in cands:

@@ -343,9 +343,10 @@ def test_the_best_candidates_are_re_checked_from_the_starting_values() -> None:
     assert proposer.locks == [lock_constraint(e) for e in search]
     for e, lock in zip(search, proposer.locks, strict=True):
         assert (lock is not None and lock <= 0.0) is (e.failed is None and not e.marginal)
-    # re-checked: the best non-marginal candidates by search cost, interleaved
-    ranked = [e.params for e in sorted(search, key=lambda e: e.cost) if not e.marginal]
-    assert ranked, [e.lock for e in search]
+    # re-checked: the best candidates by search cost, the marginal ones last, interleaved
+    done = [e for e in search if math.isfinite(e.cost)]
+    ranked = [e.params for e in sorted(done, key=lambda e: (e.marginal, e.cost))]
+    assert ranked, [e.failed for e in search]
     assert [e.params for e in checks] == ranked * 2
     # each re-check switched on anew: the starting values back, then the candidate
     loop = seen["loop"]

@@ -105,32 +105,29 @@ def test_a_rated_run_saves_the_best_as_a_preset_with_its_evidence(
     s = _rate(client, 3.0)
     s = _rate(client, 4.0)
     # the search is over: its best-rated candidate is re-checked (switched on anew from
-    # the starting values) unless w_A dipped below 0.5 while it was measured
+    # the starting values); one whose w_A dipped below 0.5 while it was measured only
+    # where no other beat the starting preset
     wait_for(lambda: (st := _status(client))["waiting_for_rating"] or not st["active"], 120.0)
     s = _status(client)
     search = s["evaluations"][:2]
     assert [e["cost"] for e in search] == [3.0, 4.0]
-    eligible = [e for e in search if not e.get("marginal")]
-    if eligible:
-        assert s["phase"] == "rating" and s["candidate"] == eligible[0]["params"]
-        _rate(client, 3.5)
+    eligible = [e for e in search if not e.get("marginal")] or search
+    assert s["phase"] == "rating" and s["candidate"] == eligible[0]["params"]
+    _rate(client, 3.5)
     wait_for(lambda: not _status(client)["active"], timeout=10.0)
     s = _status(client)
     assert s["phase"] == "done" and s["stopped"] is None
     assert s["default_cost"] == 5.0
-    if eligible:
-        best = eligible[0]["params"]
-        check = s["evaluations"][2]
-        assert (check["params"], check["cost"], check["confirm"]) == (best, 3.5, True)
-        assert s["confirmed"][0]["held"] is (not s["evaluations"][2].get("marginal"))
-        if s["confirmed"][0]["held"]:
-            # the re-check's rating, and the re-checks it rests on
-            assert s["best"] == {"params": best, "cost": 3.5,
-                                 "checks": {"costs": [3.5], "sd": None}}  # fmt: skip
-        else:
-            assert s["best"]["cost"] == 5.0  # nothing held: the starting preset
+    best = eligible[0]["params"]
+    check = s["evaluations"][2]
+    assert (check["params"], check["cost"], check["confirm"]) == (best, 3.5, True)
+    assert s["confirmed"][0]["held"] is (not s["evaluations"][2].get("marginal"))
+    if s["confirmed"][0]["held"]:
+        # the re-check's rating, and the re-checks it rests on
+        assert s["best"] == {"params": best, "cost": 3.5,
+                             "checks": {"costs": [3.5], "sd": None}}  # fmt: skip
     else:
-        assert len(s["evaluations"]) == 2 and s["best"]["cost"] == 5.0
+        assert s["best"]["cost"] == 5.0  # nothing held: the starting preset
     best = s["best"]["params"]
     for key, (lo, hi) in BOX.items():
         assert all(lo <= e["params"][key] <= hi for e in s["evaluations"])
