@@ -683,18 +683,25 @@ class OptimiseRun:
         re-check without a dip of w_A below LOCK_W, its cost that mean (the search's
         own figure is biased low: it is a minimum), where that mean is below the
         starting preset's cost; else the starting preset (when in the box)."""
+        return self._recommendation(self.confirmations())[0]
+
+    def _recommendation(
+        self, confirmed: list[dict[str, Any]]
+    ) -> tuple[Evaluation | None, dict[str, Any] | None]:
+        """best(), with the entry of `confirmed` (this run's confirmations()) that it
+        rests on (None: the search's best, or the starting preset)."""
         if self.settings.confirm == 0 or not self.finished or self.state.stopped_reason is not None:
-            return self.search_best()
+            return self.search_best(), None
         # the re-checks were due: with none queued (every candidate that beat the
         # starting preset dipped in the search) nothing better was confirmed
         start = self._start_in_box()
-        held = [c for c in self.confirmations() if c["held"]]
+        held = [c for c in confirmed if c["held"]]
         if held:
             c = min(held, key=lambda c: c["mean"])
             if start is not None and start.cost <= c["mean"]:
-                return start  # the re-checks did not beat the starting preset
+                return start, None  # the re-checks did not beat the starting preset
             checks = [e for e in self.state.evaluations if e.confirm and e.params == c["params"]]
-            return Evaluation(
+            rec = Evaluation(
                 dict(c["params"]),
                 float(c["mean"]),
                 checks[0].t_start,
@@ -702,7 +709,8 @@ class OptimiseRun:
                 sum(e.strides for e in checks),
                 confirm=True,
             )
-        return start
+            return rec, c
+        return start, None
 
     def default_cost(self) -> float | None:
         base = [e for e in self.state.evaluations if e.baseline and math.isfinite(e.cost)]
@@ -710,15 +718,9 @@ class OptimiseRun:
 
     def summary(self) -> dict[str, Any]:
         """The SPEC's summary: best, default_cost, evaluations (candidates)."""
-        best = self.best()
         confirmed = self.confirmations()
-        # the re-checks the recommendation rests on (None: the search's best, or the
-        # starting preset): the summary's one place for them
-        held = (
-            None
-            if best is None or not best.confirm
-            else next((c for c in confirmed if c["held"] and c["params"] == best.params), None)
-        )
+        # with the re-checks it rests on: the summary's one place for them
+        best, held = self._recommendation(confirmed)
         return {
             "best": None
             if best is None

@@ -379,6 +379,7 @@ def test_the_best_candidates_are_re_checked_from_the_starting_values() -> None:
     else:
         assert best is None  # nothing held, and the starting preset lies outside the box
     summary = run.summary()
+    assert set(summary["best"]) == {"params", "cost", "checks"}
     if held:
         # the recommendation carries the re-checks it rests on
         assert summary["best"]["checks"] == {"costs": top["costs"], "sd": top["sd"]}
