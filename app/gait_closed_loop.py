@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from controller.config import LEGS, Params, apply_patch
-from controller.gait_eval import Run, Scores, score_family
+from controller.gait_eval import Run, Scores, score_family, true_runs
 from controller.sim.gait_families import FAMILIES, FamilyTrace, family
 
 CLOSED_LOOP_FAMILIES = tuple(f for f in FAMILIES if f != "noise_spikes")
@@ -100,9 +100,8 @@ def run_family(
 def assistance_off(w: np.ndarray, walking: np.ndarray) -> float:
     """The share of the walking samples, from the first with w > 0.5 of each walking bout
     to the bout's end, that have w <= 0.5 (0 where no bout was ever assisted)."""
-    edges = np.flatnonzero(np.diff(np.concatenate(([0], walking.astype(np.int8), [0]))))
     after = np.zeros(len(w), dtype=bool)
-    for b0, b1 in zip(edges[::2], edges[1::2], strict=True):
+    for b0, b1 in true_runs(walking):
         on = np.flatnonzero(w[b0:b1] > 0.5)
         if len(on):
             after[b0 + on[0] : b1] = True

@@ -126,6 +126,12 @@ def _sustained(ok: np.ndarray, k0: int, k1: int, hold: int) -> int | None:
     return None
 
 
+def true_runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """(first, end) sample indices of each run of True in `mask`."""
+    edges = np.flatnonzero(np.diff(np.concatenate(([0], mask.astype(np.int8), [0]))))
+    return [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2], strict=True)]
+
+
 def _bout(tr: FamilyTrace, t0: float) -> tuple[int, int]:
     """(first, end) sample indices of the walking bout that starts or runs at t0."""
     k0 = int(np.searchsorted(tr.t, t0))
@@ -181,9 +187,7 @@ def score_family(tr: FamilyTrace, runs: dict[str, Run], horizon: float = HORIZON
             k = _sustained(ok, k0, k1, hold)
             relock.append(MISS if k is None else min(MISS, float(ph[k] - ph[k0])))
         # steady runs: the true frequency averaged over three strides
-        st = tr.steady.astype(np.int8)
-        edges = np.flatnonzero(np.diff(np.concatenate([[0], st, [0]])))
-        for a, b in zip(edges[::2], edges[1::2], strict=True):
+        for a, b in true_runs(tr.steady):
             f_true = tr.freq[a:b]
             win = max(1, round(3.0 / float(np.mean(f_true)) * rate))
             lo, hi = a, b  # within the run: a window across a step would mix cadences
