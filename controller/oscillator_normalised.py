@@ -48,7 +48,10 @@ carries RESEAT_RATIO x the fundamental after a stride of learning (the fit of a 
 stride is no evidence) the pool is re-seated: ω x j, oscillator j i becomes oscillator
 i. The gate opens only while ρ <= periodicity_max and both hold (over GATE_STRIDES) and
 closes as fast. Standing still, sitting, standing up or sitting down never repeat at a
-stride's lag, so they get no assistance however well the pool follows the angle; while
+stride's lag, so they get no assistance however well the pool follows the angle. What
+does repeat without being walking (a chair-stand test, a leg swung while seated) flexes
+the hip beyond any gait: walking also needs the hip below FLEXION_MAX for the whole last
+stride. While
 the test fails the memory n is back at FASTEST_STRIDES (the pool relearns from scratch),
 and once the leg is still (no amplitude left) ω is the one averaged over the last stride
 walked: the next start is expected at the user's own cadence. A sample whose |p|
@@ -81,6 +84,12 @@ INV_GATE_STRIDES = 1.0 / GATE_STRIDES
 INV_RHO_STRIDES = 1.0 / RHO_STRIDES
 INV_P_WEIGHT_STRIDES = 1.0 / P_WEIGHT_STRIDES
 INV_TWO_PI = 1.0 / TWO_PI
+# No gait flexes the hip this far: level walking peaks at 25-35°, stair ascent at ~63°
+# (Riener, Rabuffetti & Frigo 2002, Gait & Posture 15:32, flexing more on steeper
+# stairs; Protopapadaki et al. 2007, Clin Biomech 22:203), while sitting is ~85° and a
+# rise from a chair passes 95-100° at seat-off (Janssen, Bussmann & Stam 2002, Phys Ther
+# 82:866; Schenkman et al. 1990, Clin Biomech 5:173). The joint zero is the upright hip.
+FLEXION_MAX = math.radians(80.0)
 RESEAT_RATIO = 2.0  # harmonic j above twice the fundamental: locked to ω_true / j (in hip
 # gait the second harmonic is below a third of the fundamental; any fit of a partial
 # stride early in a start can briefly put a harmonic just above it)
@@ -103,6 +112,7 @@ class NormalisedState:
     omega_walk: float = 0.0  # ω averaged over the last stride while walking
     active: float = 0.0  # strides with an amplitude of at least amplitude_min
     relocks: int = 0  # re-seats of a pool locked to a fraction of the stride
+    upright: float = 0.0  # strides since the hip was last flexed beyond FLEXION_MAX
     history: list[float] = field(default_factory=list)  # ring buffer of q, one per sample
     applied: list[float] = field(default_factory=list)  # ... and of the assistance's share
     phases: list[float] = field(default_factory=list)  # ... and of the unwrapped φ_1
@@ -285,7 +295,11 @@ class NormalisedPool:
             j_lock = alpha.index(a_top, 2)  # the first of equals, as a loop would take
         else:
             j_lock, a_top = 0, a1
-        walking = periodic and a1 >= a_min and not j_lock
+        # a hip flexed beyond any gait's within the last stride is sitting, standing up
+        # or sitting down, however periodic (a chair-stand test repeats at 0.3-0.6 Hz)
+        upright = s.upright + sps if q < FLEXION_MAX else 0.0
+        s.upright = upright
+        walking = periodic and a1 >= a_min and not j_lock and upright >= 1.0
         s.walking = walking
         step_g = sps * INV_GATE_STRIDES
         gate = s.gate

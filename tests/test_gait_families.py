@@ -43,6 +43,17 @@ def test_sit_stand_is_never_walking_and_reaches_seat_off_flexion():
     assert q.min() < 5.0  # standing upright
 
 
+def test_chair_stands_repeat_sit_to_stand_without_a_pause_and_never_walk():
+    tr = family("chair_stands", seed=0)
+    assert not tr.walking.any() and not tr.starts
+    q = np.degrees(tr.q_true["right"])
+    # a sit and a stand every 2.2-2.7 s: the hip passes 50° flexing once per sit, 15 in all
+    down = np.flatnonzero((q[1:] >= 50.0) & (q[:-1] < 50.0))
+    assert len(down) == 15
+    assert 2.1 < np.median(np.diff(tr.t[down])) < 2.8
+    assert 90.0 < q.max() < 105.0
+
+
 def test_cadence_steps_are_abrupt_and_labelled():
     tr = family("cadence_steps", seed=2)
     assert len(tr.steps) == 4

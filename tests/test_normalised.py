@@ -16,7 +16,14 @@ from controller.law import JointLaw
 from controller.oscillator_normalised import NormalisedPool
 from controller.oscillators import OscillatorPool
 from controller.sim.gait import GaitSpec, Segment, stride_frequency, synthesize
-from controller.sim.gait_families import family
+from controller.sim.gait_families import (
+    SEATED,
+    FamilySpec,
+    Posture,
+    Still,
+    family,
+    synthesize_family,
+)
 
 NORMALISED = apply_patch(Params(), {"oscillator": {"variant": "normalised"}})
 ROBUST = apply_patch(Params(), {"oscillator": {"variant": "robust"}})
@@ -50,7 +57,8 @@ def test_locks_on_walking_from_the_tuning_generator(speed):
 
 
 def test_no_assistance_at_all_while_standing_or_sitting_down_and_up():
-    for name in ("sit_stand",):
+    # chair_stands repeats sit-to-stand every 2.2-2.6 s: periodic, and still not walking
+    for name in ("sit_stand", "chair_stands"):
         tr = family(name, seed=1)
         for leg in ("right", "left"):
             out = _law_run(NORMALISED, tr.q[leg], leg)
@@ -60,6 +68,20 @@ def test_no_assistance_at_all_while_standing_or_sitting_down_and_up():
     still = tr.t < tr.starts[0] + 0.0  # the quiet stand before the first start
     out = _law_run(NORMALISED, tr.q["right"][still])
     assert np.all(out["w"] == 0.0)
+
+
+def test_a_periodic_motion_of_a_seated_hip_is_not_walking():
+    # swinging the legs while seated (85-95° of flexion, 1 Hz, 10°) repeats every stride as
+    # walking does; only the posture tells it apart
+    keys = (
+        (0.0, 2.0),
+        (1.5, SEATED),
+        *((1.5 + 0.5 * i, SEATED + 10.0 * (i % 2)) for i in range(1, 25)),
+    )
+    tr = synthesize_family(FamilySpec("seated", (Still(2.0), Posture(keys), Still(2.0))), 0)
+    for leg in ("right", "left"):
+        out = _law_run(NORMALISED, tr.q[leg], leg)
+        assert np.all(out["w"] == 0.0)
 
 
 def test_robust_variant_does_assist_during_sit_to_stand():

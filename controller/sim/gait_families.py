@@ -31,6 +31,11 @@ young adults read from the cited curves, to within a few degrees):
   sit-to-stand movement: a review", Phys Ther 82:866; Schenkman et al. (1990), Clin
   Biomech 5:173: seated hip flexion ~85°, peak ~95-100° at seat-off (~35 % of the rise,
   trunk leaning forward), standing ~0-5°; a rise takes 1.5-3 s, sitting down 2-3 s.
+- repeated sit-to-stand (a cyclic task): the five-times sit-to-stand and the 30-s chair
+  stand tests, as fast as the subject can (Bohannon 2006, "Reference values for the
+  five-repetition sit-to-stand test", Percept Mot Skills 103:215: 6-12 s for five
+  repetitions; Jones, Rikli & Beam 1999, Res Q Exerc Sport 70:113: 12-17 stands in 30 s
+  at 60-80 years): a stand and a sit in ~2 s, a pause of 0.1-0.2 s seated and standing.
 - quiet standing: postural sway of the hip of about 1° at 0.1-0.4 Hz.
 
 Ground truth per sample and leg: the true (noise-free) angle, the stride phase (in
@@ -374,6 +379,19 @@ def _sit_stand(rise: float, sit_down: float) -> tuple[Bout, ...]:
     )
 
 
+def _chair_stands(n: int, rise: float, sit_down: float, pause: float) -> tuple[Bout, ...]:
+    """`n` sit-to-stands one after the other, from standing (the chair-stand tests)."""
+    keys, t = [(0.0, 2.0)], 0.0
+    for _ in range(n):
+        sit = t + sit_down
+        up = sit + pause
+        keys += [(t + 0.7 * sit_down, SEAT_OFF_PEAK - 5), (sit, SEATED), (up, SEATED),
+                 (up + 0.35 * rise, SEAT_OFF_PEAK), (up + rise, 2.0)]  # fmt: skip
+        t = up + rise + pause
+        keys.append((t, 2.0))
+    return (Posture(tuple(keys)),)
+
+
 FAMILIES: dict[str, FamilySpec] = {
     spec.name: spec
     for spec in (
@@ -467,6 +485,16 @@ FAMILIES: dict[str, FamilySpec] = {
                 *_sit_stand(1.5, 2.5),
                 *_sit_stand(3.0, 2.0),
                 Posture(((0.0, 2.0), (0.75, 95.0), (1.5, 2.0))),
+                Still(2.0),
+            ),
+        ),
+        FamilySpec(
+            "chair_stands",
+            (
+                Still(2.0),
+                *_chair_stands(5, 0.9, 1.0, 0.15),  # the five-times test, 2.2 s apiece
+                Still(2.0),
+                *_chair_stands(10, 1.1, 1.2, 0.2),  # a 30-s chair stand at its pace
                 Still(2.0),
             ),
         ),
