@@ -51,7 +51,8 @@ closes as fast. Standing still, sitting, standing up or sitting down never repea
 stride's lag, so they get no assistance however well the pool follows the angle. What
 does repeat without being walking (a chair-stand test, a leg swung while seated) flexes
 the hip beyond any gait: walking also needs the hip below FLEXION_MAX for the whole last
-stride. While
+stride; flexed beyond it the pool starts anew at the cadence last walked, and ω is not
+learnt until the hip has been below it for a stride (a squat is no stride). While
 the test fails the memory n is back at FASTEST_STRIDES (the pool relearns from scratch),
 and once the leg is still (no amplitude left) ω is the one averaged over the last stride
 walked: the next start is expected at the user's own cadence. A sample whose |p|
@@ -328,6 +329,8 @@ class NormalisedPool:
             # ω is the user's cadence: the phase the assistance's rise adds to the leg
             # is the phase's to take up, not ω's (ω would overshoot and ring for strides)
             om_new = om + dt * 2.0 * wn * wn * lam * same * e * cosines[0]
+            if upright < 1.0:  # nor is a posture's end (standing up, a squat) a stride
+                om_new = om
             ka = 2.0 * spt / memory * p
             alpha[0] += dt * 0.5 * ka
             d_a = dt * ka
@@ -372,6 +375,15 @@ class NormalisedPool:
             # a still leg: no stride to lock to. The next start is expected at the
             # cadence the user last walked with, not wherever the stop ramp left ω
             om = s.omega_walk
+        if not upright:
+            # flexed beyond any gait: no stride of the user's is being learnt. The pool
+            # starts anew from this posture, at the cadence last walked (a squat or a
+            # sit taught as a stride dragged ω to its bound, and the walk that followed
+            # took four strides to lock)
+            om = s.omega_walk
+            alpha[0] = q
+            for k in range(1, n + 1):
+                alpha[k] = 0.0
         if om < om_min:
             om = om_min
         elif om > om_max:

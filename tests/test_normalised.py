@@ -11,7 +11,7 @@ import pytest
 
 from app.cli import main
 from controller.config import ConfigError, Params, apply_patch
-from controller.gait_eval import evaluate_params, law_params
+from controller.gait_eval import evaluate_params, law_params, law_runner, score_family
 from controller.law import JointLaw
 from controller.oscillator_normalised import NormalisedPool
 from controller.oscillators import OscillatorPool
@@ -21,6 +21,7 @@ from controller.sim.gait_families import (
     FamilySpec,
     Posture,
     Still,
+    Walk,
     family,
     synthesize_family,
 )
@@ -82,6 +83,22 @@ def test_a_periodic_motion_of_a_seated_hip_is_not_walking():
     for leg in ("right", "left"):
         out = _law_run(NORMALISED, tr.q[leg], leg)
         assert np.all(out["w"] == 0.0)
+
+
+def test_a_squat_between_two_walks_teaches_no_stride():
+    # a squat to 90° is a slow, large motion: learnt as a stride it dragged ω to its lower
+    # bound (0.30 Hz for the user's 0.83) and the walk after it took 5.4 strides to assist
+    squat = Posture(((0.0, 2.0), (0.8, 90.0), (1.6, 2.0)))
+    spec = FamilySpec("squat", (Still(1.0), Walk(10, 1.0), squat, Walk(10, 1.0), Still(2.0)))
+    tr = synthesize_family(spec, 0)
+    run = law_runner(law_params(NORMALISED))
+    runs = {leg: run(tr.q[leg], tr.rate_hz, leg) for leg in ("right", "left")}
+    k0 = int(np.searchsorted(tr.t, tr.starts[1]))
+    k1 = k0 + int(np.flatnonzero(~tr.walking[k0:])[0])
+    for r in runs.values():
+        assert np.min(r.omega[k0:k1]) / (2 * math.pi) > 0.7 * np.max(tr.freq[k0:k1])
+    s = score_family(tr, runs)
+    assert s.onset < 4.5 and s.f_err < 0.02 and s.idle == 0.0
 
 
 def test_robust_variant_does_assist_during_sit_to_stand():
