@@ -5,6 +5,7 @@ leg-sample of the 1 kHz path.
 
     .venv/bin/python bench/bench_gait.py [--seed 0] [--jobs 2] [--candidates 12]
                                          [--families steady,starts] [--no-peer]
+                                         [--validate-seeds 1,2,3]
     .venv/bin/python bench/bench_gait.py --closed-loop [--seed 0] [--jobs 2]
                                          [--families steady,starts]
                                          [--variants normalised]
@@ -21,6 +22,10 @@ legs, through the control law's JointLaw). Rows:
   with the lowest summed score on the *other* families, reported on the held-out one;
 - adaptive-oscillator (peer): its AdaptiveOscillator at its own 100 Hz with its default
   gains and our omega_init, w_A by the paper's rule from its raw |p| (it has no gate).
+
+--validate-seeds: the same rows (the LOFO row with the picks made on --seed) on the
+families drawn anew with each of these seeds, each figure the worst over them: draws
+that took part in no choice.
 
 Columns (lower is better everywhere; targets in brackets): pred [<= 1.5°] whole walking
 segments; pred_st steady walking only; assist w_A-weighted prediction error; onset and
@@ -227,6 +232,8 @@ def main() -> None:
     ap.add_argument("--rate", type=float, default=1000.0)
     ap.add_argument("--no-peer", action="store_true")
     ap.add_argument("--closed-loop", action="store_true", help="the loop and the simulator")
+    ap.add_argument("--validate-seeds", default="",
+                    help="also report on the families drawn with these seeds (1,2,3)")  # fmt: skip
     ap.add_argument("--variants", default=",".join(CLOSED_VARIANTS),
                     help="--closed-loop: the estimators to run")  # fmt: skip
     args = ap.parse_args()
@@ -275,6 +282,23 @@ def main() -> None:
             o = cands[k].oscillator
             txt = ", ".join(f"{n} {getattr(o, n):.3g}" for n in NORMALISED_SPACE)
             print(f"  {fam:<14} #{k}: {txt}")
+    if args.validate_seeds:
+        # the same estimators on families drawn anew: the defaults and the LOFO picks
+        # were chosen on --seed's draws, these never took part in any choice
+        vseeds = [int(x) for x in args.validate_seeds.split(",") if x]
+        chosen: dict[str, list[Params]] = {v: [variant(v)] * len(names) for v in
+                                           ("paper", "robust", "normalised")}  # fmt: skip
+        if len(cands) > 1:
+            chosen["normalised LOFO"] = [cands[k] for k in picks]
+        with ProcessPoolExecutor(max_workers=args.jobs) as ex:
+            vfuts = {est: [[ex.submit(evaluate_params, p, f, sd, args.rate) for sd in vseeds]
+                           for p, f in zip(ps, names, strict=True)]
+                     for est, ps in chosen.items()}  # fmt: skip
+            vrows = {est: [worst([fu.result() for fu in per]) for per in fs]
+                     for est, fs in vfuts.items()}  # fmt: skip
+        print(f"validation: the families drawn with seeds {', '.join(map(str, vseeds))}, "
+              "each figure the worst over those seeds")  # fmt: skip
+        table(vrows, names)
     print()
     for v in ("paper", "robust", "normalised"):
         print(f"µs per leg-sample (JointLaw.step, {v}): {us_per_leg_sample(variant(v)):.2f}")
