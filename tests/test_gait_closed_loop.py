@@ -42,6 +42,18 @@ def test_the_family_scenario_rises_from_a_chair_without_assistance(tmp_path) -> 
     assert np.max(np.abs(data["tau_a_left"] * data["w_left"])) == 0.0
 
 
+def test_a_five_times_chair_stand_test_gets_no_assistance(tmp_path) -> None:
+    # chair_stands begins with the five-times sit-to-stand test (a stand every 2.2 s):
+    # periodic like walking, through the loop and the simulated drives, and no torque
+    data, meta = _run_assisted(tmp_path, "chair_stands", 13.5)
+    assert meta["faults"] == []
+    q = np.degrees(data["q_right"])
+    assert np.count_nonzero((q[1:] >= 80.0) & (q[:-1] < 80.0)) >= 5  # five sits at least
+    for leg in ("right", "left"):
+        assert np.all(data[f"assist_{leg}"] == 1)
+        assert np.max(np.abs(data[f"tau_a_{leg}"] * data[f"w_{leg}"])) == 0.0
+
+
 def test_an_unknown_family_is_one_error_and_nothing_runs(tmp_path, capsys) -> None:
     rec = tmp_path / "r.csv"
     args = ["run", "--scenario", "family", "--duration", "1", "--record", str(rec),
