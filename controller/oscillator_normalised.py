@@ -225,6 +225,10 @@ class NormalisedPool:
         w_h = om * horizon
         qhat = qpred = alpha[0]
         a_sum = 0.0
+        a1 = alpha[1]
+        # the fundamental dominates hip flexion: a harmonic j carrying more than the
+        # fundamental means the pool is locked to ω_true / j (re-seated below)
+        j_lock, a_top = 0, a1
         for k in range(n):
             ph = phi[k]
             sp = sin(ph)
@@ -234,6 +238,8 @@ class NormalisedPool:
             qhat += a * sp
             qpred += a * sin(ph + kk[k] * w_h)
             a_sum += a
+            if a > a_top:  # the first of equals
+                j_lock, a_top = k + 1, a
         p = q - qhat
         spt = om * INV_TWO_PI  # strides per second
         sps = dt * spt  # strides per sample
@@ -288,14 +294,6 @@ class NormalisedPool:
         if not spike:
             s.e2 = e2 + sps * INV_P_WEIGHT_STRIDES * (p2 - e2)
         periodic = num <= rho2x2 * (s.den + r)
-        a1 = alpha[1]
-        # the fundamental dominates hip flexion: a harmonic j carrying more than the
-        # fundamental means the pool is locked to ω_true / j (re-seated below)
-        a_top = max(alpha[2:]) if n > 1 else 0.0
-        if a_top > a1:
-            j_lock = alpha.index(a_top, 2)  # the first of equals, as a loop would take
-        else:
-            j_lock, a_top = 0, a1
         # a hip flexed beyond any gait's within the last stride is sitting, standing up
         # or sitting down, however periodic (a chair-stand test repeats at 0.3-0.6 Hz)
         upright = s.upright + sps if q < FLEXION_MAX else 0.0
