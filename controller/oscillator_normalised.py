@@ -91,6 +91,7 @@ INV_TWO_PI = 1.0 / TWO_PI
 # rise from a chair passes 95-100° at seat-off (Janssen, Bussmann & Stam 2002, Phys Ther
 # 82:866; Schenkman et al. 1990, Clin Biomech 5:173). The joint zero is the upright hip.
 FLEXION_MAX = math.radians(80.0)
+POSTURE_HOLD = 0.05  # s beyond it: longer than a sensor spike, far shorter than a sit
 RESEAT_RATIO = 2.0  # harmonic j above twice the fundamental: locked to ω_true / j (in hip
 # gait the second harmonic is below a third of the fundamental; any fit of a partial
 # stride early in a start can briefly put a harmonic just above it)
@@ -113,7 +114,8 @@ class NormalisedState:
     omega_walk: float = 0.0  # ω averaged over the last stride while walking
     active: float = 0.0  # strides with an amplitude of at least amplitude_min
     relocks: int = 0  # re-seats of a pool locked to a fraction of the stride
-    upright: float = 0.0  # strides since the hip was last flexed beyond FLEXION_MAX
+    upright: float = 0.0  # strides since the hip was last held beyond FLEXION_MAX
+    flexed: float = 0.0  # s for which it has been beyond it
     history: list[float] = field(default_factory=list)  # ring buffer of q, one per sample
     applied: list[float] = field(default_factory=list)  # ... and of the assistance's share
     phases: list[float] = field(default_factory=list)  # ... and of the unwrapped φ_1
@@ -296,7 +298,12 @@ class NormalisedPool:
         periodic = num <= rho2x2 * (s.den + r)
         # a hip flexed beyond any gait's within the last stride is sitting, standing up
         # or sitting down, however periodic (a chair-stand test repeats at 0.3-0.6 Hz)
-        upright = s.upright + sps if q < FLEXION_MAX else 0.0
+        if q < FLEXION_MAX:
+            s.flexed = 0.0
+            upright = s.upright + sps
+        else:  # held beyond: a spike there (at the top of a stair stride) is no posture
+            flexed = s.flexed = s.flexed + dt
+            upright = 0.0 if flexed >= POSTURE_HOLD else s.upright + sps
         s.upright = upright
         walking = periodic and a1 >= a_min and not j_lock and upright >= 1.0
         s.walking = walking

@@ -5,18 +5,26 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from app.cli import main
 from controller.config import ConfigError, Params, apply_patch
-from controller.gait_eval import evaluate_params, law_params, law_runner, score_family
+from controller.gait_eval import (
+    evaluate_family,
+    evaluate_params,
+    law_params,
+    law_runner,
+    score_family,
+)
 from controller.law import JointLaw
 from controller.oscillator_normalised import NormalisedPool
 from controller.oscillators import OscillatorPool
 from controller.sim.gait import GaitSpec, Segment, stride_frequency, synthesize
 from controller.sim.gait_families import (
+    FAMILIES,
     SEATED,
     FamilySpec,
     Posture,
@@ -83,6 +91,16 @@ def test_a_periodic_motion_of_a_seated_hip_is_not_walking():
     for leg in ("right", "left"):
         out = _law_run(NORMALISED, tr.q[leg], leg)
         assert np.all(out["w"] == 0.0)
+
+
+def test_a_spike_beyond_any_gaits_flexion_is_no_posture():
+    # stair ascent peaks near 63°: a 5-30° spike there passes 80° for a few samples, and
+    # taken for a sit it reset the pool each time (steady prediction 16.9° instead of 2.3°)
+    spec = replace(FAMILIES["stairs_up"], name="stairs_up_spikes", spikes_per_s=2.0)
+    tr = synthesize_family(spec, 1)
+    assert np.max(tr.q["right"]) > math.radians(85.0)  # the spikes do pass it
+    s = evaluate_family(law_runner(law_params(NORMALISED)), tr)
+    assert s.pred_steady < 3.0 and s.onset < 4.0 and s.idle == 0.0
 
 
 def test_a_squat_between_two_walks_teaches_no_stride():
