@@ -114,7 +114,8 @@ class NormalisedState:
     omega_walk: float = 0.0  # ω averaged over the last stride while walking
     active: float = 0.0  # strides with an amplitude of at least amplitude_min
     relocks: int = 0  # re-seats of a pool locked to a fraction of the stride
-    upright: float = 0.0  # strides since the hip was last held beyond FLEXION_MAX
+    upright: float = 1.0  # strides since the hip was last held beyond FLEXION_MAX (at a
+    # reset none is known: a seated hip is found within POSTURE_HOLD, long before a stride)
     flexed: float = 0.0  # s for which it has been beyond it
     history: list[float] = field(default_factory=list)  # ring buffer of q, one per sample
     applied: list[float] = field(default_factory=list)  # ... and of the assistance's share
