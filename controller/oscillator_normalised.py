@@ -298,7 +298,7 @@ class NormalisedPool:
             s.e2 = e2 + sps * INV_P_WEIGHT_STRIDES * (p2 - e2)
         periodic = num <= rho2x2 * (s.den + r)
         # a hip flexed beyond any gait's within the last stride is sitting, standing up
-        # or sitting down, however periodic (a chair-stand test repeats at 0.3-0.6 Hz)
+        # or sitting down, however periodic (a chair-stand test repeats at 0.4-0.8 Hz)
         if q < FLEXION_MAX:
             s.flexed = 0.0
             upright = s.upright + sps
@@ -381,11 +381,11 @@ class NormalisedPool:
             # a still leg: no stride to lock to. The next start is expected at the
             # cadence the user last walked with, not wherever the stop ramp left ω
             om = s.omega_walk
-        if not upright:
-            # flexed beyond any gait: no stride of the user's is being learnt. The pool
-            # starts anew from this posture, at the cadence last walked (a squat or a
-            # sit taught as a stride dragged ω to its bound, and the walk that followed
-            # took four strides to lock)
+        if upright == 0.0:
+            # held beyond any gait's flexion: no stride of the user's is being learnt.
+            # The pool starts anew from this posture, at the cadence last walked (a squat
+            # taught as a stride dragged ω to its lower bound, and the walk after it
+            # first assisted after 5.4 strides)
             om = s.omega_walk
             alpha[0] = q
             for k in range(1, n + 1):
