@@ -58,7 +58,9 @@ and once the leg is still (no amplitude left) ω is the one averaged over the la
 walked: the next start is expected at the user's own cadence. A sample whose |p|
 exceeds OUTLIER_SIGMA x the RMS innovation (with meas_noise) while walking is a sensor
 spike: it teaches nothing. w_A itself is the law's: p_weight is the RMS innovation over
-P_WEIGHT_STRIDES, judged against assistance.p_max.
+P_WEIGHT_STRIDES, judged against assistance.p_max; its low pass runs at c too (the
+assistance's rise moves the leg off the path learnt without it), but at no less than
+SAME_MIN_P of its rate (a stop at an onset must still withdraw the assistance).
 
 Parameters: n, omega_init, omega_min, omega_max (shared with the other variants),
 meas_noise, lock_strides, shape_strides, periodicity_max, amplitude_min.
@@ -77,6 +79,7 @@ OUTLIER_SIGMA = 6.0  # |p| beyond 6 RMS innovations while walking: a sensor spik
 GATE_STRIDES = 0.25  # the gate opens or closes fully within a quarter stride
 RHO_STRIDES = 0.3  # the periodicity test's low passes, strides
 P_WEIGHT_STRIDES = 0.25  # the RMS innovation for w_A, strides
+SAME_MIN_P = 0.5  # the least share of the innovation that counts while assistance rises
 FASTEST_STRIDES = 0.5  # the waveform is not learnt from less than half a stride
 MAX_STEP_PERIODS = 4.0  # the longest Euler step, in control periods
 # the per-sample forms of the constants above
@@ -295,7 +298,12 @@ class NormalisedPool:
         p2 = p * p
         spike = s.walking and p2 > OUTLIER_SIGMA2 * (e2 + r)
         if not spike:
-            s.e2 = e2 + sps * INV_P_WEIGHT_STRIDES * (p2 - e2)
+            # the assistance's rise moves the leg off the path learnt without it, as it
+            # should (towards qpred): that innovation counts for the share that was there
+            # a stride ago as well, but at least for SAME_MIN_P, so that a stop at an onset
+            # (which the discounted periodicity test cannot see) still withdraws it
+            a_e = same if same > SAME_MIN_P else SAME_MIN_P
+            s.e2 = e2 + sps * INV_P_WEIGHT_STRIDES * a_e * (p2 - e2)
         periodic = num <= rho2x2 * (s.den + r)
         # a hip flexed beyond any gait's within the last stride is sitting, standing up
         # or sitting down, however periodic (a chair-stand test repeats at 0.4-0.8 Hz)

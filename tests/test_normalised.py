@@ -194,12 +194,14 @@ def test_gains_follow_from_the_settling_time():
     assert 1.3 < slow / default < 3.0
 
 
-def _assisted_change(applied: float, stop: bool = False) -> tuple[list[float], list[bool]]:
+def _assisted_change(
+    applied: float, stop: float | None = None, p_weights: list[float] | None = None
+) -> tuple[list[float], list[bool]]:
     """A pool walking a clean hip angle at 0.9 Hz; from 15 s the leg's path changes over a
     quarter stride as a strong assistance would change it (70 % more range, 0.35 rad
     earlier, a third harmonic) while the law reports `applied` as its share (ramped the
-    same way); with `stop`, the leg stops dead at 20 s. The gate and the walking mode,
-    per sample."""
+    same way); the leg stops dead at `stop` s. The gate and the walking mode, per sample
+    (and p_weight into `p_weights`)."""
     pool = NormalisedPool(NORMALISED.oscillator, 1e-3)
     th, gates, walking = 0.0, [], []
     for i in range(25000):
@@ -208,11 +210,13 @@ def _assisted_change(applied: float, stop: bool = False) -> tuple[list[float], l
         ramp = min(1.0, max(0.0, (t - 15.0) / 0.28))
         q = (0.3 * (1.0 + 0.7 * ramp) * math.sin(th + 0.35 * ramp)
              + 0.05 * math.sin(2.0 * th + 0.5) + 0.08 * ramp * math.sin(3.0 * th))  # fmt: skip
-        if stop and t >= 20.0:
+        if stop is not None and t >= stop:
             q = 0.0
-        _, _, _, _, gate = pool.advance(q, 0.2, applied * ramp)
+        _, _, _, p_weight, gate = pool.advance(q, 0.2, applied * ramp)
         gates.append(gate)
         walking.append(pool.state.walking)
+        if p_weights is not None:
+            p_weights.append(p_weight)
     return gates, walking
 
 
@@ -226,11 +230,32 @@ def test_the_assistances_own_change_of_the_leg_is_no_change_of_gait():
     gates, _ = _assisted_change(1.0)
     assert min(gates[15000:20000]) == 1.0
     # ... and still sees a stop at once, however much assistance is applied
-    gates, walking = _assisted_change(1.0, stop=True)
+    gates, walking = _assisted_change(1.0, stop=20.0)
     assert min(gates[15000:20000]) == 1.0
     stopped = next(i for i in range(20000, 25000) if not walking[i])
     assert stopped - 20000 < 150  # ms
     assert max(gates[20400:]) == 0.0
+
+
+def test_the_innovation_the_assistances_rise_causes_counts_half():
+    p_max = NORMALISED.assistance.p_max
+
+    def first_above(p_weights: list[float], start: int) -> int:
+        return next(i for i in range(start, len(p_weights)) if p_weights[i] > p_max)
+
+    # the leg moved off its learnt path by the rise of the assistance: the RMS innovation
+    # that w_A is judged by counts half until the assistance was there a stride ago, so
+    # w_A holds through the onset where the same change unassisted withdraws it
+    alone: list[float] = []
+    told: list[float] = []
+    _assisted_change(0.0, p_weights=alone)
+    _assisted_change(1.0, p_weights=told)
+    assert first_above(told, 15000) - first_above(alone, 15000) > 300  # ms
+    # a stop right at the onset: the periodicity test is discounted to nothing then
+    # (nothing was applied a stride ago), and the innovation still withdraws w_A at once
+    stopped: list[float] = []
+    _assisted_change(1.0, stop=15.3, p_weights=stopped)
+    assert first_above(stopped, 15300) - 15300 < 50  # ms
 
 
 def test_parameters_are_validated():
