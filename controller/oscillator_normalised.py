@@ -50,9 +50,10 @@ i. The gate opens only while ρ <= periodicity_max and both hold (over GATE_STRI
 closes as fast. Standing still, sitting, standing up or sitting down never repeat at a
 stride's lag, so they get no assistance however well the pool follows the angle. What
 does repeat without being walking (a chair-stand test, a leg swung while seated) flexes
-the hip beyond any gait: walking also needs the hip below FLEXION_MAX for the whole last
-stride; flexed beyond it the pool starts anew at the cadence last walked, and ω is not
-learnt until the hip has been below it for a stride (a squat is no stride). While
+the hip beyond any gait: walking also needs that the hip was not held beyond FLEXION_MAX
+(for POSTURE_HOLD) within the last stride; held there the pool starts anew at the cadence
+last walked, and ω is not learnt until the hip has been upright for a stride (a squat is
+no stride). While
 the test fails the memory n is back at FASTEST_STRIDES (the pool relearns from scratch),
 and once the leg is still (no amplitude left) ω is the one averaged over the last stride
 walked: the next start is expected at the user's own cadence. A sample whose |p|
