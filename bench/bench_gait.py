@@ -6,8 +6,8 @@ leg-sample of the 1 kHz path.
     .venv/bin/python bench/bench_gait.py [--seed 0] [--jobs 2] [--candidates 12]
                                          [--families steady,starts] [--no-peer]
                                          [--validate-seeds 1,2,3]
-    .venv/bin/python bench/bench_gait.py --closed-loop [--seed 0] [--jobs 2]
-                                         [--families steady,starts]
+    .venv/bin/python bench/bench_gait.py --closed-loop [--seed 0 | --seeds 0,1,2]
+                                         [--jobs 2] [--families steady,starts]
                                          [--variants normalised]
 
 Families: controller/sim/gait_families.py (published normative data, independent of the
@@ -53,6 +53,7 @@ import numpy as np
 from controller.config import LEGS, Params, apply_patch
 from controller.gait_eval import (
     HORIZON,
+    MISS,
     Run,
     Scores,
     evaluate_family,
@@ -156,6 +157,16 @@ def _pendulum_task(v: str | None, mode: str) -> float:
     return pendulum_swing(Params() if v is None else variant(v), mode)
 
 
+def _mean_runs(ds: list[dict]) -> dict:
+    """The closed-loop figures of one family over its seeds: the mean of each (positive
+    work None if any run had none), the faults of all."""
+    out = {c: float(np.mean([d[c] for d in ds])) for c in (*COLUMNS, "off")}
+    works = [d["positive_work_j"] for d in ds]
+    out["positive_work_j"] = None if any(w is None for w in works) else float(np.mean(works))
+    out["faults"] = [f for d in ds for f in d["faults"]]
+    return out
+
+
 def closed_loop(args: argparse.Namespace) -> None:
     from app.gait_closed_loop import CLOSED_LOOP_FAMILIES
 
@@ -165,16 +176,23 @@ def closed_loop(args: argparse.Namespace) -> None:
         variants = [v for v in args.variants.split(",") if v in CLOSED_VARIANTS]
         pend = {v: ex.submit(_pendulum_task, v, "assist") for v in variants}
         pend_ref = {m: ex.submit(_pendulum_task, None, m) for m in ("passive", "transparent")}
-        base = {f: ex.submit(_closed_task, None, f, args.seed) for f in names}
-        futs = {v: [ex.submit(_closed_task, v, f, args.seed) for f in names]
+        seeds = [int(x) for x in args.seeds.split(",") if x] if args.seeds else [args.seed]
+        base = {f: [ex.submit(_closed_task, None, f, sd) for sd in seeds] for f in names}
+        futs = {v: [[ex.submit(_closed_task, v, f, sd) for sd in seeds] for f in names]
                 for v in variants}  # fmt: skip
-        transparent = {f: fu.result() for f, fu in base.items()}
-        rows = {v: [fu.result() for fu in fs] for v, fs in futs.items()}
+        transparent = {f: _mean_runs([fu.result() for fu in fs]) for f, fs in base.items()}
+        per_seed = {v: [[fu.result() for fu in per] for per in fs] for v, fs in futs.items()}
+        rows = {v: [_mean_runs(ds) for ds in per] for v, per in per_seed.items()}
         swings = {v: fu.result() for v, fu in pend.items()}
         swings_ref = {m: fu.result() for m, fu in pend_ref.items()}
     wall = time.perf_counter() - t0
     horizon = Params().assistance.horizon
-    print(f"closed loop: gait families {', '.join(names)}; seed {args.seed}; the config's "
+    which = (
+        f"seed {seeds[0]}"
+        if len(seeds) == 1
+        else (f"seeds {', '.join(map(str, seeds))} (each figure the mean over them)")
+    )
+    print(f"closed loop: gait families {', '.join(names)}; {which}; the config's "
           f"gains (K_A {Params().assistance.k_a:g}, horizon {horizon:g} s); both legs")  # fmt: skip
     cols = [*COLUMNS, "work", "off", "faults"]
     print(f"{'estimator':<14} {'family':<14}" + "".join(f"{c:>12}" for c in cols))
@@ -213,6 +231,11 @@ def closed_loop(args: argparse.Namespace) -> None:
         cells.append(f"{max(d['off'] for d in ds):>12.1%}")
         cells.append(f"{sum(len(d['faults']) for d in ds):>12d}")
         print(f"{v:<14} {'WORST':<14}" + "".join(cells))
+        if len(seeds) > 1:
+            runs = [d for per in per_seed[v] for d in per]
+            print(f"{v:<14} misses over {len(runs)} runs: onset "
+                  f"{sum(d['onset'] >= MISS for d in runs)}, relock "
+                  f"{sum(d['relock'] >= MISS for d in runs)}")  # fmt: skip
         print()
     print("transparent (assistance off): positive work per stride (J) "
           + ", ".join(f"{f} {d['positive_work_j']:.2f}" for f, d in transparent.items()
@@ -232,6 +255,8 @@ def main() -> None:
     ap.add_argument("--rate", type=float, default=1000.0)
     ap.add_argument("--no-peer", action="store_true")
     ap.add_argument("--closed-loop", action="store_true", help="the loop and the simulator")
+    ap.add_argument("--seeds", default="",
+                    help="--closed-loop: family seeds (0,1,2), each figure the mean")  # fmt: skip
     ap.add_argument("--validate-seeds", default="",
                     help="also report on the families drawn with these seeds (1,2,3)")  # fmt: skip
     ap.add_argument("--variants", default=",".join(CLOSED_VARIANTS),
