@@ -370,26 +370,19 @@ def synthesize_family(spec: FamilySpec, seed: int, rate_hz: float = 1000.0) -> F
 # ---- the families ----
 
 
-def _sit_stand(rise: float, sit_down: float) -> tuple[Bout, ...]:
+def _sit_stand(rise: float, sit_down: float, pause: float = 2.5) -> tuple[Bout, ...]:
+    """Sit down, stay seated `pause` s, stand up, stay standing `pause` s."""
     return (
         Posture(((0.0, 2.0), (0.7 * sit_down, SEAT_OFF_PEAK - 5), (sit_down, SEATED))),
-        Still(2.5),
+        Still(pause),
         Posture(((0.0, SEATED), (0.35 * rise, SEAT_OFF_PEAK), (rise, 2.0))),
-        Still(2.5),
+        Still(pause),
     )
 
 
 def _chair_stands(n: int, rise: float, sit_down: float, pause: float) -> tuple[Bout, ...]:
     """`n` sit-to-stands one after the other, from standing (the chair-stand tests)."""
-    keys, t = [(0.0, 2.0)], 0.0
-    for _ in range(n):
-        sit = t + sit_down
-        up = sit + pause
-        keys += [(t + 0.7 * sit_down, SEAT_OFF_PEAK - 5), (sit, SEATED), (up, SEATED),
-                 (up + 0.35 * rise, SEAT_OFF_PEAK), (up + rise, 2.0)]  # fmt: skip
-        t = up + rise + pause
-        keys.append((t, 2.0))
-    return (Posture(tuple(keys)),)
+    return _sit_stand(rise, sit_down, pause) * n
 
 
 FAMILIES: dict[str, FamilySpec] = {
