@@ -53,10 +53,10 @@ does repeat without being walking (a chair-stand test, a leg swung while seated)
 the hip beyond any gait: walking also needs that the hip was not held beyond FLEXION_MAX
 (for POSTURE_HOLD) within the last stride; held there the pool starts anew at the cadence
 last walked, and ω is not learnt until the hip has been upright for a stride (a squat is
-no stride). While
-the test fails the memory n is back at FASTEST_STRIDES (the pool relearns from scratch),
-and once the leg is still (no amplitude left) ω is the one averaged over the last stride
-walked: the next start is expected at the user's own cadence. A sample whose |p|
+no stride). While the test fails the memory n is back at FASTEST_STRIDES (the pool
+relearns from scratch), and once the leg is still (no amplitude left) ω is the one
+averaged over the last stride walked: the next start is expected at the user's own
+cadence. A sample whose |p|
 exceeds OUTLIER_SIGMA x the RMS innovation (with meas_noise) while walking is a sensor
 spike: it teaches nothing. w_A itself is the law's: p_weight is the RMS innovation over
 P_WEIGHT_STRIDES, judged against assistance.p_max; its low pass runs at c too (the
