@@ -54,6 +54,18 @@ def test_chair_stands_repeat_sit_to_stand_without_a_pause_and_never_walk():
     assert 90.0 < q.max() < 105.0
 
 
+def test_slow_walks_at_a_patients_pace_with_stops():
+    tr = family("slow", seed=0)
+    assert len(tr.starts) == 3
+    f = tr.freq[tr.walking]
+    assert f.min() > 0.40 and f.max() < 0.75  # 0.2-0.5 m/s: 48-90 steps/min
+    # slower than the slowest level walking of the other families, with a smaller range
+    level_f, level_flex, level_ext = level_targets(0.6)
+    assert np.median(f) < level_f
+    q = np.degrees(tr.q_true["right"][tr.steady])
+    assert q.max() - q.min() < math.degrees(level_flex - level_ext)
+
+
 def test_cadence_steps_are_abrupt_and_labelled():
     tr = family("cadence_steps", seed=2)
     assert len(tr.steps) == 4

@@ -20,6 +20,14 @@ young adults read from the cited curves, to within a few degrees):
   PeerJ 6:e4640, and Koopman et al. (2014): cadence, peak flexion and peak extension
   rise with speed (LEVEL_TABLE: 0.5 m/s 80 steps/min, +22/-5°; 1.1 m/s 103, +27/-10°;
   2.0 m/s 128, +33/-16°).
+- very slow walking (0.2-0.5 m/s, the pace of exoskeleton users after a stroke or a
+  spinal cord injury): Smith & Lemaire (2018), "Temporal-spatial gait parameter models of
+  very slow walking", Gait & Posture 61:125; Smith, Lemaire & Nantel (2018), PLoS ONE
+  13:e0203934; Wu et al. (2019), "Mechanics of very slow human walking", Sci Rep 9:18079:
+  stride time grows steeply below 0.5 m/s (longer stance and double support) and the hip's
+  range shrinks (LEVEL_TABLE at 0.2 m/s: about 54 steps/min, +18/-2°, read from their
+  trends); stride time varies more at slow speed (Beauchet et al. 2009, J NeuroEng
+  Rehabil 6:32).
 - stair ascent: Riener, Rabuffetti & Frigo (2002), "Stair ascent and descent at
   different inclinations", Gait & Posture 15:32; Protopapadaki et al. (2007), "Hip, knee,
   ankle kinematics and kinetics during stair ascent and descent in healthy young
@@ -61,6 +69,7 @@ RAMP_STRIDES = 0.5  # a start or a stop takes half a stride (gait initiation/ter
 
 # speed m/s -> (cadence steps/min, peak flexion deg, peak extension deg)
 LEVEL_TABLE = (
+    (0.2, 54.0, 18.0, -2.0),  # very slow walking (below): approximate, from the trends
     (0.5, 80.0, 22.0, -5.0),
     (0.8, 92.0, 25.0, -8.0),
     (1.1, 103.0, 27.0, -10.0),
@@ -462,6 +471,19 @@ FAMILIES: dict[str, FamilySpec] = {
                 Walk(6, 1.1),
                 Still(2.0),
             ),
+        ),
+        FamilySpec(
+            "slow",  # a patient's pace: 0.45-0.7 Hz strides, stops and starts
+            (
+                Still(2.0),
+                Walk(10, 0.35),
+                Still(2.5),
+                Walk(8, 0.2),
+                Still(2.5),
+                Walk(10, 0.5, 0.25),
+                Still(2.0),
+            ),
+            stride_cv=0.04,
         ),
         FamilySpec(
             "stairs_up",
