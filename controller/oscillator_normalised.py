@@ -53,7 +53,11 @@ does repeat without being walking (a chair-stand test, a leg swung while seated)
 the hip beyond any gait: walking also needs that the hip was not held beyond FLEXION_MAX
 (for POSTURE_HOLD) within the last stride; held there the pool starts anew at the cadence
 last walked, and ω is not learnt until the hip has been upright for a stride (a squat is
-no stride). While the test fails the memory n is back at FASTEST_STRIDES (the pool
+no stride). A leg stopped where the stride passes (late stance, for up to 0.4 s at a
+patient's slow cadence) matches the angle a stride ago: walking also needs the leg to
+move, over a tenth of a stride, at least MOTION_MIN of what it moved a stride ago, and
+what sees a stop (the comparison, the gate's closing) reacts no slower than at
+REACT_HZ. While the test fails the memory n is back at FASTEST_STRIDES (the pool
 relearns from scratch), and once the leg is still (no amplitude left) ω is the one
 averaged over the last stride walked: the next start is expected at the user's own
 cadence. A sample whose |p|
@@ -82,6 +86,22 @@ RHO_STRIDES = 0.3  # the periodicity test's low passes, strides
 P_WEIGHT_STRIDES = 0.25  # the RMS innovation for w_A, strides
 SAME_MIN_P = 0.5  # the least share of the innovation that counts while assistance rises
 FASTEST_STRIDES = 0.5  # the waveform is not learnt from less than half a stride
+# The stop is found no slower than at this stride frequency: at a patient's cadence
+# (0.45-0.7 Hz) windows in strides take seconds. It sets the periodicity comparison's
+# low passes and the gate's closing (it still opens at the stride's pace); not the
+# innovation for w_A, which the assistance's own rise raises (faster, it withdrew the
+# assistance at onsets in closed loop)
+REACT_HZ = 1.0
+# A walking leg moves: over RATE_STRIDES, in the mean square (over the periodicity
+# window), at least MOTION_MIN of what it moved a stride ago. A leg stopped where the
+# stride passes (late stance, at a slow cadence for up to 0.4 s) matches the angle a
+# stride ago but no longer moves. Only less motion counts: more is a faster or assisted
+# stride, and noise adds motion (it can hide a stop, never end a walk). Walking, with
+# the gate open, moved at least 0.42 of a stride ago on every family but the stop ramps
+# (the change from stairs to level walking included); at 0.5 the re-lock after stairs
+# failed in closed loop
+RATE_STRIDES = 0.1
+MOTION_MIN = 0.3
 MAX_STEP_PERIODS = 4.0  # the longest Euler step, in control periods
 # the per-sample forms of the constants above
 OUTLIER_SIGMA2 = OUTLIER_SIGMA**2
@@ -108,6 +128,7 @@ class NormalisedState:
     alpha: list[float]  # alpha[0] the offset, alpha[1..N] the amplitudes
     num: float = 0.0  # lowpass (q(t) - q(t - T))², T = 2π/ω
     num_p: float = 0.0  # lowpass (q(t) - q(t - T'))², T' a cycle of φ_1 ago
+    motion: float = 0.0  # lowpass (q(t) - q(t - RATE_STRIDES T))²
     den: float = 0.0  # lowpass (q - α_0)²
     e2: float = 1.0  # lowpass p² (rad²); starts large: no assistance at reset
     memory: float = FASTEST_STRIDES  # strides the amplitudes average over
@@ -123,6 +144,7 @@ class NormalisedState:
     flexed: float = 0.0  # s for which it has been beyond it
     history: list[float] = field(default_factory=list)  # ring buffer of q, one per sample
     applied: list[float] = field(default_factory=list)  # ... and of the assistance's share
+    moved: list[float] = field(default_factory=list)  # ... and of the motion
     phases: list[float] = field(default_factory=list)  # ... and of the unwrapped φ_1
     head: int = 0
     cycle: float = 0.0  # φ_1 unwrapped (rad)
@@ -169,6 +191,7 @@ class NormalisedPool:
             alpha=[0.0] * (self.n + 1),
             history=[0.0] * self.size,
             applied=[0.0] * self.size,
+            moved=[0.0] * self.size,
             phases=[0.0] * self.size,
         )
 
@@ -182,6 +205,7 @@ class NormalisedPool:
             s = self.state
             s.history = [s.history[(s.head - 1) % size]] * self.size
             s.applied = [s.applied[(s.head - 1) % size]] * self.size
+            s.moved = [s.motion] * self.size
             s.phases = [s.cycle] * self.size
             s.head = s.count = s.tail = 0
 
@@ -280,13 +304,16 @@ class NormalisedPool:
         same = 1.0 - rise if rise > 0.0 else 1.0
         d = q - hist[lag_w]
         d_p = q - hist[lag_p]
+        v = q - hist[head - int(RATE_STRIDES / (nominal * spt) + 0.5)]  # over RATE_STRIDES
         hist[head] = q
         shares[head] = applied
         phases[head] = cycle
         s.head = head + 1 if head + 1 < size else 0
         s.count = count + 1
         a_rho = sps * INV_RHO_STRIDES
-        a_same = a_rho * same
+        # strides per sample for what sees a stop: no fewer than at REACT_HZ
+        sps_r = sps if spt > REACT_HZ else dt * REACT_HZ
+        a_same = sps_r * INV_RHO_STRIDES * same
         num = s.num
         num = s.num = num + a_same * (d * d - num)
         num_p = s.num_p
@@ -306,6 +333,13 @@ class NormalisedPool:
             a_e = same if same > SAME_MIN_P else SAME_MIN_P
             s.e2 = e2 + sps * INV_P_WEIGHT_STRIDES * a_e * (p2 - e2)
         periodic = num <= rho2x2 * (s.den + r)
+        # a still leg is no stride, wherever it stands: it moves far less than then
+        moved = s.moved
+        motion = s.motion = s.motion + sps_r * INV_RHO_STRIDES * (v * v - s.motion)
+        m_ago = moved[lag_w] if moved[lag_w] < moved[lag_p] else moved[lag_p]
+        moved[head] = motion
+        if motion < MOTION_MIN * m_ago:
+            periodic = False
         # a hip flexed beyond any gait's within the last stride is sitting, standing up
         # or sitting down, however periodic (a chair-stand test repeats at 0.4-0.8 Hz)
         if q < FLEXION_MAX:
@@ -317,13 +351,12 @@ class NormalisedPool:
         s.upright = upright
         walking = periodic and a1 >= a_min and not j_lock and upright >= 1.0
         s.walking = walking
-        step_g = sps * INV_GATE_STRIDES
         gate = s.gate
         if walking:
-            g = gate + step_g
+            g = gate + sps * INV_GATE_STRIDES
             s.gate = g if g < 1.0 else 1.0
         else:
-            g = gate - step_g
+            g = gate - sps_r * INV_GATE_STRIDES
             s.gate = g if g > 0.0 else 0.0
 
         # --- learning, gains from the settling times ---

@@ -134,6 +134,26 @@ def test_assistance_stops_after_a_stop():
     assert s.onset < 10.0  # every restart earns assistance again
 
 
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_stop_at_a_patients_slow_pace_withdraws_the_assistance(seed):
+    # at 0.45-0.7 Hz strides the test's windows (in strides) took seconds, and a leg
+    # stopped in late stance matched the angle a stride ago: 2.0° (seed 0) and 3.3°
+    # (seed 1) of assistance position from 0.4 s after the stop
+    s = evaluate_params(NORMALISED, "slow", seed=seed)
+    assert s.idle == 0.0
+    assert s.onset < 6.0  # every bout is assisted
+
+
+def test_a_still_leg_is_no_stride_wherever_it_stands(monkeypatch):
+    # where a slow stride passes the standing posture (late stance) a leg stopped there
+    # matches the angle a stride ago for a while: only that it no longer moves tells
+    import controller.oscillator_normalised as normalised
+
+    assert evaluate_params(NORMALISED, "slow", seed=0).idle == 0.0
+    monkeypatch.setattr(normalised, "MOTION_MIN", 0.0)
+    assert evaluate_params(NORMALISED, "slow", seed=0).idle > 0.2
+
+
 def test_omega_stays_within_its_bounds_on_any_input():
     rng = np.random.default_rng(0)
     p = NORMALISED.oscillator
