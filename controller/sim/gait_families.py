@@ -69,7 +69,7 @@ RAMP_STRIDES = 0.5  # a start or a stop takes half a stride (gait initiation/ter
 
 # speed m/s -> (cadence steps/min, peak flexion deg, peak extension deg)
 LEVEL_TABLE = (
-    (0.2, 54.0, 18.0, -2.0),  # very slow walking (below): approximate, from the trends
+    (0.2, 54.0, 18.0, -2.0),  # very slow walking: approximate, read from the trends above
     (0.5, 80.0, 22.0, -5.0),
     (0.8, 92.0, 25.0, -8.0),
     (1.1, 103.0, 27.0, -10.0),
