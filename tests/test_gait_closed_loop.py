@@ -106,3 +106,14 @@ def test_assistance_off_counts_each_bout_from_its_first_assistance() -> None:
     assert assistance_off(w, walking) == 1 / 6
     # a walk never assisted counts nothing (onset is the figure for that)
     assert assistance_off(np.zeros(12), walking) == 0.0
+
+
+def test_closed_loop_stops_at_a_patients_slow_pace_end_the_assistance() -> None:
+    # `slow` (0.45-0.7 Hz strides, three stops), through the loop and the simulated
+    # drives: a stop late in stance matched the angle a stride ago, and the assistance
+    # went on after it (4.35° of assistance position from 0.4 s after a stop, seed 1)
+    p = apply_patch(Params(), {"oscillator": {"variant": "normalised"}})
+    r = run_family(p, "slow", seed=1)
+    assert r.faults == []
+    assert r.scores.idle == 0.0
+    assert r.scores.onset < 10.0  # every bout is assisted
