@@ -283,8 +283,9 @@ class NormalisedPool:
         hist, shares, phases = s.history, s.applied, s.phases
         size = self.size
         head = s.head
-        # in samples of the nominal period; in (-size, size): Python's index wraps
-        lag_w = head - int(1.0 / (nominal * spt) + 0.5)
+        per = 1.0 / (nominal * spt)  # samples of the nominal period per stride
+        # a stride ago as ω times it; in (-size, size): Python's index wraps
+        lag_w = head - int(per + 0.5)
         count = s.count
         tail = s.tail
         if tail <= count - size:
@@ -304,7 +305,7 @@ class NormalisedPool:
         same = 1.0 - rise if rise > 0.0 else 1.0
         d = q - hist[lag_w]
         d_p = q - hist[lag_p]
-        v = q - hist[head - int(RATE_STRIDES / (nominal * spt) + 0.5)]  # over RATE_STRIDES
+        v = q - hist[head - int(RATE_STRIDES * per + 0.5)]  # over RATE_STRIDES
         hist[head] = q
         shares[head] = applied
         phases[head] = cycle
@@ -313,7 +314,8 @@ class NormalisedPool:
         a_rho = sps * INV_RHO_STRIDES
         # strides per sample for what sees a stop: no fewer than at REACT_HZ
         sps_r = sps if spt > REACT_HZ else dt * REACT_HZ
-        a_same = sps_r * INV_RHO_STRIDES * same
+        a_r = sps_r * INV_RHO_STRIDES
+        a_same = a_r * same
         num = s.num
         num = s.num = num + a_same * (d * d - num)
         num_p = s.num_p
@@ -335,7 +337,7 @@ class NormalisedPool:
         periodic = num <= rho2x2 * (s.den + r)
         # a still leg is no stride, wherever it stands: it moves far less than then
         moved = s.moved
-        motion = s.motion = s.motion + sps_r * INV_RHO_STRIDES * (v * v - s.motion)
+        motion = s.motion = s.motion + a_r * (v * v - s.motion)
         m_ago = moved[lag_w] if moved[lag_w] < moved[lag_p] else moved[lag_p]
         moved[head] = motion
         if motion < MOTION_MIN * m_ago:
