@@ -90,6 +90,10 @@ class TransparencyLaw:
         eta = joint.gear_efficiency if joint else 1.0
         self.loss = (1.0 / eta - 1.0) if t.ff_gear_loss else 0.0
         self.loss_sign_velocity = t.loss_sign_velocity
+        # what torque() reads every sample, in one tuple (one load, not nine)
+        self._k = (self.d_t, self.spike_rate, self.shift, self.shift_torque,
+                   self.ff_inertia, self.ff_friction, self.n, self.loss,
+                   self.loss_sign_velocity)  # fmt: skip
 
     def reset(self) -> None:
         """Forget the previous sample (after bad feedback: no velocity spike)."""
@@ -115,12 +119,15 @@ class TransparencyLaw:
             # a late SYNC: the samples are further apart, and the velocities say so
             dt = interval
             alpha = dt / (self.velocity_tau + dt)
-        if self.q_prev is None:
+        d_t, spike_rate, shift, shift_torque, ff_inertia, ff_friction, n, loss, v_s = self._k
+        q_prev = self.q_prev
+        if q_prev is None:
             v_rel = v_f = a_f = 0.0
         else:
-            v_m = (q_motor - self.qm_prev) / dt
-            v_f = self.v_f + alpha * ((q - self.q_prev) / dt - self.v_f)
-            a_f = self.a_f + alpha * ((v_f - self.v_f) / dt - self.a_f)
+            qm_prev, v_f0 = self.qm_prev, self.v_f
+            v_m = (q_motor - qm_prev) / dt
+            v_f = v_f0 + alpha * ((q - q_prev) / dt - v_f0)
+            a_f = self.a_f + alpha * ((v_f - v_f0) / dt - self.a_f)
             # Two estimates of the relative velocity: v_f - v_m is fine (the motor's
             # encoder) but an interval longer than the one measured (a SYNC delayed on
             # the bus, a drive's own jitter) makes both angles jump and v_m spike; the
@@ -129,30 +136,30 @@ class TransparencyLaw:
             # spike_rate, the jump is taken for such an artefact and the gap's rate,
             # low-passed like q'_f, stands in.
             v_a = v_f - v_m
-            gap_rate = ((q - q_motor) - (self.q_prev - self.qm_prev)) / dt
-            self.v_gap += alpha * (gap_rate - self.v_gap)
-            v_rel = v_a if abs(v_a - gap_rate) < self.spike_rate else self.v_gap
+            gap_rate = ((q - q_motor) - (q_prev - qm_prev)) / dt
+            v_gap = self.v_gap = self.v_gap + alpha * (gap_rate - self.v_gap)
+            v_rel = v_a if abs(v_a - gap_rate) < spike_rate else v_gap
         self.q_prev, self.qm_prev, self.v_f, self.a_f = q, q_motor, v_f, a_f
         e = q - q_motor
         # a: how far the assistance holds the rotor on one edge of the play (±1 on it)
-        a = _tanh(assist / self.shift_torque) if assist else 0.0
-        if self.shift and a:
-            e += a * self.shift
+        a = _tanh(assist / shift_torque) if assist else 0.0
+        if shift and a:
+            e += a * shift
             if a * e < 0.0:
                 e *= 1.0 - abs(a)
-        tau = k_t * e + self.d_t * v_rel
-        if self.ff_inertia and a:
+        tau = k_t * e + d_t * v_rel
+        if ff_inertia and a:
             # On an edge the gear's contact accelerates the rotor along with the link,
             # out of the assistance (6-7 % of it at walking accelerations); inside the
             # play the spring K_T does that, and the filtered acceleration's noise would
             # cost more chatter than the lag it removes (docs/control-loop.md).
-            tau += abs(a) * self.ff_inertia * self.n * a_f
-        if self.ff_friction:
-            tau += self.ff_friction * _tanh(self.n * v_f)
-        if self.loss and assist:
+            tau += abs(a) * ff_inertia * n * a_f
+        if ff_friction:
+            tau += ff_friction * _tanh(n * v_f)
+        if loss and assist:
             # on a wider sign than the coulomb term's: up to a third of the assistance
             # switched at each reversal of the hip would be chatter
-            tau += self.loss * abs(assist) * _tanh(v_f / self.loss_sign_velocity)
+            tau += loss * abs(assist) * _tanh(v_f / v_s)
         return tau
 
 
@@ -267,10 +274,6 @@ class JointLaw:
         s = pool.state
         omega = s.omega
         alpha = tuple(s.alpha)
-        # NaN inside the estimator is a fault even though the law recovers from it on its
-        # own (it resets a diverged pool): noted before the step can hide it
-        if not _isfinite(omega + sum(alpha) + sum(s.phi)):
-            self.nan_state = True
         try:
             # pool.step()'s Estimate as a plain tuple (the same numbers, no NamedTuple)
             qhat, qpred, p, p_weight, gate = pool.advance(q, self._horizon, self.applied, interval)
@@ -278,6 +281,11 @@ class JointLaw:
         except (ValueError, OverflowError):  # math domain error of a diverged state
             diverged = True
         if diverged:
+            # NaN inside the estimator is a fault even though the law recovers from it on
+            # its own (it resets the pool). Every one of ω, α and φ enters qpred, so NaN
+            # there always diverges: it is looked for only then (φ keeps a NaN it had
+            # before the step; ω and α are those from before it)
+            self.nan_state = not _isfinite(omega + sum(alpha) + sum(s.phi))
             # gains beyond what explicit Euler at this rate tolerates (k·dt ~ 1): the
             # state diverged; start again from the initial conditions, no torque now
             self.reset()

@@ -79,6 +79,7 @@ from dataclasses import asdict, dataclass, field
 from controller.config import OscillatorParams
 
 TWO_PI = 2.0 * math.pi
+_sin, _cos, _sqrt, _fmod = math.sin, math.cos, math.sqrt, math.fmod
 SQRT2 = math.sqrt(2.0)
 OUTLIER_SIGMA = 6.0  # |p| beyond 6 RMS innovations while walking: a sensor spike
 GATE_STRIDES = 0.25  # the gate opens or closes fully within a quarter stride
@@ -176,11 +177,12 @@ class NormalisedPool:
         self.size = math.ceil(TWO_PI / self.omega_min / self.dt) + 2
         self.kk = tuple(float(k) for k in range(1, self.n + 1))
         self.inv_k = tuple(1.0 / k for k in self.kk)
-        # what advance() reads every sample, in one tuple (one load, not ten)
-        self._k = (self.r, self.a_min, self.a_min2, self.wn_t, self.shape_strides,
-                   self.omega_min, self.omega_max, 2.0 * self.rho2_max)  # fmt: skip
+        # what advance() reads every sample, in one tuple (one load, not fourteen)
         self._sines = [0.0] * self.n  # scratch: sin and cos of the old phases
         self._cosines = [0.0] * self.n
+        self._k = (self.r, self.a_min, self.a_min2, self.wn_t, self.shape_strides,
+                   self.omega_min, self.omega_max, 2.0 * self.rho2_max, self.n, self.size,
+                   self.kk, self.inv_k, self._sines, self._cosines)  # fmt: skip
 
     def _initial(self) -> NormalisedState:
         om = min(max(self.params.omega_init, self.omega_min), self.omega_max)
@@ -242,17 +244,14 @@ class NormalisedPool:
             # gains were derived for steps far below a stride; a stall beyond
             # MAX_STEP_PERIODS is a fault for the supervisor, not a step to take whole
             dt = interval if interval < MAX_STEP_PERIODS * dt else MAX_STEP_PERIODS * dt
-        sin, cos = math.sin, math.cos
-        n = self.n
-        r, a_min, a_min2, wn_t, shape_strides, om_min, om_max, rho2x2 = self._k
+        sin, cos = _sin, _cos
+        (r, a_min, a_min2, wn_t, shape_strides, om_min, om_max, rho2x2, n, size, kk, inv_k,
+         sines, cosines) = self._k  # fmt: skip
         if not s.started:
             s.started = True
             s.alpha[0] = q
-            s.history = [q] * self.size
+            s.history = [q] * size
         phi, alpha, om = s.phi, s.alpha, s.omega
-        kk = self.kk
-        inv_k = self.inv_k
-        sines, cosines = self._sines, self._cosines
         w_h = om * horizon
         qhat = qpred = alpha[0]
         a_sum = 0.0
@@ -260,8 +259,7 @@ class NormalisedPool:
         # the fundamental dominates hip flexion: a harmonic j carrying more than the
         # fundamental means the pool is locked to ω_true / j (re-seated below)
         j_lock, a_top = 0, a1
-        for k in range(n):
-            ph = phi[k]
+        for k, ph in enumerate(phi):
             sp = sin(ph)
             sines[k] = sp
             cosines[k] = cos(ph)
@@ -281,7 +279,6 @@ class NormalisedPool:
         # the phase follows within a fraction of a stride and ω only over lock_strides;
         # the test passes on either reading.
         hist, shares, phases = s.history, s.applied, s.phases
-        size = self.size
         head = s.head
         per = 1.0 / (nominal * spt)  # samples of the nominal period per stride
         # a stride ago as ω times it; in (-size, size): Python's index wraps
@@ -323,7 +320,8 @@ class NormalisedPool:
         if num_p < num:
             num = num_p
         x0 = q - alpha[0]
-        s.den += a_rho * (x0 * x0 - s.den)
+        den = s.den
+        den = s.den = den + a_rho * (x0 * x0 - den)
         e2 = s.e2
         p2 = p * p
         spike = s.walking and p2 > OUTLIER_SIGMA2 * (e2 + r)
@@ -334,11 +332,15 @@ class NormalisedPool:
             # (which the discounted periodicity test cannot see) still withdraws it
             a_e = same if same > SAME_MIN_P else SAME_MIN_P
             s.e2 = e2 + sps * INV_P_WEIGHT_STRIDES * a_e * (p2 - e2)
-        periodic = num <= rho2x2 * (s.den + r)
+        periodic = num <= rho2x2 * (den + r)
         # a still leg is no stride, wherever it stands: it moves far less than then
         moved = s.moved
-        motion = s.motion = s.motion + a_r * (v * v - s.motion)
-        m_ago = moved[lag_w] if moved[lag_w] < moved[lag_p] else moved[lag_p]
+        motion = s.motion
+        motion = s.motion = motion + a_r * (v * v - motion)
+        m_ago = moved[lag_w]
+        m_p = moved[lag_p]
+        if m_p < m_ago:
+            m_ago = m_p
         moved[head] = motion
         if motion < MOTION_MIN * m_ago:
             periodic = False
@@ -441,5 +443,5 @@ class NormalisedPool:
         s.omega = om
         if phi[0] > TWO_PI:  # once a stride: sin and cos keep their precision meanwhile
             for k in range(n):
-                phi[k] = math.fmod(phi[k], TWO_PI)
-        return qhat, qpred, p, math.sqrt(s.e2), gate
+                phi[k] = _fmod(phi[k], TWO_PI)
+        return qhat, qpred, p, _sqrt(s.e2), gate
