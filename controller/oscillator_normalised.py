@@ -55,14 +55,14 @@ the hip beyond any gait: walking also needs that the hip was not held beyond FLE
 last walked, and ω is not learnt until the hip has been upright for a stride (a squat is
 no stride). A leg stopped where the stride passes (late stance, for up to 0.4 s at a
 patient's slow cadence) matches the angle a stride ago: walking also needs the leg to
-move, over a tenth of a stride, at least MOTION_MIN of what it moved a stride ago, and
-what sees a stop (the comparison, the gate's closing) reacts no slower than at
-REACT_HZ. While the test fails the memory n is back at FASTEST_STRIDES (the pool
-relearns from scratch), and once the leg is still (no amplitude left) ω is the one
-averaged over the last stride walked: the next start is expected at the user's own
-cadence. A sample whose |p|
-exceeds OUTLIER_SIGMA x the RMS innovation (with meas_noise) while walking is a sensor
-spike: it teaches nothing. w_A itself is the law's: p_weight is the RMS innovation over
+move, over a tenth of a stride, at least MOTION_MIN of what it moved a stride ago (a
+leg that fails that is still, and the gate closes within STILL_S), and what sees a stop
+(the comparison, the gate's closing) reacts no slower than at REACT_HZ. While the
+test fails the memory n is back at FASTEST_STRIDES (the pool relearns from scratch), and
+once the leg is still (no amplitude left) ω is the one averaged over the last stride
+walked: the next start is expected at the user's own cadence. A sample whose |p| exceeds
+OUTLIER_SIGMA x the RMS innovation (with meas_noise) while walking is a sensor spike: it
+teaches nothing. w_A itself is the law's: p_weight is the RMS innovation over
 P_WEIGHT_STRIDES, judged against assistance.p_max; its low pass runs at c too (the
 assistance's rise moves the leg off the path learnt without it), but at no less than
 SAME_MIN_P of its rate (a stop at an onset must still withdraw the assistance).
@@ -103,6 +103,11 @@ REACT_HZ = 1.0
 # failed in closed loop
 RATE_STRIDES = 0.1
 MOTION_MIN = 0.3
+# A leg found still (the test above) loses the assistance within STILL_S, not over the
+# gate's quarter stride: found 0.22-0.27 s after a stop at the standing posture (where a
+# slow stride turns), the gate's own pace left assistance 0.4-0.5 s after the stop. A
+# still leg is no stride to lose, and walking never failed the test with the gate open
+STILL_S = 0.1
 MAX_STEP_PERIODS = 4.0  # the longest Euler step, in control periods
 # the per-sample forms of the constants above
 OUTLIER_SIGMA2 = OUTLIER_SIGMA**2
@@ -342,7 +347,8 @@ class NormalisedPool:
         if m_p < m_ago:
             m_ago = m_p
         moved[head] = motion
-        if motion < MOTION_MIN * m_ago:
+        still = motion < MOTION_MIN * m_ago
+        if still:
             periodic = False
         # a hip flexed beyond any gait's within the last stride is sitting, standing up
         # or sitting down, however periodic (a chair-stand test repeats at 0.4-0.8 Hz)
@@ -360,7 +366,10 @@ class NormalisedPool:
             g = gate + sps * INV_GATE_STRIDES
             s.gate = g if g < 1.0 else 1.0
         else:
-            g = gate - sps_r * INV_GATE_STRIDES
+            close = sps_r * INV_GATE_STRIDES
+            if still and dt / STILL_S > close:  # a leg that has stopped: within STILL_S
+                close = dt / STILL_S
+            g = gate - close
             s.gate = g if g > 0.0 else 0.0
 
         # --- learning, gains from the settling times ---

@@ -154,6 +154,20 @@ def test_a_still_leg_is_no_stride_wherever_it_stands(monkeypatch):
     assert evaluate_params(NORMALISED, "slow", seed=0).idle > 0.2
 
 
+@pytest.mark.parametrize("seed", [4, 8])
+def test_a_leg_that_has_stopped_loses_the_assistance_at_once(seed, monkeypatch):
+    # a leg stopped at the standing posture, where a slow stride turns from extension to
+    # flexion, is found still (moving under MOTION_MIN of a stride ago) 0.22-0.27 s
+    # after the stop; the gate then took another quarter stride at 1 Hz to close, and
+    # 0.91° (seed 4) and 1.91° (seed 8) of assistance position were left from 0.4 s
+    # after the stop. Still, it closes within STILL_S
+    import controller.oscillator_normalised as normalised
+
+    assert evaluate_params(NORMALISED, "slow", seed=seed).idle == 0.0
+    monkeypatch.setattr(normalised, "STILL_S", 1e9)  # closing at the gate's own pace
+    assert evaluate_params(NORMALISED, "slow", seed=seed).idle > 0.5
+
+
 def test_omega_stays_within_its_bounds_on_any_input():
     rng = np.random.default_rng(0)
     p = NORMALISED.oscillator
