@@ -45,6 +45,7 @@ from __future__ import annotations
 import argparse
 import math
 import time
+from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import fields
 
@@ -85,7 +86,8 @@ def peer_runner(omega_init: float):
     a = Params().assistance
     peer_dt = 0.01
 
-    def run(q: np.ndarray, rate_hz: float, leg: str) -> Run:
+    def run(q: np.ndarray, rate_hz: float, leg: str, alternate: Sequence[bool]) -> Run:
+        # one leg's oscillator: the package has no use for the other leg
         step = max(1, round(peer_dt * rate_hz))
         ao = AdaptiveOscillator(AOParameters(omega_init=omega_init))
         harm = np.arange(1, ao.n + 1)

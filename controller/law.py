@@ -35,6 +35,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from controller.bilateral import Alternation
 from controller.config import GEAR_RATIO, Params, hip_joint
 from controller.oscillators import make_pool, pool_class
 
@@ -251,7 +252,11 @@ class JointLaw:
         self.u = 0.0
         self.applied = 0.0
 
-    def step(self, q: float, q_motor: float, interval: float | None = None) -> JointOutput:
+    def step(
+        self, q: float, q_motor: float, interval: float | None = None, alternate: bool = True
+    ) -> JointOutput:
+        """One cycle. `alternate`: whether the hips alternate (controller/bilateral.py;
+        ControlLaw tells each hip, True where there is no other to compare with)."""
         # The formulas are those of assistance_weight and assistance_torque, written out
         # (the same expressions in the same order, so the same floats): this runs per
         # joint every cycle; the transparency is TransparencyLaw's. The command
@@ -276,7 +281,9 @@ class JointLaw:
         alpha = tuple(s.alpha)
         try:
             # pool.step()'s Estimate as a plain tuple (the same numbers, no NamedTuple)
-            qhat, qpred, p, p_weight, gate = pool.advance(q, self._horizon, self.applied, interval)
+            qhat, qpred, p, p_weight, gate = pool.advance(
+                q, self._horizon, self.applied, interval, alternate
+            )
             diverged = not _isfinite(qhat + qpred + p_weight)
         except (ValueError, OverflowError):  # math domain error of a diverged state
             diverged = True
@@ -318,13 +325,15 @@ class JointLaw:
 
 
 class ControlLaw:
-    """All joints of the config; hips by side ("right", "left") in `legs`."""
+    """All joints of the config; hips by side ("right", "left") in `legs`. With both hips
+    present, each hip's estimator is told whether they alternate (`alternation`)."""
 
     def __init__(self, params: Params) -> None:
         self.params = params
         self.nan_states: list[str] = []
         self.joints: dict[str, JointLaw] = {}
         self.legs: dict[str, JointLaw] = {}
+        hips: dict[str, str] = {}
         for j in params.hardware.joints:
             if not j.present:
                 continue
@@ -332,6 +341,10 @@ class ControlLaw:
             self.joints[j.name] = law
             if j.role == "hip":
                 self.legs[j.side] = law
+                hips[j.side] = j.name
+        # the hips' joint names (right, left), or None with fewer than two hips
+        self._hips = (hips["right"], hips["left"]) if len(hips) == 2 else None
+        self.alternation = Alternation(1.0 / params.control.rate_hz)
 
     def set_params(self, params: Params) -> None:
         for law in self.joints.values():
@@ -341,6 +354,7 @@ class ControlLaw:
     def reset(self) -> None:
         for law in self.joints.values():
             law.reset()
+        self.alternation.reset()
 
     def step(
         self, q: dict[str, float], q_motor: dict[str, float], interval: float | None = None
@@ -350,8 +364,17 @@ class ControlLaw:
         whose estimator held NaN before this step (a fault for the supervisor)."""
         out = {}  # a plain loop: a dict comprehension is a function call per cycle
         nan_states: list[str] = []
+        alternate = True  # no other hip to compare with
+        hips = self._hips
+        if hips is not None:
+            q_r, q_l = q[hips[0]], q[hips[1]]
+            test = self.alternation
+            if -MAX_ANGLE <= q_r <= MAX_ANGLE and -MAX_ANGLE <= q_l <= MAX_ANGLE:
+                alternate = test.update(q_r, q_l)
+            else:  # bad feedback (the law idles that joint): the last verdict stands
+                alternate = test.alternate
         for name, law in self.joints.items():
-            out[name] = law.step(q[name], q_motor[name], interval)
+            out[name] = law.step(q[name], q_motor[name], interval, alternate)
             if law.nan_state:
                 nan_states.append(name)
         self.nan_states = nan_states

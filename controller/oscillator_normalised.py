@@ -231,17 +231,29 @@ class NormalisedPool:
         return qhat, qpred
 
     def step(
-        self, q: float, horizon: float, applied: float = 0.0, interval: float | None = None
+        self,
+        q: float,
+        horizon: float,
+        applied: float = 0.0,
+        interval: float | None = None,
+        alternate: bool = True,
     ) -> tuple[float, float, float, float, float]:
-        return self.advance(q, horizon, applied, interval)
+        return self.advance(q, horizon, applied, interval, alternate)
 
     def advance(
-        self, q: float, horizon: float, applied: float = 0.0, interval: float | None = None
+        self,
+        q: float,
+        horizon: float,
+        applied: float = 0.0,
+        interval: float | None = None,
+        alternate: bool = True,
     ) -> tuple[float, float, float, float, float]:
         """One sample: (qhat, qpred, p, p_weight, gate) from the current state, then
         one Euler step. `applied`: the share of the assistance the law applied at the
         previous sample (w_A, 0 while assistance is off), 0..1. `interval`: the time
-        since the previous sample (s; None: one period), the step's length."""
+        since the previous sample (s; None: one period), the step's length.
+        `alternate`: whether this hip and the other alternate (controller/bilateral.py;
+        True where there is no other hip to compare with)."""
         s = self.state
         dt = nominal = self.dt
         if interval is not None and interval != dt and interval > 0.0:
@@ -359,7 +371,10 @@ class NormalisedPool:
             flexed = s.flexed = s.flexed + dt
             upright = 0.0 if flexed >= POSTURE_HOLD else s.upright + sps
         s.upright = upright
-        walking = periodic and a1 >= a_min and not j_lock and upright >= 1.0
+        # both hips moving together is standing up, sitting down or a squat, however
+        # periodic and whatever the flexion (a chair stand from a high seat peaks below
+        # FLEXION_MAX); only the walking mode needs the legs to alternate
+        walking = periodic and a1 >= a_min and not j_lock and upright >= 1.0 and alternate
         s.walking = walking
         gate = s.gate
         if walking:

@@ -301,19 +301,30 @@ class OscillatorPool:
         return qhat, qpred
 
     def step(
-        self, q: float, horizon: float, applied: float = 0.0, interval: float | None = None
+        self,
+        q: float,
+        horizon: float,
+        applied: float = 0.0,
+        interval: float | None = None,
+        alternate: bool = True,
     ) -> Estimate:
         """One sample: estimate from the current state, then one Euler step."""
-        return _estimate(Estimate, self.advance(q, horizon, applied, interval))
+        return _estimate(Estimate, self.advance(q, horizon, applied, interval, alternate))
 
     def advance(
-        self, q: float, horizon: float, applied: float = 0.0, interval: float | None = None
+        self,
+        q: float,
+        horizon: float,
+        applied: float = 0.0,
+        interval: float | None = None,
+        alternate: bool = True,
     ) -> tuple[float, float, float, float, float]:
         """step() with the estimate as a plain tuple (qhat, qpred, p, p_weight, gate):
         what the control law calls every cycle. `applied` (the share of the assistance
-        applied at the previous sample) and `interval` (the time since it) are the
-        normalised variant's; the paper's and robust pools, kept as they were for
-        comparison, ignore both and step on the nominal period."""
+        applied at the previous sample), `interval` (the time since it) and `alternate`
+        (whether the two hips alternate) are the normalised variant's; the paper's and
+        robust pools, kept as they were for comparison, ignore them and step on the
+        nominal period."""
         s = self.state
         pp = self._pp
         dt = self._dt

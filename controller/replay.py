@@ -31,7 +31,7 @@ import math
 import multiprocessing as mp
 import os
 import threading
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
@@ -41,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from controller.bilateral import alternation
 from controller.config import LEGS, ConfigError, Params, apply_patch
 from controller.law import JointLaw
 from controller.metrics import leg_metrics
@@ -169,14 +170,21 @@ def _no_gc():
             gc.enable()
 
 
-def run_leg(law: JointLaw, q: np.ndarray, q_motor: np.ndarray) -> dict[str, np.ndarray]:
-    """Step `law` through a leg's samples; the recording's signals as arrays (no suffix)."""
+def run_leg(
+    law: JointLaw, q: np.ndarray, q_motor: np.ndarray, alternate: Sequence[bool] | None = None
+) -> dict[str, np.ndarray]:
+    """Step `law` through a leg's samples; the recording's signals as arrays (no suffix).
+    `alternate`: whether the hips alternate at each sample (controller/bilateral.py;
+    None: there is no other hip)."""
     step = law.step
     n1 = law.params.oscillator.n + 1
     nan_alpha = (math.nan,) * n1
     names = [*SIGNALS_HEAD, *(f"alpha{i}" for i in range(n1)), *SIGNALS_TAIL]
+    alt = [True] * len(q) if alternate is None else alternate
     with _no_gc():
-        outs = [step(a, b) for a, b in zip(q.tolist(), q_motor.tolist(), strict=True)]
+        outs = [
+            step(a, b, None, c) for a, b, c in zip(q.tolist(), q_motor.tolist(), alt, strict=True)
+        ]
         rows = [_HEAD(o) + (o.alpha if len(o.alpha) == n1 else nan_alpha) + _TAIL(o) for o in outs]
         del outs
         block = np.array(rows, dtype=np.float64).reshape(len(rows), len(names))
@@ -193,10 +201,10 @@ class ReplayResult:
 
 
 def _leg_signals(
-    params: Params, leg: str, q: np.ndarray, q_motor: np.ndarray
+    params: Params, leg: str, q: np.ndarray, q_motor: np.ndarray, alternate: list[bool] | None
 ) -> dict[str, np.ndarray]:
     """One leg from its initial state (module level so that a worker process can run it)."""
-    return run_leg(JointLaw(params, leg, hip=True), q, q_motor)
+    return run_leg(JointLaw(params, leg, hip=True), q, q_motor, alternate)
 
 
 def _worker_allowed(samples: int, legs: int) -> bool:
@@ -216,29 +224,44 @@ def _worker_allowed(samples: int, legs: int) -> bool:
 
 
 def _run_legs(prm: Params, inp: ReplayInput) -> dict[str, dict[str, np.ndarray]]:
-    """Every leg's signals. The legs are independent, so with two usable cores the last
-    leg runs in a forked worker while this process runs the others: the same code on the
-    same floats, so the result is identical to running them one after the other."""
+    """Every leg's signals. Whether the hips alternate depends on the two angles alone
+    (computed first, as the loop's ControlLaw does sample by sample); beyond that the
+    legs are independent, so with two usable cores the last leg runs in a forked worker
+    while this process runs the others: the same code on the same floats, so the result
+    is identical to running them one after the other."""
     legs = inp.legs
+    alt = (
+        alternation(inp.q["right"], inp.q["left"], 1.0 / prm.control.rate_hz)
+        if "right" in legs and "left" in legs
+        else None
+    )
     # a leg without motor angles has no motor to make transparent: the paper's term,
     # K_T (q - q), is then zero as documented, where the damped one would still shift
     # its set-point and feed friction forward for a motor that is not there
     motorless = apply_patch(prm, {"transparency": {"variant": "paper"}})
     by_leg = {leg: motorless if inp.q_motor_from[leg] == "q" else prm for leg in legs}
     if not _worker_allowed(len(inp.t), len(legs)):
-        return {leg: _leg_signals(by_leg[leg], leg, inp.q[leg], inp.q_motor[leg]) for leg in legs}
+        return {
+            leg: _leg_signals(by_leg[leg], leg, inp.q[leg], inp.q_motor[leg], alt) for leg in legs
+        }
     *here, there = legs
     try:
         pool = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("fork"))
     except OSError:
-        return {leg: _leg_signals(by_leg[leg], leg, inp.q[leg], inp.q_motor[leg]) for leg in legs}
+        return {
+            leg: _leg_signals(by_leg[leg], leg, inp.q[leg], inp.q_motor[leg], alt) for leg in legs
+        }
     with pool:
-        future = pool.submit(_leg_signals, by_leg[there], there, inp.q[there], inp.q_motor[there])
-        out = {leg: _leg_signals(by_leg[leg], leg, inp.q[leg], inp.q_motor[leg]) for leg in here}
+        future = pool.submit(
+            _leg_signals, by_leg[there], there, inp.q[there], inp.q_motor[there], alt
+        )
+        out = {
+            leg: _leg_signals(by_leg[leg], leg, inp.q[leg], inp.q_motor[leg], alt) for leg in here
+        }
         try:
             out[there] = future.result()
         except BrokenProcessPool:  # the worker died (out of memory, killed): do it here
-            out[there] = _leg_signals(by_leg[there], there, inp.q[there], inp.q_motor[there])
+            out[there] = _leg_signals(by_leg[there], there, inp.q[there], inp.q_motor[there], alt)
     return {leg: out[leg] for leg in legs}
 
 

@@ -54,6 +54,19 @@ def test_a_five_times_chair_stand_test_gets_no_assistance(tmp_path) -> None:
         assert np.max(np.abs(data[f"tau_a_{leg}"] * data[f"w_{leg}"])) == 0.0
 
 
+def test_chair_stands_from_a_high_seat_get_no_assistance(tmp_path) -> None:
+    # from a high seat the hip never passes 80° (which a sit passes on an ordinary
+    # chair): the five-times test repeated like stair strides, and got assistance (up to
+    # 15° of assistance position open loop) until the hips had to alternate
+    data, meta = _run_assisted(tmp_path, "chair_stands_high", 13.5)
+    assert meta["faults"] == []
+    q = np.degrees(data["q_right"])
+    assert q.max() < 80.0 and np.count_nonzero((q[1:] >= 40.0) & (q[:-1] < 40.0)) >= 5
+    for leg in ("right", "left"):
+        assert np.all(data[f"assist_{leg}"] == 1)
+        assert np.max(np.abs(data[f"tau_a_{leg}"] * data[f"w_{leg}"])) == 0.0
+
+
 def test_an_unknown_family_is_one_error_and_nothing_runs(tmp_path, capsys) -> None:
     rec = tmp_path / "r.csv"
     args = ["run", "--scenario", "family", "--duration", "1", "--record", str(rec),

@@ -54,6 +54,17 @@ def test_chair_stands_repeat_sit_to_stand_without_a_pause_and_never_walk():
     assert 90.0 < q.max() < 105.0
 
 
+def test_chair_stands_from_a_high_seat_stay_below_any_sit_and_never_walk():
+    tr = family("chair_stands_high", seed=0)
+    assert not tr.walking.any() and not tr.starts
+    q = np.degrees(tr.q_true["right"])
+    down = np.flatnonzero((q[1:] >= 40.0) & (q[:-1] < 40.0))
+    assert len(down) == 15 and 2.1 < np.median(np.diff(tr.t[down])) < 2.8
+    assert 65.0 < q.max() < 75.0  # never beyond a stair stride's flexion by much, nor 80°
+    # both hips move together, as in every sit-to-stand
+    assert np.corrcoef(tr.q_true["right"], tr.q_true["left"])[0, 1] > 0.95
+
+
 def test_slow_walks_at_a_patients_pace_with_stops():
     tr = family("slow", seed=0)
     assert len(tr.starts) == 3

@@ -17,6 +17,7 @@ from controller.gait_eval import (
     evaluate_params,
     law_params,
     law_runner,
+    run_legs,
     score_family,
 )
 from controller.law import JointLaw
@@ -109,8 +110,7 @@ def test_a_squat_between_two_walks_teaches_no_stride():
     squat = Posture(((0.0, 2.0), (0.8, 90.0), (1.6, 2.0)))
     spec = FamilySpec("squat", (Still(1.0), Walk(10, 1.0), squat, Walk(10, 1.0), Still(2.0)))
     tr = synthesize_family(spec, 0)
-    run = law_runner(law_params(NORMALISED))
-    runs = {leg: run(tr.q[leg], tr.rate_hz, leg) for leg in ("right", "left")}
+    runs = run_legs(law_runner(law_params(NORMALISED)), tr)
     k0 = int(np.searchsorted(tr.t, tr.starts[1]))
     k1 = k0 + int(np.flatnonzero(~tr.walking[k0:])[0])
     for r in runs.values():
@@ -144,14 +144,32 @@ def test_a_stop_at_a_patients_slow_pace_withdraws_the_assistance(seed):
     assert s.onset < 6.0  # every bout is assisted
 
 
+def _one_hip(monkeypatch) -> None:
+    """The evaluation as a device with one hip sees it: no other to alternate with (the
+    rules of one leg must hold on their own; with two hips they are not the only ones)."""
+    import controller.gait_eval as gait_eval
+
+    monkeypatch.setattr(gait_eval, "alternation", lambda q_r, q_l, dt: [True] * len(q_r))
+
+
 def test_a_still_leg_is_no_stride_wherever_it_stands(monkeypatch):
     # where a slow stride passes the standing posture (late stance) a leg stopped there
     # matches the angle a stride ago for a while: only that it no longer moves tells
     import controller.oscillator_normalised as normalised
 
+    _one_hip(monkeypatch)
     assert evaluate_params(NORMALISED, "slow", seed=0).idle == 0.0
     monkeypatch.setattr(normalised, "MOTION_MIN", 0.0)
     assert evaluate_params(NORMALISED, "slow", seed=0).idle > 0.2
+
+
+def test_hips_that_move_together_are_not_walking(monkeypatch):
+    # chair stands from a high seat (2-70°) repeat like stair strides (3-63°) and never
+    # pass FLEXION_MAX: one leg alone cannot tell them from a walk, the two together can
+    assert evaluate_params(NORMALISED, "chair_stands_high", seed=0).idle == 0.0
+    assert evaluate_params(NORMALISED, "stairs_up", seed=0).onset < 4.0  # still assisted
+    _one_hip(monkeypatch)  # as one leg sees them, they are strides
+    assert evaluate_params(NORMALISED, "chair_stands_high", seed=0).idle > 5.0
 
 
 @pytest.mark.parametrize("seed", [4, 8])
@@ -163,6 +181,7 @@ def test_a_leg_that_has_stopped_loses_the_assistance_at_once(seed, monkeypatch):
     # after the stop. Still, it closes within STILL_S
     import controller.oscillator_normalised as normalised
 
+    _one_hip(monkeypatch)
     assert evaluate_params(NORMALISED, "slow", seed=seed).idle == 0.0
     monkeypatch.setattr(normalised, "STILL_S", 1e9)  # closing at the gate's own pace
     assert evaluate_params(NORMALISED, "slow", seed=seed).idle > 0.5

@@ -44,6 +44,12 @@ young adults read from the cited curves, to within a few degrees):
   five-repetition sit-to-stand test", Percept Mot Skills 103:215: 6-12 s for five
   repetitions; Jones, Rikli & Beam 1999, Res Q Exerc Sport 70:113: 12-17 stands in 30 s
   at 60-80 years): a stand and a sit in ~2 s, a pause of 0.1-0.2 s seated and standing.
+- from a high seat: a higher seat lowers the hip's flexion and moments (Janssen et al.
+  2002, above: up to 50 % of the hip moment; Yoshioka et al. 2014, "Peak hip and knee
+  joint moments during a sit-to-stand movement are invariant to the change of seat
+  height within the range of low to normal seat height", BioMed Eng OnLine 13:27: seats
+  of 10-60 cm). A seat a quarter above knee height by geometry: seated ~60°, ~70° at
+  seat-off (the thigh ~25° below horizontal, the trunk's lean ~10°).
 - quiet standing: postural sway of the hip of about 1° at 0.1-0.4 Hz.
 
 Ground truth per sample and leg: the true (noise-free) angle, the stride phase (in
@@ -87,6 +93,11 @@ _DESCENT_KEYS = ((0.0, 22), (0.15, 18), (0.35, 12), (0.5, 8), (0.62, 14), (0.75,
 STAIR = {"ascent": (1.4, 63.0, 3.0), "descent": (1.25, 37.0, 8.0)}  # stride s, flex, ext
 SEATED = 85.0  # deg
 SEAT_OFF_PEAK = 98.0  # deg
+# A seat about a quarter above knee height (a raised plinth or toilet seat): the thigh
+# slopes some 25° down, and the trunk's lean at seat-off adds about 10°. Geometry within
+# the seat heights the studies span (Yoshioka et al. 2014: 10-60 cm), not a table's values
+SEATED_HIGH = 60.0  # deg
+SEAT_OFF_PEAK_HIGH = 70.0  # deg
 
 
 def _hermite_periodic(keys: tuple[tuple[float, float], ...]) -> Callable[[np.ndarray], np.ndarray]:
@@ -379,19 +390,33 @@ def synthesize_family(spec: FamilySpec, seed: int, rate_hz: float = 1000.0) -> F
 # ---- the families ----
 
 
-def _sit_stand(rise: float, sit_down: float, pause: float = 2.5) -> tuple[Bout, ...]:
-    """Sit down, stay seated `pause` s, stand up, stay standing `pause` s."""
+def _sit_stand(
+    rise: float,
+    sit_down: float,
+    pause: float = 2.5,
+    seated: float = SEATED,
+    peak: float = SEAT_OFF_PEAK,
+) -> tuple[Bout, ...]:
+    """Sit down, stay seated `pause` s, stand up, stay standing `pause` s (the hip at
+    `seated` deg while seated, `peak` at seat-off)."""
     return (
-        Posture(((0.0, 2.0), (0.7 * sit_down, SEAT_OFF_PEAK - 5), (sit_down, SEATED))),
+        Posture(((0.0, 2.0), (0.7 * sit_down, peak - 5), (sit_down, seated))),
         Still(pause),
-        Posture(((0.0, SEATED), (0.35 * rise, SEAT_OFF_PEAK), (rise, 2.0))),
+        Posture(((0.0, seated), (0.35 * rise, peak), (rise, 2.0))),
         Still(pause),
     )
 
 
-def _chair_stands(n: int, rise: float, sit_down: float, pause: float) -> tuple[Bout, ...]:
+def _chair_stands(
+    n: int,
+    rise: float,
+    sit_down: float,
+    pause: float,
+    seated: float = SEATED,
+    peak: float = SEAT_OFF_PEAK,
+) -> tuple[Bout, ...]:
     """`n` sit-to-stands one after the other, from standing (the chair-stand tests)."""
-    return _sit_stand(rise, sit_down, pause) * n
+    return _sit_stand(rise, sit_down, pause, seated, peak) * n
 
 
 FAMILIES: dict[str, FamilySpec] = {
@@ -510,6 +535,18 @@ FAMILIES: dict[str, FamilySpec] = {
                 *_chair_stands(5, 0.9, 1.0, 0.15),  # the five-times test, 2.2 s apiece
                 Still(2.0),
                 *_chair_stands(10, 1.1, 1.2, 0.2),  # a 30-s chair stand at its pace
+                Still(2.0),
+            ),
+        ),
+        FamilySpec(
+            # the same tests from a high seat: the hip never passes 80°, and a rise
+            # repeats with a stair stride's range (2-70° against 3-63°) and period
+            "chair_stands_high",
+            (
+                Still(2.0),
+                *_chair_stands(5, 0.9, 1.0, 0.15, SEATED_HIGH, SEAT_OFF_PEAK_HIGH),
+                Still(2.0),
+                *_chair_stands(10, 1.1, 1.2, 0.2, SEATED_HIGH, SEAT_OFF_PEAK_HIGH),
                 Still(2.0),
             ),
         ),

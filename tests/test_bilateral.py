@@ -1,0 +1,72 @@
+"""Whether the hips alternate (controller/bilateral.py), on its own and as ControlLaw
+hands it to the estimators."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from controller.bilateral import Alternation, alternation
+from controller.config import Params
+from controller.law import ControlLaw
+
+DT = 1e-3
+
+
+def _legs(f: float, offset: float, left_scale: float = 1.0, seconds: float = 10.0, noise=0.0):
+    """Two hips at `f` Hz, the left `offset` strides behind, with harmonics as in gait."""
+    rng = np.random.default_rng(0)
+    t = np.arange(round(seconds / DT)) * DT
+
+    def hip(phase: np.ndarray) -> np.ndarray:
+        th = 2 * math.pi * phase
+        return 0.3 * np.sin(th) + 0.08 * np.sin(2 * th + 0.5) + 0.03 * np.sin(3 * th)
+
+    q_r = hip(f * t) + noise * rng.standard_normal(len(t))
+    q_l = left_scale * hip(f * t - offset) + noise * rng.standard_normal(len(t))
+    return q_r + 0.1, q_l - 0.05  # postures a little apart
+
+
+def test_walking_legs_alternate_and_legs_moving_together_do_not():
+    for f in (0.45, 0.9, 1.3):
+        right, left = _legs(f, 0.5)
+        assert all(alternation(right, left, DT)[round(1.5 / f / DT) :]), (
+            f
+        )  # after a stride and a half
+        right, left = _legs(f, 0.0)
+        assert not any(alternation(right, left, DT)[round(0.5 / DT) :]), f
+    # a hemiparetic leg: half the range, 0.35 stride behind, at a patient's 0.45 Hz, noisy
+    right, left = _legs(0.45, 0.35, left_scale=0.5, noise=math.radians(1.0))
+    assert np.mean(alternation(right, left, DT)[round(4.0 / DT) :]) > 0.99
+    # a stand: both hips through the same motion, one a little late and less far
+    right, left = _legs(0.4, 0.05, left_scale=0.8)
+    assert not any(alternation(right, left, DT)[round(1.0 / DT) :])
+
+
+def test_control_law_hands_each_hip_the_verdict_of_the_two_angles():
+    # the array form (what the evaluation and a replay use) is the loop's, float for float
+    p = Params()
+    law = ControlLaw(p)
+    names = {j.side: j.name for j in p.hardware.joints if j.role == "hip"}
+    right, left = _legs(0.9, 0.5, seconds=4.0)
+    seen = []
+    for a, b in zip(right.tolist(), left.tolist(), strict=True):
+        law.step({names["right"]: a, names["left"]: b}, {names["right"]: a, names["left"]: b})
+        seen.append(law.alternation.alternate)
+    assert seen == alternation(right, left, 1.0 / p.control.rate_hz)
+    # a NaN from one drive: the last verdict stands, nothing is learnt from it
+    test = law.alternation
+    before = (test.product, test.alternate)
+    law.step(
+        {names["right"]: math.nan, names["left"]: 0.1}, {names["right"]: 0.0, names["left"]: 0.1}
+    )
+    assert (test.product, test.alternate) == before
+    law.reset()
+    assert test.product == 0.0 and not test.alternate
+
+
+def test_one_sample_at_a_time_starts_at_no_evidence():
+    test = Alternation(DT)
+    assert test.update(0.2, -0.2) is False  # a first sample is its own mean: no product
+    assert test.product == 0.0
