@@ -128,17 +128,17 @@ def us_per_leg_sample(params: Params, samples: int = 20000) -> float:
 
 
 def table(rows: dict[str, list[Scores]], names: list[str]) -> None:
-    head = f"{'estimator':<22} {'family':<14}" + "".join(f"{c:>12}" for c in COLUMNS)
+    head = f"{'estimator':<22} {'family':<17}" + "".join(f"{c:>12}" for c in COLUMNS)
     print(head)
-    print(f"{'(lower is better)':<22} {'target':<14}" + "".join(
+    print(f"{'(lower is better)':<22} {'target':<17}" + "".join(
         f"{t:>12}" for t in ("<=1.5°", "", "", "<=2 str", "<=2 str", "<=0.02 Hz", "0°")
     ))  # fmt: skip
     for est, scores in rows.items():
         for fam, s in zip(names, scores, strict=True):
             d = s.as_dict()
-            print(f"{est:<22} {fam:<14}" + "".join(f"{d[c]:>12.3f}" for c in COLUMNS))
+            print(f"{est:<22} {fam:<17}" + "".join(f"{d[c]:>12.3f}" for c in COLUMNS))
         w = worst(scores).as_dict()
-        print(f"{est:<22} {'WORST':<14}" + "".join(f"{w[c]:>12.3f}" for c in COLUMNS))
+        print(f"{est:<22} {'WORST':<17}" + "".join(f"{w[c]:>12.3f}" for c in COLUMNS))
         print()
 
 
@@ -197,7 +197,7 @@ def closed_loop(args: argparse.Namespace) -> None:
     print(f"closed loop: gait families {', '.join(names)}; {which}; the config's "
           f"gains (K_A {Params().assistance.k_a:g}, horizon {horizon:g} s); both legs")  # fmt: skip
     cols = [*COLUMNS, "work", "off", "faults"]
-    print(f"{'estimator':<14} {'family':<14}" + "".join(f"{c:>12}" for c in cols))
+    print(f"{'estimator':<14} {'family':<17}" + "".join(f"{c:>12}" for c in cols))
     targets = (
         "",
         "",
@@ -210,7 +210,7 @@ def closed_loop(args: argparse.Namespace) -> None:
         "w_A<=0.5",
         "none",
     )
-    print(f"{'(lower better)':<14} {'target':<14}" + "".join(f"{t:>12}" for t in targets))
+    print(f"{'(lower better)':<14} {'target':<17}" + "".join(f"{t:>12}" for t in targets))
 
     def work_change(d: dict, fam: str) -> float | None:
         w, w0 = d["positive_work_j"], transparent[fam]["positive_work_j"]
@@ -225,14 +225,14 @@ def closed_loop(args: argparse.Namespace) -> None:
             cells.append(f"{wc:>+12.1%}" if wc is not None else f"{'-':>12}")
             cells.append(f"{d['off']:>12.1%}")
             cells.append(f"{len(d['faults']):>12d}")
-            print(f"{v:<14} {fam:<14}" + "".join(cells))
+            print(f"{v:<14} {fam:<17}" + "".join(cells))
         w = {c: max(d[c] for d in ds) for c in COLUMNS}
         known = [c for c in changes if c is not None]
         cells = [f"{w[c]:>12.3f}" for c in COLUMNS]
         cells.append(f"{max(known):>+12.1%}" if known else f"{'-':>12}")
         cells.append(f"{max(d['off'] for d in ds):>12.1%}")
         cells.append(f"{sum(len(d['faults']) for d in ds):>12d}")
-        print(f"{v:<14} {'WORST':<14}" + "".join(cells))
+        print(f"{v:<14} {'WORST':<17}" + "".join(cells))
         if len(seeds) > 1:
             runs = [d for per in per_seed[v] for d in per]
             print(f"{v:<14} misses over {len(runs)} runs: onset "
@@ -308,7 +308,7 @@ def main() -> None:
         for fam, k in zip(names, picks, strict=True):
             o = cands[k].oscillator
             txt = ", ".join(f"{n} {getattr(o, n):.3g}" for n in NORMALISED_SPACE)
-            print(f"  {fam:<14} #{k}: {txt}")
+            print(f"  {fam:<17} #{k}: {txt}")
     if args.validate_seeds:
         # the same estimators on families drawn anew: the defaults and the LOFO picks
         # were chosen on --seed's draws, these never took part in any choice
