@@ -57,10 +57,13 @@ no stride). A leg stopped where the stride passes (late stance, for up to 0.4 s 
 patient's slow cadence) matches the angle a stride ago: walking also needs the leg to
 move, over a tenth of a stride, at least MOTION_MIN of what it moved a stride ago (a
 leg that fails that is still, and the gate closes within STILL_S), and what sees a stop
-(the comparison, the gate's closing) reacts no slower than at REACT_HZ. While the
-test fails the memory n is back at FASTEST_STRIDES (the pool relearns from scratch), and
-once the leg is still (no amplitude left) ω is the one averaged over the last stride
-walked: the next start is expected at the user's own cadence. A sample whose |p| exceeds
+(the comparison, the gate's closing) reacts no slower than at REACT_HZ. With two hips,
+walking also needs them to alternate (`alternate`, from ControlLaw: a chair stand from a
+high seat never passes FLEXION_MAX, and one leg cannot tell it from a stair stride).
+While the periodicity test fails the memory n is back at FASTEST_STRIDES (the pool
+relearns from scratch), and once the leg is still (no amplitude left) ω is the one
+averaged over the last stride walked: the next start is expected at the user's own
+cadence. A sample whose |p| exceeds
 OUTLIER_SIGMA x the RMS innovation (with meas_noise) while walking is a sensor spike: it
 teaches nothing. w_A itself is the law's: p_weight is the RMS innovation over
 P_WEIGHT_STRIDES, judged against assistance.p_max; its low pass runs at c too (the
@@ -182,9 +185,9 @@ class NormalisedPool:
         self.size = math.ceil(TWO_PI / self.omega_min / self.dt) + 2
         self.kk = tuple(float(k) for k in range(1, self.n + 1))
         self.inv_k = tuple(1.0 / k for k in self.kk)
-        # what advance() reads every sample, in one tuple (one load, not fourteen)
         self._sines = [0.0] * self.n  # scratch: sin and cos of the old phases
         self._cosines = [0.0] * self.n
+        # what advance() reads every sample, in one tuple (one load, not fourteen)
         self._k = (self.r, self.a_min, self.a_min2, self.wn_t, self.shape_strides,
                    self.omega_min, self.omega_max, 2.0 * self.rho2_max, self.n, self.size,
                    self.kk, self.inv_k, self._sines, self._cosines)  # fmt: skip
@@ -373,7 +376,7 @@ class NormalisedPool:
         s.upright = upright
         # both hips moving together is standing up, sitting down or a squat, however
         # periodic and whatever the flexion (a chair stand from a high seat peaks below
-        # FLEXION_MAX); only the walking mode needs the legs to alternate
+        # FLEXION_MAX). It closes the gate only: the pool still follows the motion
         walking = periodic and a1 >= a_min and not j_lock and upright >= 1.0 and alternate
         s.walking = walking
         gate = s.gate
