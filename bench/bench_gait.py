@@ -86,7 +86,7 @@ def peer_runner(omega_init: float):
     a = Params().assistance
     peer_dt = 0.01
 
-    def run(q: np.ndarray, rate_hz: float, leg: str, alternate: Sequence[bool]) -> Run:
+    def run(q: np.ndarray, rate_hz: float, leg: str, hips: Sequence[int]) -> Run:
         # one leg's oscillator: the package has no use for the other leg
         step = max(1, round(peer_dt * rate_hz))
         ao = AdaptiveOscillator(AOParameters(omega_init=omega_init))

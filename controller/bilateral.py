@@ -1,4 +1,4 @@
-"""Do the two hips alternate? What the estimator cannot see from one leg alone.
+"""Do the two hips alternate, or move together? What one leg alone cannot see.
 
 Walking, stair climbing and running move the legs half a stride apart: while one hip
 flexes, the other extends. Standing up, sitting down, a chair-stand test or a squat
@@ -6,9 +6,11 @@ move both hips together. A leg on its own cannot tell a chair stand from a high 
 (hip flexion peaking at 60-80°) from a stride of stair ascent (peaking at ~63°): both
 repeat every 2-3 s with the same range. The two legs together can:
 
-    x = q - lowpass(q, MEAN_S)              each hip about its recent mean
+    x = q - lowpass(q, MEAN_S)              each hip about its mean of the last 0.3 s
     c = lowpass(x_right x_left, PRODUCT_S)  their covariance
-    alternate  <=>  c < 0
+    ALTERNATE  if c < 0
+    TOGETHER   if c > TOGETHER_DEG²         (both hips moving the same way, > 5° RMS)
+    NEITHER    otherwise                    (quiet standing: sway of ~1°)
 
 For two sinusoids a phase offset φ apart the covariance is A_r A_l cos(φ) / 2: negative
 for legs more than a quarter cycle apart, positive for legs moving together, whatever
@@ -17,22 +19,39 @@ alternates). The same filter on both legs keeps their phase offset, so the time
 constants do not decide the sign; PRODUCT_S only smooths the ripple of the product (at
 twice the stride frequency), down to the slowest cadence (0.45 Hz) at a 0.35 stride
 offset. Sensor noise is uncorrelated between the legs: it adds ripple, not a bias.
+TOGETHER needs more than the sign: at a gait's start the covariance passes through
+small positive values (below (2-3°)²) before the legs' alternation takes over, and a
+start is no posture; a sit moves both hips by 30° and more. 5° lies between the two.
 
-The flag is a function of the two measured angles alone (no estimator state), so that a
-replay computes it from a recording's columns exactly as the loop did (`alternation`),
-and the legs' estimators still run independently of each other.
+The verdict is a function of the two measured angles alone (no estimator state), so
+that a replay computes it from a recording's columns exactly as the loop did
+(`alternation`), and the legs' estimators still run independently of each other.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-MEAN_S = 1.0  # s: the mean each hip is taken about
+# s: the mean each hip is taken about. Short, so that what both hips share is their
+# motion, not their posture: stairs flex both hips more than level walking, and over
+# 1 s that shift alone read as moving together (the re-lock after the stairs of a
+# hemiparetic gait took 5-7 strides instead of 4.2); a sit's motion (60° in about a
+# second) still leaves ~18° on each hip
+MEAN_S = 0.3
 PRODUCT_S = 0.5  # s: the low pass of the product
+TOGETHER_DEG = 5.0  # RMS of the motion both hips share beyond which they move together
+TOGETHER_RAD2 = math.radians(TOGETHER_DEG) ** 2
+
+# the verdicts (an int, cheap to hand through the 1 kHz path)
+ALTERNATE = 1  # the legs alternate (also what a leg with no other hip is told)
+NEITHER = 0
+TOGETHER = -1
 
 
 class Alternation:
-    """The alternation test, sample by sample (the control period `dt`)."""
+    """The test, sample by sample (the control period `dt`)."""
 
     def __init__(self, dt: float) -> None:
         self.a_mean = dt / MEAN_S
@@ -42,11 +61,11 @@ class Alternation:
     def reset(self) -> None:
         self.started = False
         self.mean_right = self.mean_left = 0.0
-        self.product = 0.0  # rad²; 0 at a start: no evidence either way, not alternating
-        self.alternate = False
+        self.product = 0.0  # rad²; 0 at a start: no evidence either way
+        self.verdict = NEITHER
 
-    def update(self, q_right: float, q_left: float) -> bool:
-        """One sample of both hips (rad): do they alternate now?"""
+    def update(self, q_right: float, q_left: float) -> int:
+        """One sample of both hips (rad): ALTERNATE, NEITHER or TOGETHER now."""
         if not self.started:
             self.started = True
             self.mean_right, self.mean_left = q_right, q_left
@@ -55,12 +74,12 @@ class Alternation:
         m_l = self.mean_left = self.mean_left + a * (q_left - self.mean_left)
         x = (q_right - m_r) * (q_left - m_l)
         c = self.product = self.product + self.a_product * (x - self.product)
-        self.alternate = c < 0.0
-        return self.alternate
+        v = self.verdict = ALTERNATE if c < 0.0 else TOGETHER if c > TOGETHER_RAD2 else NEITHER
+        return v
 
 
-def alternation(q_right: np.ndarray, q_left: np.ndarray, dt: float) -> list[bool]:
-    """The flag for every sample of two recorded hips: the same floats as the loop's."""
+def alternation(q_right: np.ndarray, q_left: np.ndarray, dt: float) -> list[int]:
+    """The verdict for every sample of two recorded hips: the same floats as the loop's."""
     test = Alternation(dt)
     update = test.update
     return [update(a, b) for a, b in zip(q_right.tolist(), q_left.tolist(), strict=True)]

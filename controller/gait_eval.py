@@ -25,8 +25,8 @@ issue's targets as the figures (all at the prediction horizon HORIZON, both legs
           stride after the last motion began to fade). Target 0.
 
 The control law's own code computes w_A and the prediction (controller/law.py, the
-1 kHz path): `law_runner` drives a JointLaw per leg, told whether the hips alternate
-(controller/bilateral.py) as ControlLaw tells it, so what is scored is what the loop
+1 kHz path): `law_runner` drives a JointLaw per leg, told whether the hips alternate or
+move together (controller/bilateral.py) as ControlLaw tells it, so what is scored is what the loop
 would command.
 """
 
@@ -61,9 +61,9 @@ class Run:
     omega: np.ndarray
 
 
-# an estimator: (measured q of one leg, rate in Hz, leg, whether the hips alternate at
-# each sample: controller/bilateral.py) -> its samples
-Runner = Callable[[np.ndarray, float, str, Sequence[bool]], Run]
+# an estimator: (measured q of one leg, rate in Hz, leg, whether the hips alternate or
+# move together at each sample: controller/bilateral.py) -> its samples
+Runner = Callable[[np.ndarray, float, str, Sequence[int]], Run]
 
 
 def law_params(params: Params) -> Params:
@@ -75,7 +75,7 @@ def law_runner(params: Params) -> Runner:
     """Run the control law's JointLaw (transparency off: q_motor = q) sample by sample."""
     p = law_params(params)
 
-    def run(q: np.ndarray, rate_hz: float, leg: str, alternate: Sequence[bool]) -> Run:
+    def run(q: np.ndarray, rate_hz: float, leg: str, hips: Sequence[int]) -> Run:
         pr = (
             p if rate_hz == p.control.rate_hz else apply_patch(p, {"control": {"rate_hz": rate_hz}})
         )
@@ -83,8 +83,8 @@ def law_runner(params: Params) -> Runner:
         n = len(q)
         qhat, qpred, w, om = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
         step = law.step
-        for k, (x, alt) in enumerate(zip(q.tolist(), alternate, strict=True)):
-            o = step(x, x, None, alt)
+        for k, (x, verdict) in enumerate(zip(q.tolist(), hips, strict=True)):
+            o = step(x, x, None, verdict)
             qhat[k], qpred[k], w[k], om[k] = o.qhat, o.qpred, o.w, o.omega
         return Run(qhat, qpred, w, om)
 
@@ -213,10 +213,10 @@ def score_family(tr: FamilyTrace, runs: dict[str, Run], horizon: float = HORIZON
 
 
 def run_legs(runner: Runner, tr: FamilyTrace) -> dict[str, Run]:
-    """Both legs of `tr` through `runner`, told whether the hips alternate as the
-    loop's ControlLaw tells them."""
-    alternate = alternation(tr.q["right"], tr.q["left"], 1.0 / tr.rate_hz)
-    return {leg: runner(tr.q[leg], tr.rate_hz, leg, alternate) for leg in LEGS}
+    """Both legs of `tr` through `runner`, told whether the hips alternate or move
+    together as the loop's ControlLaw tells them."""
+    hips = alternation(tr.q["right"], tr.q["left"], 1.0 / tr.rate_hz)
+    return {leg: runner(tr.q[leg], tr.rate_hz, leg, hips) for leg in LEGS}
 
 
 def evaluate_family(runner: Runner, tr: FamilyTrace) -> Scores:

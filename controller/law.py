@@ -35,7 +35,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from controller.bilateral import Alternation
+from controller.bilateral import ALTERNATE, Alternation
 from controller.config import GEAR_RATIO, Params, hip_joint
 from controller.oscillators import make_pool, pool_class
 
@@ -253,10 +253,11 @@ class JointLaw:
         self.applied = 0.0
 
     def step(
-        self, q: float, q_motor: float, interval: float | None = None, alternate: bool = True
+        self, q: float, q_motor: float, interval: float | None = None, hips: int = ALTERNATE
     ) -> JointOutput:
-        """One cycle. `alternate`: whether the hips alternate (controller/bilateral.py;
-        ControlLaw tells each hip, True where there is no other to compare with)."""
+        """One cycle. `hips`: whether the hips alternate, move together or neither
+        (controller/bilateral.py; ControlLaw tells each hip, ALTERNATE where there is no
+        other to compare with)."""
         # The formulas are those of assistance_weight and assistance_torque, written out
         # (the same expressions in the same order, so the same floats): this runs per
         # joint every cycle; the transparency is TransparencyLaw's. The command
@@ -282,7 +283,7 @@ class JointLaw:
         try:
             # pool.step()'s Estimate as a plain tuple (the same numbers, no NamedTuple)
             qhat, qpred, p, p_weight, gate = pool.advance(
-                q, self._horizon, self.applied, interval, alternate
+                q, self._horizon, self.applied, interval, hips
             )
             diverged = not _isfinite(qhat + qpred + p_weight)
         except (ValueError, OverflowError):  # math domain error of a diverged state
@@ -326,7 +327,8 @@ class JointLaw:
 
 class ControlLaw:
     """All joints of the config; hips by side ("right", "left") in `legs`. With both hips
-    present, each hip's estimator is told whether they alternate (`alternation`)."""
+    present, each hip's estimator is told whether they alternate or move together
+    (`alternation`)."""
 
     def __init__(self, params: Params) -> None:
         self.params = params
@@ -364,17 +366,17 @@ class ControlLaw:
         whose estimator held NaN before this step (a fault for the supervisor)."""
         out = {}  # a plain loop: a dict comprehension is a function call per cycle
         nan_states: list[str] = []
-        alternate = True  # no other hip to compare with
-        hips = self._hips
-        if hips is not None:
-            q_r, q_l = q[hips[0]], q[hips[1]]
+        verdict = ALTERNATE  # no other hip to compare with
+        names = self._hips
+        if names is not None:
+            q_r, q_l = q[names[0]], q[names[1]]
             test = self.alternation
             if -MAX_ANGLE <= q_r <= MAX_ANGLE and -MAX_ANGLE <= q_l <= MAX_ANGLE:
-                alternate = test.update(q_r, q_l)
+                verdict = test.update(q_r, q_l)
             else:  # bad feedback (the law idles that joint): the last verdict stands
-                alternate = test.alternate
+                verdict = test.verdict
         for name, law in self.joints.items():
-            out[name] = law.step(q[name], q_motor[name], interval, alternate)
+            out[name] = law.step(q[name], q_motor[name], interval, verdict)
             if law.nan_state:
                 nan_states.append(name)
         self.nan_states = nan_states

@@ -58,8 +58,10 @@ patient's slow cadence) matches the angle a stride ago: walking also needs the l
 move, over a tenth of a stride, at least MOTION_MIN of what it moved a stride ago (a
 leg that fails that is still, and the gate closes within STILL_S), and what sees a stop
 (the comparison, the gate's closing) reacts no slower than at REACT_HZ. With two hips,
-walking also needs them to alternate (`alternate`, from ControlLaw: a chair stand from a
-high seat never passes FLEXION_MAX, and one leg cannot tell it from a stair stride).
+walking also needs them to alternate (`hips`, from ControlLaw: a chair stand from a
+high seat never passes FLEXION_MAX, and one leg cannot tell it from a stair stride), and
+ω is not learnt while they move together (a sit from a high seat, learnt as a stride,
+dragged ω to its lower bound and the walk after it took five strides to assist).
 While the periodicity test fails the memory n is back at FASTEST_STRIDES (the pool
 relearns from scratch), and once the leg is still (no amplitude left) ω is the one
 averaged over the last stride walked: the next start is expected at the user's own
@@ -79,6 +81,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, field
 
+from controller.bilateral import ALTERNATE, TOGETHER
 from controller.config import OscillatorParams
 
 TWO_PI = 2.0 * math.pi
@@ -239,9 +242,9 @@ class NormalisedPool:
         horizon: float,
         applied: float = 0.0,
         interval: float | None = None,
-        alternate: bool = True,
+        hips: int = ALTERNATE,
     ) -> tuple[float, float, float, float, float]:
-        return self.advance(q, horizon, applied, interval, alternate)
+        return self.advance(q, horizon, applied, interval, hips)
 
     def advance(
         self,
@@ -249,14 +252,14 @@ class NormalisedPool:
         horizon: float,
         applied: float = 0.0,
         interval: float | None = None,
-        alternate: bool = True,
+        hips: int = ALTERNATE,
     ) -> tuple[float, float, float, float, float]:
         """One sample: (qhat, qpred, p, p_weight, gate) from the current state, then
         one Euler step. `applied`: the share of the assistance the law applied at the
         previous sample (w_A, 0 while assistance is off), 0..1. `interval`: the time
         since the previous sample (s; None: one period), the step's length.
-        `alternate`: whether this hip and the other alternate (controller/bilateral.py;
-        True where there is no other hip to compare with)."""
+        `hips`: whether this hip and the other alternate, move together or neither
+        (controller/bilateral.py; ALTERNATE where there is no other hip)."""
         s = self.state
         dt = nominal = self.dt
         if interval is not None and interval != dt and interval > 0.0:
@@ -377,7 +380,7 @@ class NormalisedPool:
         # both hips moving together is standing up, sitting down or a squat, however
         # periodic and whatever the flexion (a chair stand from a high seat peaks below
         # FLEXION_MAX). It closes the gate only: the pool still follows the motion
-        walking = periodic and a1 >= a_min and not j_lock and upright >= 1.0 and alternate
+        walking = periodic and a1 >= a_min and not j_lock and upright >= 1.0 and hips == ALTERNATE
         s.walking = walking
         gate = s.gate
         if walking:
@@ -408,8 +411,8 @@ class NormalisedPool:
             # ω is the user's cadence: the phase the assistance's rise adds to the leg
             # is the phase's to take up, not ω's (ω would overshoot and ring for strides)
             om_new = om + dt * 2.0 * wn * wn * lam * same * e * cosines[0]
-            if upright < 1.0:  # nor is a posture's end (standing up, a squat) a stride
-                om_new = om
+            if upright < 1.0 or hips == TOGETHER:  # nor is a posture (standing up, a
+                om_new = om  # squat, what both hips do together) a stride
             ka = 2.0 * spt / memory * p
             alpha[0] += dt * 0.5 * ka
             d_a = dt * ka

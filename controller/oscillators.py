@@ -88,6 +88,7 @@ import math
 from dataclasses import asdict, dataclass
 from typing import NamedTuple
 
+from controller.bilateral import ALTERNATE
 from controller.config import OscillatorParams
 from controller.oscillator_normalised import NormalisedPool
 
@@ -306,10 +307,10 @@ class OscillatorPool:
         horizon: float,
         applied: float = 0.0,
         interval: float | None = None,
-        alternate: bool = True,
+        hips: int = ALTERNATE,
     ) -> Estimate:
         """One sample: estimate from the current state, then one Euler step."""
-        return _estimate(Estimate, self.advance(q, horizon, applied, interval, alternate))
+        return _estimate(Estimate, self.advance(q, horizon, applied, interval, hips))
 
     def advance(
         self,
@@ -317,14 +318,14 @@ class OscillatorPool:
         horizon: float,
         applied: float = 0.0,
         interval: float | None = None,
-        alternate: bool = True,
+        hips: int = ALTERNATE,
     ) -> tuple[float, float, float, float, float]:
         """step() with the estimate as a plain tuple (qhat, qpred, p, p_weight, gate):
         what the control law calls every cycle. `applied` (the share of the assistance
-        applied at the previous sample), `interval` (the time since it) and `alternate`
-        (whether the two hips alternate) are the normalised variant's; the paper's and
-        robust pools, kept as they were for comparison, ignore them and step on the
-        nominal period."""
+        applied at the previous sample), `interval` (the time since it) and `hips`
+        (whether the two hips alternate or move together) are the normalised
+        variant's; the paper's and robust pools, kept as they were for comparison,
+        ignore them and step on the nominal period."""
         s = self.state
         pp = self._pp
         dt = self._dt

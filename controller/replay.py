@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from controller.bilateral import alternation
+from controller.bilateral import ALTERNATE, alternation
 from controller.config import LEGS, ConfigError, Params, apply_patch
 from controller.law import JointLaw
 from controller.metrics import leg_metrics
@@ -171,16 +171,16 @@ def _no_gc():
 
 
 def run_leg(
-    law: JointLaw, q: np.ndarray, q_motor: np.ndarray, alternate: Sequence[bool] | None = None
+    law: JointLaw, q: np.ndarray, q_motor: np.ndarray, hips: Sequence[int] | None = None
 ) -> dict[str, np.ndarray]:
     """Step `law` through a leg's samples; the recording's signals as arrays (no suffix).
-    `alternate`: whether the hips alternate at each sample (controller/bilateral.py;
-    None: there is no other hip)."""
+    `hips`: whether the hips alternate or move together at each sample
+    (controller/bilateral.py; None: there is no other hip)."""
     step = law.step
     n1 = law.params.oscillator.n + 1
     nan_alpha = (math.nan,) * n1
     names = [*SIGNALS_HEAD, *(f"alpha{i}" for i in range(n1)), *SIGNALS_TAIL]
-    alt = [True] * len(q) if alternate is None else alternate
+    alt = [ALTERNATE] * len(q) if hips is None else hips
     with _no_gc():
         outs = [
             step(a, b, None, c) for a, b, c in zip(q.tolist(), q_motor.tolist(), alt, strict=True)
@@ -201,10 +201,10 @@ class ReplayResult:
 
 
 def _leg_signals(
-    params: Params, leg: str, q: np.ndarray, q_motor: np.ndarray, alternate: list[bool] | None
+    params: Params, leg: str, q: np.ndarray, q_motor: np.ndarray, hips: list[int] | None
 ) -> dict[str, np.ndarray]:
     """One leg from its initial state (module level so that a worker process can run it)."""
-    return run_leg(JointLaw(params, leg, hip=True), q, q_motor, alternate)
+    return run_leg(JointLaw(params, leg, hip=True), q, q_motor, hips)
 
 
 def _worker_allowed(samples: int, legs: int) -> bool:
@@ -224,11 +224,11 @@ def _worker_allowed(samples: int, legs: int) -> bool:
 
 
 def _run_legs(prm: Params, inp: ReplayInput) -> dict[str, dict[str, np.ndarray]]:
-    """Every leg's signals. Whether the hips alternate depends on the two angles alone
-    (computed first, as the loop's ControlLaw does sample by sample); beyond that the
-    legs are independent, so with two usable cores the last leg runs in a forked worker
-    while this process runs the others: the same code on the same floats, so the result
-    is identical to running them one after the other."""
+    """Every leg's signals. Whether the hips alternate or move together depends on the
+    two angles alone (computed first, as the loop's ControlLaw does sample by sample);
+    beyond that the legs are independent, so with two usable cores the last leg runs in
+    a forked worker while this process runs the others: the same code on the same
+    floats, so the result is identical to running them one after the other."""
     legs = inp.legs
     alt = (
         alternation(inp.q["right"], inp.q["left"], 1.0 / prm.control.rate_hz)

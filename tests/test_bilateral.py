@@ -1,5 +1,5 @@
-"""Whether the hips alternate (controller/bilateral.py), on its own and as ControlLaw
-hands it to the estimators."""
+"""Whether the hips alternate or move together (controller/bilateral.py), on its own
+and as ControlLaw hands it to the estimators."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-from controller.bilateral import Alternation, alternation
+from controller.bilateral import ALTERNATE, NEITHER, TOGETHER, Alternation, alternation
 from controller.config import Params
 from controller.law import ControlLaw
 
@@ -28,20 +28,38 @@ def _legs(f: float, offset: float, left_scale: float = 1.0, seconds: float = 10.
     return q_r + 0.1, q_l - 0.05  # postures a little apart
 
 
+def _share(verdicts: list[int], verdict: int, after_s: float) -> float:
+    tail = verdicts[round(after_s / DT) :]
+    return sum(v == verdict for v in tail) / len(tail)
+
+
 def test_walking_legs_alternate_and_legs_moving_together_do_not():
     for f in (0.45, 0.9, 1.3):
         right, left = _legs(f, 0.5)
-        assert all(alternation(right, left, DT)[round(1.5 / f / DT) :]), (
-            f
-        )  # after a stride and a half
+        assert _share(alternation(right, left, DT), ALTERNATE, 1.5 / f) == 1.0, f
         right, left = _legs(f, 0.0)
-        assert not any(alternation(right, left, DT)[round(0.5 / DT) :]), f
+        together = alternation(right, left, DT)
+        assert _share(together, ALTERNATE, 0.0) == 0.0, f
+        assert _share(together, TOGETHER, 0.5) > 0.9, f  # NEITHER only where both turn
     # a hemiparetic leg: half the range, 0.35 stride behind, at a patient's 0.45 Hz, noisy
     right, left = _legs(0.45, 0.35, left_scale=0.5, noise=math.radians(1.0))
-    assert np.mean(alternation(right, left, DT)[round(4.0 / DT) :]) > 0.99
+    assert _share(alternation(right, left, DT), ALTERNATE, 4.0) > 0.99
     # a stand: both hips through the same motion, one a little late and less far
     right, left = _legs(0.4, 0.05, left_scale=0.8)
-    assert not any(alternation(right, left, DT)[round(1.0 / DT) :])
+    stand = alternation(right, left, DT)
+    assert _share(stand, ALTERNATE, 0.0) == 0.0 and _share(stand, TOGETHER, 1.0) > 0.8
+
+
+def test_sway_and_a_shared_posture_are_not_moving_together():
+    # quiet standing: both hips sway by about 1° in phase; neither alternating nor a sit
+    t = np.arange(round(10.0 / DT)) * DT
+    sway = math.radians(1.0) * np.sin(2 * math.pi * 0.25 * t)
+    verdicts = alternation(0.03 + sway, 0.02 + 0.8 * sway, DT)
+    assert _share(verdicts, NEITHER, 1.0) == 1.0
+    # walking onto stairs: both hips flex 20° more within a stride, while they alternate
+    right, left = _legs(0.7, 0.5, seconds=10.0)
+    shift = math.radians(20.0) * np.clip((t - 4.0) / 1.4, 0.0, 1.0)
+    assert _share(alternation(right + shift, left + shift, DT), ALTERNATE, 2.5) == 1.0
 
 
 def test_control_law_hands_each_hip_the_verdict_of_the_two_angles():
@@ -53,20 +71,20 @@ def test_control_law_hands_each_hip_the_verdict_of_the_two_angles():
     seen = []
     for a, b in zip(right.tolist(), left.tolist(), strict=True):
         law.step({names["right"]: a, names["left"]: b}, {names["right"]: a, names["left"]: b})
-        seen.append(law.alternation.alternate)
+        seen.append(law.alternation.verdict)
     assert seen == alternation(right, left, 1.0 / p.control.rate_hz)
     # a NaN from one drive: the last verdict stands, nothing is learnt from it
     test = law.alternation
-    before = (test.product, test.alternate)
+    before = (test.product, test.verdict)
     law.step(
         {names["right"]: math.nan, names["left"]: 0.1}, {names["right"]: 0.0, names["left"]: 0.1}
     )
-    assert (test.product, test.alternate) == before
+    assert (test.product, test.verdict) == before
     law.reset()
-    assert test.product == 0.0 and not test.alternate
+    assert test.product == 0.0 and test.verdict == NEITHER
 
 
 def test_one_sample_at_a_time_starts_at_no_evidence():
     test = Alternation(DT)
-    assert test.update(0.2, -0.2) is False  # a first sample is its own mean: no product
+    assert test.update(0.2, -0.2) == NEITHER  # a first sample is its own mean: no product
     assert test.product == 0.0

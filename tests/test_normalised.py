@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from app.cli import main
+from controller.bilateral import ALTERNATE
 from controller.config import ConfigError, Params, apply_patch
 from controller.gait_eval import (
     evaluate_family,
@@ -149,7 +150,7 @@ def _one_hip(monkeypatch) -> None:
     rules of one leg must hold on their own; with two hips they are not the only ones)."""
     import controller.gait_eval as gait_eval
 
-    monkeypatch.setattr(gait_eval, "alternation", lambda q_r, q_l, dt: [True] * len(q_r))
+    monkeypatch.setattr(gait_eval, "alternation", lambda q_r, q_l, dt: [ALTERNATE] * len(q_r))
 
 
 def test_a_still_leg_is_no_stride_wherever_it_stands(monkeypatch):
@@ -170,6 +171,33 @@ def test_hips_that_move_together_are_not_walking(monkeypatch):
     assert evaluate_params(NORMALISED, "stairs_up", seed=0).onset < 4.0  # still assisted
     _one_hip(monkeypatch)  # as one leg sees them, they are strides
     assert evaluate_params(NORMALISED, "chair_stands_high", seed=0).idle > 5.0
+
+
+def test_a_sit_from_a_high_seat_teaches_no_cadence(monkeypatch):
+    # from a high seat a sit never passes FLEXION_MAX: learnt as a stride, it dragged ω to
+    # its lower bound (0.30 Hz for the user's 0.83), and the walk that follows the rise
+    # took 4.9-5.6 strides to assist (3.8-4.0 now). ω is not learnt while the hips move
+    # together (it still drifts while seated, where they do neither)
+    from controller.sim.gait_families import SEAT_OFF_PEAK_HIGH, SEATED_HIGH
+
+    seat = (
+        Still(1.0),
+        Posture(((0.0, 2.0), (0.7, SEAT_OFF_PEAK_HIGH - 5), (1.0, SEATED_HIGH))),
+        Still(1.5),
+        Posture(((0.0, SEATED_HIGH), (0.42, SEAT_OFF_PEAK_HIGH), (1.2, 2.0))),
+    )
+    tr = synthesize_family(FamilySpec("sit_walk", (*seat, Walk(10, 1.0), Still(2.0))), 0)
+    runs = run_legs(law_runner(law_params(NORMALISED)), tr)
+    k0 = int(np.searchsorted(tr.t, tr.starts[0]))
+    for r in runs.values():  # ω when the walk begins: near the cadence before the sit
+        assert r.omega[k0] / (2 * math.pi) > 0.5
+    s = score_family(tr, runs)
+    assert s.onset < 4.5 and s.idle == 0.0
+    # as one hip sees it (a device with one), the sit is a stride
+    _one_hip(monkeypatch)
+    r1 = run_legs(law_runner(law_params(NORMALISED)), tr)
+    assert r1["right"].omega[k0] / (2 * math.pi) < 0.35
+    assert score_family(tr, r1).onset > 4.5
 
 
 @pytest.mark.parametrize("seed", [4, 8])
