@@ -20,8 +20,9 @@ constants do not decide the sign; PRODUCT_S only smooths the ripple of the produ
 twice the stride frequency), down to the slowest cadence (0.45 Hz) at a 0.35 stride
 offset. Sensor noise is uncorrelated between the legs: it adds ripple, not a bias.
 TOGETHER needs more than the sign: at a gait's start the covariance passes through
-small positive values (below (2-3°)²) before the legs' alternation takes over, and a
-start is no posture; a sit moves both hips by 30° and more. 5° lies between the two.
+small positive values before the legs' alternation takes over (at (1°)² a start on the
+`starts` family was taken for a posture, at (2-10°)² none), and a start is no posture;
+a sit moves both hips by 30° and more. 5° lies between the two.
 
 The verdict is a function of the two measured angles alone (no estimator state), so
 that a replay computes it from a recording's columns exactly as the loop did
