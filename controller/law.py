@@ -345,7 +345,7 @@ class ControlLaw:
                 self.legs[j.side] = law
                 hips[j.side] = j.name
         # the hips' joint names (right, left), or None with fewer than two hips
-        self._hips = (hips["right"], hips["left"]) if len(hips) == 2 else None
+        self._hips = (hips["right"], hips["left"]) if "right" in hips and "left" in hips else None
         self.alternation = Alternation(1.0 / params.control.rate_hz)
 
     def set_params(self, params: Params) -> None:

@@ -88,3 +88,28 @@ def test_one_sample_at_a_time_starts_at_no_evidence():
     test = Alternation(DT)
     assert test.update(0.2, -0.2) == NEITHER  # a first sample is its own mean: no product
     assert test.product == 0.0
+
+
+def test_one_hip_is_told_nothing_but_the_rules_of_one_leg():
+    # a device with one hip (the left absent) has no other angle to compare with: its
+    # estimator hears ALTERNATE, whatever the knee beside it does
+    from controller.config import apply_patch
+
+    joints = Params().hardware.model_dump()["joints"]
+    joints[1]["present"] = False
+    joints.append({"name": "knee_right", "side": "right", "role": "knee", "node_id": 3})
+    p = apply_patch(Params(), {"hardware": {"joints": joints}})
+    law = ControlLaw(p)
+    seen = []
+    pool = law.legs["right"].pool
+    real = pool.advance
+
+    def spy(*args):
+        seen.append(args[4])
+        return real(*args)
+
+    pool.advance = spy  # type: ignore[method-assign]
+    right, knee = _legs(0.9, 0.0, seconds=1.0)  # the knee moving with the hip
+    for a, b in zip(right.tolist(), knee.tolist(), strict=True):
+        law.step({"hip_right": a, "knee_right": b}, {"hip_right": a, "knee_right": b})
+    assert seen and set(seen) == {ALTERNATE}
