@@ -6,11 +6,12 @@ loop runs, one per leg, fed sample by sample.
 
 Input (checked before anything is written; every problem is a `ReplayInputError`):
 - a header line and numbers only; `t` in s, `q_right` and/or `q_left` in rad (a file
-  with one of them replays that leg); `q_motor_right` / `q_motor_left` (rad, gear
-  output side) are used for transparency when present, otherwise q_motor = q and the
-  paper's transparency term (the damped one needs a motor), so tau_T is 0 and tau
-  equals the weighted assistance; other columns are ignored (a recording
-  of this product is a valid input);
+  with one of them replays that leg, as a device with one hip: with no other angle to
+  compare with it is told the hips alternate, controller/bilateral.py);
+  `q_motor_right` / `q_motor_left` (rad, gear output side) are used for transparency
+  when present, otherwise q_motor = q and the paper's transparency term (the damped
+  one needs a motor), so tau_T is 0 and tau equals the weighted assistance; other
+  columns are ignored (a recording of this product is a valid input);
 - at least two rows, every value finite, `t` strictly increasing and regular: every
   step within ±`JITTER` (25 %) of the median step (a real loop's measured timestamps
   jitter by well under that; a dropped sample makes a step of two periods and is
