@@ -8,9 +8,10 @@ repeat every 2-3 s with the same range. The two legs together can:
 
     x = q - lowpass(q, MEAN_S)              each hip about its mean of the last 0.3 s
     c = lowpass(x_right x_left, PRODUCT_S)  their covariance
-    ALTERNATE  if c < 0
-    TOGETHER   if c > TOGETHER_DEG²         (both hips moving the same way, > 5° RMS)
-    NEITHER    otherwise                    (quiet standing: sway of ~1°)
+    ALTERNATE  if c < 0 and each hip moves  (lowpass x² > MOVING_DEG², 1° RMS)
+    TOGETHER   if c > TOGETHER_DEG²         (both hips moving the same way, > (5°)²)
+    NEITHER    otherwise                    (quiet standing, sway of ~1°; one leg swung
+                                             while the other stands)
 
 For two sinusoids a phase offset φ apart the covariance is A_r A_l cos(φ) / 2: negative
 for legs more than a quarter cycle apart, positive for legs moving together, whatever
@@ -19,7 +20,12 @@ alternates). The same filter on both legs keeps their phase offset, so the time
 constants do not decide the sign; PRODUCT_S only smooths the ripple of the product (at
 twice the stride frequency), down to the slowest cadence (0.45 Hz) at a 0.35 stride
 offset. Sensor noise is uncorrelated between the legs: it adds ripple, not a bias.
-TOGETHER needs more than the sign: at a gait's start the covariance passes through
+ALTERNATE needs both legs to move: a leg swung while the other stands (a standing hip
+exercise) gives a covariance of either sign, the swing times the other leg's sway, and
+that leg got assistance in bursts (up to 10° of assistance position). A threshold on
+the covariance instead (below -(2°)²) cut a slow hemiparetic gait (0.45 Hz, one leg
+half the range 0.35 stride behind) to 85 % of its samples. TOGETHER needs more than
+the sign: at a gait's start the covariance passes through
 small positive values before the legs' alternation takes over (at (1°)² a start on the
 `starts` family was taken for a posture, at (2-10°)² none), and a start is no posture;
 a sit moves both hips by 30° and more. 5° lies between the two.
@@ -44,6 +50,11 @@ MEAN_S = 0.3
 PRODUCT_S = 0.5  # s: the low pass of the product
 TOGETHER_DEG = 5.0  # RMS of the motion both hips share beyond which they move together
 TOGETHER_RAD2 = math.radians(TOGETHER_DEG) ** 2
+# RMS about its mean beyond which a hip moves: quiet standing's sway leaves ~0.25° of it
+# (1° at 0.1-0.4 Hz, mostly slower than the mean), a paretic leg at a patient's 0.2 m/s
+# (±5° at 0.45 Hz) 2.3°
+MOVING_DEG = 1.0
+MOVING_RAD2 = math.radians(MOVING_DEG) ** 2
 
 # the verdicts (an int, cheap to hand through the 1 kHz path)
 ALTERNATE = 1  # the legs alternate (also what a leg with no other hip is told)
@@ -63,6 +74,7 @@ class Alternation:
         self.started = False
         self.mean_right = self.mean_left = 0.0
         self.product = 0.0  # rad²; 0 at a start: no evidence either way
+        self.power_right = self.power_left = 0.0  # rad², lowpass x² of each hip
         self.verdict = NEITHER
 
     def update(self, q_right: float, q_left: float) -> int:
@@ -73,9 +85,16 @@ class Alternation:
         a = self.a_mean
         m_r = self.mean_right = self.mean_right + a * (q_right - self.mean_right)
         m_l = self.mean_left = self.mean_left + a * (q_left - self.mean_left)
-        x = (q_right - m_r) * (q_left - m_l)
-        c = self.product = self.product + self.a_product * (x - self.product)
-        v = self.verdict = ALTERNATE if c < 0.0 else TOGETHER if c > TOGETHER_RAD2 else NEITHER
+        x_r, x_l = q_right - m_r, q_left - m_l
+        a = self.a_product
+        c = self.product = self.product + a * (x_r * x_l - self.product)
+        p_r = self.power_right = self.power_right + a * (x_r * x_r - self.power_right)
+        p_l = self.power_left = self.power_left + a * (x_l * x_l - self.power_left)
+        if c < 0.0:  # apart, if both legs move (not a leg swung while the other stands)
+            v = ALTERNATE if p_r > MOVING_RAD2 and p_l > MOVING_RAD2 else NEITHER
+        else:
+            v = TOGETHER if c > TOGETHER_RAD2 else NEITHER
+        self.verdict = v
         return v
 
 

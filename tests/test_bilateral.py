@@ -50,6 +50,15 @@ def test_walking_legs_alternate_and_legs_moving_together_do_not():
     assert _share(stand, ALTERNATE, 0.0) == 0.0 and _share(stand, TOGETHER, 1.0) > 0.8
 
 
+def test_a_leg_swung_while_the_other_stands_does_not_alternate():
+    t = np.arange(round(20.0 / DT)) * DT
+    swing = np.radians(20.0) * (1.0 - np.cos(2 * math.pi * 0.8 * t))
+    for phase in (0.0, 1.0, 2.0, 3.0):  # the sway's phase sets the covariance's sign
+        stand = np.radians(2.0) + np.radians(1.0) * np.sin(2 * math.pi * 0.2 * t + phase)
+        assert ALTERNATE not in alternation(swing, stand, DT)
+        assert ALTERNATE not in alternation(stand, swing, DT)
+
+
 def test_sway_and_a_shared_posture_are_not_moving_together():
     # quiet standing: both hips sway by about 1° in phase; neither alternating nor a sit
     t = np.arange(round(10.0 / DT)) * DT

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from app.cli import main
-from controller.bilateral import ALTERNATE
+from controller.bilateral import ALTERNATE, alternation
 from controller.config import ConfigError, Params, apply_patch
 from controller.gait_eval import (
     evaluate_family,
@@ -198,6 +198,24 @@ def test_a_sit_from_a_high_seat_teaches_no_cadence(monkeypatch):
     r1 = run_legs(law_runner(law_params(NORMALISED)), tr)
     assert r1["right"].omega[k0] / (2 * math.pi) < 0.35
     assert score_family(tr, r1).onset > 4.5
+
+
+def test_a_leg_swung_while_the_other_stands_is_not_walking():
+    # a standing hip exercise: one leg swings 0-40° at 0.8 Hz, the other stands (sway of
+    # 1°). The covariance is the swing times the sway, of either sign: that leg got
+    # assistance in bursts (up to 10° of assistance position). Walking needs both to move
+    rng = np.random.default_rng(0)
+    t = np.arange(20000) * 1e-3
+    env = np.clip((t - 2.0) / 1.0, 0.0, 1.0) * np.clip((18.0 - t) / 1.0, 0.0, 1.0)
+    swing = np.radians(2.0 + env * 20.0 * (1.0 - np.cos(2 * np.pi * 0.8 * t)))
+    stand = np.radians(2.0 + 1.0 * np.sin(2 * np.pi * 0.2 * t + 1.0))
+    swing, stand = (x + np.radians(0.3) * rng.standard_normal(len(t)) for x in (swing, stand))
+    run = law_runner(law_params(NORMALISED))
+    hips = alternation(swing, stand, 1e-3)
+    r = run(swing, 1000.0, "right", hips)
+    assert np.max(np.abs(r.w * (r.qpred - r.qhat))) == 0.0
+    one = run(swing, 1000.0, "right", [ALTERNATE] * len(t))  # as one hip sees it
+    assert math.degrees(np.max(np.abs(one.w * (one.qpred - one.qhat)))) > 5.0
 
 
 @pytest.mark.parametrize("seed", [4, 8])
