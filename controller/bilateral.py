@@ -6,7 +6,8 @@ move both hips together. A leg on its own cannot tell a chair stand from a high 
 (hip flexion peaking at 60-80°) from a stride of stair ascent (peaking at ~63°): both
 repeat every 2-3 s with the same range. The two legs together can:
 
-    x = q - lowpass(q, MEAN_S)              each hip about its mean of the last 0.3 s
+    x = q_s - lowpass(q_s, MEAN_S)          each hip about its mean of the last 0.3 s
+                                            (q_s: q low-passed over SMOOTH_S, 30 ms)
     c = lowpass(x_right x_left, PRODUCT_S)  their covariance
     ALTERNATE  if c < 0 and each hip moves  (lowpass x² > MOVING_DEG², 1° RMS)
     TOGETHER   if c > TOGETHER_DEG²         (both hips moving the same way, > (5°)²)
@@ -47,6 +48,9 @@ import numpy as np
 # hemiparetic gait took 5-7 strides instead of 4.2); a sit's motion (60° in about a
 # second) still leaves ~18° on each hip
 MEAN_S = 0.3
+# s: the angles are first low-passed so that sensor noise does not read as motion: white
+# noise of 1° RMS at 1 kHz leaves 0.13°; a stride's harmonics (below 5 Hz) pass
+SMOOTH_S = 0.03
 PRODUCT_S = 0.5  # s: the low pass of the product
 TOGETHER_DEG = 5.0  # RMS of the motion both hips share beyond which they move together
 TOGETHER_RAD2 = math.radians(TOGETHER_DEG) ** 2
@@ -67,12 +71,14 @@ class Alternation:
 
     def __init__(self, dt: float) -> None:
         self.a_mean = dt / MEAN_S
+        self.a_smooth = dt / SMOOTH_S
         self.a_product = dt / PRODUCT_S
         self.reset()
 
     def reset(self) -> None:
         self.started = False
         self.mean_right = self.mean_left = 0.0
+        self.smooth_right = self.smooth_left = 0.0
         self.product = 0.0  # rad²; 0 at a start: no evidence either way
         self.power_right = self.power_left = 0.0  # rad², lowpass x² of each hip
         self.verdict = NEITHER
@@ -81,11 +87,15 @@ class Alternation:
         """One sample of both hips (rad): ALTERNATE, NEITHER or TOGETHER now."""
         if not self.started:
             self.started = True
-            self.mean_right, self.mean_left = q_right, q_left
+            self.mean_right = self.smooth_right = q_right
+            self.mean_left = self.smooth_left = q_left
+        a = self.a_smooth
+        s_r = self.smooth_right = self.smooth_right + a * (q_right - self.smooth_right)
+        s_l = self.smooth_left = self.smooth_left + a * (q_left - self.smooth_left)
         a = self.a_mean
-        m_r = self.mean_right = self.mean_right + a * (q_right - self.mean_right)
-        m_l = self.mean_left = self.mean_left + a * (q_left - self.mean_left)
-        x_r, x_l = q_right - m_r, q_left - m_l
+        m_r = self.mean_right = self.mean_right + a * (s_r - self.mean_right)
+        m_l = self.mean_left = self.mean_left + a * (s_l - self.mean_left)
+        x_r, x_l = s_r - m_r, s_l - m_l
         a = self.a_product
         c = self.product = self.product + a * (x_r * x_l - self.product)
         p_r = self.power_right = self.power_right + a * (x_r * x_r - self.power_right)

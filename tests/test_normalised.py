@@ -209,7 +209,8 @@ def test_a_leg_swung_while_the_other_stands_is_not_walking():
     env = np.clip((t - 2.0) / 1.0, 0.0, 1.0) * np.clip((18.0 - t) / 1.0, 0.0, 1.0)
     swing = np.radians(2.0 + env * 20.0 * (1.0 - np.cos(2 * np.pi * 0.8 * t)))
     stand = np.radians(2.0 + 1.0 * np.sin(2 * np.pi * 0.2 * t + 1.0))
-    swing, stand = (x + np.radians(0.3) * rng.standard_normal(len(t)) for x in (swing, stand))
+    # 1° of white sensor noise (the level of noise_spikes): noise is no motion either
+    swing, stand = (x + np.radians(1.0) * rng.standard_normal(len(t)) for x in (swing, stand))
     run = law_runner(law_params(NORMALISED))
     hips = alternation(swing, stand, 1e-3)
     r = run(swing, 1000.0, "right", hips)
