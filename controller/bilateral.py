@@ -25,11 +25,13 @@ ALTERNATE needs both legs to move: a leg swung while the other stands (a standin
 exercise) gives a covariance of either sign, the swing times the other leg's sway, and
 that leg got assistance in bursts (up to 10° of assistance position). A threshold on
 the covariance instead (below -(2°)²) cut a slow hemiparetic gait (0.45 Hz, one leg
-half the range 0.35 stride behind) to 85 % of its samples. TOGETHER needs more than
-the sign: at a gait's start the covariance passes through
-small positive values before the legs' alternation takes over (at (1°)² a start on the
-`starts` family was taken for a posture, at (2-10°)² none), and a start is no posture;
-a sit moves both hips by 30° and more. 5° lies between the two.
+half the range 0.35 stride behind) to 85 % of its samples. The 30 ms low pass keeps
+white sensor noise (1-2° RMS on a standing leg) from reading as motion.
+
+TOGETHER needs more than the sign as well: at a gait's start the covariance passes
+through small positive values before the legs' alternation takes over (at (1°)² a start
+on the `starts` family was taken for a posture, at (2-10°)² none), and a start is no
+posture; a sit moves both hips by 30° and more. 5° lies between the two.
 
 The verdict is a function of the two measured angles alone (no estimator state), so
 that a replay computes it from a recording's columns exactly as the loop did
