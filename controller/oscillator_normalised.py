@@ -379,7 +379,8 @@ class NormalisedPool:
         s.upright = upright
         # both hips moving together is standing up, sitting down or a squat, however
         # periodic and whatever the flexion (a chair stand from a high seat peaks below
-        # FLEXION_MAX). It closes the gate only: the pool still follows the motion
+        # FLEXION_MAX). It closes the gate; the amplitudes still follow the motion (ω
+        # is held while the hips move together, below)
         walking = periodic and a1 >= a_min and not j_lock and upright >= 1.0 and hips == ALTERNATE
         s.walking = walking
         gate = s.gate
