@@ -10,7 +10,8 @@ repeat every 2-3 s with the same range. The two legs together can:
                                             (q_s: q low-passed over SMOOTH_S, 30 ms)
     c = lowpass(x_right x_left, PRODUCT_S)  their covariance
     ALTERNATE  if c < 0 and each hip moves  (lowpass x² > MOVING_DEG², 1° RMS)
-    TOGETHER   if c > TOGETHER_DEG²         (both hips moving the same way, > (5°)²)
+    TOGETHER   if c > TOGETHER_DEG²         (both hips moving the same way, > (5°)²,
+               and x_right x_left > 0        and doing so now)
     NEITHER    otherwise                    (quiet standing, sway of ~1°; one leg swung
                                              while the other stands)
 
@@ -31,7 +32,10 @@ white sensor noise (1-2° RMS on a standing leg) from reading as motion.
 TOGETHER needs more than the sign as well: at a gait's start the covariance passes
 through small positive values before the legs' alternation takes over (at (1°)² a start
 on the `starts` family was taken for a posture, at (2-10°)² none), and a start is no
-posture; a sit moves both hips by 30° and more. 5° lies between the two.
+posture; a sit moves both hips by 30° and more. 5° lies between the two. And the hips
+must move the same way now: the low pass remembers a rise from a seat for about a
+second, and without that the first stride of the walk after it read as standing up
+(the estimators start anew while the hips move together).
 
 The verdict is a function of the two measured angles alone (no estimator state), so
 that a replay computes it from a recording's columns exactly as the loop did
@@ -105,7 +109,7 @@ class Alternation:
         if c < 0.0:  # apart, if both legs move (not a leg swung while the other stands)
             v = ALTERNATE if p_r > MOVING_RAD2 and p_l > MOVING_RAD2 else NEITHER
         else:
-            v = TOGETHER if c > TOGETHER_RAD2 else NEITHER
+            v = TOGETHER if c > TOGETHER_RAD2 and x_r * x_l > 0.0 else NEITHER
         self.verdict = v
         return v
 

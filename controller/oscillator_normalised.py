@@ -60,8 +60,10 @@ leg that fails that is still, and the gate closes within STILL_S), and what sees
 (the comparison, the gate's closing) reacts no slower than at REACT_HZ. With two hips,
 walking also needs them to alternate (`hips`, from ControlLaw: a chair stand from a
 high seat never passes FLEXION_MAX, and one leg cannot tell it from a stair stride), and
-ω is not learnt while they move together (a sit from a high seat, learnt as a stride,
-dragged ω to its lower bound and the walk after it took five strides to assist).
+while they move together the pool starts anew at the cadence last walked, as when held
+beyond FLEXION_MAX (a sit from a high seat, learnt as a stride, dragged ω to its lower
+bound; a rise, learnt as 45° of amplitude, was still in the pool a stride into the walk
+after it, and the walk took four strides to assist).
 While the periodicity test fails the memory n is back at FASTEST_STRIDES (the pool
 relearns from scratch), and once the leg is still (no amplitude left) ω is the one
 averaged over the last stride walked: the next start is expected at the user's own
@@ -379,8 +381,7 @@ class NormalisedPool:
         s.upright = upright
         # both hips moving together is standing up, sitting down or a squat, however
         # periodic and whatever the flexion (a chair stand from a high seat peaks below
-        # FLEXION_MAX). It closes the gate; the amplitudes still follow the motion (ω
-        # is held while the hips move together, below)
+        # FLEXION_MAX). It closes the gate, and the pool starts anew meanwhile (below)
         walking = periodic and a1 >= a_min and not j_lock and upright >= 1.0 and hips == ALTERNATE
         s.walking = walking
         gate = s.gate
@@ -412,8 +413,8 @@ class NormalisedPool:
             # ω is the user's cadence: the phase the assistance's rise adds to the leg
             # is the phase's to take up, not ω's (ω would overshoot and ring for strides)
             om_new = om + dt * 2.0 * wn * wn * lam * same * e * cosines[0]
-            if upright < 1.0 or hips == TOGETHER:  # nor is a posture (standing up, a
-                om_new = om  # squat, what both hips do together) a stride
+            if upright < 1.0:  # nor is a posture (standing up, a squat) a stride
+                om_new = om
             ka = 2.0 * spt / memory * p
             alpha[0] += dt * 0.5 * ka
             d_a = dt * ka
@@ -458,11 +459,13 @@ class NormalisedPool:
             # a still leg: no stride to lock to. The next start is expected at the
             # cadence the user last walked with, not wherever the stop ramp left ω
             om = s.omega_walk
-        if upright == 0.0:
-            # held beyond any gait's flexion: no stride of the user's is being learnt.
-            # The pool starts anew from this posture, at the cadence last walked (a squat
-            # taught as a stride dragged ω to its lower bound, and the walk after it
-            # first assisted after 5.4 strides)
+        if upright == 0.0 or hips == TOGETHER:
+            # held beyond any gait's flexion, or both hips moving together: no stride of
+            # the user's is being learnt. The pool starts anew from this posture, at the
+            # cadence last walked (a squat taught as a stride dragged ω to its lower
+            # bound, and the walk after it first assisted after 5.4 strides; a rise from a
+            # chair, learnt as 45° of amplitude, left the walk after it predicted 16° RMS
+            # off)
             om = s.omega_walk
             alpha[0] = q
             for k in range(1, n + 1):

@@ -44,10 +44,23 @@ def test_walking_legs_alternate_and_legs_moving_together_do_not():
     # a hemiparetic leg: half the range, 0.35 stride behind, at a patient's 0.45 Hz, noisy
     right, left = _legs(0.45, 0.35, left_scale=0.5, noise=math.radians(1.0))
     assert _share(alternation(right, left, DT), ALTERNATE, 4.0) > 0.99
-    # a stand: both hips through the same motion, one a little late and less far
+    # a stand: both hips through the same motion, one a little late and less far (NEITHER
+    # where one turns before the other: they do not move together at that moment)
     right, left = _legs(0.4, 0.05, left_scale=0.8)
     stand = alternation(right, left, DT)
-    assert _share(stand, ALTERNATE, 0.0) == 0.0 and _share(stand, TOGETHER, 1.0) > 0.8
+    assert _share(stand, ALTERNATE, 0.0) == 0.0 and _share(stand, TOGETHER, 1.0) > 0.7
+
+
+def test_hips_that_begin_to_alternate_no_longer_move_together():
+    # The covariance's low pass remembers a sit's motion for about a second; the hips
+    # moving apart now end TOGETHER at once (it held for 0.66-0.89 of the first 0.5 s:
+    # after a rise from a seat the walk's first stride read as still standing up)
+    for f in (0.45, 0.9, 1.3):
+        r1, l1 = _legs(f, 0.0, seconds=5.0)
+        r2, l2 = _legs(f, 0.5, seconds=5.0)
+        verdicts = alternation(np.concatenate([r1, r2]), np.concatenate([l1, l2]), DT)
+        after = verdicts[5000:5500]
+        assert after.count(TOGETHER) / len(after) < 0.3, f
 
 
 def test_a_leg_swung_while_the_other_stands_does_not_alternate():

@@ -176,8 +176,8 @@ def test_hips_that_move_together_are_not_walking(monkeypatch):
 def test_a_sit_from_a_high_seat_teaches_no_cadence(monkeypatch):
     # from a high seat a sit never passes FLEXION_MAX: learnt as a stride, it dragged ω to
     # its lower bound (0.30 Hz for the user's 0.83), and the walk that follows the rise
-    # took 4.9-5.6 strides to assist (3.8-4.0 now). ω is not learnt while the hips move
-    # together (it still drifts while seated, where they do neither)
+    # took 4.9-5.6 strides to assist (2.5-2.9 now). While the hips move together the pool
+    # starts anew at the cadence last walked
     from controller.sim.gait_families import SEAT_OFF_PEAK_HIGH, SEATED_HIGH
 
     seat = (
@@ -198,6 +198,36 @@ def test_a_sit_from_a_high_seat_teaches_no_cadence(monkeypatch):
     r1 = run_legs(law_runner(law_params(NORMALISED)), tr)
     assert r1["right"].omega[k0] / (2 * math.pi) < 0.35
     assert score_family(tr, r1).onset > 4.5
+
+
+@pytest.mark.parametrize("seat", ["ordinary", "high"])
+def test_a_rise_from_a_seat_is_no_stride_to_the_walk_after_it(seat):
+    # Learnt as the amplitude of a stride (45° of α_1 after an ordinary chair), the rise
+    # was still in the pool a stride into the walk that followed it: over that walk the
+    # prediction was 15.9° RMS off (13.5° from a high seat) and the assistance came after
+    # 3.2-4.0 strides. While the hips move together the pool starts anew
+    from controller.sim.gait_families import (
+        SEAT_OFF_PEAK,
+        SEAT_OFF_PEAK_HIGH,
+        SEATED,
+        SEATED_HIGH,
+    )
+
+    seated, peak = (
+        (SEATED, SEAT_OFF_PEAK) if seat == "ordinary" else (SEATED_HIGH, SEAT_OFF_PEAK_HIGH)
+    )
+    prog = (
+        Still(1.0),
+        Posture(((0.0, 2.0), (0.7, peak - 5), (1.0, seated))),
+        Still(1.5),
+        Posture(((0.0, seated), (0.42, peak), (1.2, 2.0))),
+        Walk(10, 1.0),
+        Still(2.0),
+    )
+    tr = synthesize_family(FamilySpec("sit_walk", prog), 0)
+    s = score_family(tr, run_legs(law_runner(law_params(NORMALISED)), tr))
+    assert s.pred < 8.0 and s.idle == 0.0
+    assert s.onset < (4.0 if seat == "ordinary" else 3.0)
 
 
 def test_a_leg_swung_while_the_other_stands_is_not_walking():
