@@ -67,6 +67,17 @@ def test_chair_stands_from_a_high_seat_get_no_assistance(tmp_path) -> None:
         assert np.max(np.abs(data[f"tau_a_{leg}"] * data[f"w_{leg}"])) == 0.0
 
 
+def test_a_walk_between_two_seats_is_assisted_and_the_seats_are_not() -> None:
+    # sit-to-walk and walk-to-sit through the loop and the simulated drives: the sits
+    # and rises get nothing (idle: from the start and from 0.4 s after each stop), and
+    # each walk after a rise gets the assistance within its bout (onset: the worst walk)
+    r = run_family(Params(), "sit_walk", seed=0)
+    assert r.faults == [] and len(r.walked.starts) == 2
+    assert r.scores.idle == 0.0 and r.scores.onset < 10.0
+    # the rise is no stride: 17° RMS off over the walks while it was learnt as one
+    assert r.scores.pred < 10.0
+
+
 def test_an_unknown_family_is_one_error_and_nothing_runs(tmp_path, capsys) -> None:
     rec = tmp_path / "r.csv"
     args = ["run", "--scenario", "family", "--duration", "1", "--record", str(rec),

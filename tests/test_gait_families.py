@@ -65,6 +65,19 @@ def test_chair_stands_from_a_high_seat_stay_below_any_sit_and_never_walk():
     assert np.corrcoef(tr.q_true["right"], tr.q_true["left"])[0, 1] > 0.95
 
 
+def test_sit_walk_rises_into_a_walk_and_sits_after_it():
+    tr = family("sit_walk", seed=0)
+    assert len(tr.starts) == 2 and not tr.steps
+    q = np.degrees(tr.q_true["right"])
+    for t0 in tr.starts:  # the walk begins as the rise ends: seat-off within the second before
+        before = (tr.t >= t0 - 1.0) & (tr.t < t0)
+        assert q[before].max() > 65.0 and not tr.walking[before].any()
+    # seated (ordinary chair, then a high seat) and standing up are never walking
+    seated = q > 50.0
+    assert seated.any() and not tr.walking[seated].any()
+    assert q[tr.walking].max() < 40.0
+
+
 def test_slow_walks_at_a_patients_pace_with_stops():
     tr = family("slow", seed=0)
     assert len(tr.starts) == 3

@@ -50,6 +50,13 @@ young adults read from the cited curves, to within a few degrees):
   height within the range of low to normal seat height", BioMed Eng OnLine 13:27: seats
   of 10-60 cm). A seat a quarter above knee height by geometry: seated ~60°, ~70° at
   seat-off (the thigh ~25° below horizontal, the trunk's lean ~10°).
+- sit-to-walk and walk-to-sit: the timed up-and-go test (Podsiadlo & Richardson 1991,
+  "The timed 'Up & Go'", J Am Geriatr Soc 39:142) rises from a chair, walks, turns and
+  sits; in sit-to-walk the first step begins before the rise has ended (Magnan,
+  McFadyen & St-Vincent 1996, Gait & Posture 4:232; Kerr, Durward & Kerr 2004,
+  "Defining phases for the sit-to-walk movement", Clin Biomech 19:385). Here the walk
+  begins as the rise ends (no overlap, which would only shorten what the estimator
+  sees of the walk's first stride); the rise and the sit are those above.
 - quiet standing: postural sway of the hip of about 1° at 0.1-0.4 Hz.
 
 Ground truth per sample and leg: the true (noise-free) angle, the stride phase (in
@@ -390,6 +397,17 @@ def synthesize_family(spec: FamilySpec, seed: int, rate_hz: float = 1000.0) -> F
 # ---- the families ----
 
 
+def _sit_down(duration: float, seated: float = SEATED, peak: float = SEAT_OFF_PEAK) -> Posture:
+    """From standing onto the seat in `duration` s (the hip at `seated` deg once seated,
+    past `peak - 5` as the trunk leans forward before the seat is reached)."""
+    return Posture(((0.0, 2.0), (0.7 * duration, peak - 5), (duration, seated)))
+
+
+def _stand_up(duration: float, seated: float = SEATED, peak: float = SEAT_OFF_PEAK) -> Posture:
+    """From the seat to standing in `duration` s, `peak` at seat-off (35 % of the rise)."""
+    return Posture(((0.0, seated), (0.35 * duration, peak), (duration, 2.0)))
+
+
 def _sit_stand(
     rise: float,
     sit_down: float,
@@ -400,9 +418,9 @@ def _sit_stand(
     """Sit down, stay seated `pause` s, stand up, stay standing `pause` s (the hip at
     `seated` deg while seated, `peak` at seat-off)."""
     return (
-        Posture(((0.0, 2.0), (0.7 * sit_down, peak - 5), (sit_down, seated))),
+        _sit_down(sit_down, seated, peak),
         Still(pause),
-        Posture(((0.0, seated), (0.35 * rise, peak), (rise, 2.0))),
+        _stand_up(rise, seated, peak),
         Still(pause),
     )
 
@@ -547,6 +565,25 @@ FAMILIES: dict[str, FamilySpec] = {
                 *_chair_stands(5, 0.9, 1.0, 0.15, SEATED_HIGH, SEAT_OFF_PEAK_HIGH),
                 Still(2.0),
                 *_chair_stands(10, 1.1, 1.2, 0.2, SEATED_HIGH, SEAT_OFF_PEAK_HIGH),
+                Still(2.0),
+            ),
+        ),
+        FamilySpec(
+            # sit-to-walk and walk-to-sit, the pieces of the timed up-and-go test walked
+            # longer: the first step as the rise ends, a seat a second after the stop;
+            # an ordinary chair and 1.0 m/s, then a high seat and 0.6 m/s
+            "sit_walk",
+            (
+                Still(2.0),
+                _sit_down(2.0),
+                Still(2.0),
+                _stand_up(1.2),
+                Walk(8, 1.0),
+                Still(1.0),
+                _sit_down(1.5, SEATED_HIGH, SEAT_OFF_PEAK_HIGH),
+                Still(2.0),
+                _stand_up(1.2, SEATED_HIGH, SEAT_OFF_PEAK_HIGH),
+                Walk(8, 0.6),
                 Still(2.0),
             ),
         ),
