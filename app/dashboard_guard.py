@@ -13,6 +13,10 @@ Origin is refused (403); with a token, every request needs the session cookie th
 API's login sets (cookies are per host, not per port), a bearer header or `?token=`. A
 page opened with a good `?token=` also gets the cookie, so that its socket, which viser's
 client opens without the query, carries it.
+
+Every answer but a socket upgrade says `Connection: close`: the `websockets` server
+closes the connection after it, and a client not told so sends its next request on that
+connection and, if the request leaves before the close arrives, gets no answer at all.
 """
 
 from __future__ import annotations
@@ -52,24 +56,35 @@ def guard(policy: TrustPolicy, inner: ProcessRequest | None) -> ProcessRequest:
                 refusal.status,
                 refusal.message,
             )
-            return Response(
-                refusal.status,
-                http.HTTPStatus(refusal.status).phrase,
-                Headers({"Content-Type": "text/plain; charset=utf-8", **refusal.headers}),
-                refusal.message.encode(),
+            return _closing(
+                Response(
+                    refusal.status,
+                    http.HTTPStatus(refusal.status).phrase,
+                    Headers({"Content-Type": "text/plain; charset=utf-8", **refusal.headers}),
+                    refusal.message.encode(),
+                )
             )
         response = None
         if inner is not None:
             response = inner(connection, request)
             if hasattr(response, "__await__"):
                 response = await response
-        if response is not None and query is not None and policy.session is not None:
+        if response is None:
+            return None  # a socket upgrade: websockets answers (101, or a refusal of its own)
+        if query is not None and policy.session is not None:
             response.headers["Set-Cookie"] = (
                 f"{SESSION_COOKIE}={policy.session}; HttpOnly; SameSite=Strict; Path=/"
             )
-        return response
+        return _closing(response)
 
     return process_request
+
+
+def _closing(response: Response) -> Response:
+    """`response` saying what the server does after it: close the connection."""
+    if "Connection" not in response.headers:
+        response.headers["Connection"] = "close"
+    return response
 
 
 @contextlib.contextmanager

@@ -555,6 +555,21 @@ def test_the_dashboard_refuses_foreign_hosts_and_origins(dashboard_on, sim_loop)
     assert all(not getattr(sim_loop.params().assistance, leg) for leg in LEGS)
 
 
+def test_every_answer_of_the_dashboard_says_it_closes_the_connection(dashboard_on) -> None:
+    # viser's server (websockets) closes the connection after every answer that is not
+    # a socket upgrade. Unsaid, a client keeps the connection for its next request and,
+    # when that request leaves before the close arrives, gets no answer at all (seen on
+    # a loaded machine: "Server disconnected without sending a response")
+    policy = TrustPolicy.for_bind("127.0.0.1", token=TOKEN)
+    for d in (dashboard_on(), dashboard_on(policy)):
+        own = f"http://127.0.0.1:{d.port}"
+        for headers, path in (({}, "/"), ({"host": "evil.example"}, "/"), ({}, "/nowhere")):
+            r = httpx.get(own + path, headers=headers, timeout=10)
+            assert r.headers.get("connection", "").lower() == "close", (d.port, headers, path)
+        r = httpx.get(own + f"/?token={TOKEN}", timeout=10)
+        assert r.headers.get("connection", "").lower() == "close"
+
+
 def test_the_dashboard_beyond_loopback_needs_the_token(dashboard_on, sim_loop) -> None:
     policy = TrustPolicy.for_bind("127.0.0.1", token=TOKEN)
     d = dashboard_on(policy)
