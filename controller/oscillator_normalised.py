@@ -41,7 +41,10 @@ the share w_A the law applied: c = 1 - (w_A(t) - w_A(t - T)) where more is appli
 than a stride ago (an onset compared with the unassisted stride before it is no change
 of gait), else 1 (assistance falls when the prediction fails, as at a change of gait:
 that is no excuse). ω learns at the same c, so that the phase the assistance's rise
-adds to the leg goes to φ, not into an overshoot of ω. Walking also needs the
+adds to the leg goes to φ, not into an overshoot of ω; and only once the pool has
+carried a stride's amplitude for PHASE_FIRST_STRIDES (the phase of a pool that has just
+found a stride is anywhere, and its error drags ω either way: the phase locks first,
+as the faster loop). Walking also needs the
 fundamental to carry at least amplitude_min and to dominate every harmonic (a pool
 locked to ω_true / j has its harmonic j above the fundamental). Once that harmonic
 carries RESEAT_RATIO x the fundamental after a stride of learning (the fit of a partial
@@ -116,6 +119,13 @@ MOTION_MIN = 0.3
 # slow stride turns), the gate's own pace left assistance 0.4-0.5 s after the stop. A
 # still leg is no stride to lose, and walking never failed the test with the gate open
 STILL_S = 0.1
+# ω is learnt only once the pool has carried a stride's amplitude for this long: before,
+# the phase of a pool that has just found a stride is anywhere, and e cos φ_1 drags ω
+# either way (from 0.71 to 0.55 Hz for the user's 0.83 in the first stride after a rise).
+# The phase loop settles far faster than ω's; a quarter stride lets it pull in first.
+# Chosen on the families, seeds 0-3 (0.1-0.35 all lowered the mean onset, 2.60 -> 2.29-2.40
+# strides); checked on seeds 4-7 (mean onset 2.78 -> 2.37, worst 4.77 -> 4.49)
+PHASE_FIRST_STRIDES = 0.25
 MAX_STEP_PERIODS = 4.0  # the longest Euler step, in control periods
 # the per-sample forms of the constants above
 OUTLIER_SIGMA2 = OUTLIER_SIGMA**2
@@ -413,7 +423,8 @@ class NormalisedPool:
             # ω is the user's cadence: the phase the assistance's rise adds to the leg
             # is the phase's to take up, not ω's (ω would overshoot and ring for strides)
             om_new = om + dt * 2.0 * wn * wn * lam * same * e * cosines[0]
-            if upright < 1.0:  # nor is a posture (standing up, a squat) a stride
+            # nor is a posture (standing up, a squat) a stride; and the phase locks first
+            if upright < 1.0 or s.active < PHASE_FIRST_STRIDES:
                 om_new = om
             ka = 2.0 * spt / memory * p
             alpha[0] += dt * 0.5 * ka

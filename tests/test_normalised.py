@@ -192,12 +192,12 @@ def test_a_sit_from_a_high_seat_teaches_no_cadence(monkeypatch):
     for r in runs.values():  # ω when the walk begins: near the cadence before the sit
         assert r.omega[k0] / (2 * math.pi) > 0.5
     s = score_family(tr, runs)
-    assert s.onset < 4.5 and s.idle == 0.0
-    # as one hip sees it (a device with one), the sit is a stride
+    assert s.onset < 4.5 and s.idle == 0.0 and s.pred < 8.0
+    # as one hip sees it (a device with one), the sit and the rise are a stride: the
+    # walk after them is predicted 14° off and assisted late
     _one_hip(monkeypatch)
-    r1 = run_legs(law_runner(law_params(NORMALISED)), tr)
-    assert r1["right"].omega[k0] / (2 * math.pi) < 0.35
-    assert score_family(tr, r1).onset > 4.5
+    r1 = score_family(tr, run_legs(law_runner(law_params(NORMALISED)), tr))
+    assert r1.pred > 10.0 and r1.onset > 4.5
 
 
 @pytest.mark.parametrize("seat", ["ordinary", "high"])
@@ -228,6 +228,37 @@ def test_a_rise_from_a_seat_is_no_stride_to_the_walk_after_it(seat):
     s = score_family(tr, run_legs(law_runner(law_params(NORMALISED)), tr))
     assert s.pred < 8.0 and s.idle == 0.0
     assert s.onset < (4.0 if seat == "ordinary" else 3.0)
+
+
+def test_omega_waits_for_the_phase_of_a_stride_just_found(monkeypatch):
+    # After a rise from a chair the pool starts anew; its phase is then anywhere, and the
+    # phase error dragged ω from the cadence last walked (0.71 Hz) to 0.50 Hz in the walk's
+    # first stride and a half (the user's 0.83), and the walk got the assistance after 3.8-3.9
+    # strides. ω now waits a quarter stride of amplitude for the phase to lock
+    from controller.sim.gait_families import SEAT_OFF_PEAK, SEATED
+
+    prog = (
+        Still(1.0),
+        Posture(((0.0, 2.0), (0.7, SEAT_OFF_PEAK - 5), (1.0, SEATED))),
+        Still(1.5),
+        Posture(((0.0, SEATED), (0.42, SEAT_OFF_PEAK), (1.2, 2.0))),
+        Walk(10, 1.0),
+        Still(2.0),
+    )
+    tr = synthesize_family(FamilySpec("sit_walk", prog), 0)
+    k0 = int(np.searchsorted(tr.t, tr.starts[0]))
+    k1 = k0 + round(1.5 / 0.83 * tr.rate_hz)
+
+    def run() -> tuple[float, float]:
+        runs = run_legs(law_runner(law_params(NORMALISED)), tr)
+        low = min(float(r.omega[k0:k1].min()) for r in runs.values()) / (2 * math.pi)
+        return low, score_family(tr, runs).onset
+
+    low, onset = run()
+    assert low > 0.65 and onset < 3.5
+    monkeypatch.setattr("controller.oscillator_normalised.PHASE_FIRST_STRIDES", 0.0)
+    low, onset = run()
+    assert low < 0.55 and onset > 3.5
 
 
 def test_a_leg_swung_while_the_other_stands_is_not_walking():
