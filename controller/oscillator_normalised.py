@@ -121,8 +121,8 @@ MOTION_MIN = 0.3
 STILL_S = 0.1
 # ω is learnt only once the pool has carried a stride's amplitude for this long: before,
 # the phase of a pool that has just found a stride is anywhere, and e cos φ_1 drags ω
-# either way (from 0.71 to 0.55 Hz for the user's 0.83 in the first stride after a rise).
-# The phase loop settles far faster than ω's; a quarter stride lets it pull in first.
+# either way (from 0.71 to 0.50 Hz for the user's 0.83 in the first 1.5 strides after a
+# rise). The phase loop settles far faster than ω's; a quarter stride lets it pull in.
 # Chosen on the families, seeds 0-3 (0.1-0.35 all lowered the mean onset, 2.60 -> 2.29-2.40
 # strides); checked on seeds 4-7 (mean onset 2.78 -> 2.37, worst 4.77 -> 4.49)
 PHASE_FIRST_STRIDES = 0.25

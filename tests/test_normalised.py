@@ -176,7 +176,7 @@ def test_hips_that_move_together_are_not_walking(monkeypatch):
 def test_a_sit_from_a_high_seat_teaches_no_cadence(monkeypatch):
     # from a high seat a sit never passes FLEXION_MAX: learnt as a stride, it dragged ω to
     # its lower bound (0.30 Hz for the user's 0.83), and the walk that follows the rise
-    # took 4.9-5.6 strides to assist (2.5-2.9 now). While the hips move together the pool
+    # took 4.9-5.6 strides to assist (2.5 now). While the hips move together the pool
     # starts anew at the cadence last walked
     from controller.sim.gait_families import SEAT_OFF_PEAK_HIGH, SEATED_HIGH
 
