@@ -27,8 +27,12 @@ from controller.oscillators import OscillatorPool
 from controller.sim.gait import GaitSpec, Segment, stride_frequency, synthesize
 from controller.sim.gait_families import (
     FAMILIES,
+    SEAT_OFF_PEAK,
+    SEAT_OFF_PEAK_HIGH,
     SEATED,
+    SEATED_HIGH,
     FamilySpec,
+    FamilyTrace,
     Posture,
     Still,
     Walk,
@@ -173,20 +177,29 @@ def test_hips_that_move_together_are_not_walking(monkeypatch):
     assert evaluate_params(NORMALISED, "chair_stands_high", seed=0).idle > 5.0
 
 
+def _sit_rise_walk(seat: str) -> FamilyTrace:
+    """Stand, sit down on the `seat` ("ordinary" or "high"), stay seated 1.5 s, rise
+    straight into 10 strides at 1.0 m/s, stand (seed 0)."""
+    seated, peak = (
+        (SEATED, SEAT_OFF_PEAK) if seat == "ordinary" else (SEATED_HIGH, SEAT_OFF_PEAK_HIGH)
+    )
+    prog = (
+        Still(1.0),
+        Posture(((0.0, 2.0), (0.7, peak - 5), (1.0, seated))),
+        Still(1.5),
+        Posture(((0.0, seated), (0.42, peak), (1.2, 2.0))),
+        Walk(10, 1.0),
+        Still(2.0),
+    )
+    return synthesize_family(FamilySpec("sit_walk", prog), 0)
+
+
 def test_a_sit_from_a_high_seat_teaches_no_cadence(monkeypatch):
     # from a high seat a sit never passes FLEXION_MAX: learnt as a stride, it dragged ω to
     # its lower bound (0.30 Hz for the user's 0.83), and the walk that follows the rise
     # took 4.9-5.6 strides to assist (2.5 now). While the hips move together the pool
     # starts anew at the cadence last walked
-    from controller.sim.gait_families import SEAT_OFF_PEAK_HIGH, SEATED_HIGH
-
-    seat = (
-        Still(1.0),
-        Posture(((0.0, 2.0), (0.7, SEAT_OFF_PEAK_HIGH - 5), (1.0, SEATED_HIGH))),
-        Still(1.5),
-        Posture(((0.0, SEATED_HIGH), (0.42, SEAT_OFF_PEAK_HIGH), (1.2, 2.0))),
-    )
-    tr = synthesize_family(FamilySpec("sit_walk", (*seat, Walk(10, 1.0), Still(2.0))), 0)
+    tr = _sit_rise_walk("high")
     runs = run_legs(law_runner(law_params(NORMALISED)), tr)
     k0 = int(np.searchsorted(tr.t, tr.starts[0]))
     for r in runs.values():  # ω when the walk begins: near the cadence before the sit
@@ -206,25 +219,7 @@ def test_a_rise_from_a_seat_is_no_stride_to_the_walk_after_it(seat):
     # was still in the pool a stride into the walk that followed it: over that walk the
     # prediction was 15.9° RMS off (13.5° from a high seat) and the assistance came after
     # 3.2-4.0 strides. While the hips move together the pool starts anew
-    from controller.sim.gait_families import (
-        SEAT_OFF_PEAK,
-        SEAT_OFF_PEAK_HIGH,
-        SEATED,
-        SEATED_HIGH,
-    )
-
-    seated, peak = (
-        (SEATED, SEAT_OFF_PEAK) if seat == "ordinary" else (SEATED_HIGH, SEAT_OFF_PEAK_HIGH)
-    )
-    prog = (
-        Still(1.0),
-        Posture(((0.0, 2.0), (0.7, peak - 5), (1.0, seated))),
-        Still(1.5),
-        Posture(((0.0, seated), (0.42, peak), (1.2, 2.0))),
-        Walk(10, 1.0),
-        Still(2.0),
-    )
-    tr = synthesize_family(FamilySpec("sit_walk", prog), 0)
+    tr = _sit_rise_walk(seat)
     s = score_family(tr, run_legs(law_runner(law_params(NORMALISED)), tr))
     assert s.pred < 8.0 and s.idle == 0.0
     assert s.onset < (4.0 if seat == "ordinary" else 3.0)
@@ -233,19 +228,9 @@ def test_a_rise_from_a_seat_is_no_stride_to_the_walk_after_it(seat):
 def test_omega_waits_for_the_phase_of_a_stride_just_found(monkeypatch):
     # After a rise from a chair the pool starts anew; its phase is then anywhere, and the
     # phase error dragged ω from the cadence last walked (0.71 Hz) to 0.50 Hz in the walk's
-    # first stride and a half (the user's 0.83), and the walk got the assistance after 3.8-3.9
-    # strides. ω now waits a quarter stride of amplitude for the phase to lock
-    from controller.sim.gait_families import SEAT_OFF_PEAK, SEATED
-
-    prog = (
-        Still(1.0),
-        Posture(((0.0, 2.0), (0.7, SEAT_OFF_PEAK - 5), (1.0, SEATED))),
-        Still(1.5),
-        Posture(((0.0, SEATED), (0.42, SEAT_OFF_PEAK), (1.2, 2.0))),
-        Walk(10, 1.0),
-        Still(2.0),
-    )
-    tr = synthesize_family(FamilySpec("sit_walk", prog), 0)
+    # first stride and a half (the user's 0.83), and the walk got the assistance after
+    # 3.8-3.9 strides. ω now waits a quarter stride of amplitude for the phase to lock
+    tr = _sit_rise_walk("ordinary")
     k0 = int(np.searchsorted(tr.t, tr.starts[0]))
     k1 = k0 + round(1.5 / 0.83 * tr.rate_hz)
 
