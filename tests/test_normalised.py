@@ -36,6 +36,8 @@ from controller.sim.gait_families import (
     Posture,
     Still,
     Walk,
+    _sit_down,
+    _stand_up,
     family,
     synthesize_family,
 )
@@ -185,9 +187,9 @@ def _sit_rise_walk(seat: str) -> FamilyTrace:
     )
     prog = (
         Still(1.0),
-        Posture(((0.0, 2.0), (0.7, peak - 5), (1.0, seated))),
+        _sit_down(1.0, seated, peak),
         Still(1.5),
-        Posture(((0.0, seated), (0.42, peak), (1.2, 2.0))),
+        _stand_up(1.2, seated, peak),
         Walk(10, 1.0),
         Still(2.0),
     )
