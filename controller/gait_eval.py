@@ -234,3 +234,70 @@ def evaluate_params(params: Params, name: str, seed: int = 0, rate_hz: float = 1
     from controller.sim.gait_families import family
 
     return evaluate_family(law_runner(params), family(name, seed, rate_hz))
+
+
+# --- a freeze: both legs stop dead mid-stride (freezing of gait, a stumble caught) ---
+
+FREEZE_S = 2.0  # s for which the legs are held
+
+
+@dataclass
+class Withdrawal:
+    """How an estimator lets go of a leg that stops dead (worse leg)."""
+
+    half: float  # s from the freeze until w_A < 0.5
+    off: float  # s until w_A < 0.1 (FREEZE_S: not within the hold)
+    pushed: float  # deg: the largest assistance w_A (qpred - qhat) from STOP_GRACE on
+
+
+def frozen(tr: FamilyTrace, k_f: int, hold: float = FREEZE_S) -> dict[str, np.ndarray]:
+    """Both legs of `tr` up to the end of a freeze: from sample `k_f` each leg holds the
+    angle it had then for `hold` s, with the family's own sensor noise on top (what
+    was measured minus the truth, so quantisation and spikes stay the family's)."""
+    n = round(hold * tr.rate_hz)
+    if not 0 <= k_f <= len(tr.t) - n:
+        raise ValueError(f"a freeze of {hold} s at sample {k_f} does not fit the family")
+    out = {}
+    for leg in LEGS:
+        q = tr.q[leg][: k_f + n].copy()
+        noise = q[k_f:] - tr.q_true[leg][k_f : k_f + n]
+        q[k_f:] = tr.q_true[leg][k_f] + noise
+        out[leg] = q
+    return out
+
+
+def freeze_points(tr: FamilyTrace, phases: int, hold: float = FREEZE_S) -> list[int]:
+    """Samples at `phases` evenly spaced phases of one stride in the middle of the
+    family's first steady run (the right leg's phase), each leaving room for `hold`."""
+    runs = [(a, b) for a, b in true_runs(tr.steady) if b - a > tr.rate_hz]
+    if not runs:
+        raise ValueError(f"family {tr.name!r} has no steady walking to freeze in")
+    a, b = runs[0]
+    ph = tr.phase["right"]
+    base = math.floor(ph[(a + b) // 2])
+    targets = base + np.arange(phases) / phases
+    ks = np.searchsorted(ph[a:b], targets) + a
+    n = round(hold * tr.rate_hz)
+    return [int(k) for k in ks if k < b and k <= len(tr.t) - n]
+
+
+def freeze_withdrawal(runner: Runner, tr: FamilyTrace, k_f: int) -> Withdrawal:
+    """Both legs of `tr` frozen at sample `k_f` for FREEZE_S (frozen()), through
+    `runner` as the loop would run them (the hips' verdict from the held angles)."""
+    q = frozen(tr, k_f)
+    hips = alternation(q["right"], q["left"], 1.0 / tr.rate_hz)
+    grace = round(STOP_GRACE * tr.rate_hz)
+    half = off = pushed = 0.0
+    for leg in LEGS:
+        r = runner(q[leg], tr.rate_hz, leg, hips)
+        w = r.w[k_f:]
+        pos = np.abs(w * (r.qpred - r.qhat)[k_f:])
+        for limit, name in ((0.5, "half"), (0.1, "off")):
+            below = np.flatnonzero(w < limit)
+            t = float(below[0]) / tr.rate_hz if len(below) else FREEZE_S
+            if name == "half":
+                half = max(half, t)
+            else:
+                off = max(off, t)
+        pushed = max(pushed, math.degrees(float(np.max(pos[grace:]))))
+    return Withdrawal(half, off, pushed)

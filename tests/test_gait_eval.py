@@ -8,7 +8,19 @@ import math
 import numpy as np
 import pytest
 
-from controller.gait_eval import HORIZON, MISS, Run, score_family
+from controller.bilateral import alternation
+from controller.config import Params, apply_patch
+from controller.gait_eval import (
+    FREEZE_S,
+    HORIZON,
+    MISS,
+    Run,
+    freeze_points,
+    freeze_withdrawal,
+    frozen,
+    law_runner,
+    score_family,
+)
 from controller.sim.gait_families import family
 
 
@@ -49,3 +61,44 @@ def test_assistance_while_not_walking_is_caught():
     bad = {leg: Run(tr2.q_true[leg], tr2.q_true[leg], np.ones_like(tr2.t), 2 * math.pi * tr2.freq)
            for leg in ("right", "left")}  # fmt: skip
     assert score_family(tr2, bad).pred > 5.0  # holding the angle is no prediction
+
+
+def test_a_freeze_holds_both_legs_with_the_familys_own_noise():
+    tr = family("steady", seed=0, rate_hz=250.0)
+    ks = freeze_points(tr, 4)
+    assert len(ks) == 4
+    # a quarter stride apart, within one stride of steady walking
+    ph = tr.phase["right"][ks]
+    assert np.allclose(np.diff(ph), 0.25, atol=0.01) and all(tr.steady[ks])
+    k = ks[1]
+    q = frozen(tr, k)
+    n = round(FREEZE_S * tr.rate_hz)
+    for leg in ("right", "left"):
+        assert len(q[leg]) == k + n
+        assert np.array_equal(q[leg][:k], tr.q[leg][:k])  # the walk before it as measured
+        held = q[leg][k:] - tr.q_true[leg][k]
+        assert np.allclose(held, (tr.q[leg] - tr.q_true[leg])[k : k + n])  # noise only
+    with pytest.raises(ValueError, match="does not fit"):
+        frozen(tr, len(tr.t) - 10)
+
+
+def test_a_leg_that_stops_dead_is_let_go():
+    """Freezing of gait: both legs held mid-stride. The normalised variant lets go within
+    a second at a patient's slow cadence and at a healthy one, at every phase of the
+    stride, and pushes nothing afterwards; the paper's rule, with no walking mode, keeps
+    pushing the frozen legs (bench/bench_freeze.py has the figures)."""
+    normalised = law_runner(Params())
+    paper = law_runner(apply_patch(Params(), {"oscillator": {"variant": "paper"}}))
+    for name in ("steady", "slow"):
+        tr = family(name, seed=0, rate_hz=250.0)
+        second = round(1.0 * tr.rate_hz)
+        for k in freeze_points(tr, 4):
+            w = freeze_withdrawal(normalised, tr, k)
+            assert w.off < 1.0, (name, k, w)
+            q = frozen(tr, k)
+            hips = alternation(q["right"], q["left"], 1.0 / tr.rate_hz)
+            for leg in ("right", "left"):
+                r = normalised(q[leg], tr.rate_hz, leg, hips)
+                push = np.abs(r.w * (r.qpred - r.qhat))[k + second :]
+                assert push.max() < math.radians(0.01), (name, k, leg)
+        assert max(freeze_withdrawal(paper, tr, k).pushed for k in freeze_points(tr, 4)) > 2.0
