@@ -267,6 +267,33 @@ def test_a_leg_swung_while_the_other_stands_is_not_walking():
     assert math.degrees(np.max(np.abs(one.w * (one.qpred - one.qhat)))) > 5.0
 
 
+@pytest.mark.parametrize("f", [0.3, 0.7])
+@pytest.mark.parametrize("shift", [0.1, 0.2])
+def test_weight_shifting_in_step_stance_is_not_walking(f, shift):
+    # the feet fixed a step apart (0.5 m), the upright pelvis moving forward and back
+    # over them by ±shift m at f Hz, the legs straight (hip 0.9 m high): each hip's
+    # flexion is the angle of its leg to the vertical, atan((x_foot - p) / h), and the
+    # pelvis moving forward extends both (±7-13° here). The hips move the same way,
+    # never half a cycle apart as gait moves them: no assistance
+    rate, h = 250.0, 0.9
+    rng = np.random.default_rng(0)
+    t = np.arange(round(20.0 * rate)) / rate
+    env = np.clip((t - 2.0) / 1.0, 0.0, 1.0) * np.clip((18.0 - t) / 1.0, 0.0, 1.0)
+    p = env * shift * np.sin(2 * np.pi * f * t)
+    front, rear = (np.arctan((x - p) / h) + np.radians(0.3) * rng.standard_normal(len(t))
+                   for x in (0.25, -0.25))  # fmt: skip
+    assert math.degrees(np.ptp(front[round(4 * rate) :])) > 12.0  # a real shift of weight
+    hips = alternation(front, rear, 1.0 / rate)
+    assert ALTERNATE not in hips
+    run = law_runner(law_params(NORMALISED))
+    for leg, q in (("right", front), ("left", rear)):
+        r = run(q, rate, leg, hips)
+        assert np.max(np.abs(r.w * (r.qpred - r.qhat))) == 0.0
+    # one hip alone cannot tell: the front leg's shift repeats like a slow stride
+    one = run(front, rate, "right", [ALTERNATE] * len(t))
+    assert math.degrees(np.max(np.abs(one.w * (one.qpred - one.qhat)))) > 1.0
+
+
 @pytest.mark.parametrize("seed", [4, 8])
 def test_a_leg_that_has_stopped_loses_the_assistance_at_once(seed, monkeypatch):
     # a leg stopped at the standing posture, where a slow stride turns from extension to
