@@ -292,12 +292,13 @@ def freeze_withdrawal(runner: Runner, tr: FamilyTrace, k_f: int) -> Withdrawal:
         r = runner(q[leg], tr.rate_hz, leg, hips)
         w = r.w[k_f:]
         pos = np.abs(w * (r.qpred - r.qhat)[k_f:])
-        for limit, name in ((0.5, "half"), (0.1, "off")):
-            below = np.flatnonzero(w < limit)
-            t = float(below[0]) / tr.rate_hz if len(below) else FREEZE_S
-            if name == "half":
-                half = max(half, t)
-            else:
-                off = max(off, t)
+        half = max(half, _first_below(w, 0.5, tr.rate_hz))
+        off = max(off, _first_below(w, 0.1, tr.rate_hz))
         pushed = max(pushed, math.degrees(float(np.max(pos[grace:]))))
     return Withdrawal(half, off, pushed)
+
+
+def _first_below(w: np.ndarray, limit: float, rate_hz: float) -> float:
+    """s until `w` first falls below `limit` (FREEZE_S if it never does)."""
+    below = np.flatnonzero(w < limit)
+    return float(below[0]) / rate_hz if len(below) else FREEZE_S
