@@ -124,3 +124,31 @@ def test_serve_takes_real_time_priority_by_default_and_says_when_it_has_none(ser
     assert state["loop"]["scheduling"] == "off"
     assert state["warnings"] == ["no real-time priority for the control loop (off): it may "
                                  "starve under load"]  # fmt: skip
+
+
+def test_the_api_keeps_an_idle_connection_longer_than_a_client_pools_it(serve) -> None:
+    # httpx (and so the tests, and a lab's scripts) pools an idle connection for 5 s,
+    # uvicorn's own default keep-alive: a request sent as the server closes it got a
+    # connection reset (found in a clinic day: the restart button's wait, then
+    # /api/health). The server keeps it longer than the clients do, so that the client
+    # drops it first: a second request on the same socket 6 s later is answered
+    import socket
+    import time
+
+    s = serve("--no-gui")
+    host, port = s.api.removeprefix("http://").rsplit(":", 1)
+    request = f"GET /api/health HTTP/1.1\r\nHost: {host}:{port}\r\n\r\n".encode()
+    with socket.create_connection((host, int(port)), timeout=10) as sock:
+        for _ in range(2):
+            sock.sendall(request)
+            answer = b""
+            while b"\r\n\r\n" not in answer:
+                chunk = sock.recv(65536)
+                assert chunk, "the server closed the connection"
+                answer += chunk
+            assert answer.startswith(b"HTTP/1.1 200"), answer[:200]
+            head, _, body = answer.partition(b"\r\n\r\n")
+            length = int(re.search(rb"content-length: (\d+)", head, re.I).group(1))  # type: ignore[union-attr]
+            while len(body) < length:
+                body += sock.recv(65536)
+            time.sleep(6.0)

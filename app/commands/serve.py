@@ -39,6 +39,11 @@ DEFAULT_SCENARIO = "speed-change"
 DEFAULT_RT_PRIORITY = 50
 WEB_NICE = -10  # the web side's nice value whenever the loop gets real-time priority
 SCENARIO_PERIOD_S = 90.0  # the simulated user repeats the scenario every this many s
+# s an idle HTTP connection stays open: longer than a script's client pools one (httpx
+# and urllib3: 5 s), so that the client drops it first. At uvicorn's default, also 5 s, a
+# request sent on a pooled connection as the server closed it got a connection reset
+# (browsers send such a request again; httpx does not)
+KEEP_ALIVE_S = 75
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -194,6 +199,7 @@ def run(args: argparse.Namespace, params: Params) -> int:
             log_level=args.log_level,
             access_log=False,
             ws_max_size=MAX_BODY,  # nothing a client sends on the stream is that large
+            timeout_keep_alive=KEEP_ALIVE_S,
         )
         server = uvicorn.Server(config)
         threading.Thread(
