@@ -39,8 +39,8 @@ DEFAULT_SCENARIO = "speed-change"
 DEFAULT_RT_PRIORITY = 50
 WEB_NICE = -10  # the web side's nice value whenever the loop gets real-time priority
 SCENARIO_PERIOD_S = 90.0  # the simulated user repeats the scenario every this many s
-# s an idle HTTP connection stays open: longer than a script's client pools one (httpx
-# and urllib3: 5 s), so that the client drops it first. At uvicorn's default, also 5 s, a
+# s an idle HTTP connection stays open: longer than a script's client pools one (httpx:
+# 5 s), so that the client drops it first. At uvicorn's default, also 5 s, a
 # request sent on a pooled connection as the server closed it got a connection reset
 # (browsers send such a request again; httpx does not)
 KEEP_ALIVE_S = 75
