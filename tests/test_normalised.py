@@ -126,6 +126,20 @@ def test_a_squat_between_two_walks_teaches_no_stride():
     assert s.onset < 4.5 and s.f_err < 0.02 and s.idle == 0.0
 
 
+@pytest.mark.parametrize(("depth", "period"), [(45.0, 2.0), (60.0, 2.0), (40.0, 1.2)])
+def test_repeated_shallow_squats_are_not_walking(depth, period):
+    # squats that never pass FLEXION_MAX, one after the other at a slow stride's pace:
+    # as one hip sees them, they repeat like strides and were assisted (6.7-10.4° of
+    # assistance position); both hips move together, and get none
+    squat = Posture(((0.0, 2.0), (period / 2, depth), (period, 2.0)))
+    spec = FamilySpec("squats", (Still(2.0), *(squat,) * 8, Still(2.0)))
+    tr = synthesize_family(spec, 0, 250.0)
+    run = law_runner(law_params(NORMALISED))
+    assert score_family(tr, run_legs(run, tr)).idle == 0.0
+    one = run(tr.q["right"], 250.0, "right", [ALTERNATE] * len(tr.t))
+    assert math.degrees(np.max(np.abs(one.w * (one.qpred - one.qhat)))) > 5.0
+
+
 def test_robust_variant_does_assist_during_sit_to_stand():
     # the defect the variant removes, as a reference: robust pushes during a sit-to-stand
     s = evaluate_params(ROBUST, "sit_stand", seed=0)
