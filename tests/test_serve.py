@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import os
 import re
+import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import httpx
@@ -132,23 +134,25 @@ def test_the_api_keeps_an_idle_connection_longer_than_a_client_pools_it(serve) -
     # connection reset (found in a clinic day: the restart button's wait, then
     # /api/health). The server keeps it longer than the clients do, so that the client
     # drops it first: a second request on the same socket 6 s later is answered
-    import socket
-    import time
-
     s = serve("--no-gui")
     host, port = s.api.removeprefix("http://").rsplit(":", 1)
     request = f"GET /api/health HTTP/1.1\r\nHost: {host}:{port}\r\n\r\n".encode()
+
+    def ask(sock: socket.socket) -> bytes:
+        sock.sendall(request)
+        answer = b""
+        while b"\r\n\r\n" not in answer:
+            chunk = sock.recv(65536)
+            assert chunk, "the server closed the connection"
+            answer += chunk
+        head, _, body = answer.partition(b"\r\n\r\n")
+        length = re.search(rb"content-length: (\d+)", head, re.I)
+        assert length, head
+        while len(body) < int(length.group(1)):
+            body += sock.recv(65536)
+        return head
+
     with socket.create_connection((host, int(port)), timeout=10) as sock:
-        for _ in range(2):
-            sock.sendall(request)
-            answer = b""
-            while b"\r\n\r\n" not in answer:
-                chunk = sock.recv(65536)
-                assert chunk, "the server closed the connection"
-                answer += chunk
-            assert answer.startswith(b"HTTP/1.1 200"), answer[:200]
-            head, _, body = answer.partition(b"\r\n\r\n")
-            length = int(re.search(rb"content-length: (\d+)", head, re.I).group(1))  # type: ignore[union-attr]
-            while len(body) < length:
-                body += sock.recv(65536)
-            time.sleep(6.0)
+        assert ask(sock).startswith(b"HTTP/1.1 200")
+        time.sleep(6.0)
+        assert ask(sock).startswith(b"HTTP/1.1 200")
