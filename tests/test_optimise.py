@@ -447,7 +447,8 @@ def test_cli_json_is_the_spec_shape_deterministic_and_out_is_a_preset(tmp_path: 
     assert all(c["search_cost"] < summary["default_cost"] for c in summary["confirmed"])
     top = min(held, key=lambda c: c["mean"]) if held else None
     if top is not None and top["mean"] < summary["default_cost"]:
-        assert summary["best"] == {"params": top["params"], "cost": top["mean"]}
+        best = summary["best"]
+        assert (best["params"], best["cost"]) == (top["params"], top["mean"])
     else:
         assert summary["best"]["cost"] == summary["default_cost"]
 

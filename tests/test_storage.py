@@ -17,7 +17,7 @@ import pytest
 
 from app.models import RecordingFiles
 from app.storage import DB_NAME, SCHEMA_VERSION, Conflict, NotFound, Store
-from controller.config import TUNABLE_SECTIONS, ConfigError, Params, load_params
+from controller.config import RESTART_KEYS, TUNABLE_SECTIONS, ConfigError, Params, load_params
 from controller.interface import ParamChange
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -65,7 +65,9 @@ def test_subjects_and_presets_survive_reopening(tmp_path: Path) -> None:
     assert got.params["assistance"]["k_a"] == 1.25
     assert got.params["assistance"]["horizon"] == Params().assistance.horizon
     oscillator = Params().oscillator.model_dump()
-    del oscillator["n"]
+    for section, key in RESTART_KEYS:
+        if section == "oscillator":
+            del oscillator[key]  # n
     assert got.params["oscillator"] == oscillator
     assert "rate_hz" not in got.params["control"]
     s.close()
