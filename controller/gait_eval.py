@@ -281,19 +281,28 @@ def freeze_points(tr: FamilyTrace, phases: int, hold: float = FREEZE_S) -> list[
     return [int(k) for k in ks if k < b and k <= len(tr.t) - n]
 
 
-def freeze_withdrawal(runner: Runner, tr: FamilyTrace, k_f: int) -> Withdrawal:
+def frozen_runs(runner: Runner, tr: FamilyTrace, k_f: int) -> dict[str, Run]:
     """Both legs of `tr` frozen at sample `k_f` for FREEZE_S (frozen()), through
     `runner` as the loop would run them (the hips' verdict from the held angles)."""
     q = frozen(tr, k_f)
     hips = alternation(q["right"], q["left"], 1.0 / tr.rate_hz)
-    grace = round(STOP_GRACE * tr.rate_hz)
+    return {leg: runner(q[leg], tr.rate_hz, leg, hips) for leg in LEGS}
+
+
+def freeze_withdrawal(runner: Runner, tr: FamilyTrace, k_f: int) -> Withdrawal:
+    """How `runner` lets go of both legs of `tr` frozen at sample `k_f` (frozen_runs)."""
+    return withdrawal(frozen_runs(runner, tr, k_f), k_f, tr.rate_hz)
+
+
+def withdrawal(runs: dict[str, Run], k_f: int, rate_hz: float) -> Withdrawal:
+    """The figures of `runs` of legs frozen from sample `k_f` (frozen_runs)."""
+    grace = round(STOP_GRACE * rate_hz)
     half = off = pushed = 0.0
-    for leg in LEGS:
-        r = runner(q[leg], tr.rate_hz, leg, hips)
+    for r in runs.values():
         w = r.w[k_f:]
         pos = np.abs(w * (r.qpred - r.qhat)[k_f:])
-        half = max(half, _first_below(w, 0.5, tr.rate_hz))
-        off = max(off, _first_below(w, 0.1, tr.rate_hz))
+        half = max(half, _first_below(w, 0.5, rate_hz))
+        off = max(off, _first_below(w, 0.1, rate_hz))
         pushed = max(pushed, math.degrees(float(np.max(pos[grace:]))))
     return Withdrawal(half, off, pushed)
 

@@ -8,7 +8,6 @@ import math
 import numpy as np
 import pytest
 
-from controller.bilateral import alternation
 from controller.config import Params, apply_patch
 from controller.gait_eval import (
     FREEZE_S,
@@ -18,8 +17,10 @@ from controller.gait_eval import (
     freeze_points,
     freeze_withdrawal,
     frozen,
+    frozen_runs,
     law_runner,
     score_family,
+    withdrawal,
 )
 from controller.sim.gait_families import family
 
@@ -93,12 +94,10 @@ def test_a_leg_that_stops_dead_is_let_go():
         tr = family(name, seed=0, rate_hz=250.0)
         second = round(1.0 * tr.rate_hz)
         for k in freeze_points(tr, 4):
-            w = freeze_withdrawal(normalised, tr, k)
+            runs = frozen_runs(normalised, tr, k)
+            w = withdrawal(runs, k, tr.rate_hz)
             assert w.off < 1.0, (name, k, w)
-            q = frozen(tr, k)
-            hips = alternation(q["right"], q["left"], 1.0 / tr.rate_hz)
-            for leg in ("right", "left"):
-                r = normalised(q[leg], tr.rate_hz, leg, hips)
+            for leg, r in runs.items():
                 push = np.abs(r.w * (r.qpred - r.qhat))[k + second :]
                 assert push.max() < math.radians(0.01), (name, k, leg)
         assert max(freeze_withdrawal(paper, tr, k).pushed for k in freeze_points(tr, 4)) > 2.0
