@@ -36,8 +36,7 @@ from controller.sim.gait_families import (
     Posture,
     Still,
     Walk,
-    _sit_down,
-    _stand_up,
+    _sit_to_walk,
     family,
     synthesize_family,
 )
@@ -199,14 +198,7 @@ def _sit_rise_walk(seat: str) -> FamilyTrace:
     seated, peak = (
         (SEATED, SEAT_OFF_PEAK) if seat == "ordinary" else (SEATED_HIGH, SEAT_OFF_PEAK_HIGH)
     )
-    prog = (
-        Still(1.0),
-        _sit_down(1.0, seated, peak),
-        Still(1.5),
-        _stand_up(1.2, seated, peak),
-        Walk(10, 1.0),
-        Still(2.0),
-    )
+    prog = (Still(1.0), *_sit_to_walk(1.0, 1.5, 1.2, Walk(10, 1.0), seated, peak), Still(2.0))
     return synthesize_family(FamilySpec("sit_walk", prog), 0)
 
 

@@ -425,6 +425,19 @@ def _sit_stand(
     )
 
 
+def _sit_to_walk(
+    sit_down: float,
+    pause: float,
+    rise: float,
+    walk: Walk,
+    seated: float = SEATED,
+    peak: float = SEAT_OFF_PEAK,
+) -> tuple[Bout, ...]:
+    """Sit down, stay seated `pause` s, stand up and walk `walk` at once (the first step
+    as the rise ends)."""
+    return (_sit_down(sit_down, seated, peak), Still(pause), _stand_up(rise, seated, peak), walk)
+
+
 def _chair_stands(
     n: int,
     rise: float,
@@ -575,15 +588,9 @@ FAMILIES: dict[str, FamilySpec] = {
             "sit_walk",
             (
                 Still(2.0),
-                _sit_down(2.0),
-                Still(2.0),
-                _stand_up(1.2),
-                Walk(8, 1.0),
+                *_sit_to_walk(2.0, 2.0, 1.2, Walk(8, 1.0)),
                 Still(1.0),
-                _sit_down(1.5, SEATED_HIGH, SEAT_OFF_PEAK_HIGH),
-                Still(2.0),
-                _stand_up(1.2, SEATED_HIGH, SEAT_OFF_PEAK_HIGH),
-                Walk(8, 0.6),
+                *_sit_to_walk(1.5, 2.0, 1.2, Walk(8, 0.6), SEATED_HIGH, SEAT_OFF_PEAK_HIGH),
                 Still(2.0),
             ),
         ),
