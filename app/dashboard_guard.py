@@ -14,6 +14,14 @@ API's login sets (cookies are per host, not per port), a bearer header or `?toke
 page opened with a good `?token=` also gets the cookie, so that its socket, which viser's
 client opens without the query, carries it.
 
+viser's client also takes orders from its page's URL: `?websocket=` names the server it
+connects to, `?playbackPath=` a recording it fetches. A hostile page that opened the
+dashboard with either would connect it to a server of its own, whose panels viser
+renders as HTML, scripts included, in the dashboard's origin; from there a script
+reaches the real dashboard's controls. The page takes no parameter but `token`: any
+other is dropped by a redirect, and the page may connect to its own server only (CSP
+connect-src 'self'). No answer may be framed (app/security.py's FRAME_HEADERS).
+
 Every answer but a socket upgrade says `Connection: close`: the `websockets` server
 closes the connection after it, and a client not told so sends its next request on that
 connection and, if the request leaves before the close arrives, gets no answer at all.
@@ -27,17 +35,23 @@ import logging
 import threading
 from collections.abc import Callable, Iterator
 from typing import Any
-from urllib.parse import parse_qs, urlsplit
+from urllib.parse import parse_qs, urlencode, urlsplit
 
 import websockets.asyncio.server
 from websockets.datastructures import Headers
 from websockets.http11 import Request, Response
 
-from app.security import SESSION_COOKIE, TrustPolicy, excerpt, header_map
+from app.security import FRAME_HEADERS, SESSION_COOKIE, TrustPolicy, excerpt, header_map
 
 log = logging.getLogger("exoassist.dashboard")
 
 ProcessRequest = Callable[[Any, Request], Any]
+PAGE_PARAMETERS = frozenset({"token"})  # the only query parameter the page is served with
+# on every answer but a socket upgrade
+HEADERS = {
+    **FRAME_HEADERS,
+    "Content-Security-Policy": "frame-ancestors 'none'; connect-src 'self'",
+}
 _install_lock = threading.Lock()  # one dashboard starts at a time under the wrapper
 
 
@@ -47,7 +61,16 @@ def guard(policy: TrustPolicy, inner: ProcessRequest | None) -> ProcessRequest:
     async def process_request(connection: Any, request: Request) -> Response | None:
         headers = header_map(request.headers.raw_items())
         socket = headers.get("upgrade", "").lower() == "websocket"
-        query = parse_qs(urlsplit(request.path).query).get("token", [None])[0]
+        url = urlsplit(request.path)
+        parameters = parse_qs(url.query, keep_blank_values=True)
+        query = parameters.get("token", [None])[0]
+        if not socket and parameters.keys() - PAGE_PARAMETERS:
+            # ?websocket=, ?playbackPath=, or anything else viser may read: not served
+            log.warning("dashboard: dropped the parameters of %s", excerpt(request.path, 80))
+            clean = url.path + (f"?{urlencode({'token': query})}" if query is not None else "")
+            return _closing(
+                Response(303, "See Other", Headers({"Location": clean, "Content-Length": "0"}))
+            )
         refusal = policy.check("GET", "/dashboard", headers, query, socket=socket)
         if refusal is not None:
             log.warning(
@@ -81,9 +104,14 @@ def guard(policy: TrustPolicy, inner: ProcessRequest | None) -> ProcessRequest:
 
 
 def _closing(response: Response) -> Response:
-    """`response` saying what the server does after it: close the connection."""
+    """`response` saying what the server does after it (close the connection) and what
+    a browser may do with it (HEADERS)."""
     if "Connection" not in response.headers:
         response.headers["Connection"] = "close"
+    for name, value in HEADERS.items():
+        if name in response.headers:
+            del response.headers[name]
+        response.headers[name] = value
     return response
 
 

@@ -17,6 +17,10 @@ policy to the viser dashboard's page and socket.
 - Bodies: state-changing bodies are JSON only (415: a page cannot send JSON across
   origins without a preflight, which this server never grants), at most MAX_BODY bytes
   (413, counted before the app reads anything), nested at most MAX_JSON_DEPTH deep (422).
+- Framing (clickjacking): a hostile page can load a page of this server, invisible, in
+  a frame under its own button, so that the user's click lands on Enable; the frame's
+  requests are same-origin and pass every check above. Every answer says it must not be
+  framed (FRAME_HEADERS: X-Frame-Options, CSP frame-ancestors), here and on the dashboard.
 - Token: bound beyond loopback, `serve` needs a token (`--token-file`, EXOASSIST_TOKEN,
   or `--token`), and then everything but `GET /api/health` and the login page needs it:
   `Authorization: Bearer <token>`, or the session cookie that `POST /api/login` sets for
@@ -57,6 +61,14 @@ STATE_CHANGING = frozenset({"POST", "PUT", "PATCH", "DELETE"})
 LOOPBACK_NAMES = ("localhost", "127.0.0.1", "::1")
 # Reachable without the token: the health check (monitoring) and the way to log in.
 OPEN_ROUTES = frozenset({("GET", "/api/health"), ("POST", "/api/login"), ("GET", LOGIN_PAGE)})
+# On every answer of both servers: no page is framed by another (not even by this
+# server's own pages: none frames another) and no answer is sniffed into another type
+FRAME_HEADERS = {
+    "X-Frame-Options": "DENY",
+    "Content-Security-Policy": "frame-ancestors 'none'",
+    "X-Content-Type-Options": "nosniff",
+}
+_FRAME_HEADER_ITEMS = [(k.lower().encode(), v.encode()) for k, v in FRAME_HEADERS.items()]
 _HOST_NAME = re.compile(r"[a-z0-9]([a-z0-9-]*[a-z0-9])?(\.[a-z0-9]([a-z0-9-]*[a-z0-9])?)*")
 
 
@@ -383,6 +395,8 @@ class TrustMiddleware:
             await self.app(scope, receive, send)
             return
         socket = scope["type"] == "websocket"
+        if not socket:
+            send = _unframeable(send)
         headers = header_map(
             (k.decode("latin-1"), v.decode("latin-1")) for k, v in scope["headers"]
         )
@@ -442,6 +456,21 @@ class TrustMiddleware:
         if body and media == "application/json" and _json_depth_exceeds(body, MAX_JSON_DEPTH):
             return Refusal(422, f"the JSON is nested more than {MAX_JSON_DEPTH} deep"), b""
         return None, body
+
+
+def _unframeable(send: Send) -> Send:
+    """`send` with FRAME_HEADERS added to the response's headers (the app's answers and
+    the refusals alike)."""
+
+    async def secured(message: Message) -> None:
+        if message["type"] == "http.response.start":
+            headers = list(message.get("headers", []))
+            present = {k.lower() for k, _ in headers}
+            headers += [(k, v) for k, v in _FRAME_HEADER_ITEMS if k not in present]
+            message = {**message, "headers": headers}
+        await send(message)
+
+    return secured
 
 
 def _replay(body: bytes, receive: Receive) -> Receive:

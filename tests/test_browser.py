@@ -13,10 +13,14 @@ Set EXOASSIST_UPDATE_SCREENSHOT=1 to refresh docs/dashboard*.png from this run.
 
 from __future__ import annotations
 
+import contextlib
+import http.server
 import os
 import re
 import shutil
 import signal
+import socket
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -219,6 +223,86 @@ def test_the_live_page_shows_live_data(browser, server: ServeProcess):
     page.close()
 
 
+@contextlib.contextmanager
+def _hostile_site(html: str) -> Iterator[tuple[str, list[int]]]:
+    """Another site the clinic's browser opens (its own port: another origin), serving
+    `html` at "/"; and a TCP listener beside it that counts every connection made to it
+    (a server of the attacker's). Yields (the page's URL, the listener's [port, count])."""
+    body = html.encode()
+
+    class Page(http.server.BaseHTTPRequestHandler):
+        def do_GET(self) -> None:
+            self.send_response(200)
+            self.send_header("Content-Type", "text/html; charset=utf-8")
+            self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            self.wfile.write(body)
+
+        def log_message(self, *args: object) -> None:
+            pass
+
+    site = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Page)
+    listener = socket.create_server(("127.0.0.1", 0))
+    listener.settimeout(0.2)
+    seen = [listener.getsockname()[1], 0]
+    stop = threading.Event()
+
+    def count() -> None:
+        while not stop.is_set():
+            try:
+                conn, _ = listener.accept()
+            except TimeoutError:
+                continue
+            seen[1] += 1
+            conn.close()
+
+    threads = [threading.Thread(target=site.serve_forever, daemon=True),
+               threading.Thread(target=count, daemon=True)]  # fmt: skip
+    for t in threads:
+        t.start()
+    try:
+        yield f"http://127.0.0.1:{site.server_address[1]}/", seen
+    finally:
+        stop.set()
+        site.shutdown()
+        site.server_close()
+        for t in threads:
+            t.join(5)
+        listener.close()
+
+
+def test_a_hostile_page_can_neither_frame_nor_redirect_the_controls(
+    browser, server: ServeProcess, api
+):
+    """Another site frames the pages with control buttons (to put its own button over
+    Enable) and opens the dashboard with ?websocket= naming its own server (whose panels
+    viser would render as HTML, scripts included, in the dashboard's origin)."""
+    api.post("/api/estop")
+    wait_for(lambda: api.get("/api/state").json()["mode"] == "estop")
+    frames = (
+        f'<iframe src="{server.api}/static/subjects.html"></iframe>'
+        f'<iframe src="{server.gui}/"></iframe>'
+    )
+    with _hostile_site(f"<!doctype html><title>hostile</title>{frames}") as (url, seen):
+        page = _open(browser, url)
+        page.wait_for_timeout(3000)
+        # a frame the browser refused to load shows its error page, never the controls
+        loaded = [f.url for f in page.frames[1:]]
+        assert len(loaded) == 2 and not any(
+            u.startswith((server.api, server.gui)) for u in loaded
+        ), loaded
+        page.close()
+        port = seen[0]
+        page = _open(browser, f"{server.gui}/?websocket=ws://127.0.0.1:{port}/")
+        _control(page, "Assistance gain K_A (Nm/rad)").wait_for()  # the real dashboard
+        assert page.url.rstrip("/") == server.gui.rstrip("/")
+        page.wait_for_timeout(2000)
+        assert seen[1] == 0  # it never connected to the attacker's server
+        page.close()
+    assert api.get("/api/state").json()["mode"] == "estop"
+    assert api.post("/api/enable").status_code == 200  # as the other tests find it
+
+
 def test_every_page_has_the_navigation_and_the_emergency_stop(browser, server: ServeProcess, api):
     """The header comes from one place (statusStrip in app.js): on every page the
     navigation marks that page, and the mode, Enable and the emergency stop work. (The
@@ -368,6 +452,13 @@ def test_login_then_pages_dashboard_and_preset_import(browser, tmp_path: Path):
             # the dashboard (another port) takes the login cookie of this host
             page.goto(s.gui)
             _control(page, "Assistance gain K_A (Nm/rad)").wait_for()
+            # a link to the login page that sends the user on to another site after it
+            # ("/\t/evil.example": the URL parser drops the tab) goes to this site's "/"
+            page.goto(s.api + "/static/login.html?next=%2F%09%2Fevil.example%2Fphish")
+            page.fill("#token", token)
+            page.click("button[type=submit]")
+            page.wait_for_url(lambda u: "login.html" not in u)
+            assert page.url.startswith("http://127.0.0.1:"), page.url
             page.close()
     finally:
         assert s.stop() == 128 + signal.SIGINT, s.output  # Ctrl-C: 130, as a shell reports it

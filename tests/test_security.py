@@ -591,6 +591,57 @@ def test_the_dashboard_beyond_loopback_needs_the_token(dashboard_on, sim_loop) -
     assert sim_loop.params().assistance.k_a == Params().assistance.k_a
 
 
+def _unframeable(headers: httpx.Headers, csp: str = "frame-ancestors 'none'") -> bool:
+    return (
+        headers.get("x-frame-options") == "DENY"
+        and headers.get("content-security-policy") == csp
+        and headers.get("x-content-type-options") == "nosniff"
+    )
+
+
+def test_no_answer_of_the_api_may_be_framed(client: TestClient) -> None:
+    # A hostile page frames a page with control buttons, invisible, under a button of its
+    # own: the click lands on Enable, and the frame's requests are same-origin
+    answers = [
+        client.get("/static/subjects.html"),
+        client.get("/static/index.html"),
+        client.get("/docs"),
+        client.get("/api/health"),
+        client.get("/api/health", headers={"host": "evil.example"}),  # refused: 421
+        client.post("/api/estop", headers={"origin": EVIL}),  # refused: 403
+    ]
+    assert [r.status_code for r in answers] == [200, 200, 200, 200, 421, 403]
+    for r in answers:
+        assert _unframeable(r.headers), (r.url, r.headers)
+
+
+def test_the_dashboard_takes_no_server_or_recording_from_its_url(dashboard_on) -> None:
+    # viser's client connects to the server ?websocket= names and fetches the recording
+    # ?playbackPath= names; a hostile server's panels are HTML that viser renders, scripts
+    # and all, in the dashboard's origin. The page is never served with either
+    csp = "frame-ancestors 'none'; connect-src 'self'"
+    policy = TrustPolicy.for_bind("127.0.0.1", token=TOKEN)
+    for d, token in ((dashboard_on(), None), (dashboard_on(policy), TOKEN)):
+        own = f"http://127.0.0.1:{d.port}"
+        keep = f"?token={TOKEN}" if token else ""
+        with httpx.Client(base_url=own, timeout=10) as http:
+            for query in (
+                "?websocket=ws://127.0.0.1:1/",
+                "?playbackPath=http://evil.example/x.viser",
+                "?websocket",  # a blank value is a value to viser
+                "?darkMode=1",  # any other parameter: not ours
+            ):
+                r = http.get("/" + query + (f"&token={TOKEN}" if token else ""))
+                assert r.status_code == 303, (query, r.status_code)
+                assert r.headers["location"] == "/" + keep
+                assert _unframeable(r.headers, csp)
+            page = http.get("/" + keep)
+            assert page.status_code == 200 and "<html" in page.text.lower()
+            assert _unframeable(page.headers, csp)
+            refused = http.get("/", headers={"host": "evil.example"})
+            assert refused.status_code == 421 and _unframeable(refused.headers, csp)
+
+
 # ---- the real server ----------------------------------------------------------------
 
 
