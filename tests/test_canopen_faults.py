@@ -13,6 +13,7 @@ from canopen_rig import ROUND_UNIT, RigidLink, frames
 
 from controller.canopen import cia402
 from controller.canopen.network import DriveError, DriveNetwork
+from controller.canopen.nmt import NmtState
 from controller.config import GEAR_RATIO, Params
 from controller.sim.channel import SimulatedBus
 
@@ -106,6 +107,40 @@ def test_persistent_fault_is_not_cleared(rig) -> None:
     assert net.state_of("hip_left") == cia402.OPERATION_ENABLED
 
 
+class SpinningLink(RigidLink):
+    """A link that keeps turning (no friction), with the motor speed a drive's quick
+    stop is timed by (controller.sim.plant.JointPlant's attribute)."""
+
+    @property
+    def motor_velocity(self) -> float:
+        return self.velocity * GEAR_RATIO
+
+
+def test_a_fault_reset_waits_out_the_fault_reaction() -> None:
+    """An EPOS4 reacts to a fault with a quick stop (0x605E = 2 in maxon's DCF) at 0x6085
+    = 10000 rpm/s: from 3 rad/s at the hip (4280 rpm at the motor) 0.43 s in Fault
+    reaction active, where a fault reset's edge does nothing (CiA 402 acts on it in
+    Fault only). Sent then, it was lost, and the reset refused "did not clear"."""
+    channel = f"test-{uuid.uuid4()}"
+    plants = {"hip_right": SpinningLink(0.1), "hip_left": RigidLink(-0.1)}
+    with SimulatedBus(Params(), channel=channel, plants=plants) as sim:
+        net = sim.master_network()
+        try:
+            net.bring_up()
+            plants["hip_right"].velocity = 3.0
+            net.cycle({})
+            sim.drive(1).raise_emcy(0x8611)  # a following error; its cause is gone at once
+            net.cycle({})
+            assert net.state_of("hip_right") == cia402.FAULT_REACTION_ACTIVE
+            t0 = net.time
+            net.fault_reset()
+            assert net.time - t0 == pytest.approx(0.43, abs=0.03)  # the reaction, then on
+            assert net.state_of("hip_right") == cia402.OPERATION_ENABLED
+            assert net.state_of("hip_left") == cia402.OPERATION_ENABLED
+        finally:
+            net.close()
+
+
 def test_drive_disables_itself_when_the_host_heartbeat_stops(rig) -> None:
     sim, net, sniffer, plants = rig
     net.bring_up()
@@ -122,9 +157,17 @@ def test_drive_disables_itself_when_the_host_heartbeat_stops(rig) -> None:
     assert (0x082, bytes([0x30, 0x81, 0x11, 0, 0, 0, 0, 0])) in log
     assert plants["hip_right"].torque_actual == 0.0
     assert sim.drive(1).state == cia402.FAULT
+    # a communication error: to pre-operational (0x1029:01 = 0, maxon's DCF), no PDOs
+    assert sim.drive(1).nmt_state == sim.drive(2).nmt_state == NmtState.PRE_OPERATIONAL
     fb = net.cycle({"hip_right": 0.1})
-    assert fb["hip_right"].state == cia402.FAULT
+    assert fb["hip_right"] is None and fb["hip_left"] is None
     assert [e.code for e in net.events() if e.kind == "emcy"] == [0x8130, 0x8130]
+    # the host is back: the fault reset starts the drives again, then enables them
+    net.fault_reset()
+    assert net.state_of("hip_right") == net.state_of("hip_left") == cia402.OPERATION_ENABLED
+    for _ in range(5):
+        net.cycle({"hip_right": 0.1})
+    assert plants["hip_right"].torque_actual == pytest.approx(0.1)
 
 
 def test_consumer_heartbeat_arms_on_the_first_heartbeat() -> None:
@@ -215,7 +258,11 @@ def test_bus_off(rig) -> None:
     sim.drive(1).recover_bus()
     fb = net.cycle({})
     assert any(e.kind == "emcy" and e.code == 0x81FD for e in net.events())
-    assert fb["hip_right"].state == cia402.FAULT
+    # a communication error: pre-operational (0x1029:01 = 0), so no TPDOs, in Fault
+    assert fb["hip_right"] is None and sim.drive(1).state == cia402.FAULT
+    for _ in range(150):  # until its heartbeat (every 100 ms) is back
+        net.cycle({})
+    assert any("heartbeat back" in e.message for e in net.events())
     net.fault_reset()
     assert net.state_of("hip_right") == cia402.OPERATION_ENABLED
 

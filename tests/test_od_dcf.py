@@ -89,6 +89,18 @@ def test_the_simulated_drive_carries_the_dcf_values_it_claims(dictionary) -> Non
             assert value == dcf_value, f"{obj}: {value} here, {dcf_value} in the DCF"
 
 
+def test_the_simulated_drive_reacts_to_faults_as_the_dcf_says(dictionary) -> None:
+    """How the drive reacts, as maxon configures it: to a communication error by going
+    pre-operational (0x1029:01 = 0), to a fault with a quick stop (0x605E = 2) at the
+    quick stop deceleration (0x6085, rpm/s). The simulator's drive does the same."""
+    from controller.sim.od import FACTORY, SimObjectDictionary
+
+    sim = SimObjectDictionary(2, FACTORY)
+    for index, sub in ((0x1029, 1), (0x605E, 0), (0x6085, 0)):
+        obj = od.Obj(index, sub, od.U32, f"0x{index:04X}:{sub:02X}")
+        assert sim[(index, sub)] == _var(dictionary, obj).value, obj
+
+
 def test_exoassist_drives_checks_the_drives_against_the_dcf(capsys) -> None:
     from app.cli import main
 

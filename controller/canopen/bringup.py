@@ -16,7 +16,7 @@ from controller.canopen import cia402
 from controller.canopen.configuration import configure_drive
 from controller.canopen.drive_config import DriveConfiguration
 from controller.canopen.errors import DriveError
-from controller.canopen.nmt import NmtCommand
+from controller.canopen.nmt import NmtCommand, NmtState, nmt_state_name
 from controller.canopen.node import DriveNode, JointFeedback
 from controller.canopen.units import JointScale
 
@@ -25,6 +25,14 @@ if TYPE_CHECKING:
 
 STATE_TIMEOUT_S = 0.5  # per CiA 402 transition
 FAULT_STATES = (cia402.FAULT, cia402.FAULT_REACTION_ACTIVE)
+# The longest fault reaction waited for before the fault reset: the EPOS4's is a quick
+# stop (0x605E = 2 in maxon's DCF) at 0x6085 = 10000 rpm/s, 0.45 s from the 4500 rpm of a
+# hip swung at 3 rad/s through the 448/3 gear. A reset only acts on a drive in Fault.
+FAULT_REACTION_TIMEOUT_S = 2.0
+# NMT states from which a drive that kept its configuration is started again: an EPOS4
+# leaves Operational on a communication error (0x1029:01 = 0 in maxon's DCF: to
+# pre-operational, on its heartbeat watch of the host timing out, or after bus-off)
+NOT_STARTED = (NmtState.PRE_OPERATIONAL, NmtState.STOPPED)
 
 
 def bring_up(net: DriveNetwork) -> None:
@@ -62,8 +70,15 @@ def configure_and_start(net: DriveNetwork, drives: list[DriveNode]) -> None:
                 round(net.heartbeat_timeout * 1000),
             ),
         )
-        d.controlword = cia402.CW_DISABLE_VOLTAGE
+    start(net, drives)
+
+
+def start(net: DriveNetwork, drives: list[DriveNode]) -> None:
+    """NMT start (zero torque: each drive's controlword disables the voltage), encoder
+    alignment, the heartbeat watch from now on."""
     for d in drives:
+        d.controlword = cia402.CW_DISABLE_VOLTAGE
+        d.aligned = False  # its first TPDOs after the start align it (replay.py's too)
         net.nmt(NmtCommand.START, d.node)
     align_encoders(net, drives)
     net.heartbeats.started(drives, net.time)
@@ -174,6 +189,26 @@ def fault_reset(net: DriveNetwork) -> None:
     for d in faulted:
         d.controlword = cia402.CW_DISABLE_VOLTAGE  # bit 7 low: the edge follows
     zero_cycle(net)
+    # A drive that does not answer SYNC may have left Operational (an EPOS4 does on a
+    # communication error): its next heartbeat says so, within a heartbeat period.
+    # Started again, it kept its configuration; its TPDOs, and so its state, come back.
+    since = net.time
+    for _ in range(round(1.5 * net.heartbeat_period / net.period)):
+        if not any(_silent(d, since) for d in net.drives):
+            break
+        zero_cycle(net)
+    stopped = [d for d in net.drives if d.aligned and d.nmt_state in NOT_STARTED]
+    if stopped:
+        for d in stopped:
+            state = nmt_state_name(d.nmt_state or 0)
+            net.report(d.node, "state", f"{d.joint.name}: NMT {state}; started again")
+        start(net, stopped)  # zero-torque cycles with bit 7 low
+        faulted = [d for d in net.drives if d.state in FAULT_STATES]
+    # the edge acts only in Fault: a drive still reacting (a quick stop) would lose it
+    for _ in range(round(FAULT_REACTION_TIMEOUT_S / net.period)):
+        if not any(d.state == cia402.FAULT_REACTION_ACTIVE for d in faulted):
+            break
+        zero_cycle(net)
     for d in faulted:
         d.controlword = cia402.CW_FAULT_RESET
     pending = list(faulted)
@@ -191,3 +226,11 @@ def fault_reset(net: DriveNetwork) -> None:
             raise DriveError(d.node, f"{d.joint.name}: fault reset did not clear the fault")
         net.report(d.node, "bus", f"{d.joint.name}: no TPDOs; fault not reset")
     enable(net)
+
+
+def _silent(d: DriveNode, since: float) -> bool:
+    """No TPDOs in the last cycle and no heartbeat since `since`, though not lost yet."""
+    beat = d.last_heartbeat
+    return (
+        d.aligned and not (d.got1 or d.got2 or d.heartbeat_lost) and (beat is None or beat <= since)
+    )

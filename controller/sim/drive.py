@@ -18,7 +18,11 @@ visible to the master in that cycle's feedback or events):
 The SDO server is sdo.SdoServer, the object dictionary od.SimObjectDictionary.
 
 The drive's own protection: once it has heard the host's heartbeat (0x1016), a silence
-longer than the consumer time sends EMCY 0x8130 and faults (zero torque).
+longer than the consumer time sends EMCY 0x8130 and faults (zero torque); that and
+bus-off are communication errors, after which the drive is in NMT pre-operational
+(0x1029:01 = 0, maxon's DCF) and takes no PDO until started again. A fault's reaction
+is a quick stop (0x605E = 2): Fault reaction active while the motor's speed would ramp
+down at 0x6085 (10000 rpm/s), then Fault.
 Drive time advances with each SYNC by the 0x60C2 period; `SimulatedBus.advance()`
 lets time pass without SYNC (a host that stopped altogether).
 """
@@ -151,6 +155,7 @@ class SimulatedDrive:
         self.t = 0.0
         self.error_code = 0
         self.fault_persists = False
+        self._reaction_left = 0.0  # s of the fault reaction still to go
         self._motor_zero = self.plant.motor_angle  # incremental: zero where it stands
         self._rpdo_latched: dict[int, bytes | bytearray] = {}
         self._applied_torque = 0.0  # Nm motor side, from the last SYNC on (tick)
@@ -221,6 +226,7 @@ class SimulatedDrive:
         def off() -> None:
             self.bus_off = True
             self._enter_fault(EMCY_BUS_OFF)  # its EMCY is queued: the bus is gone
+            self._communication_error()
 
         self._injections.append(off)
 
@@ -257,6 +263,8 @@ class SimulatedDrive:
         self.od[(0x1003, 1)] = code
         self.od[(0x1003, 0)] = min(5, self.od[(0x1003, 0)] + 1)
         if self.state != cia402.FAULT:
+            if self.state != cia402.FAULT_REACTION_ACTIVE:
+                self._reaction_left = self._fault_reaction_time()
             self.state = cia402.FAULT_REACTION_ACTIVE
         frame = build_emcy(code, register)
         if self.bus_off:
@@ -264,6 +272,29 @@ class SimulatedDrive:
         else:
             self._send(od.emcy_cob_id(self.node), frame)
         self._update_statusword()
+
+    def _fault_reaction_time(self) -> float:
+        """s the fault reaction lasts (0: one period): 0x605E = 2 (maxon's DCF) is a
+        quick stop, which ramps the motor's speed down at 0x6085 (rpm/s; torque here is
+        zero meanwhile, as in Fault); 0 leaves the motor free at once. A plant that does
+        not model the motor's speed stops at once."""
+        if self.od[(0x605E, 0)] != 2:
+            return 0.0
+        speed = abs(getattr(self.plant, "motor_velocity", 0.0)) * 60.0 / (2.0 * math.pi)
+        return speed / self.od[(0x6085, 0)]
+
+    def _communication_error(self) -> None:
+        """CiA 301's reaction to a communication error (the host's heartbeat lost,
+        bus-off), as 0x1029:01 says, from Operational only: 0 (maxon's DCF) to
+        pre-operational, 2 to stopped, 1 no change. Either way no PDO is sent or taken
+        until the master starts the drive again."""
+        if self.nmt_state != _OPERATIONAL:
+            return
+        behaviour = self.od[(0x1029, 1)]
+        if behaviour == 0:
+            self.nmt_state = NmtState.PRE_OPERATIONAL
+        elif behaviour == 2:
+            self.nmt_state = NmtState.STOPPED
 
     def _apply_controlword(self, cw: int) -> None:
         if cw == self._settled_cw and self.state == self._settled_state:
@@ -407,8 +438,10 @@ class SimulatedDrive:
                 else:
                     send(cob_id, pack(*[x.value for x in e]))
         if self.state == _FAULT_REACTION_ACTIVE:
-            self.state = _FAULT  # the reaction (torque off) took one period
-            self._update_statusword()
+            self._reaction_left -= dt
+            if self._reaction_left <= 1e-9:  # the reaction (torque off) is over
+                self.state = _FAULT
+                self._update_statusword()
         if self.t + 1e-9 >= self._next_heartbeat:  # inf while 0x1017 is 0
             self._produce_heartbeat()
         if self.t > self._consumer_quiet_until:  # inf while nothing is armed
@@ -482,6 +515,7 @@ class SimulatedDrive:
                 del self._consumer_armed[producer]  # re-armed by the next heartbeat
                 self._rearm_consumer()
                 self._enter_fault(EMCY_HEARTBEAT)
+                self._communication_error()
 
     def _mapping(self, base: int, n: int) -> list[tuple[int, int, int]]:
         count = self.od[(base + n - 1, 0)]

@@ -127,6 +127,10 @@ def _table(node: int, f: FactoryConfiguration) -> dict[tuple[int, int], Entry]:
         (0x1016, 1): Entry(U32, "rw", 0),
         (0x1016, 2): Entry(U32, "rw", 0),
         (0x1017, 0): Entry(U16, "rw", 0),
+        # communication error behaviour (the host's heartbeat lost, bus-off): 0 to
+        # pre-operational (maxon's DCF), 1 no change, 2 to stopped
+        (0x1029, 0): Entry(U8, "ro", 1),
+        (0x1029, 1): Entry(U8, "rw", 0, 0, 2),
         (0x1018, 0): Entry(U8, "ro", 4),
         (0x1018, 1): Entry(U32, "ro", od.VENDOR_ID_MAXON),  # it stands in for an EPOS4
         (0x1018, 2): Entry(U32, "ro", SIM_PRODUCT_CODE),
@@ -135,9 +139,12 @@ def _table(node: int, f: FactoryConfiguration) -> dict[tuple[int, int], Entry]:
         (0x603F, 0): Entry(U16, "ro", 0, mappable=True),
         (0x6040, 0): Entry(U16, "rw", 0, mappable=True),
         (0x6041, 0): Entry(U16, "ro", 0x0240, mappable=True),
+        # fault reaction (maxon's DCF): 2 a quick stop at 0x6085 rpm/s, 0 motor free
+        (0x605E, 0): Entry(I16, "rw", 2, -32768, 32767),
         (0x6060, 0): Entry(I8, "rww", 0, -128, 127, mappable=True),
         (0x6061, 0): Entry(I8, "ro", 0, mappable=True),
         (0x6071, 0): Entry(I16, "rww", 0, -od.TARGET_TORQUE_LIMIT, od.TARGET_TORQUE_LIMIT, True),
+        (0x6085, 0): Entry(U32, "rww", 10_000, 1, 0xFFFF_FFFF),  # quick stop deceleration
         (0x6076, 0): Entry(U32, "rw", f.motor_rated_torque),
         (0x6077, 0): Entry(I16, "ro", 0, mappable=True),
         (0x60C2, 0): Entry(U8, "const", 2),
