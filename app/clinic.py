@@ -359,6 +359,9 @@ class Clinic:
                 "notes": body.notes,
                 "source": source,
             }
+            # the files are the trial's before the recorder writes them: a kill from here
+            # on leaves a trial that names its files (recovered as "interrupted")
+            trial = self.store.set_trial_files(trial.id, _files(csv_path))
             try:
                 self.control.start_recording(csv_path, meta)
             except Exception as exc:
@@ -366,7 +369,7 @@ class Clinic:
                 if isinstance(exc, ControlProcessError):
                     raise  # 503 with the reason, like every control route
                 raise Busy(f"the recorder refused to start: {exc}") from exc
-            trial = self.store.set_trial_files(trial.id, _files(csv_path))
+            trial = self.store.set_trial_files(trial.id, _files(csv_path))  # the trace too
             self._recording = trial
             self._set_live(LiveSession(csv_path).start())
         self._notify()

@@ -125,3 +125,42 @@ def test_sigterm_and_ctrl_c_shut_down_cleanly(serve, tmp_path: Path, sig: int) -
             and r["files"].get("report_png") and r, timeout=90,
         )  # fmt: skip
         assert api.get(got["urls"]["report_png"]).content[:4] == b"\x89PNG"
+
+
+class _Killed(BaseException):
+    """The server process ends here (a kill lands between two statements)."""
+
+
+def test_a_kill_as_a_recording_starts_leaves_a_trial_that_names_its_files(
+    sim_loop, tmp_path: Path
+) -> None:
+    """Killed after the recorder started but before the trial named its files, the
+    trial came back "interrupted" with no files, its CSV on disk unreachable."""
+    from app.clinic import Clinic
+    from app.models import RecordingStart
+
+    store = Store(tmp_path / "data")
+    clinic = Clinic(sim_loop, store)
+    start = sim_loop.start_recording
+
+    def start_then_die(path: Path, meta: dict) -> None:
+        start(path, meta)
+        raise _Killed
+
+    sim_loop.start_recording = start_then_die
+    try:
+        with pytest.raises(_Killed):
+            clinic.start_recording(RecordingStart(), "test")
+        t0 = sim_loop.snapshot()["t"]
+        wait_for(lambda: sim_loop.snapshot()["t"] > t0 + 0.5)
+    finally:
+        sim_loop.stop_recording()
+        store.close()
+    again = Store(tmp_path / "data")  # the next start on the same folder
+    try:
+        (trial,) = again.list_trials()
+        assert trial.status == "interrupted"
+        assert trial.files.csv is not None and Path(trial.files.csv).exists()
+        assert len(load_recording(Path(trial.files.csv))["t"]) > 100
+    finally:
+        again.close()
