@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
@@ -142,7 +143,11 @@ def open_hardware(
         return hw
     bus = open_can_bus(params)
     try:
-        network = DriveNetwork(bus, params.hardware.joints, NetworkSettings.of(params))
+        # real drives time our heartbeat in real time: so does the master (a loop that
+        # runs late still beats every heartbeat_ms, not every heartbeat_ms of cycles)
+        network = DriveNetwork(
+            bus, params.hardware.joints, NetworkSettings.of(params), clock=time.monotonic
+        )
     except BaseException:
         bus.shutdown()
         raise

@@ -3,6 +3,7 @@ answering from a thread of their own (as real drives would), on a `virtual` chan
 
 from __future__ import annotations
 
+import itertools
 import json
 import uuid
 
@@ -90,3 +91,74 @@ def test_no_python_can_configuration_is_an_error_not_a_silent_virtual_bus(
     # one line naming where an interface can be given, not python-can's traceback
     with pytest.raises(HardwareError, match="no CAN interface is configured: set hardware"):
         open_can_bus(apply_patch(Params(), patch))
+
+
+def test_the_host_heartbeat_keeps_real_time_when_cycles_run_late() -> None:
+    """A real drive's 0x1016 watch times our heartbeat in real time (3 x 100 ms). The
+    master counted it in cycles: with cycles running late (1.47 ms instead of 1 ms, seen
+    on a loaded machine) the gaps reached 308 ms and both drives tripped (EMCY 0x8130)."""
+    import time
+
+    from controller.canopen import od
+    from controller.canopen.network import DriveNetwork, NetworkSettings
+
+    channel = f"test-hb-{uuid.uuid4()}"
+    p = apply_patch(Params(), {"hardware": {"kind": "can", "can": {
+        "interface": "virtual", "channel": channel}}})  # fmt: skip
+    host = od.heartbeat_cob_id(p.hardware.can.host_node_id)
+    with drives_on_a_bus(p, channel):
+        bus = can.Bus(interface="virtual", channel=channel)
+        sniffer = can.Bus(interface="virtual", channel=channel)
+        net = DriveNetwork(bus, p.hardware.joints, NetworkSettings.of(p), clock=time.monotonic)
+        try:
+            net.bring_up()
+            while sniffer.recv(timeout=0.0) is not None:
+                pass
+            t_end = time.monotonic() + 1.0
+            while time.monotonic() < t_end:
+                net.cycle({})
+                time.sleep(0.004)  # every cycle late: ~4-5 ms instead of 1 ms
+            beats = []
+            while (msg := sniffer.recv(timeout=0.0)) is not None:
+                if msg.arbitration_id == host:
+                    beats.append(msg.timestamp)
+        finally:
+            net.close()
+            sniffer.shutdown()
+            bus.shutdown()
+    gaps = [b - a for a, b in itertools.pairwise(beats)]
+    assert len(beats) >= 8, beats
+    assert max(gaps) < 0.1 + 0.02, gaps  # a heartbeat period, and a late cycle at most
+
+
+def test_a_drive_that_boots_after_the_host_is_waited_for() -> None:
+    """Switched on with the host, a drive may still boot when bring-up first asks: the
+    request is lost and it answers only the next one. Bring-up used to stop at the
+    first unanswered SDO ("no answer within 0.500 s")."""
+    import threading
+    import time
+
+    from controller.canopen import cia402
+    from controller.canopen.network import DriveNetwork, NetworkSettings
+
+    channel = f"test-boot-{uuid.uuid4()}"
+    p = apply_patch(Params(), {"hardware": {"kind": "can", "can": {
+        "interface": "virtual", "channel": channel}}})  # fmt: skip
+
+    def booting(sim) -> None:
+        drive = sim.drive("hip_left")
+        drive.bus_off = True  # not on the bus yet: nothing answered
+        threading.Timer(1.2, lambda: setattr(drive, "bus_off", False)).start()
+
+    with drives_on_a_bus(p, channel, prepare=booting):
+        bus = can.Bus(interface="virtual", channel=channel)
+        net = DriveNetwork(bus, p.hardware.joints, NetworkSettings.of(p), clock=time.monotonic)
+        try:
+            t0 = time.monotonic()
+            net.bring_up()
+            assert time.monotonic() - t0 > 1.0  # it waited for the late drive
+            assert net.state_of("hip_left") == cia402.OPERATION_ENABLED
+            assert net.state_of("hip_right") == cia402.OPERATION_ENABLED
+        finally:
+            net.close()
+            bus.shutdown()

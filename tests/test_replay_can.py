@@ -517,7 +517,8 @@ def test_the_replayed_master_is_the_recorded_one_cycle_for_cycle(tmp_path) -> No
     seen: dict[int, dict] = {}
     with drives_on_a_bus(p, channel) as sim:
         bus = can.Bus(interface="virtual", channel=channel)
-        net = DriveNetwork(bus, p.hardware.joints, NetworkSettings.of(p))
+        # as controller/hardware.py opens real drives: heartbeats in real time
+        net = DriveNetwork(bus, p.hardware.joints, NetworkSettings.of(p), clock=time.monotonic)
         cycle = net.cycle
 
         def recorded(torques):
@@ -558,7 +559,14 @@ def test_the_replayed_master_is_the_recorded_one_cycle_for_cycle(tmp_path) -> No
         stale += sum(1 for f in fb.values() if f is not None and not f[4])
     assert stale >= 4  # the dropped TPDOs
     replayed = {d.name: (d.last_heartbeat, d.heartbeat_lost) for d in result.network.drives}
-    assert replayed == watch and events_lost == result.network.heartbeats.lost == 1
+    # the same verdicts; the times agree to within the SYNC's stamp (the trace's clock)
+    # and the master's reading of its own clock at the top of that cycle
+    assert {n: lost for n, (_, lost) in replayed.items()} == {
+        n: lost for n, (_, lost) in watch.items()
+    }
+    for name, (t, _) in replayed.items():
+        assert t == pytest.approx(watch[name][0], abs=0.001), name
+    assert events_lost == result.network.heartbeats.lost == 1
 
 
 def test_a_trial_recorded_after_a_drive_faulted_replays_row_for_row(tmp_path) -> None:

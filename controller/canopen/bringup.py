@@ -24,6 +24,9 @@ if TYPE_CHECKING:
     from controller.canopen.network import DriveNetwork
 
 STATE_TIMEOUT_S = 0.5  # per CiA 402 transition
+# Real drives switched on with the host may still boot when the master first asks (an
+# SDO sent before the boot-up is lost): their first answer is waited for this long
+BOOT_WAIT_S = 5.0
 FAULT_STATES = (cia402.FAULT, cia402.FAULT_REACTION_ACTIVE)
 # The longest fault reaction waited for before the fault reset: the EPOS4's is a quick
 # stop (0x605E = 2 in maxon's DCF) at 0x6085 = 10000 rpm/s, 0.45 s from the 4500 rpm of a
@@ -68,6 +71,8 @@ def configure_and_start(net: DriveNetwork, drives: list[DriveNode]) -> None:
                 round(net.heartbeat_period * 1000),
                 net.host_node_id,
                 round(net.heartbeat_timeout * 1000),
+                # the synchronous simulator answers at once, or never
+                BOOT_WAIT_S if net.after_sync is None else 0.0,
             ),
         )
     start(net, drives)

@@ -7,6 +7,7 @@ and both heartbeat directions. Run in NMT pre-operational (the EPOS4 refuses PDO
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from functools import partial
 from typing import TypeVar
@@ -28,8 +29,11 @@ def configure_drive(
     heartbeat_ms: int,
     host_node_id: int,
     host_timeout_ms: int,
+    first_answer_s: float = 0.0,
 ) -> DriveConfiguration:
     """Check and configure one drive; DriveError names the step and the reason.
+    `first_answer_s`: how long the first request is repeated while the drive does not
+    answer at all (a drive switched on with the host is still booting).
 
     Returns the drive's own motor, sensor and gear configuration (read, never written)."""
     node, name = joint.node_id, joint.name
@@ -40,7 +44,17 @@ def configure_drive(
         except SdoError as exc:
             raise DriveError(node, f"{name}: {exc.detail}") from exc
 
-    device_type = step(lambda: sdo.upload_int(od.DEVICE_TYPE))
+    def first_answer() -> int:
+        until = time.monotonic() + first_answer_s
+        while True:
+            try:
+                return sdo.upload_int(od.DEVICE_TYPE)
+            except SdoError as exc:
+                # no answer (an abort is an answer): asked again, until the deadline
+                if exc.abort_code is not None or time.monotonic() >= until:
+                    raise
+
+    device_type = step(first_answer)
     if device_type & 0xFFFF != od.DEVICE_PROFILE_402:
         raise DriveError(node, f"{name}: 0x1000 device type 0x{device_type:08X} is not CiA 402")
     vendor = step(lambda: sdo.upload_int(od.VENDOR_ID))

@@ -3,7 +3,8 @@
 A drive whose heartbeat is silent for HEARTBEAT_TOLERANCE periods is reported once
 (`heartbeat_lost`) and stays lost, a persistent fault, until it beats again; a boot-up
 heartbeat from a drive that was running means it rebooted and lost its configuration.
-Time is network time (control periods since start), so headless runs are deterministic.
+Time is network time: control periods since start on the simulator (so headless runs
+are deterministic), the drives' real time on real drives (DriveNetwork's `clock`).
 """
 
 from __future__ import annotations

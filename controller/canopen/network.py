@@ -89,10 +89,15 @@ class DriveNetwork:
         settings: NetworkSettings,
         after_sync: Callable[[], None] | None = None,
         sync_interval: Callable[[], float] | None = None,
+        clock: Callable[[], float] | None = None,
     ) -> None:
         """`sync_interval`: the time since the previous SYNC, where the master's own
         clock is not the drives' (a synchronous simulator's schedule of SYNCs, late
-        ones included); else it is measured with time.perf_counter at each SYNC sent."""
+        ones included); else it is measured with time.perf_counter at each SYNC sent.
+        `clock`: the drives' time (s, any origin), read at each cycle: real drives
+        keep their heartbeat watches in it (time.monotonic), a replay in its trace's
+        stamps. None: network time counts control periods (the synchronous simulator,
+        whose drives count them too)."""
         self.bus = bus
         self.trace: TraceWriter | None = None
         if settings.trace:
@@ -150,7 +155,12 @@ class DriveNetwork:
         self._events: deque[DriveEvent] = deque(maxlen=MAX_EVENTS)
         self._lock = threading.RLock()
         self._heartbeat_id = od.heartbeat_cob_id(self.host_node_id)
-        self.time = 0.0  # network time: control periods since start (s)
+        # network time (s since start): what the heartbeats are timed in, ours (the drives'
+        # 0x1016 watches them in real time) and theirs; control periods counted, or
+        # `clock`'s time since the first cycle
+        self.time = 0.0
+        self._clock = clock
+        self._clock_origin: float | None = None
         self._next_heartbeat = 0.0
         self.cycles = 0
         self.late_tpdos = 0
@@ -265,7 +275,14 @@ class DriveNetwork:
         None if its TPDOs did not arrive within the timeout.
         """
         with self._lock:
-            self.time += self.period
+            clock = self._clock
+            if clock is None:
+                self.time += self.period
+            else:  # the first cycle at one period, as counted
+                now = clock()
+                if self._clock_origin is None:
+                    self._clock_origin = now - self.period
+                self.time = now - self._clock_origin
             self.cycles += 1
             self._drain()
             send, pack = self._io.send, _RPDO1.pack

@@ -210,7 +210,11 @@ class _Replay:
         self.bus = ReplayBus()
         # never trace the replay: hardware.can.trace may name the very file replayed
         settings = dataclasses.replace(NetworkSettings.of(params), trace=None)
-        self.net = DriveNetwork(self.bus, params.hardware.joints, settings)  # type: ignore[arg-type]
+        # real drives' network time is the drives' (the loop's clock): here the SYNCs'
+        # stamps; a simulated run's counts periods, as the simulator's drives do
+        self._sync_time = 0.0
+        clock = (lambda: self._sync_time) if params.hardware.kind == "can" else None
+        self.net = DriveNetwork(self.bus, params.hardware.joints, settings, clock=clock)  # type: ignore[arg-type]
         self.drives = {d.node: d for d in self.net.drives}
         self.host_heartbeat = od.heartbeat_cob_id(settings.host_node_id)
         joints = [j for j in params.hardware.joints if j.present]
@@ -366,6 +370,7 @@ class _Replay:
     # --- one recorded SYNC -----------------------------------------------------------
     def _cycle(self, sync_time: float) -> None:
         net = self.net
+        self._sync_time = sync_time
         feedback: dict[str, Any] = net.cycle({})  # Any: what the loop hands on too
         self.bus.end_cycle()
         if self.starting and all([align(d) for d in self.starting]):
