@@ -254,6 +254,13 @@ class SafetyParams(_Section):
     web_fault_delay_s: float = Field(
         0.25, ge=0.0, le=2.0, description="... and this much longer => zero torque (fault), s"
     )
+    # While the web side starts (the dashboard, then the API's event loop: a few seconds
+    # on a loaded machine) the control process beats for it, for at most web_start_s;
+    # no leg is assisted until the API's own first beat. A start that hangs longer is a
+    # web side that stopped: the silence's fault, as above
+    web_start_s: float = Field(
+        30.0, ge=1.0, le=600.0, description="the API's first beat within this, s"
+    )
 
 
 SIM_CHANNEL = "exoassist"  # the simulator's python-can `virtual` channel by default
@@ -583,6 +590,13 @@ def load_params(path: str | Path | None = None, overrides: list[str] | None = No
 def hip_joint(params: Params, side: str) -> JointParams | None:
     """The hip joint of a side (right or left), present or not; None if there is none."""
     return next((j for j in params.hardware.joints if j.side == side and j.role == "hip"), None)
+
+
+def without_assistance(params: Params) -> Params:
+    """`params` with assistance off on every leg: how a control loop starts again after
+    a crash (switched on again deliberately, leg by leg)."""
+    legs = dict.fromkeys(LEGS, False)
+    return params.model_copy(update={"assistance": params.assistance.model_copy(update=legs)})
 
 
 def hip_legs(params: Params) -> list[str]:

@@ -17,7 +17,13 @@ disabled. If the parent hangs (stopped, deadlocked, its event loop blocked), the
 stays open: so the web side beats (`beat()`, every HEARTBEAT_PERIOD_S) into a shared
 word the child's watchdog reads, and once it has beaten, silence beyond
 `safety.web_timeout_s` switches assistance off, and `safety.web_fault_delay_s` more
-latches a "web" fault: zero torque from the next cycle, until an explicit enable. If
+latches a "web" fault: zero torque from the next cycle, until an explicit enable. A
+web side that said it would beat (`watch_web_side`) is watched from the start: while it
+starts, this process beats for it from a thread (which stops with the process, a
+SIGSTOP included) for up to `safety.web_start_s`; no leg is assisted until the API's
+own first beat, which switches on the legs the config assists. Its clean shutdown
+(`disarm()`) stops the loop's torque at once (an e-stop by "shutdown"), before the
+shutdown's own steps, any of which could hang. If
 the child dies (a crash, a kill), a thread here sees its sentinel at once: `down_reason`
 names the exit code or signal, every call raises ControlProcessGone with it, the
 `on_exit` listeners run, and only an explicit `restart()` starts a new child. The code
@@ -38,7 +44,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from controller.config import Params, hip_legs
+from controller.config import Params, hip_legs, without_assistance
 from controller.interface import ParamChange
 from controller.loop import state_body, telemetry_columns
 from controller.realtime import allowed_cpus, fifo_scheduling, loop_cpu, set_process_affinity
@@ -49,6 +55,7 @@ STATUS_MAX_AGE_S = 0.02
 START_TIMEOUT_S = 30.0
 HEARTBEAT_PERIOD_S = 0.05  # how often the web side beats (app/api.py feeds it)
 WATCHDOG_POLL_S = 0.01  # how often the child looks at the newest beat
+SHUTTING_DOWN = -1  # the beat word's value once the web side shuts down cleanly
 
 # Methods the parent may call in the child (and nothing else).
 _CALLS = frozenset(
@@ -82,17 +89,37 @@ def exit_description(exitcode: int | None) -> str:
     return f"exited with code {exitcode}"
 
 
-def _watch_web_side(loop: Any, beat: Any, stop: threading.Event) -> None:
+def _watch_web_side(
+    loop: Any, beat: Any, api: Any, stop: threading.Event, held: dict[str, bool] | None
+) -> None:
     """Assistance off once the newest beat is older than safety.web_timeout_s; a "web"
     fault (zero torque, latched) after safety.web_fault_delay_s more.
 
-    Nothing is checked before the first beat (a parent that never beats, such as a
-    bench, is not watched). While the silence lasts the fault request is repeated every
-    poll, so an enable that came through some other path cannot clear it for more than
-    one poll; the loop's supervisor keeps one entry per kind while latched."""
+    `held`: a web side that will beat (it beats from the start), whose loop was started
+    with no leg assisted: until the API's first beat (`api` set) none is (assistance is
+    switched off wherever it is switched on), and then the legs `held` marks are
+    switched on, as configured (unless assistance was changed meanwhile). None: a parent
+    that never beats (a bench): nothing is watched before a beat. Once the word says
+    SHUTTING_DOWN, an e-stop (source "shutdown"), then nothing. While the silence lasts
+    the fault request is repeated every poll, so an enable that came through some other
+    path cannot clear it for more than one poll; the loop's supervisor keeps one entry
+    per kind while latched."""
     assist_off = False  # this silence has switched assistance off already
+    stopping = False
+    pending = held  # the configured legs, until the API first beats
     while not stop.wait(WATCHDOG_POLL_S):
         last = beat.value
+        if last == SHUTTING_DOWN:
+            if not stopping:
+                stopping = True
+                loop.estop("shutdown")
+            continue
+        if pending is not None:
+            if not api.value:
+                _no_assistance_yet(loop)
+            else:
+                _assist_as_configured(loop, pending)
+                pending = None
         if not last:
             continue
         silent_s = (time.monotonic_ns() - last) / 1e9
@@ -118,6 +145,27 @@ def _watch_web_side(loop: Any, beat: Any, stop: threading.Event) -> None:
             log.warning("%s: assistance off", quiet)
 
 
+def _no_assistance_yet(loop: Any) -> None:
+    """The API has not answered yet: whatever switched a leg's assistance on (the
+    dashboard starts first), it is switched off again."""
+    on = [leg for leg in loop.leg_order if getattr(loop.params().assistance, leg)]
+    if on:
+        try:
+            loop.update_params({"assistance": dict.fromkeys(on, False)}, "watchdog")
+        except Exception as exc:  # the loop does not take it: fault now instead
+            loop.request_fault("web", f"assistance could not be switched off: {exc}")
+        log.warning("the API has not answered yet: assistance off (%s)", ", ".join(on))
+
+
+def _assist_as_configured(loop: Any, held: dict[str, bool]) -> None:
+    """The API answers: the legs the config assists are switched on (source "start"),
+    unless assistance was switched on meanwhile (the clinician's choice stands)."""
+    on = {leg: True for leg, v in held.items() if v}
+    if on and not any(getattr(loop.params().assistance, leg) for leg in held):
+        with contextlib.suppress(Exception):  # refused: it stays off, which is safe
+            loop.update_params({"assistance": on}, "start")
+
+
 def _child_main(
     params: Params,
     hw_kwargs: dict[str, Any],
@@ -127,6 +175,8 @@ def _child_main(
     conn: Any,
     cpu: int | None = None,
     beat: Any = None,
+    api: Any = None,
+    watch_from_start: bool = False,
 ) -> None:
     import signal
 
@@ -156,10 +206,14 @@ def _child_main(
         # process ends with them).
         fifo_scheduling(max(1, rt_priority - 1)).__enter__()
     ring = SharedTelemetryRing.attach(shm_name, telemetry_columns(params), capacity)
+    # a web side that will beat: the loop starts with no leg assisted, and the legs the
+    # config assists are switched on at its first beat (_watch_web_side)
+    held = {leg: bool(getattr(params.assistance, leg)) for leg in hip_legs(params)}
     try:
         loop, _hw = build_controller(
-            params, rt_priority=rt_priority, own_interpreter=True, **hw_kwargs
-        )
+            without_assistance(params) if watch_from_start else params,
+            rt_priority=rt_priority, own_interpreter=True, **hw_kwargs,
+        )  # fmt: skip
     except BaseException as exc:
         conn.send((0, "err", exc))
         ring.close()
@@ -171,7 +225,8 @@ def _child_main(
         loop.start()
         if beat is not None:
             threading.Thread(
-                target=_watch_web_side, args=(loop, beat, watchdog_stop),
+                target=_watch_web_side,
+                args=(loop, beat, api, watchdog_stop, held if watch_from_start else None),
                 name="web-watchdog", daemon=True,
             ).start()  # fmt: skip
         conn.send((0, "ok", None))
@@ -212,9 +267,13 @@ class ControlProcess:
         *,
         rt_priority: int | None = None,
         telemetry_capacity: int = 8192,
+        watch_web_side: bool = False,
         **hw_kwargs: Any,
     ) -> None:
+        """`watch_web_side`: a web side will beat (`beat()`); it is watched from the start
+        (the module's docstring)."""
         self._params = params
+        self._watch_from_start = watch_web_side
         self._hw_kwargs = hw_kwargs
         self._rt_priority = rt_priority
         self._capacity = telemetry_capacity
@@ -235,6 +294,9 @@ class ControlProcess:
         # the web side's heartbeat: CLOCK_MONOTONIC ns of the newest beat, 0 = not watched.
         # A RawValue lives in an unlinked file shared by descriptor: nothing to leak.
         self._beat: Any = None
+        self._api: Any = None  # set at the API's first beat (watch_web_side)
+        self._beats_lock = threading.Lock()  # the startup beats and disarm() on one word
+        self._startup_over = threading.Event()  # the API beats (or shuts down) itself
         self._closing = False  # close() is under way: the child's exit is expected
         self._down: str | None = None  # why the child ended by itself, until restart()
         self._down_known = threading.Event()  # set once _down is
@@ -263,11 +325,22 @@ class ControlProcess:
         ctx = mp.get_context("spawn")  # a clean interpreter: no threads copied by fork
         parent, child = ctx.Pipe()
         self.cpu = loop_cpu(self._params.control.cpu)
-        self._beat = ctx.RawValue(ctypes.c_int64, 0)
+        # a web side that will beat is watched from now on (the startup beats, below)
+        self._beat = ctx.RawValue(
+            ctypes.c_int64, time.monotonic_ns() if self._watch_from_start else 0
+        )
+        self._api = ctx.RawValue(ctypes.c_int8, 0)
+        self._startup_over.clear()
+        if self._watch_from_start:  # from before the child starts: it watches at once
+            threading.Thread(
+                target=self._startup_beats, args=(self._beat,), name="startup-beats",
+                daemon=True,
+            ).start()  # fmt: skip
         self._proc = ctx.Process(
             target=_child_main,
             args=(self._params, self._hw_kwargs, self._rt_priority,
-                  self.telemetry_ring.name, self._capacity, child, self.cpu, self._beat),
+                  self.telemetry_ring.name, self._capacity, child, self.cpu, self._beat,
+                  self._api, self._watch_from_start),
             name="exoassist-control", daemon=True,
         )  # fmt: skip
         self._proc.start()
@@ -302,6 +375,23 @@ class ControlProcess:
         threading.Thread(
             target=self._watch_exit, args=(self._proc,), name="control-exit", daemon=True
         ).start()
+
+    def _startup_beats(self, beat: Any) -> None:
+        """Beat while the web side starts (the dashboard, the API's event loop), until
+        the API beats itself, for at most safety.web_start_s. A thread of this process:
+        stopped with it (SIGSTOP, a kill), which the child's watchdog then sees."""
+        limit = self._params.safety.web_start_s
+        end = time.monotonic() + limit
+        while not self._startup_over.wait(HEARTBEAT_PERIOD_S):
+            if time.monotonic() > end:
+                log.error(
+                    "the web side did not come up within safety.web_start_s = %g s: "
+                    "the control process stops the torque", limit,
+                )  # fmt: skip
+                return
+            with self._beats_lock:
+                if not self._startup_over.is_set():
+                    beat.value = time.monotonic_ns()
 
     def _watch_exit(self, proc: Any) -> None:
         """Wait for the child's sentinel; if nobody asked it to end, say how it ended."""
@@ -340,15 +430,13 @@ class ControlProcess:
         if self._proc is not None and self._down is None:
             raise ControlProcessError("the control process is running")
         self.close()
-        legs = dict.fromkeys(self.leg_order, False)
-        self._params = self._params.model_copy(
-            update={"assistance": self._params.assistance.model_copy(update=legs)}
-        )
+        self._params = without_assistance(self._params)
         self.start()
 
     def close(self) -> None:
         """Stop the loop in the child (zero torque, drives disabled) and end it."""
         self._closing = True
+        self._startup_over.set()
         with self._lock:
             if self._conn is not None:
                 with contextlib.suppress(Exception):
@@ -376,14 +464,21 @@ class ControlProcess:
     def beat(self) -> None:
         """The web side answers: call every HEARTBEAT_PERIOD_S from the code whose
         silence should stop the assistance (the API's event loop). The first beat arms
-        the child's watchdog."""
+        the child's watchdog (with watch_web_side: ends the startup beats and switches
+        on the legs the config assists)."""
         if self._beat is not None:
             self._beat.value = time.monotonic_ns()
+            if not self._api.value:
+                self._startup_over.set()
+                self._api.value = 1
 
     def disarm(self) -> None:
-        """Stop watching the web side (a clean shutdown is on its way)."""
-        if self._beat is not None:
-            self._beat.value = 0
+        """A clean shutdown is on its way: zero torque now (the child e-stops, source
+        "shutdown", within a poll), and the web side is no longer watched."""
+        with self._beats_lock:
+            self._startup_over.set()
+            if self._beat is not None:
+                self._beat.value = SHUTTING_DOWN
 
     def _call(self, method: str, *args: Any) -> Any:
         if self._down is not None:

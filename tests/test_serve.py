@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import re
+import signal
 import socket
 import subprocess
 import sys
@@ -156,3 +157,67 @@ def test_the_api_keeps_an_idle_connection_longer_than_a_client_pools_it(serve) -
         assert ask(sock).startswith(b"HTTP/1.1 200")
         time.sleep(6.0)
         assert ask(sock).startswith(b"HTTP/1.1 200")
+
+
+def _exits(cmd_args: list[str], timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    return subprocess.run(
+        [sys.executable, "-m", "app.cli", "serve", "--no-rt", "--no-gui", *cmd_args],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout,
+    )  # fmt: skip
+
+
+def test_one_server_per_data_folder(serve, tmp_path: Path) -> None:
+    """A second server on a folder in use is refused before it opens anything: it used
+    to mark the first one's running trial "interrupted" and start a second control loop
+    (on real drives, a second master on the bus) before failing on the port."""
+    data = tmp_path / "data"
+    first = serve(data_dir=data)
+    with httpx.Client(base_url=first.api, timeout=10) as api:
+        rec = api.post("/api/recordings", json={}).json()
+        second = _exits(["--port", "0", "--data-dir", str(data)])
+        assert second.returncode == 2, second.stderr
+        assert "in use by another exoassist serve (running pid" in second.stderr
+        assert "control" not in second.stdout  # it started nothing
+        # the first server's trial is still its own
+        assert api.get(f"/api/recordings/{rec['id']}").json()["status"] == "recording"
+        assert api.post(f"/api/recordings/{rec['id']}/stop").json()["status"] == "done"
+    assert first.stop() == 130, first.output
+
+
+def test_a_port_in_use_is_found_before_the_loop_starts(tmp_path: Path) -> None:
+    with socket.create_server(("127.0.0.1", 0)) as taken:
+        port = taken.getsockname()[1]
+        r = _exits(["--port", str(port), "--data-dir", str(tmp_path / "data")])
+    assert r.returncode == 2, r.stderr
+    assert f"cannot listen on 127.0.0.1:{port}" in r.stderr
+    assert "drives disabled" not in r.stdout  # no loop was started to be stopped
+    # and the folder is free again for the next start
+    assert (tmp_path / "data" / "serve.lock").read_text().startswith("stopped")
+
+
+def test_a_restart_after_a_kill_comes_up_with_assistance_off(serve, tmp_path: Path) -> None:
+    """The config assists both legs. Started again after a kill (or a power cut), the
+    server does not switch assistance on by itself; after a clean stop it starts as
+    configured."""
+    data = tmp_path / "data"
+    first = serve(data_dir=data)
+    with httpx.Client(base_url=first.api, timeout=10) as api:
+        legs = lambda: api.get("/api/params").json()["assistance"]  # noqa: E731
+        # as configured, from the web side's first heartbeat on
+        wait_for(lambda: legs()["right"] and legs()["left"])
+    first.stop(signal.SIGKILL)
+    again = serve(data_dir=data)
+    assert "did not stop cleanly: assistance starts off on every leg" in again.output
+    with httpx.Client(base_url=again.api, timeout=10) as api:
+        legs = api.get("/api/params").json()["assistance"]
+        assert legs["right"] is False and legs["left"] is False
+        t0 = api.get("/api/state").json()["t"]
+        wait_for(lambda: api.get("/api/state").json()["t"] > t0 + 1.0, timeout=30)
+        state = api.get("/api/state").json()
+        assert not state["legs"]["right"]["assist"] and not state["legs"]["left"]["assist"]
+    assert again.stop() == 130, again.output
+    third = serve(data_dir=data)
+    with httpx.Client(base_url=third.api, timeout=10) as api:
+        wait_for(lambda: api.get("/api/params").json()["assistance"]["right"] is True)
+    assert "did not stop cleanly" not in third.output

@@ -116,10 +116,11 @@ def test_a_control_process_nobody_beats_to_is_not_watched() -> None:
         cp.beat()  # armed from here on
         wait_for(lambda: cp.snapshot()["mode"] == "fault", timeout=5)
         assert any("web side silent" in f for f in cp.snapshot()["faults"])
-        cp.disarm()  # a clean shutdown: no longer watched
+        cp.disarm()  # a clean shutdown: zero torque at once, and no longer watched
+        wait_for(lambda: cp.snapshot()["mode"] == "estop", timeout=5)
         cp.enable("test")
         time.sleep(0.5)
-        assert cp.snapshot()["mode"] == "running"
+        assert cp.snapshot()["mode"] == "running"  # the silence trips nothing any more
     finally:
         cp.close()
 
@@ -156,4 +157,66 @@ def test_a_short_silence_costs_the_assistance_not_the_transparency(sim_params) -
         assert later["t"] > t0 and later["mode"] == "running"
     finally:
         proc.disarm()
+        proc.close()
+
+
+def _watched(sim_params, **safety: float) -> ControlProcess:
+    """A control process for a web side that will beat (as `serve` starts it), walking,
+    with the config's assistance on both legs."""
+    params = apply_patch(
+        sim_params, {"safety": safety, "assistance": {"right": True, "left": True}}
+    )
+    proc = ControlProcess(params, watch_web_side=True, scenario="walk", duration=60.0, repeat=True)
+    proc.start()
+    return proc
+
+
+def test_no_leg_is_assisted_before_the_web_side_first_answers(sim_params) -> None:
+    """A web side that hangs while it starts (before its first beat) used to leave the
+    assistance on for good: nothing was watched before a first beat."""
+    proc = _watched(sim_params, web_start_s=5.0, web_timeout_s=0.15)
+    try:
+        wait_for(lambda: proc.telemetry_ring.seq > 100, timeout=20)
+        state = proc.snapshot()
+        assert not state["legs"]["right"]["assist"] and not state["legs"]["left"]["assist"]
+        # switched on meanwhile (the dashboard runs before the API's event loop): off again
+        assert proc.update_params({"assistance": {"right": True}}, "gui").assistance.right
+        wait_for(
+            lambda: any(c.source == "watchdog" and c.key == "assistance.right"
+                        for c in proc.changes()), timeout=2,
+        )  # fmt: skip
+        assert not proc.params().assistance.right
+        assert proc.snapshot()["mode"] == "running"  # the startup beats stand in meanwhile
+        # no API beat within safety.web_start_s: the web side stopped; zero torque
+        wait_for(lambda: proc.snapshot()["mode"] == "fault", timeout=10)
+        assert any("web side silent" in f for f in proc.snapshot()["faults"])
+        row = proc.telemetry_ring.latest()
+        assert row["tau_right"] == 0.0 and row["tau_left"] == 0.0
+    finally:
+        proc.close()
+
+
+def test_the_first_beat_assists_as_configured_and_a_clean_shutdown_stops_the_torque(
+    sim_params,
+) -> None:
+    proc = _watched(sim_params, web_timeout_s=1.0)
+    try:
+        wait_for(lambda: proc.telemetry_ring.seq > 100, timeout=20)
+        assert not proc.params().assistance.right
+        proc.beat()
+        wait_for(lambda: proc.params().assistance.right and proc.params().assistance.left)
+        assert any(c.source == "start" and c.key == "assistance.right" for c in proc.changes())
+        wait_for(lambda: proc.telemetry_ring.latest()["assist_right"] == 1.0, timeout=5)
+        assert proc.snapshot()["mode"] == "running"
+        # a clean shutdown begins (the API's lifespan ends): zero torque before any of
+        # its further steps (the dashboard, the recording), any of which could hang
+        seq = proc.telemetry_ring.seq
+        proc.disarm()
+        wait_for(lambda: proc.snapshot()["mode"] == "estop", timeout=2)
+        rows, _, _ = proc.telemetry_ring.since(seq)
+        col = proc.telemetry_ring.index
+        stop = np.nonzero((rows[:, col["tau_right"]] == 0.0) & (rows[:, col["tau_left"]] == 0.0))
+        assert len(stop[0]) and np.all(rows[stop[0][0] :, col["tau_right"]] == 0.0)
+        assert (rows[stop[0][0], col["t"]] - rows[0, col["t"]]) < 0.1  # within a few polls
+    finally:
         proc.close()

@@ -11,6 +11,12 @@ part of the web side fails (the `finally` below), so the web side never leaves t
 applied. On real drives the heartbeat consumer (hardware.heartbeat_ms) also disables
 them if this process dies outright.
 
+Before anything starts, the data folder is locked (app/instance.py: one server per
+folder; after a crash the next start comes up with assistance off) and the API's port
+is bound (a port in use is found before any drive is brought up). The control process
+watches the web side from its start: no assistance until the API's event loop first
+beats, zero torque once a clean shutdown begins (controller/loop_process.py).
+
 Everything binds to 127.0.0.1 unless told otherwise: `--host` for the API and pages,
 `--gui-host` for the dashboard. Bound beyond loopback, either needs a token
 (`--token-file`), and both then require it on every request but the health check. Both
@@ -24,13 +30,15 @@ import argparse
 import logging
 import os
 import signal
+import socket
 import threading
 import time
 from pathlib import Path
 from typing import Any
 
 from app.commands import CommandError, Interrupted
-from controller.config import Params
+from app.instance import DataDirInUse, InstanceLock
+from controller.config import Params, without_assistance
 
 log = logging.getLogger("exoassist.serve")
 DEFAULT_SCENARIO = "speed-change"
@@ -118,6 +126,21 @@ def _data_dir(arg: str | None) -> Path:
     return Path(platformdirs.user_data_dir("exoassist", appauthor=False))
 
 
+def _listen(host: str, port: int) -> socket.socket:
+    """The API's listening socket (uvicorn serves on it), or CommandError if the port
+    is taken: found before the control loop starts, not after."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+        sock.listen(2048)  # uvicorn's default backlog
+    except OSError as exc:
+        sock.close()
+        raise CommandError(f"cannot listen on {host}:{port}: {exc.strerror or exc}") from None
+    return sock
+
+
 def run(args: argparse.Namespace, params: Params) -> int:
     import uvicorn
 
@@ -150,7 +173,27 @@ def run(args: argparse.Namespace, params: Params) -> int:
             f"(hardware.can.interface is 'virtual', channel {can_cfg.channel!r}); set one, "
             "e.g. --set hardware.can.interface=socketcan --set hardware.can.channel=can0"
         )
-    store = Store(_data_dir(args.data_dir))
+    # the folder first: another server on it would take its trials and its drives
+    folder = _data_dir(args.data_dir)
+    instance = InstanceLock(folder)
+    try:
+        instance.acquire()
+    except (DataDirInUse, OSError) as exc:
+        raise CommandError(str(exc)) from None
+    try:
+        # the API's port next, before any loop starts (and on real drives brings them up)
+        listener = _listen(args.host, args.port)
+    except CommandError:
+        instance.release()
+        raise
+    if instance.crashed:
+        log.warning(
+            "the last server on %s did not stop cleanly: assistance starts off on every "
+            "leg (switch it on again leg by leg)",
+            folder,
+        )
+        params = without_assistance(params)
+    store = Store(folder)
     hw = {"scenario": args.scenario, "duration": SCENARIO_PERIOD_S, "repeat": True}
     heartbeat: Heartbeat | None = None
     loop: Any = None
@@ -158,7 +201,8 @@ def run(args: argparse.Namespace, params: Params) -> int:
         if args.loop == "process":
             from controller.loop_process import ControlProcess
 
-            loop = ControlProcess(params, rt_priority=rt_priority, **hw)
+            # the web side beats from the API's event loop: watched from the start
+            loop = ControlProcess(params, rt_priority=rt_priority, watch_web_side=True, **hw)
             # the control process watches this process's event loop; a loop thread lives
             # and hangs with this process, there is nothing to watch
             heartbeat = loop
@@ -169,6 +213,8 @@ def run(args: argparse.Namespace, params: Params) -> int:
         if loop is not None:
             loop.close()  # whatever it opened (a bus, drives brought up halfway)
         store.close()
+        listener.close()
+        instance.release()
         raise CommandError(str(exc)) from None
     clinic = Clinic(loop, store)
     dashboard = None
@@ -208,7 +254,7 @@ def run(args: argparse.Namespace, params: Params) -> int:
         # uvicorn handles Ctrl-C / SIGTERM itself, shuts down gracefully, then re-raises
         # the signal with the handler it found: app/cli.py's, which raises Interrupted,
         # so that we get here either way and exit 130 / 143 after the finally below.
-        server.run()  # until Ctrl-C / SIGTERM
+        server.run(sockets=[listener])  # until Ctrl-C / SIGTERM
     except Interrupted as exc:
         exit_code = exc.exit_code
     except KeyboardInterrupt:  # run from a thread that got no handler of app/cli.py
@@ -220,6 +266,8 @@ def run(args: argparse.Namespace, params: Params) -> int:
         down = clinic.control_down  # it ended by itself: nothing left to stop
         loop.close()  # zero torque, drives disabled, hardware released
         store.close()
+        listener.close()
+        instance.release()  # a clean stop: the next start is no restart after a crash
     if down is None:
         print("exoassist serve: stopped, drives disabled", flush=True)
     else:
