@@ -21,7 +21,10 @@ legs, through the control law's JointLaw). Rows:
   draws of the normalised variant's own parameters, controller/tuning.py)
   with the lowest summed score on the *other* families, reported on the held-out one;
 - adaptive-oscillator (peer): its AdaptiveOscillator at its own 100 Hz with its default
-  gains and our omega_init, w_A by the paper's rule from its raw |p| (it has no gate).
+  gains and our omega_init, w_A by the paper's rule from its raw |p| (it has no gate);
+- hold q (baseline): the future angle predicted as the angle now, never assisting
+  (gait_eval.hold_runner): the prediction's baseline, printed as each variant's ratio
+  to it at the end.
 
 --validate-seeds: the same rows (the LOFO row with the picks made on --seed) on the
 families drawn anew with each of these seeds, each figure the worst over them: draws
@@ -59,6 +62,7 @@ from controller.gait_eval import (
     Scores,
     evaluate_family,
     evaluate_params,
+    hold_runner,
     law_params,
     worst,
 )
@@ -293,6 +297,11 @@ def main() -> None:
                 picks.append(best)
                 lofo.append(scores[best][i])
             rows["normalised LOFO"] = lofo
+        # the prediction's baseline: the angle held (qpred = q); its other figures are
+        # those of an estimator that never assists
+        rows["hold q (baseline)"] = [
+            evaluate_family(hold_runner, family(f, args.seed, args.rate)) for f in names
+        ]
         if peer is not None:
             got = [f.result() for f in peer]
             if all(g is not None for g in got):
@@ -327,6 +336,12 @@ def main() -> None:
               "each figure the worst over those seeds")  # fmt: skip
         table(vrows, names)
     print()
+    hold = rows["hold q (baseline)"]
+    for v in ("paper", "robust", "normalised"):
+        ratios = [s.pred / h.pred for s, h in zip(rows[v], hold, strict=True) if h.pred > 0]
+        worst_i = int(np.argmax(ratios))
+        print(f"prediction / holding the angle ({v}): median {float(np.median(ratios)):.2f}, "
+              f"worst {ratios[worst_i]:.2f} ({names[worst_i]})")  # fmt: skip
     for v in ("paper", "robust", "normalised"):
         print(f"µs per leg-sample (JointLaw.step, {v}): {us_per_leg_sample(variant(v)):.2f}")
     print(f"wall time {wall:.0f} s with {args.jobs} process(es), {len(cands)} LOFO candidates")

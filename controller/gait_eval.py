@@ -91,6 +91,15 @@ def law_runner(params: Params) -> Runner:
     return run
 
 
+def hold_runner(q: np.ndarray, rate_hz: float, leg: str, hips: Sequence[int]) -> Run:
+    """The baseline no estimator should lose to: the future angle predicted as the angle
+    now (qpred = qhat = q), never assisting. It scores the prediction alone (the
+    law's qpred is the oscillators' qhat(t + horizon) from the first sample of a start,
+    before they have learnt the stride)."""
+    zero = np.zeros(len(q))
+    return Run(q.copy(), q.copy(), zero, zero)
+
+
 @dataclass
 class Scores:
     pred: float

@@ -14,6 +14,7 @@ from controller.gait_eval import (
     HORIZON,
     MISS,
     Run,
+    evaluate_family,
     freeze_points,
     freeze_withdrawal,
     frozen,
@@ -101,3 +102,22 @@ def test_a_leg_that_stops_dead_is_let_go():
                 push = np.abs(r.w * (r.qpred - r.qhat))[k + second :]
                 assert push.max() < math.radians(0.01), (name, k, leg)
         assert max(freeze_withdrawal(paper, tr, k).pushed for k in freeze_points(tr, 4)) > 2.0
+
+
+def test_steady_prediction_beats_holding_the_angle_by_far() -> None:
+    """The prediction's baseline: the angle 0.1 s ahead taken as the angle now. In steady
+    walking the estimator must beat it many times over; over whole walks, starts
+    included, it need not (the oscillators predict from what they have learnt, and at a
+    start they have learnt nothing yet)."""
+    from controller.gait_eval import hold_runner
+
+    tr = family("steady", seed=1)
+    hold = evaluate_family(hold_runner, tr)
+    ours = evaluate_family(law_runner(Params()), tr)
+    h = round(HORIZON * tr.rate_hz)
+    m = tr.steady[:-h] & tr.steady[h:]
+    # the baseline is what it says: the measured angle now against the true one later
+    err = np.concatenate([(tr.q[leg][:-h] - tr.q_true[leg][h:])[m] for leg in ("right", "left")])
+    assert hold.pred_steady == pytest.approx(math.degrees(float(np.sqrt(np.mean(err**2)))))
+    assert hold.onset == MISS and hold.idle == 0.0  # it never assists
+    assert ours.pred_steady < 0.25 * hold.pred_steady, (ours.pred_steady, hold.pred_steady)
