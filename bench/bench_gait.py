@@ -338,10 +338,13 @@ def main() -> None:
     print()
     hold = rows["hold q (baseline)"]
     for v in ("paper", "robust", "normalised"):
-        ratios = [s.pred / h.pred for s, h in zip(rows[v], hold, strict=True) if h.pred > 0]
-        worst_i = int(np.argmax(ratios))
-        print(f"prediction / holding the angle ({v}): median {float(np.median(ratios)):.2f}, "
-              f"worst {ratios[worst_i]:.2f} ({names[worst_i]})")  # fmt: skip
+        # the walking families (the others have no walking segment to predict)
+        ratio = {f: s.pred / h.pred for f, s, h in zip(names, rows[v], hold, strict=True)
+                 if h.pred > 0}  # fmt: skip
+        bad = max(ratio, key=ratio.__getitem__)
+        mid = float(np.median(list(ratio.values())))
+        print(f"prediction / holding the angle ({v}): median {mid:.2f}, "
+              f"worst {ratio[bad]:.2f} ({bad})")  # fmt: skip
     for v in ("paper", "robust", "normalised"):
         print(f"µs per leg-sample (JointLaw.step, {v}): {us_per_leg_sample(variant(v)):.2f}")
     print(f"wall time {wall:.0f} s with {args.jobs} process(es), {len(cands)} LOFO candidates")
