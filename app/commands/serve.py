@@ -150,6 +150,11 @@ def run(args: argparse.Namespace, params: Params) -> int:
     from app.storage import Store
     from controller.hardware import DriveError, HardwareError, build_controller
 
+    if not args.no_gui:
+        # imported before the control loop starts: viser's import takes the interpreter
+        # for a second, which the startup beats (controller/loop_process.py) then share
+        from app.dashboard import Dashboard
+
     logging.getLogger().setLevel(args.log_level.upper())  # the libraries' (app/cli.py)
     try:
         bound = [args.host] if args.no_gui else [args.host, args.gui_host]
@@ -223,8 +228,6 @@ def run(args: argparse.Namespace, params: Params) -> int:
         clinic.start()
         gui_url = None
         if not args.no_gui:
-            from app.dashboard import Dashboard
-
             dashboard = Dashboard(clinic, args.gui_host, args.gui_port, policy=gui_policy)
             dashboard.start()
             gui_url = dashboard.url
