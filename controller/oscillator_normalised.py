@@ -226,8 +226,12 @@ class NormalisedPool:
             raise ValueError("oscillator.n cannot change without a reset")
         size = self.size
         self._set(params)
+        s = self.state
+        # within the new bounds at once: the stride ago is looked up at ω, in a memory
+        # of q sized for omega_min (an ω below a raised omega_min indexed beyond it)
+        s.omega = min(max(s.omega, self.omega_min), self.omega_max)
+        s.omega_walk = min(max(s.omega_walk, self.omega_min), self.omega_max)
         if self.size != size:  # omega_min changed: a longer or shorter memory of q
-            s = self.state
             s.history = [s.history[(s.head - 1) % size]] * self.size
             s.applied = [s.applied[(s.head - 1) % size]] * self.size
             s.moved = [s.motion] * self.size

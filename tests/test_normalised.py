@@ -446,6 +446,30 @@ def test_parameters_are_validated():
             apply_patch(Params(), {"oscillator": bad})
 
 
+@pytest.mark.parametrize("variant", ["paper", "robust", "normalised"])
+@pytest.mark.parametrize("bounds", [{"omega_min": 9.0}, {"omega_max": 2.0}])
+def test_frequency_bounds_changed_while_walking_hold_at_once(variant, bounds):
+    """Live, from the dashboard or the API: omega_min raised above the ω being walked
+    (a valid value, below omega_max) crashed the control loop (IndexError: the stride
+    ago looked up at the old ω in a memory of q sized for the new omega_min)."""
+    p = apply_patch(law_params(Params()), {"oscillator": {"variant": variant}})
+    tr = family("steady", seed=0)
+    law = JointLaw(p, "right", hip=True)
+    q = tr.q["right"].tolist()
+    for x in q[:4000]:
+        law.step(x, x)
+    changed = apply_patch(p, {"oscillator": bounds})
+    law.set_params(changed)
+    o = changed.oscillator
+    for k, x in enumerate(q[4000:6000]):
+        out = law.step(x, x)
+        assert math.isfinite(out.qpred) and not law.nan_state
+        # (the paper's rules have no bounds on ω; robust's clamp acts in its step, and
+        # a row reports ω as it was before it)
+        if variant == "normalised" or (variant == "robust" and k > 0):
+            assert o.omega_min <= out.omega <= o.omega_max
+
+
 def test_variant_switch_between_cycles_rebuilds_the_estimator():
     law = JointLaw(ROBUST, "right", hip=True)
     assert isinstance(law.pool, OscillatorPool)
