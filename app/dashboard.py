@@ -76,7 +76,12 @@ NO_PRESET = "(no preset)"
 DEG = math.degrees(1.0)
 # ω is the stride's angular frequency (rad/s); a stride is two steps
 CADENCE_PER_OMEGA = 2.0 * 60.0 / (2.0 * math.pi)
-TOUCH_GRACE_S = 0.5
+# A value entered for a parameter is applied once it has stood this long. The browser
+# sends a box's value at every keystroke: typing 1999 into "Torque limit" passed through
+# 1 (1 Nm, the highest allowed) on its way to a refusal, and the 1 stayed in effect. A
+# slider dragged applies when it rests.
+SETTLE_S = 0.6
+TOUCH_GRACE_S = SETTLE_S + 0.5  # the mirror leaves a control alone this long after a touch
 PANEL_WIDTH_PX = 440  # with the 400 px control panel, 440 px of 3D view stay at 1280 px
 PLOT_HEIGHT_PX = 150
 # the loop's timing bar (docs/dashboard.md, "What the web side costs the loop"): beyond
@@ -228,6 +233,9 @@ class Dashboard:
         self.policy = policy or TrustPolicy.for_bind(host)
         self.server: viser.ViserServer | None = None
         self._controls: list[_Control] = []
+        # per control: the newest entry not yet applied (its event, when it came)
+        self._pending: dict[int, tuple[_Control, Any, float]] = {}
+        self._pending_lock = threading.Lock()
         self._assist: dict[str, Any] = {}
         self._plots: dict[str, dict[str, Any]] = {}
         self._readout: dict[str, Any] = {}
@@ -544,6 +552,20 @@ class Dashboard:
     def _set_param(self, event: Any, control: _Control) -> None:
         if event.client is None:  # the update thread mirroring a change: nothing to do
             return
+        with self._pending_lock:  # applied by _apply_settled once it has stood SETTLE_S
+            self._pending[id(control)] = (control, event, time.monotonic())
+
+    def _apply_settled(self) -> None:
+        """The entries that have stood SETTLE_S, each as it reads now."""
+        now = time.monotonic()
+        with self._pending_lock:
+            due = [(c, e) for c, e, t in self._pending.values() if now - t >= SETTLE_S]
+            for c, _ in due:
+                del self._pending[id(c)]
+        for control, event in due:
+            self._apply(event, control)
+
+    def _apply(self, event: Any, control: _Control) -> None:
         value = control.from_gui(control.handle.value)
         try:
             self.clinic.update_params({control.section: {control.key: value}}, SOURCE)
@@ -645,6 +667,7 @@ class Dashboard:
 
     def _tick(self) -> None:
         assert self.server is not None and self._history is not None
+        self._apply_settled()
         down = self.clinic.control_down
         if down is not None:  # shown whether or not anyone watches: a browser may connect
             with self.server.atomic():
@@ -720,8 +743,10 @@ class Dashboard:
         may still be on its way to the loop (callbacks run in viser's thread pool).
         """
         now = time.time()
+        with self._pending_lock:
+            pending = set(self._pending)
         for c in self._controls:
-            if now - c.handle.update_timestamp < TOUCH_GRACE_S:
+            if id(c) in pending or now - c.handle.update_timestamp < TOUCH_GRACE_S:
                 continue
             value = c.to_gui(getattr(getattr(params, c.section), c.key))
             current = c.handle.value

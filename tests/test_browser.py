@@ -303,6 +303,42 @@ def test_a_hostile_page_can_neither_frame_nor_redirect_the_controls(
     assert api.post("/api/enable").status_code == 200  # as the other tests find it
 
 
+def test_a_value_typed_digit_by_digit_is_applied_whole(browser, server: ServeProcess, api):
+    """The browser sends a box's value at every keystroke: typing 1999 into "Torque
+    limit" passed through 1 (1 Nm, the highest allowed) on its way to a refusal, and the
+    1 stayed in effect while the dashboard said "not applied"."""
+    before = api.get("/api/params").json()["control"]["torque_limit"]
+    page = _open(browser, server.gui)
+    page.get_by_text("Advanced gains").click()
+    lab = page.locator("label", has_text="Torque limit (Nm)").first
+    lab.wait_for()  # its value box: the text input in the label's row
+    row = "xpath=ancestor::div[contains(@class, 'mantine-Flex-root')][1]//input[@type='text']"
+    box = lab.locator(row).first
+    seen = len(api.get("/api/changes").json())
+    box.click()
+    box.press("Control+a")
+    box.press("Delete")
+    box.press_sequentially("1999", delay=150)
+    box.press("Enter")
+    page.locator(".mantine-Notification-root", has_text="not applied").first.wait_for()
+    page.wait_for_timeout(1500)
+    changes = api.get("/api/changes").json()[: len(api.get("/api/changes").json()) - seen]
+    assert not [c for c in changes if c["key"] == "control.torque_limit"], changes
+    assert api.get("/api/params").json()["control"]["torque_limit"] == before
+    # a good value typed the same way is applied, once, as typed
+    box.click()
+    box.press("Control+a")
+    box.press("Delete")
+    box.press_sequentially("0.25", delay=150)
+    box.press("Enter")
+    wait_for(lambda: api.get("/api/params").json()["control"]["torque_limit"] == 0.25)
+    changes = api.get("/api/changes").json()
+    typed = [c for c in changes if c["key"] == "control.torque_limit" and c["source"] == "gui"]
+    assert [c["new"] for c in typed][:1] == [0.25]
+    page.close()
+    assert api.patch("/api/params", json={"control": {"torque_limit": before}}).status_code == 200
+
+
 def test_every_page_has_the_navigation_and_the_emergency_stop(browser, server: ServeProcess, api):
     """The header comes from one place (statusStrip in app.js): on every page the
     navigation marks that page, and the mode, Enable and the emergency stop work. (The
