@@ -31,13 +31,13 @@ import annotated_types
 import numpy as np
 import viser
 import viser.uplot as uplot
-from pydantic import BaseModel
+from pydantic import BaseModel, ValidationError
 from pydantic.fields import FieldInfo
 
 from app.chatter import CHATTER_BAR_NM, LiveChatter
 from app.clinic import Busy, Clinic
 from app.dashboard_guard import guarded_viser
-from app.models import RecordingStart
+from app.models import PresetCreate, RecordingStart
 from app.optimise_panel import OptimisePanel
 from app.security import TrustPolicy
 from app.storage import Conflict, NotFound
@@ -512,6 +512,9 @@ class Dashboard:
         ) as exc:  # fmt: skip
             self._notify(event, "Not applied", str(exc), "red")
             return
+        except ValidationError as exc:  # a name or notes the models refuse, as the API does
+            self._notify(event, "Not applied", _validation_text(exc), "red")
+            return
         if done:
             self._notify(event, done, "", "green")
 
@@ -607,7 +610,8 @@ class Dashboard:
         name = self._preset_name.value.strip()
         if not name:
             raise ConfigError("type a name for the preset first")
-        preset = self.clinic.create_preset(sid, name)
+        body = PresetCreate(name=name)  # the API's rules for a name
+        preset = self.clinic.create_preset(sid, body.name, body.notes)
         self._preset_name.value = ""
         self._refresh_presets(select=preset.id)
         return f"Preset {preset.name} saved"
@@ -1010,6 +1014,13 @@ def _red_banner(title: str, detail: str, action: str) -> str:
         f'font-weight:600;font-size:15px">{_escape(title)}<br>'
         f'<span style="font-weight:400">{_escape(detail)}</span><br>'
         f'<span style="font-weight:400">{_escape(action)}</span></div>'
+    )
+
+
+def _validation_text(exc: ValidationError) -> str:
+    """What the models refused, field by field, without echoing the input."""
+    return "; ".join(
+        f"{'.'.join(str(x) for x in e['loc']) or 'value'}: {e['msg']}" for e in exc.errors()
     )
 
 

@@ -435,6 +435,16 @@ def test_dashboard_subject_preset_recording(browser, server: ServeProcess, api):
     presets = wait_for(lambda: api.get(f"/api/subjects/{hedy['id']}/presets").json())
     assert [p["name"] for p in presets] == ["dash-1"]
     assert presets[0]["params"]["assistance"] == api.get("/api/params").json()["assistance"]
+    # names the API refuses, the dashboard refuses too, and says why (a preset name of
+    # 20000 characters was stored; a long subject name failed without a word)
+    _text_input(page, "Preset name").fill("p" * 101)
+    page.get_by_role("button", name="Save preset").click()
+    page.locator(".mantine-Notification-root", has_text="at most 100 characters").wait_for()
+    _text_input(page, "New subject").fill("s" * 101)
+    page.get_by_role("button", name="Add subject").click()
+    page.locator(".mantine-Notification-root", has_text="at most 100 characters").nth(1).wait_for()
+    assert [p["name"] for p in api.get(f"/api/subjects/{hedy['id']}/presets").json()] == ["dash-1"]
+    assert not [s for s in api.get("/api/subjects").json() if s["name"].startswith("sss")]
 
     # change K_A through the API, then load the preset back from the dashboard
     saved_k_a = presets[0]["params"]["assistance"]["k_a"]
