@@ -34,7 +34,9 @@ from matplotlib.figure import Figure
 from app.summary import params_of
 from controller.config import ControlParams
 from controller.measures import run_measures
-from controller.recording import RecordingError, leg_view, read_recording, temp_prefix
+from controller.recording import leg_view, read_recording, temp_prefix
+from controller.recording.files import check_output_paths
+from controller.recording.reader import require_rows
 
 FIG_SIZE = (14.0, 10.0)  # inches
 DPI = 100  # -> 1400 x 1000 px
@@ -133,7 +135,9 @@ def _measures_text(m: dict[str, Any]) -> str:
     """controller/measures.py's figures of a recording, one line."""
     parts = []
     if m.get("chatter_rms") is not None:
-        parts.append(f"chatter {m['chatter_rms']:.4f} Nm at {m['chatter_hz']:.0f} Hz")
+        hz = m.get("chatter_hz")  # None where no frequency could be told (too few rows)
+        at = f" at {hz:.0f} Hz" if hz is not None else ""
+        parts.append(f"chatter {m['chatter_rms']:.4f} Nm{at}")
     if m.get("play_usage") is not None:
         parts.append(f"play usage {m['play_usage']:.2f}")
     if m.get("delivered_fraction") is not None:
@@ -163,24 +167,20 @@ def draw_report(
     fmt = out_path.suffix.lower().lstrip(".")
     if fmt not in FORMATS:
         raise ValueError(f"{out_path}: the figure must end in .{', .'.join(FORMATS)}")
-    if not out_path.parent.is_dir():
-        raise ValueError(f"{out_path}: folder {out_path.parent} does not exist")
-    if out_path.resolve() == recording_path.resolve():
-        raise ValueError(f"{out_path}: would overwrite the recording")
+    check_output_paths([out_path], [recording_path])  # an OutputPathError is a ValueError
     data, meta = read_recording(recording_path)
+    require_rows(recording_path, data["t"])
     if start is not None or end is not None:
         t = data["t"]
         keep = (t >= (-math.inf if start is None else start)) & (
             t <= (math.inf if end is None else end)
         )
-        if keep.sum() < 2 and len(t) >= 2:
+        if keep.sum() < 2:
             raise ValueError(
                 f"{recording_path}: fewer than 2 rows between {start} and {end} s "
                 f"(the recording spans {t[0]:g} to {t[-1]:g} s)"
             )
         data = {k: v[keep] for k, v in data.items()}
-    if len(data["t"]) < 2:
-        raise RecordingError(f"{recording_path}: fewer than 2 rows, nothing to draw")
     fig = build_figure(data, meta, _title(recording_path, meta, len(data["t"]), data["t"]))
     fd, tmp = tempfile.mkstemp(prefix=temp_prefix(out_path), suffix=".tmp", dir=out_path.parent)
     try:

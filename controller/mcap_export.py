@@ -38,11 +38,15 @@ from mcap.writer import CompressionType, Writer
 
 from controller.recording import (
     FILE_MODE,
+    RecordingError,
     leg_signals,
     read_recording,
+    sidecar_path,
     software_version,
     temp_prefix,
 )
+from controller.recording.files import check_output_paths
+from controller.recording.reader import T_LIMIT, require_rows
 
 LEG_TOPIC = "/leg/{leg}"
 EVENTS_TOPIC = "/events"
@@ -168,12 +172,23 @@ def _clean(x: float) -> float | None:
     return x if math.isfinite(x) else None
 
 
+# start_wall beyond this (the year 2096) is no start of a session; it also keeps the log
+# times (start + up to 2 T_LIMIT of t, in ns) within numpy's int64
+MAX_START_WALL = 4e9
+
+
 def _start_ns(csv_path: Path, meta: dict[str, Any], t: np.ndarray) -> int:
     start = meta.get("start_wall")
-    if isinstance(start, (int, float)) and math.isfinite(start) and start > 0:
+    if isinstance(start, (int, float)) and not isinstance(start, bool):
+        if not (0 < start <= MAX_START_WALL):  # NaN fails too
+            raise RecordingError(
+                f"{sidecar_path(csv_path)}: start_wall {start!r} is not a Unix time "
+                f"(0 to {MAX_START_WALL:g} s)"
+            )
         return round(start * 1e9)
     duration = float(t[-1] - t[0]) if len(t) else 0.0
-    return round((csv_path.stat().st_mtime - duration) * 1e9)
+    # MCAP's times are unsigned: a duration longer than the file's age starts at 0
+    return max(0, round((csv_path.stat().st_mtime - duration) * 1e9))
 
 
 def _stamp(ns: int) -> dict[str, int]:
@@ -194,11 +209,12 @@ def export_mcap(
     csv_path, out_path = Path(csv_path), Path(out_path)
     if out_path.suffix.lower() != ".mcap":
         raise ValueError(f"{out_path}: an MCAP file must end in .mcap")
-    if not out_path.parent.is_dir():
-        raise ValueError(f"{out_path}: folder {out_path.parent} does not exist")
+    check_output_paths([out_path], [csv_path])  # an OutputPathError is a ValueError
     data, meta = read_recording(csv_path)
+    require_rows(csv_path, data["t"])
     if on_read is not None:
         on_read(len(data["t"]))
+    # the header's layout: read_recording checked that the sidecar's agrees
     n = int(meta["n"])
     legs = list(meta["legs"])
     t = data["t"]
@@ -304,10 +320,20 @@ def _slow_message(sec: int, nsec: int, t: float, row: list[float], n: int) -> st
     return json.dumps(msg, allow_nan=False)
 
 
+def _event_time(entry: Any) -> bool:
+    """Whether a sidecar's change or fault has a usable controller time (one that is
+    not is skipped, like an entry that is not an object: it cannot be placed)."""
+    if not isinstance(entry, dict):
+        return False
+    t = entry.get("t")
+    return isinstance(t, (int, float)) and not isinstance(t, bool) and abs(t) <= T_LIMIT
+
+
 def _events(meta: dict[str, Any]) -> list[tuple[float, dict[str, Any]]]:
     out: list[tuple[float, dict[str, Any]]] = []
-    for c in meta.get("changes") or []:
-        if isinstance(c, dict) and isinstance(c.get("t"), (int, float)):
+    changes, faults = meta.get("changes"), meta.get("faults")
+    for c in changes if isinstance(changes, list) else []:
+        if _event_time(c):
             out.append(
                 (
                     float(c["t"]),
@@ -321,8 +347,8 @@ def _events(meta: dict[str, Any]) -> list[tuple[float, dict[str, Any]]]:
                     },
                 )
             )
-    for fl in meta.get("faults") or []:
-        if isinstance(fl, dict) and isinstance(fl.get("t"), (int, float)):
+    for fl in faults if isinstance(faults, list) else []:
+        if _event_time(fl):
             out.append(
                 (
                     float(fl["t"]),
@@ -340,7 +366,7 @@ def _events(meta: dict[str, Any]) -> list[tuple[float, dict[str, Any]]]:
 
 def _add_event(w: Writer, channels: tuple[int, int], ev: dict[str, Any], t0_ns: int) -> None:
     """One event on /events (structured) and on /log (a line for Foxglove's Log panel)."""
-    ns = t0_ns + round(ev["t"] * 1e9)
+    ns = max(0, t0_ns + round(ev["t"] * 1e9))  # MCAP's times are unsigned
     events, log = channels
     body = {"timestamp": _stamp(ns), **ev}
     w.add_message(events, log_time=ns, data=json.dumps(body, default=str).encode(), publish_time=ns)

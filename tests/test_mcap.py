@@ -120,3 +120,70 @@ def test_bad_input_leaves_no_file(tmp_path, recording, capsys):
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
         ["angles.csv", "trial.csv", "trial.meta.json"]
     )
+
+
+def _lines(path) -> list[str]:
+    return path.read_text().splitlines(keepends=True)
+
+
+def _set_t(lines: list[str], k: int, value: str) -> str:
+    """The CSV with the t cell of data row k (0 = first row, -1 = last) replaced."""
+    out = list(lines)
+    row = k + 1 if k >= 0 else k
+    out[row] = value + out[row][out[row].index(",") :]
+    return "".join(out)
+
+
+def _sidecar(recording, **changes) -> str:
+    meta = json.loads((recording.with_name("trial.meta.json")).read_text())
+    return json.dumps({**meta, **changes})
+
+
+BAD_RECORDINGS = {
+    # a t that is no time: struct.error / OverflowError tracebacks before
+    "inf t last": (lambda r: _set_t(_lines(r), -1, "inf"), None,
+                   "line 601, column t: inf is not a time"),
+    "huge t last": (lambda r: _set_t(_lines(r), -1, "1e300"), None,
+                    "line 601, column t: 1e+300 is not a time"),
+    "negative t first": (lambda r: _set_t(_lines(r), 0, "-1e300"), None,
+                         "line 2, column t: -1e+300 is not a time"),
+    # a sidecar that disagrees with the header (the columns): KeyError before
+    "n 99": (None, lambda r: _sidecar(r, n=99), "the sidecar's n 99 does not match the header's 4"),
+    "legs x": (None, lambda r: _sidecar(r, legs=["x"]), "the sidecar's legs ['x'] do not match"),
+    "legs str": (None, lambda r: _sidecar(r, legs="right"), "the sidecar's legs 'right' do not"),
+    "start_wall 1e300": (None, lambda r: _sidecar(r, start_wall=1e300),
+                         "start_wall 1e+300 is not a Unix time"),
+    # exported as an empty file before, where report and replay refuse it
+    "header only": (lambda r: _lines(r)[0], None,
+                    "no data rows, only the header; at least 2 are needed"),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("case", list(BAD_RECORDINGS))
+def test_export_refuses_a_bad_recording_with_one_line(tmp_path, recording, capsys, case):
+    from app.cli import main as cli
+
+    csv_text, meta_text, message = BAD_RECORDINGS[case]
+    if csv_text is not None:
+        recording.write_text(csv_text(recording))
+    if meta_text is not None:
+        recording.with_name("trial.meta.json").write_text(meta_text(recording))
+    out = tmp_path / "x.mcap"
+    assert cli(["export", str(recording), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("exoassist export: error: ") and message in err, err
+    assert len(err.strip().splitlines()) == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["trial.csv", "trial.meta.json"]
+
+
+def test_export_refuses_a_folder_or_the_input_as_output(tmp_path, recording, capsys):
+    from app.cli import main as cli
+
+    (tmp_path / "x.mcap").mkdir()
+    assert cli(["export", str(recording), "--out", str(tmp_path / "x.mcap")]) == 2
+    assert "x.mcap: is a folder" in capsys.readouterr().err
+    odd = tmp_path / "odd.mcap"  # a recording under an odd name: not replaced by its export
+    odd.write_bytes(recording.read_bytes())
+    assert cli(["export", str(odd), "--out", str(odd)]) == 2
+    assert "would overwrite the input" in capsys.readouterr().err
+    assert odd.read_bytes() == recording.read_bytes()

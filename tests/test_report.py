@@ -82,7 +82,7 @@ def test_bad_input_exits_2_and_writes_nothing(tmp_path, recording, capsys):
     cases = [
         ([str(tmp_path / "missing.csv"), "--out", str(tmp_path / "f.png")], "file not found"),
         ([str(plain), "--out", str(tmp_path / "f.png")], "not a recording header"),
-        ([str(one_row), "--out", str(tmp_path / "f.png")], "fewer than 2 rows"),
+        ([str(one_row), "--out", str(tmp_path / "f.png")], "1 data row; at least 2 are needed"),
         ([str(recording), "--out", str(tmp_path / "f.jpg")], "must end in .png"),
         ([str(recording), "--out", str(tmp_path / "no" / "f.png")], "does not exist"),
         (
@@ -102,3 +102,39 @@ def test_bad_input_exits_2_and_writes_nothing(tmp_path, recording, capsys):
         assert sorted(p.name for p in tmp_path.iterdir()) == before
     with pytest.raises(RecordingError, match="not a recording header"):
         draw_report(plain, tmp_path / "f.png")
+
+
+def test_a_time_or_sidecar_that_is_no_recordings_exits_2(tmp_path, recording, capsys):
+    """t that is not a time (a TypeError traceback for -1e300 before, a matplotlib
+    message for inf), a sidecar that disagrees with the header, a header alone, a
+    folder as output: one line, exit 2, no figure."""
+    import json
+
+    lines = recording.read_text().splitlines(keepends=True)
+    meta = json.loads(recording.with_name("rec.meta.json").read_text())
+
+    def t_at(row: int, value: str) -> str:
+        out = list(lines)
+        out[row] = value + out[row][out[row].index(",") :]
+        return "".join(out)
+
+    cases = {
+        "inf_t.csv": (t_at(len(lines) - 1, "inf"), meta, "line 2501, column t: inf is not a time"),
+        "neg_t.csv": (t_at(1, "-1e300"), meta, "line 2, column t: -1e+300 is not a time"),
+        "legs.csv": ("".join(lines), {**meta, "legs": "right"}, "the sidecar's legs 'right'"),
+        "header.csv": (lines[0], meta, "no data rows, only the header; at least 2 are needed"),
+    }
+    (tmp_path / "x.png").mkdir()
+    for name, (text, side, _) in cases.items():
+        (tmp_path / name).write_text(text)
+        (tmp_path / name.replace(".csv", ".meta.json")).write_text(json.dumps(side))
+    before = sorted(p.name for p in tmp_path.iterdir())
+    runs = [([str(tmp_path / name), "--out", str(tmp_path / "f.png")], m)
+            for name, (_, _, m) in cases.items()]  # fmt: skip
+    runs.append(([str(recording), "--out", str(tmp_path / "x.png")], "x.png: is a folder"))
+    for argv, message in runs:
+        assert main(["report", *argv]) == 2, argv
+        err = capsys.readouterr().err
+        assert err.startswith("exoassist report: error: ") and message in err, (argv, err)
+        assert len(err.strip().splitlines()) == 1
+        assert sorted(p.name for p in tmp_path.iterdir()) == before

@@ -10,12 +10,13 @@ import math
 import os
 import re
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from controller.recording.schema import FILE_MODE
+from controller.recording.schema import FILE_MODE, sidecar_path, trace_path
 
 log = logging.getLogger("exoassist.recording")
 
@@ -134,3 +135,34 @@ def write_text_atomic(path: str | Path, text: str) -> Path:
 def write_json_atomic(path: str | Path, data: Any) -> Path:
     """Write JSON atomically (write_text_atomic)."""
     return write_text_atomic(path, json_text(data))
+
+
+class OutputPathError(ValueError):
+    """An output path a command must not write; the message names it and why."""
+
+
+def check_output_paths(outputs: Sequence[Path], inputs: Sequence[Path] = ()) -> None:
+    """Refuse, before any work, an output that lies in a folder that does not exist, is
+    a folder, is named twice, or would replace an input or a file that belongs to one
+    (its sidecar, its CAN trace). `outputs` lists every file the command writes, the
+    sidecars it writes included."""
+    protected: dict[Path, str] = {}
+    for inp in inputs:
+        for path, what in (
+            (trace_path(inp), f"the CAN trace of {inp}"),
+            (sidecar_path(inp), f"the sidecar of {inp}"),
+            (inp, f"the input {inp}"),
+        ):
+            protected[path.resolve()] = what
+    seen: dict[Path, Path] = {}
+    for out in outputs:
+        resolved = out.resolve()
+        if resolved in protected:
+            raise OutputPathError(f"{out}: the output would overwrite {protected[resolved]}")
+        if resolved in seen:
+            raise OutputPathError(f"{out}: the outputs collide (also written as {seen[resolved]})")
+        seen[resolved] = out
+        if not out.parent.is_dir():
+            raise OutputPathError(f"{out}: folder {out.parent} does not exist")
+        if out.is_dir():
+            raise OutputPathError(f"{out}: is a folder")

@@ -17,6 +17,11 @@ from controller.recording.schema import (
     sidecar_path,
 )
 
+# |t| beyond this is not a controller time (31 years): it also keeps t in ns, plus the
+# wall clock of the start, within the 64-bit integers MCAP and numpy count time in
+T_LIMIT = 1e9
+MIN_ROWS = 2  # what every command that reads a recording needs (a step of t)
+
 
 def read_header(path: Path, *, complete: bool = False) -> tuple[list[str], bytes]:
     """The header's names and the bytes after it (decompressed for a .gz path).
@@ -116,6 +121,61 @@ def _loadtxt_message(
     return text
 
 
+def cut_partial_last(path: str | Path, body: bytes, *, complete: bool) -> bytes:
+    """`body` without a last line cut short (no newline after it). A recording that was
+    not closed may end so after a crash: the line is dropped, as its last cell may be a
+    number cut in the middle. A closed one was written in whole lines: an error."""
+    if not body or body.endswith(b"\n"):
+        return body
+    start = body.rfind(b"\n") + 1
+    if not body[start:].strip():
+        return body[:start]
+    if complete:
+        line = body.count(b"\n") + 2  # the header is line 1
+        raise RecordingError(
+            f"{path}: line {line} is cut short (no end of line), "
+            "but the sidecar says the recording was closed"
+        )
+    return body[:start]
+
+
+def require_rows(path: str | Path, t: np.ndarray, minimum: int = MIN_ROWS) -> None:
+    """RecordingError unless the recording has at least `minimum` data rows: the one
+    message every command gives for a header-only (or one-row) file."""
+    rows = len(t)
+    if rows >= minimum:
+        return
+    what = "no data rows, only the header" if rows == 0 else f"{rows} data row"
+    raise RecordingError(f"{path}: {what}; at least {minimum} are needed")
+
+
+def check_time(path: str | Path, t: np.ndarray) -> None:
+    """RecordingError, naming the line, for a `t` that is not a finite time within
+    ±T_LIMIT s (NaN, inf, 1e300: nothing could be drawn or exported at such a time)."""
+    bad = np.nonzero(~(np.abs(t) <= T_LIMIT))[0]  # NaN compares false: caught too
+    if len(bad):
+        k = int(bad[0])
+        raise RecordingError(
+            f"{path}: line {k + 2}, column t: {float(t[k])!r} is not a time "
+            f"(finite, within ±{T_LIMIT:g} s)"
+        )
+
+
+def check_layout(path: str | Path, meta: Mapping[str, Any], n: int, legs: list[str]) -> None:
+    """RecordingError if the sidecar's `n` or `legs` disagree with the header's: the
+    header (the columns there are) is what the data is read by."""
+    mp = sidecar_path(path)
+    if "n" in meta and (type(meta["n"]) is not int or meta["n"] != n):
+        raise RecordingError(
+            f"{mp}: the sidecar's n {meta['n']!r} does not match the header's {n} "
+            f"(alpha0 … alpha{n})"
+        )
+    if "legs" in meta and meta["legs"] != legs:
+        raise RecordingError(
+            f"{mp}: the sidecar's legs {meta['legs']!r} do not match the header's {legs}"
+        )
+
+
 def read_meta(csv_path: str | Path) -> dict[str, Any]:
     """The sidecar of a recording ({} if there is none); RecordingError if unreadable."""
     mp = sidecar_path(csv_path)
@@ -133,10 +193,11 @@ def read_meta(csv_path: str | Path) -> dict[str, Any]:
 def read_recording(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Columns of a recording by name (float arrays; `assist` as 0/1) and its sidecar.
 
-    Validates the header against `columns()`, every cell (numbers only), `t` strictly
-    increasing and the sidecar's columns if it has them. A recording that was not closed
-    (the sidecar says incomplete, or there is none) may end in a partial line after a
-    crash: that line is dropped.
+    Validates the header against `columns()`, every cell (numbers only), `t` finite
+    (check_time) and strictly increasing, and the sidecar's columns, n and legs if it
+    has them (the returned meta's `n` and `legs` are the header's). A recording that was
+    not closed (the sidecar says incomplete, or there is none) may end in a partial line
+    after a crash: that line is dropped; in a closed one it is an error.
     """
     path = Path(path)
     meta = read_meta(path)
@@ -147,10 +208,13 @@ def read_recording(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, A
         raise RecordingError(f"{path}: {exc}") from None
     if meta.get("columns") not in (None, header):
         raise RecordingError(f"{path}: the header does not match the sidecar's columns")
-    data = load_numeric(path, body, header, header, drop_partial_last=not meta.get("complete"))
+    check_layout(path, meta, n, legs)
+    body = cut_partial_last(path, body, complete=bool(meta.get("complete")))
+    data = load_numeric(path, body, header, header)
     for leg in legs:  # a format-1 recording: the drive's torque was not recorded
         data.setdefault(f"tau_actual_{leg}", np.full(len(data["t"]), np.nan))
     t = data["t"]
+    check_time(path, t)
     if len(t) > 1:
         dt = np.diff(t)
         bad = np.nonzero(~(dt > 0))[0]
@@ -163,9 +227,8 @@ def read_recording(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, A
         a = data[f"assist_{leg}"]
         if len(a) and not np.isin(a, (0.0, 1.0)).all():
             raise RecordingError(f"{path}: assist_{leg} must be 0 or 1")
-    meta = dict(meta)
-    meta.setdefault("n", n)
-    meta.setdefault("legs", legs)
+    # the header's layout (check_layout: the sidecar's, if it has one, is the same)
+    meta = {**meta, "n": n, "legs": legs}
     return data, meta
 
 
