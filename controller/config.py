@@ -2,18 +2,29 @@
 
 The config loader (TOML), the HTTP API and the dashboard all validate through these
 models, so a value that is rejected in one place is rejected everywhere. SI units:
-rad, s, Nm on the motor side. Every model forbids unknown keys and NaN/infinity.
+rad, s, Nm on the motor side. Every model forbids unknown keys and NaN/infinity, and
+reads neither a boolean nor a string as a number.
 """
 
 from __future__ import annotations
 
 import copy
+import json
 import math
 import tomllib
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from types import UnionType
+from typing import Annotated, Any, Literal, Union, get_args, get_origin
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
+from pydantic_core import PydanticCustomError
 
 from controller.resources import shipped_dir
 
@@ -22,8 +33,48 @@ DEFAULT_CONFIG = shipped_dir("controller", "configs") / "default.toml"
 LEGS = ("right", "left")
 
 
+def _numeric_field(annotation: Any) -> tuple[bool, frozenset[str]]:
+    """Whether a field takes numbers (float, int or a Literal of them, alone or in a union
+    such as control.cpu's), and the words it also takes (its string Literal values)."""
+    origin = get_origin(annotation)
+    if origin is Annotated:
+        return _numeric_field(get_args(annotation)[0])
+    if origin is Literal:
+        values = get_args(annotation)
+        numeric = any(isinstance(v, int | float) and not isinstance(v, bool) for v in values)
+        return numeric, frozenset(v for v in values if isinstance(v, str))
+    if origin in (Union, UnionType):
+        parts = [_numeric_field(arg) for arg in get_args(annotation)]
+        return any(n for n, _ in parts), frozenset().union(*(words for _, words in parts))
+    return annotation in (int, float), frozenset()
+
+
+def _excerpt(value: str, limit: int = 20) -> str:
+    # an error never repeats more than a short excerpt of what it was given
+    return json.dumps(value if len(value) <= limit else value[:limit] + "...")
+
+
 class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, validate_assignment=True)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _numbers_are_numbers(cls, value: Any, info: ValidationInfo) -> Any:
+        """Refuse a boolean or a string where a number belongs. Pydantic's lax mode reads
+        `torque_limit = true` as 1.0 (the maximum) and "1000" as 1000; both are a slip
+        in a file, a --set or a JSON body, never what the user meant. Lax mode stays on
+        for the rest: an int for a float (rate_hz = 1000), a dict for a section."""
+        if info.field_name is None or not isinstance(value, bool | str):
+            return value
+        numeric, words = _numeric_field(cls.model_fields[info.field_name].annotation)
+        if not numeric or (isinstance(value, str) and value in words):
+            return value
+        given = ("true" if value else "false") if isinstance(value, bool) else _excerpt(value)
+        wanted = ", ".join(["a number", *(f'"{w}"' for w in sorted(words))])
+        wanted = " or ".join(wanted.rsplit(", ", 1))
+        raise PydanticCustomError(
+            "number_type", "{wanted}, not {given}", {"wanted": wanted, "given": given}
+        )
 
 
 class ControlParams(_Section):

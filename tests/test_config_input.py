@@ -1,0 +1,97 @@
+"""Bad configuration input is refused with one line naming the key, exit 2, nothing run:
+booleans and strings where numbers belong, unreadable config files, simulator values
+no person or actuator has (SPEC section 8, "Bad input")."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+
+from app.api import create_app
+from app.cli import main
+from app.storage import Store
+from controller.config import ConfigError, Params, apply_patch, load_params
+
+
+def refused(capsys: pytest.CaptureFixture[str], *argv: str) -> str:
+    """`exoassist run` with argv: exit 2 and the one line of stderr it printed."""
+    assert main(["run", "--duration", "0.2", *argv]) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and len(err.splitlines()) == 1, err
+    assert "Traceback" not in err
+    return err.strip()
+
+
+# ---- a boolean or a string is not a number
+
+
+@pytest.mark.parametrize(
+    ("setting", "message"),
+    [
+        ("control.torque_limit=true", "control.torque_limit: a number, not true"),
+        ("oscillator.n=true", "oscillator.n: a number, not true"),
+        ("safety.stale_cycles=false", "safety.stale_cycles: a number, not false"),
+        ('control.rate_hz="1000"', 'control.rate_hz: a number, not "1000"'),
+        ("control.cpu=true", 'control.cpu: a number, "auto" or "off", not true'),
+        ("hardware.joints.hip_right.motor_sign=true", "motor_sign: a number, not true"),
+        ("sim.seed=true", "sim.seed: a number, not true"),
+    ],
+)
+def test_set_refuses_a_boolean_or_string_for_a_number(capsys, setting, message) -> None:
+    assert message in refused(capsys, "--set", setting)
+
+
+def test_config_file_refuses_a_boolean_for_a_number(tmp_path, capsys) -> None:
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[control]\ntorque_limit = true\n")
+    assert refused(capsys, "--config", str(cfg)).endswith(
+        "c.toml: control.torque_limit: a number, not true"
+    )
+
+
+def test_a_long_string_is_not_repeated_back() -> None:
+    with pytest.raises(ConfigError) as err:
+        apply_patch(Params(), {"assistance": {"k_a": "9" * 10_000}})
+    assert len(str(err.value)) < 80
+
+
+def test_numbers_booleans_and_words_still_pass() -> None:
+    p = load_params(None, ["control.rate_hz=500", "oscillator.n=3", "assistance.right=false"])
+    assert (p.control.rate_hz, p.oscillator.n, p.assistance.right) == (500.0, 3, False)
+    q = apply_patch(p, {"control": {"cpu": "auto", "torque_limit": 1}, "sim": {"seed": 7}})
+    assert (q.control.cpu, q.control.torque_limit, q.sim.seed) == ("auto", 1.0, 7)
+    assert apply_patch(p, {"control": {"cpu": 1}}).control.cpu == 1
+    # a dump (the sidecar's, a preset's) validates back to itself
+    assert Params.model_validate(q.model_dump()) == q
+
+
+@pytest.fixture
+def client(sim_loop, tmp_path: Path):
+    store = Store(tmp_path / "data")
+    with TestClient(create_app(sim_loop, store), base_url="http://127.0.0.1") as c:
+        c.app.state.clinic.start()
+        yield c
+        c.app.state.clinic.close()
+    store.close()
+
+
+def test_api_refuses_a_boolean_for_a_number(client: TestClient, sim_loop) -> None:
+    before = client.get("/api/params").json()
+    # the API's strict body models (app/models.py) answer before apply_patch does
+    r = client.patch("/api/params", json={"assistance": {"k_a": True}})
+    assert r.status_code == 422
+    assert r.json()["detail"].startswith("assistance.k_a: ") and "number" in r.text
+    subject = client.post("/api/subjects", json={"name": "S"}).json()
+    r = client.post(
+        f"/api/subjects/{subject['id']}/presets",
+        json={"name": "p", "params": {"control": {"torque_limit": True}}},
+    )
+    assert r.status_code == 422 and "control.torque_limit" in r.text and "number" in r.text
+    assert client.get("/api/params").json() == before
+    # JSON numbers, integers included, and booleans for switches pass
+    r = client.patch("/api/params", json={"assistance": {"k_a": 1, "right": False}})
+    assert r.status_code == 200, r.text
+    assert sim_loop.params().assistance.k_a == 1.0
+    assert sim_loop.params().assistance.right is False
