@@ -12,6 +12,8 @@ Input (checked before anything is written; every problem is a `ReplayInputError`
   when present, otherwise q_motor = q and the paper's transparency term (the damped
   one needs a motor), so tau_T is 0 and tau equals the weighted assistance; other
   columns are ignored (a recording of this product is a valid input);
+- a last line cut short (no end of line) is dropped, as read_recording drops it after
+  a crash, or refused when the input's sidecar says the recording was closed;
 - at least two rows, every value finite, `t` strictly increasing and regular: every
   step within ±`JITTER` (25 %) of the median step (a real loop's measured timestamps
   jitter by well under that; a dropped sample makes a step of two periods and is
@@ -54,9 +56,12 @@ from controller.recording import (
     json_text,
     load_numeric,
     read_header,
+    read_meta,
     sidecar_path,
     write_temp,
 )
+from controller.recording.files import OutputPathError, check_output_paths
+from controller.recording.reader import check_time, cut_partial_last, require_rows
 
 JITTER = 0.25  # allowed deviation of one step of t from the median step (fraction)
 RATE_MATCH = 0.005  # data rate within this fraction of control.rate_hz -> use the config's
@@ -82,8 +87,11 @@ class ReplayInput:
 def read_input(path: str | Path) -> ReplayInput:
     """Read and check a replay input file (see the module docstring)."""
     path = Path(path)
+    complete = _closed(path)
     try:
-        header, body = read_header(path)
+        header, body = read_header(path, complete=complete)
+        # as read_recording does: a cut last line is dropped, or refused when closed
+        body = cut_partial_last(path, body, complete=complete)
     except RecordingError as exc:
         raise ReplayInputError(str(exc)) from None
     if "t" not in header:
@@ -104,8 +112,10 @@ def read_input(path: str | Path) -> ReplayInput:
     except RecordingError as exc:
         raise ReplayInputError(str(exc)) from None
     t = data["t"]
-    if len(t) < 2:
-        raise ReplayInputError(f"{path}: {len(t)} data rows; replay needs at least 2")
+    try:
+        require_rows(path, t)
+    except RecordingError as exc:
+        raise ReplayInputError(str(exc)) from None
     for name in use:
         bad = np.nonzero(~np.isfinite(data[name]))[0]
         if len(bad):
@@ -113,6 +123,10 @@ def read_input(path: str | Path) -> ReplayInput:
                 f"{path}: line {bad[0] + 2}, column {name}: "
                 f"{float(data[name][bad[0]])!r} is not finite"
             )
+    try:  # a time read_recording would refuse in the replay's own output
+        check_time(path, t)
+    except RecordingError as exc:
+        raise ReplayInputError(str(exc)) from None
     dt = np.diff(t)
     back = np.nonzero(dt <= 0)[0]
     if len(back):
@@ -133,6 +147,15 @@ def read_input(path: str | Path) -> ReplayInput:
     q_motor = {leg: data.get(f"q_motor_{leg}", data[f"q_{leg}"]) for leg in legs}
     src = {leg: f"q_motor_{leg}" if f"q_motor_{leg}" in data else "q" for leg in legs}
     return ReplayInput(t=t, q=q, q_motor=q_motor, q_motor_from=src)
+
+
+def _closed(path: Path) -> bool:
+    """Whether the input's sidecar says it is a recording that was closed cleanly. Any
+    CSV replays, with or without a sidecar: one that cannot be read counts as none."""
+    try:
+        return read_meta(path).get("complete") is True
+    except RecordingError:
+        return False
 
 
 def replay_rate(t: np.ndarray, params: Params) -> float:
@@ -325,22 +348,19 @@ def write_outputs(
 
 
 def check_outputs(in_path: Path, out_path: Path, metrics_path: Path | None) -> None:
-    """Refuse output paths that would overwrite the input or each other, or that lie in a
-    folder that does not exist (before any computing)."""
-    targets = [out_path, sidecar_path(out_path)] + ([metrics_path] if metrics_path else [])
-    resolved = [p.resolve() for p in targets]
-    if in_path.resolve() in resolved:
-        raise ReplayInputError(f"{in_path}: the output would overwrite the input")
-    if len(set(resolved)) != len(resolved):
+    """Refuse output paths that would overwrite the input, its sidecar or each other, or
+    that lie in a folder that does not exist (before any computing)."""
+    out_sidecar = sidecar_path(out_path)
+    if metrics_path is not None and metrics_path.resolve() == out_sidecar.resolve():
         raise ReplayInputError(
-            f"the outputs collide: {out_path} writes its sidecar {sidecar_path(out_path)}; "
+            f"the outputs collide: {out_path} writes its sidecar {out_sidecar}; "
             "choose another --metrics path"
         )
-    for p in targets:
-        if not p.parent.is_dir():
-            raise ReplayInputError(f"{p}: folder {p.parent} does not exist")
-        if p.is_dir():
-            raise ReplayInputError(f"{p}: is a folder")
+    targets = [out_path, out_sidecar] + ([metrics_path] if metrics_path else [])
+    try:
+        check_output_paths(targets, [in_path])
+    except OutputPathError as exc:
+        raise ReplayInputError(str(exc)) from None
 
 
 def replay_file(

@@ -151,8 +151,8 @@ GOOD = [f"{k * 0.001:.3f},0.1,0.2\n" for k in range(5)]
 
 BAD_INPUTS = {
     "empty": ("", "empty file"),
-    "header only": (HEADER, "0 data rows; replay needs at least 2"),
-    "one row": (HEADER + GOOD[0], "1 data rows"),
+    "header only": (HEADER, "no data rows, only the header; at least 2 are needed"),
+    "one row": (HEADER + GOOD[0], "1 data row; at least 2 are needed"),
     "no t": ("time,q_right\n0,0.1\n0.001,0.1\n", "no 't' column"),
     "no q": ("t,q_knee\n0,0.1\n0.001,0.1\n", "needs a q_right and/or a q_left column"),
     "nan": (HEADER + "".join(GOOD[:3]) + "0.003,nan,0.2\n", "line 5, column q_right: nan is not"),
@@ -222,6 +222,47 @@ def test_bad_paths_exit_2_and_write_nothing(tmp_path, capsys):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["in.csv", "m.json", "o.csv",
                                                            "o.meta.json"]  # fmt: skip
     assert sidecar_path(out).exists()
+
+
+def test_outputs_never_replace_the_inputs_sidecar(tmp_path, capsys):
+    """--out rec.csv.gz writes rec.meta.json, the sidecar of rec.csv; --metrics can name
+    it too: both refused before anything is written, the input's files untouched."""
+    inp = tmp_path / "rec.csv"
+    inp.write_text(HEADER + "".join(GOOD))
+    side = sidecar_path(inp)
+    side.write_text('{"subject": "S01"}\n')
+    cases = [
+        ["--out", str(tmp_path / "rec.csv.gz")],
+        ["--out", str(tmp_path / "o.csv"), "--metrics", str(side)],
+        ["--out", str(tmp_path / "o.csv"), "--metrics", str(tmp_path / "rec.blf")],
+    ]
+    for argv in cases:
+        assert main(["replay", str(inp), *argv]) == 2, argv
+        err = capsys.readouterr().err
+        assert err.startswith("exoassist replay: error: ") and "would overwrite the" in err, err
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["rec.csv", "rec.meta.json"], argv
+    assert side.read_text() == '{"subject": "S01"}\n'
+    assert inp.read_text() == HEADER + "".join(GOOD)
+
+
+def test_a_cut_last_line_is_dropped_or_refused_as_the_recording_reader_does(tmp_path, capsys):
+    """A last line without its newline may hold a number cut in the middle ("0.2" of
+    "0.25"): dropped when no sidecar says the file was closed (read_recording drops it
+    after a crash), refused when one does; never replayed as a value."""
+    inp = tmp_path / "in.csv"
+    inp.write_text(HEADER + "".join(GOOD) + "0.005,0.1,0.2")  # cut before the row's end
+    met = tmp_path / "m.json"
+    assert main(["replay", str(inp), "--out", str(tmp_path / "o.csv"), "--metrics", str(met)]) == 0
+    assert json.loads(met.read_text())["samples"] == len(GOOD)
+    data, _ = read_recording(tmp_path / "o.csv")
+    assert len(data["t"]) == len(GOOD) and data["t"][-1] == pytest.approx(0.004)
+    for name in ("o.csv", "o.meta.json", "m.json"):
+        (tmp_path / name).unlink()
+    sidecar_path(inp).write_text('{"complete": true}\n')
+    assert main(["replay", str(inp), "--out", str(tmp_path / "o.csv")]) == 2
+    err = capsys.readouterr().err
+    assert "line 7 is cut short (no end of line), but the sidecar says" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in.csv", "in.meta.json"]
 
 
 def test_second_leg_in_a_worker_process_gives_the_same_result():
