@@ -107,3 +107,102 @@ def test_a_grid_over_the_plant_runs_passive_for_each_plant(tmp_path) -> None:
     assert rc == 0
     light, heavy = (r["summary"] for r in json.loads(js.read_text())["grid"])
     assert heavy["cuff_transparent_over_passive"] < 0.8 * light["cuff_transparent_over_passive"]
+
+
+def _recording(path, rows: int = 1000) -> None:
+    """A closed two-leg recording (with its sidecar) from the real law, 1 kHz."""
+    import math
+
+    from controller.config import Params
+    from controller.law import ControlLaw
+    from controller.recording import RecordingWriter
+
+    params = Params()
+    law = ControlLaw(params)
+    with RecordingWriter(path, params.oscillator.n, ["right", "left"], {"config": params}) as rec:
+        for k in range(rows):
+            t = k * 0.001
+            q = {"hip_right": 0.3 * math.sin(5.0 * t), "hip_left": 0.3 * math.cos(5.0 * t)}
+            out = law.step(q, {n: v - 0.002 for n, v in q.items()})
+            rec.append(t, {"right": out["hip_right"], "left": out["hip_left"]})
+
+
+def _files(folder) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir()) if p.is_file()}
+
+
+def test_bad_outputs_are_refused_before_any_work(tmp_path, capsys) -> None:
+    """--json or --figure naming the input, its sidecar, a folder, the other output or
+    a format that cannot be written: exit 2 before anything is written, inputs intact."""
+    rec = tmp_path / "rec.csv"
+    _recording(rec)
+    (tmp_path / "adir").mkdir()
+    (tmp_path / "x.json").mkdir()
+    before = _files(tmp_path)
+    cases = [
+        (["--json", str(rec)], "must name a .json file"),
+        (["--json", str(tmp_path / "rec.meta.json")], "would overwrite the sidecar of"),
+        (["--json", str(tmp_path / "x.json")], "is a folder"),
+        (["--json", str(tmp_path / "e.json"), "--figure", str(tmp_path / "f.txt")],
+         "--figure must end in .png, .pdf, .svg"),
+        (["--figure", str(rec)], "--figure must end in"),
+        (["--figure", str(tmp_path / "adir" / "no" / "f.png")], "does not exist"),
+    ]  # fmt: skip
+    for argv, message in cases:
+        capsys.readouterr()
+        rc, text = _main("evaluate", "--recording", str(rec), *argv)
+        err = capsys.readouterr().err
+        assert rc == 2, (argv, err)
+        assert err.startswith("exoassist evaluate: error: ") and message in err, (argv, err)
+        assert text == ""  # refused before the table: no work done
+        assert _files(tmp_path) == before, argv
+    # the good paths: both written
+    argv = ["--json", str(tmp_path / "e.json"), "--figure", str(tmp_path / "f.png")]
+    assert _main("evaluate", "--recording", str(rec), *argv)[0] == 0
+    assert json.loads((tmp_path / "e.json").read_text())["recordings"]["rec.csv"]
+    assert (tmp_path / "f.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_a_bad_recording_exits_2_with_one_line(tmp_path, capsys) -> None:
+    """Every recording the reader refuses (and a header-only one, as report, replay and
+    export refuse it): `exoassist evaluate: error: FILE: reason`, exit 2, no JSON."""
+    good = tmp_path / "good.csv"
+    _recording(good, rows=50)
+    text = good.read_text()
+    header = text.splitlines()[0]
+    bad = {
+        "missing.csv": None,
+        "empty.csv": "",
+        "header.csv": header + "\n",
+        "cut.csv": text[:-7],  # the sidecar (copied below) says it was closed
+        "backwards.csv": text.replace("\n0.002000000,", "\n0.000500000,", 1),
+        "inf_t.csv": text.replace("\n0.049000000,", "\ninf,", 1),
+        "words.csv": text.replace("\n0.001000000,", "\nabc,", 1),
+    }
+    meta = (tmp_path / "good.meta.json").read_text()
+    for name, body in bad.items():
+        if body is not None:
+            (tmp_path / name).write_text(body)
+            (tmp_path / name.replace(".csv", ".meta.json")).write_text(meta)
+    (tmp_path / "badside.csv").write_text(text)
+    (tmp_path / "badside.meta.json").write_text("{not json")
+    messages = {
+        "missing.csv": "file not found",
+        "empty.csv": "empty file",
+        "header.csv": "no data rows, only the header; at least 2 are needed",
+        "cut.csv": "line 51 is cut short",
+        "backwards.csv": "t is not strictly increasing at line 4",
+        "inf_t.csv": "line 51, column t: inf is not a time",
+        "words.csv": "line 3, column t: 'abc' is not a number",
+        "badside.csv": "unreadable sidecar",
+        "": "is a folder, not a CSV file",
+    }
+    js = tmp_path / "e.json"
+    for name, message in messages.items():
+        capsys.readouterr()
+        rc, _ = _main("evaluate", "--recording", str(tmp_path / name), "--json", str(js))
+        err = capsys.readouterr().err
+        assert rc == 2, (name, err)
+        assert err.startswith("exoassist evaluate: error: ") and message in err, (name, err)
+        assert "Traceback" not in err and len(err.strip().splitlines()) == 1
+        assert not js.exists()

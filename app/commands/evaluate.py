@@ -29,11 +29,13 @@ from typing import Any
 
 import numpy as np
 
+from app.commands import CommandError
 from controller.config import ConfigError, Params, apply_patch, deep_merge, parse_override
 from controller.measures import run_measures
 from controller.sim.exoskeleton import PENDULUM_DEFLECTION, SCENARIOS, drive_mode_patch
 
 MODES = ("passive", "transparent", "assist")
+FIGURE_FORMATS = ("png", "pdf", "svg")  # as `exoassist report` draws
 PENDULUM_S = 6.0
 # the table's rows: (key, label, format)
 ROWS = (
@@ -215,21 +217,49 @@ def _jsonable(result: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in result.items() if k != "series"}
 
 
+def check_outputs(args: argparse.Namespace) -> None:
+    """Refuse --json and --figure paths that cannot be written or would replace an input
+    (a --recording, its sidecar or trace) or each other, before any work: a bad path
+    must not cost a simulation, nor leave the JSON written and the figure not."""
+    from controller.recording.files import OutputPathError, check_output_paths
+
+    if args.json is not None and args.json.suffix.lower() != ".json":
+        raise CommandError(f"{args.json}: --json must name a .json file")
+    if args.figure is not None and args.figure.suffix.lower().lstrip(".") not in FIGURE_FORMATS:
+        raise CommandError(f"{args.figure}: --figure must end in .{', .'.join(FIGURE_FORMATS)}")
+    outputs = [p for p in (args.json, args.figure) if p is not None]
+    try:
+        check_output_paths(outputs, args.recording)
+    except OutputPathError as exc:
+        raise CommandError(str(exc)) from None
+
+
+def evaluate_recordings(paths: list[Path], params: Params) -> dict[str, dict[str, Any]]:
+    """The measures of each recording, by file name; a CommandError (exit 2) naming
+    the file for one that cannot be read or has fewer than two rows."""
+    from controller.recording import RecordingError, read_recording
+    from controller.recording.reader import require_rows
+
+    recs: dict[str, dict[str, Any]] = {}
+    for path in paths:
+        try:
+            data, _meta = read_recording(path)
+            require_rows(path, data["t"])
+        except RecordingError as exc:
+            raise CommandError(str(exc)) from None
+        recs[path.name] = {"measures": run_measures(params, data), "faults": []}
+    return recs
+
+
 def run(args: argparse.Namespace, params: Params) -> int:
     if not (args.duration > 0 and math.isfinite(args.duration)):
         raise ConfigError("--duration must be a positive number of seconds")
-    for path in (args.json, args.figure):
-        if path is not None and not path.parent.is_dir():
-            raise ConfigError(f"folder does not exist: {path.parent}")
+    check_outputs(args)
     out: dict[str, Any] = {"scenario": args.scenario, "duration_s": args.duration}
+    results: dict[str, dict[str, Any]]
+    pend: dict[str, dict[str, Any]] | None = None  # simulated runs only
     if args.recording:
-        from controller.recording import read_recording
-
-        recs: dict[str, dict[str, Any]] = {}
-        results: dict[str, dict[str, Any]]
-        for path in args.recording:
-            data, _meta = read_recording(path)
-            recs[path.name] = {"measures": run_measures(params, data), "faults": []}
+        recs = evaluate_recordings(args.recording, params)
         out["recordings"] = {k: _jsonable(v) for k, v in recs.items()}
         print(_table({k: v["measures"] for k, v in recs.items()}))
         results = recs
@@ -250,15 +280,29 @@ def run(args: argparse.Namespace, params: Params) -> int:
         print(_table({m: r["measures"] for m, r in results.items()}))
         print()
         print(json.dumps({"summary": out["summary"], "pendulum": out["pendulum"]}, indent=1))
-    if args.json is not None:
-        from controller.recording import write_json_atomic
-
-        write_json_atomic(args.json, out)
-    if args.figure is not None and not args.grid:
-        _figure(args.figure, results, pend if not args.recording else None, params)
-        print(f"wrote {args.figure}")
+    try:
+        _write_outputs(args, out, results, pend, params)
+    except OSError as exc:
+        raise CommandError(f"cannot write: {exc}", code=1) from None
     faults = [f for r in results.values() for f in r["faults"]]
     return 1 if faults else 0
+
+
+def _write_outputs(
+    args: argparse.Namespace,
+    out: dict[str, Any],
+    results: dict[str, dict[str, Any]],
+    pend: dict[str, dict[str, Any]] | None,
+    params: Params,
+) -> None:
+    """The JSON and the figure, each written atomically (temporary file, rename)."""
+    from controller.recording import write_json_atomic
+
+    if args.json is not None:
+        write_json_atomic(args.json, out)
+    if args.figure is not None and not args.grid:
+        _figure(args.figure, results, pend, params)
+        print(f"wrote {args.figure}")
 
 
 def _run_grid(args: argparse.Namespace, params: Params, out: dict[str, Any]) -> dict[str, Any]:
@@ -361,5 +405,26 @@ def _figure(
             ax.legend(fontsize=8)
         ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    try:
+        _save_atomic(fig, path)
+    finally:
+        plt.close(fig)
+
+
+def _save_atomic(fig: Any, path: Path) -> None:
+    """Save under a temporary name next to `path`, then rename: never half a figure."""
+    import os
+    import tempfile
+
+    from controller.recording import FILE_MODE, temp_prefix
+
+    fd, tmp = tempfile.mkstemp(prefix=temp_prefix(path), suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            fig.savefig(f, format=path.suffix.lower().lstrip("."), dpi=100)
+        os.chmod(tmp, FILE_MODE)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
