@@ -601,11 +601,23 @@ def parse_override(text: str) -> dict[str, Any]:
 
 def load_params(path: str | Path | None = None, overrides: list[str] | None = None) -> Params:
     """Load a TOML config (default: configs/default.toml) and apply `--set` overrides."""
+    if path is not None and not str(path):
+        raise ConfigError("--config: empty path (name a TOML file)")  # Path("") is "."
     cfg_path = Path(path) if path is not None else DEFAULT_CONFIG
     try:
-        data = tomllib.loads(cfg_path.read_text())
+        # TOML is UTF-8 by definition: not the locale's encoding; a BOM (Windows editors
+        # write one) is not part of the text
+        data = tomllib.loads(cfg_path.read_bytes().decode("utf-8-sig"))
     except FileNotFoundError:
         raise ConfigError(f"config file not found: {cfg_path}") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{cfg_path}: a directory, not a config file") from None
+    except OSError as exc:  # permission, a device, ...
+        raise ConfigError(f"{cfg_path}: cannot read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(
+            f"{cfg_path}: not UTF-8 text (at byte {exc.start}); TOML files are UTF-8"
+        ) from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{cfg_path}: invalid TOML: {exc}") from None
     patches = [(text, parse_override(text)) for text in overrides or []]

@@ -95,3 +95,38 @@ def test_api_refuses_a_boolean_for_a_number(client: TestClient, sim_loop) -> Non
     assert r.status_code == 200, r.text
     assert sim_loop.params().assistance.k_a == 1.0
     assert sim_loop.params().assistance.right is False
+
+
+# ---- a config file that cannot be read
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        ("[control]\n# caf\xe9\ntorque_limit = 0.2\n".encode("latin-1"), "not UTF-8 text"),
+        ("[control]\ntorque_limit = 0.2\n".encode("utf-16"), "not UTF-8 text"),
+    ],
+)
+def test_config_file_not_utf8(tmp_path, capsys, content, message) -> None:
+    cfg = tmp_path / "c.toml"
+    cfg.write_bytes(content)
+    assert message in refused(capsys, "--config", str(cfg))
+
+
+def test_config_file_with_a_bom_is_read(tmp_path) -> None:
+    cfg = tmp_path / "c.toml"
+    cfg.write_bytes(b"\xef\xbb\xbf[control]\ntorque_limit = 0.2\n")
+    assert load_params(cfg).control.torque_limit == 0.2
+
+
+def test_config_directory_empty_or_unreadable(tmp_path, capsys, monkeypatch) -> None:
+    assert "a directory, not a config file" in refused(capsys, "--config", str(tmp_path))
+    assert "empty path" in refused(capsys, "--config", "")
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[control]\n")
+
+    def denied(self: Path) -> bytes:
+        raise PermissionError(13, "Permission denied", str(self))
+
+    monkeypatch.setattr(Path, "read_bytes", denied)  # root reads any file: no chmod
+    assert "c.toml: cannot read: Permission denied" in refused(capsys, "--config", str(cfg))
