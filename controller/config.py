@@ -399,42 +399,77 @@ class HardwareParams(_Section):
 class SimParams(_Section):
     """Plant and human of the simulator (see controller/sim/plant.py)."""
 
+    # Every value is bounded by what a person and this actuator can be (the sources at
+    # each key): the simulator integrates what it is given, and a value beyond them only
+    # ends a run in an overflow. Within the bounds, _stable_step below keeps each
+    # combination inside the integrator's stability limit.
+    #
     # The link is the exoskeleton's thigh segment strapped to the user (the user's own
-    # leg is the human's business): what the drive moves and the cuff must drag.
-    link_mass: float = Field(1.5, gt=0.0, description="exoskeleton link mass, kg")
-    com_distance: float = Field(0.2, gt=0.0, description="hip axis to centre of mass, m")
+    # leg is the human's business): what the drive moves and the cuff must drag. Its mass
+    # at most a whole adult thigh's (de Leva 1996: 14 % of body mass, 14 kg at 100 kg),
+    # its centre of mass on the thigh (hip to knee about 0.25 x height, 0.45 m at 1.8 m)
+    link_mass: float = Field(1.5, gt=0.0, le=15.0, description="exoskeleton link mass, kg")
+    com_distance: float = Field(0.2, gt=0.0, le=0.5, description="hip axis to centre of mass, m")
     com_angle: float = Field(
         0.1, ge=-1.0, le=1.0, description="eccentric CoM: the link hangs at q = com_angle, rad"
     )
-    link_inertia: float = Field(0.075, gt=0.0, description="link inertia about the hip, kg m^2")
-    link_damping: float = Field(0.1, ge=0.0, description="passive joint damping, Nm s/rad")
-    gravity: float = Field(9.81, ge=0.0, description="m/s^2")
-    gear_stiffness: float = Field(
-        5000.0, gt=0.0, description="contact stiffness outside the backlash, Nm/rad output side"
+    # from a bare bar (0.3 kg, 0.2 m: 4e-3 kg m^2) up to a link bolted to the bench
+    # (1e3: tests hold the link so); a heavy link only moves less, a light one limits
+    # the step (_stable_step)
+    link_inertia: float = Field(
+        0.075, ge=1e-3, le=1e3, description="link inertia about the hip, kg m^2"
     )
-    gear_damping: float = Field(8.0, ge=0.0, description="contact damping, Nm s/rad output side")
+    # a hip joint's bearings: a hundred times the default is a brake, not a bearing
+    link_damping: float = Field(0.1, ge=0.0, le=10.0, description="passive joint damping, Nm s/rad")
+    # 0: the link swings in a horizontal plane; Earth's is at most 9.83 m/s^2
+    gravity: float = Field(9.81, ge=0.0, le=10.0, description="m/s^2")
+    # planetary heads of the 40 mm class (docs/simulator.md: 5000 Nm/rad typical), a
+    # decade either way
+    gear_stiffness: float = Field(
+        5000.0,
+        ge=500.0,
+        le=50_000.0,
+        description="contact stiffness outside the backlash, Nm/rad output side",
+    )
+    gear_damping: float = Field(
+        8.0, ge=0.0, le=80.0, description="contact damping, Nm s/rad output side"
+    )
+    # a numerical smoothing, not a property of the motor: below its no-load speed
+    # (600 rad/s) and not so small that tanh becomes a step
     friction_smoothing: float = Field(
-        0.1, gt=0.0, description="motor speed over which coulomb friction builds up, rad/s"
+        0.1,
+        ge=1e-3,
+        le=100.0,
+        description="motor speed over which coulomb friction builds up, rad/s",
     )
     backlash: float = Field(math.radians(0.5), ge=0.0, le=0.1, description="± half-play, rad")
-    motor_inertia: float = Field(9.3e-6, gt=0.0, description="rotor + gear input, kg m^2")
-    # maxon GP 42 C, three stages: 72 % maximum efficiency (docs/simulator.md)
-    gear_efficiency: float = Field(0.72, gt=0.0, le=1.0)
-    friction_coulomb: float = Field(0.004, ge=0.0, description="motor side, Nm")
+    # the EC 45 flat's 9.3e-6 (docs/simulator.md); up to the EC 90 flat's class (3e-4)
+    # with margin; transparency.ff_inertia has the same upper bound
+    motor_inertia: float = Field(9.3e-6, ge=1e-6, le=1e-3, description="rotor + gear input, kg m^2")
+    # maxon GP 42 C, three stages: 72 % maximum efficiency (docs/simulator.md); the same
+    # lower bound as a joint's gear_efficiency
+    gear_efficiency: float = Field(0.72, gt=0.2, le=1.0)
+    # the motor's whole no-load torque is about 10 mNm (docs/simulator.md): ten times it
+    friction_coulomb: float = Field(0.004, ge=0.0, le=0.1, description="motor side, Nm")
     # the motor's no-load friction less its coulomb part, over its no-load speed
     # (docs/simulator.md: maxon EC 45 flat datasheet class); nothing tuned
-    friction_viscous: float = Field(1.0e-5, ge=0.0, description="motor side, Nm s/rad")
-    motor_torque_limit: float = Field(0.5, gt=0.0, description="motor side peak torque, Nm")
-    human_stiffness: float = Field(200.0, ge=0.0, description="human-leg coupling, Nm/rad")
-    human_damping: float = Field(4.0, ge=0.0, description="human-leg coupling, Nm s/rad")
+    friction_viscous: float = Field(1.0e-5, ge=0.0, le=1e-3, description="motor side, Nm s/rad")
+    # the drive's current limit (0.5 Nm rated); an EC 90 flat's stall torque is below 5 Nm
+    motor_torque_limit: float = Field(0.5, gt=0.0, le=5.0, description="motor side peak torque, Nm")
+    # the cuff and the soft tissue under it (docs/simulator.md: 200 Nm/rad), ten times
+    human_stiffness: float = Field(
+        200.0, ge=0.0, le=2000.0, description="human-leg coupling, Nm/rad"
+    )
+    human_damping: float = Field(4.0, ge=0.0, le=100.0, description="human-leg coupling, Nm s/rad")
     # The walking user (controller/sim/human.py, docs/simulator.md): "torque", a hip
     # driven by the normative biological moment plus impedance feedback around the
     # gait, whose effort changes with what the exoskeleton does; "position", the older
     # infinitely strong position source behind the cuff.
     human_model: Literal["torque", "position"] = "torque"
     body_mass: float = Field(75.0, gt=0.0, le=300.0, description="the user's mass, kg")
+    # a whole leg about the hip, from a small child's (0.1) to beyond a heavy adult's
     leg_inertia: float = Field(
-        1.5, gt=0.0, le=10.0, description="the user's leg about the hip, kg m^2"
+        1.5, ge=0.1, le=10.0, description="the user's leg about the hip, kg m^2"
     )
     hip_stiffness: float = Field(
         150.0, ge=0.0, le=5000.0, description="the user's feedback around the gait, Nm/rad"
@@ -452,7 +487,8 @@ class SimParams(_Section):
     leg_length: float = Field(
         0.9, ge=0.5, le=1.3, description="the subject's leg length (hip height), m"
     )
-    seed: int = 1
+    # numpy's generators take a non-negative seed; TOML's integers are 64-bit
+    seed: int = Field(1, ge=0, le=2**63 - 1)
     # The evaluation family the user of the "family" scenario walks (or stands, sits and
     # rises) along: controller/sim/gait_families.py, drawn with `seed` at the control
     # rate; the closed-loop evaluation of the estimators (bench/bench_gait.py).
@@ -485,6 +521,54 @@ class SimParams(_Section):
         if name not in FAMILIES:
             raise ValueError(f"unknown gait family {name!r}; known: {', '.join(FAMILIES)}")
         return name
+
+    @model_validator(mode="after")
+    def _stable_step(self) -> SimParams:
+        """Refuse values that each lie within their bounds but together make the
+        plant's explicit steps diverge (a stiff gear on a light link, say), which would
+        end a run in an overflow instead of an error here.
+
+        Per body (link, rotor, the user's leg) the stiffness and damping of everything
+        acting on it over its inertia bound its fastest mode (Gershgorin: twice each
+        coupling); semi-implicit Euler is stable for (omega h)^2 + 2 gamma h < 4, and
+        these values may use half of that, at the longest step the plant takes."""
+        # imported here: the plant imports this module (SimParams)
+        from controller.sim.plant import MAX_SUBSTEP_S as h
+
+        k_g, d_g = self.gear_stiffness, self.gear_damping
+        k_h, d_h = self.human_stiffness, self.human_damping
+        mgl = self.link_mass * self.gravity * self.com_distance
+        gear, cuff = ["gear_stiffness", "gear_damping"], ["human_stiffness", "human_damping"]
+        # body: (stiffness, damping, inertia, its key, the keys acting on it)
+        bodies = {
+            "link": (2 * (k_g + k_h) + mgl, 2 * (d_g + d_h) + self.link_damping,
+                     self.link_inertia, "link_inertia", gear + cuff),
+            # the rotor in output coordinates, through the sim drive's gear
+            "rotor": (2 * k_g, 2 * d_g, self.motor_inertia * GEAR_RATIO**2,
+                      "motor_inertia", gear),
+        }  # fmt: skip
+        if self.human_model == "torque":
+            bodies["user's leg"] = (2 * k_h + self.hip_stiffness, 2 * d_h + self.hip_damping,
+                                    self.leg_inertia, "leg_inertia",
+                                    [*cuff, "hip_stiffness", "hip_damping"])  # fmt: skip
+        for body, (stiffness, damping, inertia, key, acting) in bodies.items():
+            factor = (stiffness * h * h + 2 * damping * h) / inertia / 2.0
+            if factor > 1.0:
+                raise PydanticCustomError(
+                    "unstable_sim",
+                    "{key} {inertia} is {factor} times too small for the stiffness and "
+                    "damping on the {body} at the simulator's {step_ms} ms step (the run "
+                    "would diverge): raise it or lower {acting}",
+                    {
+                        "key": key,
+                        "inertia": f"{getattr(self, key):g}",
+                        "factor": f"{factor:.2g}",
+                        "body": body,
+                        "step_ms": f"{h * 1000.0:g}",
+                        "acting": ", ".join(acting[:-1]) + " or " + acting[-1],
+                    },
+                )
+        return self
 
 
 class Params(_Section):

@@ -4,6 +4,8 @@ no person or actuator has (SPEC section 8, "Bad input")."""
 
 from __future__ import annotations
 
+import itertools
+import math
 from pathlib import Path
 
 import pytest
@@ -12,7 +14,8 @@ from fastapi.testclient import TestClient
 from app.api import create_app
 from app.cli import main
 from app.storage import Store
-from controller.config import ConfigError, Params, apply_patch, load_params
+from controller.config import ConfigError, Params, SimParams, apply_patch, load_params
+from controller.sim.plant import JointPlant
 
 
 def refused(capsys: pytest.CaptureFixture[str], *argv: str) -> str:
@@ -130,3 +133,48 @@ def test_config_directory_empty_or_unreadable(tmp_path, capsys, monkeypatch) -> 
 
     monkeypatch.setattr(Path, "read_bytes", denied)  # root reads any file: no chmod
     assert "c.toml: cannot read: Permission denied" in refused(capsys, "--config", str(cfg))
+
+
+# ---- the simulator's values are a person's and this actuator's
+
+
+@pytest.mark.parametrize(
+    ("setting", "message"),
+    [
+        ("sim.link_mass=1e308", "sim.link_mass: Input should be less than or equal to 15"),
+        ("sim.link_inertia=1e-300", "sim.link_inertia: Input should be greater than or equal"),
+        ("sim.motor_inertia=1e-300", "sim.motor_inertia: Input should be greater than or equal"),
+        ("sim.leg_inertia=1e-300", "sim.leg_inertia: Input should be greater than or equal"),
+        ("sim.gear_efficiency=1e-300", "sim.gear_efficiency: Input should be greater than 0.2"),
+        ("sim.seed=-1", "sim.seed: Input should be greater than or equal to 0"),
+        # each within its bounds, together too stiff for the link's explicit step
+        ("sim.link_inertia=0.005", "sim: link_inertia 0.005 is 2.7 times too small"),
+    ],
+)
+def test_set_refuses_sim_values_beyond_a_body_or_the_actuator(capsys, setting, message) -> None:
+    assert message in refused(capsys, "--set", setting)
+
+
+def test_sim_values_within_their_bounds_never_diverge() -> None:
+    # every corner of the box the bounds allow (and _stable_step accepts): the plant,
+    # driven hard back and forth, stays finite
+    corners = {
+        "link_inertia": (1e-3, 1e3),
+        "motor_inertia": (1e-6, 1e-3),
+        "gear_stiffness": (500.0, 5e4),
+        "gear_damping": (0.0, 80.0),
+        "human_stiffness": (0.0, 2000.0),
+        "link_mass": (1e-3, 15.0),
+    }
+    accepted = 0
+    for values in itertools.product(*corners.values()):
+        try:
+            sim = SimParams(**dict(zip(corners, values, strict=True)))
+        except ValueError:
+            continue
+        accepted += 1
+        plant = JointPlant(sim, q0=0.3)
+        for i in range(2000):
+            plant.step(0.5 if (i // 200) % 2 else -0.5, 0.001)
+        assert math.isfinite(plant.output_velocity + plant.motor_velocity), sim
+    assert accepted > 10
