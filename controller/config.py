@@ -296,14 +296,15 @@ class SafetyParams(_Section):
     # "web" fault (zero torque) after web_fault_delay_s more of silence. Worst case from
     # the web side stopping to assistance off: web_timeout_s + 10 ms (the watchdog's
     # poll) + one cycle; to zero torque add web_fault_delay_s: the defaults hold the
-    # 200 ms and 500 ms bars. Two stages, because a loaded machine can leave the web
-    # side unscheduled for ~150 ms: such a hiccup costs the assistance, not the
-    # transparency the user walks with.
+    # 200 ms and 500 ms bars (zero torque at most 0.36 s after the last beat: at 0.25
+    # a loaded machine's slower watchdog was once seen at 0.53 s). Two stages, because
+    # a loaded machine can leave the web side unscheduled for ~150 ms: such a hiccup
+    # costs the assistance, not the transparency the user walks with.
     web_timeout_s: float = Field(
         0.15, ge=0.06, le=2.0, description="web side silent this long => assistance off, s"
     )
     web_fault_delay_s: float = Field(
-        0.25, ge=0.0, le=2.0, description="... and this much longer => zero torque (fault), s"
+        0.2, ge=0.0, le=2.0, description="... and this much longer => zero torque (fault), s"
     )
     # While the web side starts (the dashboard, then the API's event loop: a few seconds
     # on a loaded machine) the control process beats for it, for at most web_start_s;
