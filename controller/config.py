@@ -455,8 +455,13 @@ class SimParams(_Section):
     # the motor's no-load friction less its coulomb part, over its no-load speed
     # (docs/simulator.md: maxon EC 45 flat datasheet class); nothing tuned
     friction_viscous: float = Field(1.0e-5, ge=0.0, le=1e-3, description="motor side, Nm s/rad")
-    # the drive's current limit (0.5 Nm rated); an EC 90 flat's stall torque is below 5 Nm
-    motor_torque_limit: float = Field(0.5, gt=0.0, le=5.0, description="motor side peak torque, Nm")
+    # where the drive limits the motor's current: 0x3001:02 = 9.52 A times the torque
+    # constant 0x3001:05 = 107.6 mNm/A (maxon's DCF, the simulated drive's factory OD),
+    # as 0x6071's ±2000 per mille of the 0.512 Nm rated torque; it was 0.5 (the rated
+    # torque, which the drive exceeds up to twice). An EC 90 flat's stall torque is < 5 Nm
+    motor_torque_limit: float = Field(
+        1.0247, gt=0.0, le=5.0, description="motor side peak torque, Nm"
+    )
     # the cuff and the soft tissue under it (docs/simulator.md: 200 Nm/rad), ten times
     human_stiffness: float = Field(
         200.0, ge=0.0, le=2000.0, description="human-leg coupling, Nm/rad"

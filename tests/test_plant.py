@@ -237,3 +237,21 @@ def test_a_driving_motor_delivers_the_gears_efficiency_of_its_torque() -> None:
         plant.step(0.1, 0.001)
         delivered.append(plant.contact_torque / GEAR_RATIO)
     assert np.mean(delivered[-1000:]) == pytest.approx(sim.gear_efficiency * 0.1, rel=0.02)
+
+
+def test_the_motor_delivers_what_the_drive_limits_its_current_to() -> None:
+    """The simulated motor's peak torque is where the drive limits the current (its
+    0x3001:02 times its torque constant 0x3001:05), as far as 0x6071 can command (±2000
+    per mille of the rated torque): a control.torque_limit up to 1 Nm is delivered. It
+    was the rated torque, 0.5 Nm, and a torque limit above it was commanded, recorded,
+    and not delivered."""
+    from controller.canopen import od
+    from controller.sim.od import FACTORY
+
+    v = FACTORY.values()
+    current = v[od.OUTPUT_CURRENT_LIMIT] * od.CURRENT_UNIT
+    peak = current * v[od.TORQUE_CONSTANT] * od.TORQUE_CONSTANT_UNIT
+    assert SimParams().motor_torque_limit == pytest.approx(peak, rel=1e-4)
+    rated = v[od.MOTOR_RATED_TORQUE] * od.RATED_TORQUE_UNIT
+    assert peak == pytest.approx(od.TARGET_TORQUE_LIMIT / 1000 * rated, rel=1e-3)
+    assert SimParams().motor_torque_limit >= 1.0  # the highest control.torque_limit

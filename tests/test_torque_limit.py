@@ -82,7 +82,7 @@ def test_a_runtime_torque_limit_reaches_the_wire_and_tau_actual(tmp_path) -> Non
         tau, actual = data[f"tau_{leg}"], data[f"tau_actual_{leg}"]
         raised = (t > 3.5) & (t < 6.0)
         lowered = t > 6.5
-        # (the simulated motor delivers up to its own limit, sim.motor_torque_limit 0.5 Nm)
+        # (the simulated motor delivers up to the drive's current limit, 1.025 Nm)
         assert np.nanmax(np.abs(actual[raised])) == pytest.approx(0.45, abs=0.0005)
         assert np.nanmax(np.abs(tau[raised])) == pytest.approx(0.45)
         assert np.nanmax(np.abs(actual[lowered])) <= 0.1 + 0.0005  # one per mille
