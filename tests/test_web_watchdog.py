@@ -220,3 +220,38 @@ def test_the_first_beat_assists_as_configured_and_a_clean_shutdown_stops_the_tor
         assert (rows[stop[0][0], col["t"]] - rows[0, col["t"]]) < 0.1  # within a few polls
     finally:
         proc.close()
+
+
+def test_ctrl_c_stops_the_torque_before_the_shutdown_that_follows(serve) -> None:
+    """SIGTERM (or Ctrl-C) starts uvicorn's graceful shutdown, then the dashboard's and
+    the recording's: a web side that hung there (SIGSTOP 0.05 s after the SIGTERM) left
+    the assistance on, unwatched. The signal itself now stops the torque."""
+    server = serve("--no-gui", "--scenario", "walk", "--set", "safety.web_timeout_s=1.0")
+    api = httpx.Client(base_url=server.api, timeout=10)
+    ring = attach_serve_ring(server.proc.pid)
+    try:
+        col = ring.index
+        tau = (col["tau_right"], col["tau_left"])
+        wait_for(lambda: api.get("/api/params").json()["assistance"]["right"], timeout=30)
+        api.post("/api/recordings", json={})
+        wait_for(lambda: ring.latest()["assist_right"] == 1.0, timeout=30)
+        t_term = ring.latest()["t"]
+        seq = ring.seq
+        os.kill(server.proc.pid, signal.SIGTERM)
+        time.sleep(0.05)
+        os.kill(server.proc.pid, signal.SIGSTOP)
+        try:
+            zero = lambda r: r[tau[0]] == 0.0 and r[tau[1]] == 0.0  # noqa: E731
+            t_zero = wait_for(lambda: _first_t(ring, seq, zero)[0], timeout=10, step=0.002)
+            time.sleep(0.5)
+            rows, _, _ = ring.since(seq)
+            after = rows[rows[:, col["t"]] >= t_zero]
+            assert np.all(after[:, tau[0]] == 0.0) and np.all(after[:, tau[1]] == 0.0)
+        finally:
+            os.kill(server.proc.pid, signal.SIGCONT)
+        # well before the watchdog's silence (1.0 s here) could have stopped it
+        assert t_zero - t_term < 0.5, t_zero - t_term
+        assert server.proc.wait(30) == 128 + signal.SIGTERM
+    finally:
+        ring.close()
+        api.close()

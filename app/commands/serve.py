@@ -250,7 +250,19 @@ def run(args: argparse.Namespace, params: Params) -> int:
             ws_max_size=MAX_BODY,  # nothing a client sends on the stream is that large
             timeout_keep_alive=KEEP_ALIVE_S,
         )
-        server = uvicorn.Server(config)
+        watched = heartbeat
+
+        class Server(uvicorn.Server):
+            """uvicorn's server, whose Ctrl-C / SIGTERM first stops the torque: the
+            graceful shutdown after it (connections, the lifespan, the dashboard, the
+            recording) takes a while, and any of it could hang."""
+
+            def handle_exit(self, sig: int, frame: Any) -> None:
+                if watched is not None:
+                    watched.disarm()  # the control process e-stops (source "shutdown")
+                super().handle_exit(sig, frame)
+
+        server = Server(config)
         threading.Thread(
             target=_announce, args=(server, args.host, gui_url, store), daemon=True
         ).start()
