@@ -29,7 +29,7 @@ STATE_TIMEOUT_S = 0.5  # per CiA 402 transition
 BOOT_WAIT_S = 5.0
 FAULT_STATES = (cia402.FAULT, cia402.FAULT_REACTION_ACTIVE)
 # The longest fault reaction waited for before the fault reset: the EPOS4's is a quick
-# stop (0x605E = 2 in maxon's DCF) at 0x6085 = 10000 rpm/s, 0.45 s from the 4500 rpm of a
+# stop (0x605E = 2 in maxon's DCF) at 0x6085 = 10000 rpm/s, 0.43 s from the 4280 rpm of a
 # hip swung at 3 rad/s through the 448/3 gear. A reset only acts on a drive in Fault.
 FAULT_REACTION_TIMEOUT_S = 2.0
 # NMT states from which a drive that kept its configuration is started again: an EPOS4
