@@ -102,6 +102,12 @@ class Clinic:
             if trial.status == "recording" or not trial.files.csv:
                 continue
             csv_path = Path(trial.files.csv)
+            if not csv_path.exists():
+                # killed as the recording started, before its first line: nothing to
+                # list (it names its files from before the recorder starts)
+                log.warning("recording %s: its file was never written", trial.id)
+                self.store.set_trial_files(trial.id, models.RecordingFiles())
+                continue
             if trial.summary is None:
                 try:
                     summary = summarize_file(csv_path, _sidecar(csv_path))

@@ -164,3 +164,35 @@ def test_a_kill_as_a_recording_starts_leaves_a_trial_that_names_its_files(
         assert len(load_recording(Path(trial.files.csv))["t"]) > 100
     finally:
         again.close()
+
+
+def test_a_kill_before_the_first_line_leaves_a_trial_without_files(
+    sim_loop, tmp_path: Path
+) -> None:
+    """Killed before the recorder wrote anything: the trial is interrupted and, once
+    the next start has looked, names no file (its CSV was a 404 and unreadable)."""
+    from app.clinic import Clinic
+    from app.models import RecordingStart
+
+    store = Store(tmp_path / "data")
+    clinic = Clinic(sim_loop, store)
+
+    def die_first(path: Path, meta: dict) -> None:
+        raise _Killed
+
+    sim_loop.start_recording = die_first
+    try:
+        with pytest.raises(_Killed):
+            clinic.start_recording(RecordingStart(), "test")
+    finally:
+        store.close()
+    again = Store(tmp_path / "data")
+    restarted = Clinic(sim_loop, again)
+    try:
+        restarted.start()  # its recovery looks at the trials left behind
+        wait_for(lambda: again.list_trials()[0].files.csv is None)
+        (trial,) = again.list_trials()
+        assert trial.status == "interrupted" and trial.files == type(trial.files)()
+    finally:
+        restarted.close()
+        again.close()
