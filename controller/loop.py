@@ -233,6 +233,12 @@ class ControlLoop:
             "drives": self.drives_config(),
         }
 
+    def _torque_limit_problems(self, torque_limit: float) -> list[DriveError]:
+        """The drives that cannot deliver `torque_limit` (DriveNetwork's check; none for
+        a stand-in network without one)."""
+        check = getattr(self.network, "torque_limit_problems", None)
+        return check(torque_limit) if callable(check) else []
+
     def drives_config(self) -> dict[str, Any]:
         """Per joint, the drive's own motor/sensor/gear configuration read at bring-up
         (DriveNetwork.drive_config(); {} for a stand-in network without one)."""
@@ -317,6 +323,11 @@ class ControlLoop:
         """Bring the drives up (once), or re-enable them after a stop()."""
         if not self._brought_up:
             self.network.bring_up()
+            if problems := self._torque_limit_problems(self._params.control.torque_limit):
+                # the law's saturation must be the one that holds: a drive that clips
+                # below it is refused, not run with a second, silent limit
+                self.network.disable_all()
+                raise problems[0]
             self._brought_up = True
         elif self._disabled:
             self.network.fault_reset()  # clears what is left and walks to Operation enabled
@@ -607,12 +618,14 @@ class ControlLoop:
         old = self._params
         if new.oscillator.n != old.oscillator.n or new.control.rate_hz != old.control.rate_hz:
             raise ConfigError("oscillator.n and control.rate_hz need a restart")
+        limit = new.control.torque_limit
+        if limit > old.control.torque_limit and (problems := self._torque_limit_problems(limit)):
+            raise ConfigError(str(problems[0]))
         self.law.set_params(new)
         self.safety.set_params(new.safety)
         if self._pacer is not None:
             self._pacer.late_threshold_s = new.safety.late_threshold_s
         self._params = new
-        limit = new.control.torque_limit
         if limit < old.control.torque_limit:
             # the command computed under the old limit goes out at the top of the next
             # cycle: a lowered limit holds from that frame on, not one cycle later

@@ -7,6 +7,7 @@ must take them from the drive, over SDO, on the virtual bus.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import struct
@@ -19,9 +20,9 @@ from canopen_rig import RigidLink, frames
 
 from controller.canopen.errors import DriveError
 from controller.canopen.network import DriveNetwork
-from controller.config import GEAR_RATIO, Params, apply_patch
+from controller.config import GEAR_RATIO, ConfigError, Params, apply_patch
 from controller.sim.channel import SimulatedBus
-from controller.sim.od import FACTORY
+from controller.sim.od import FACTORY, FactoryConfiguration
 
 
 @pytest.fixture
@@ -219,3 +220,95 @@ def test_the_simulated_drive_powers_up_with_the_factory_values() -> None:
         assert FACTORY.torque_constant * FACTORY.nominal_current == pytest.approx(
             FACTORY.motor_rated_torque * 1000, rel=1e-5
         )  # 0x6076 is the torque constant times the nominal current
+
+
+def _weak(current_ma: int) -> FactoryConfiguration:
+    """maxon's commissioning with a lower output current limit (0x3001:02)."""
+    return dataclasses.replace(FACTORY, output_current_limit=current_ma)
+
+
+def test_the_simulated_drive_delivers_no_more_than_its_current_limit() -> None:
+    # 2 A x 107.636 mNm/A = 0.2153 Nm: a command of 0.4 Nm reaches the motor clipped
+    plants = {"hip_right": RigidLink(), "hip_left": RigidLink()}
+    with SimulatedBus(Params(), channel=f"test-{uuid.uuid4()}", plants=plants,
+                      factory=_weak(2000)) as sim:  # fmt: skip
+        net = sim.master_network()
+        net.bring_up()
+        for _ in range(3):
+            fb = net.cycle({"hip_right": 0.4, "hip_left": -0.1})
+        assert plants["hip_right"].torque_actual == pytest.approx(2.0 * 0.107636)
+        assert plants["hip_left"].torque_actual == pytest.approx(-0.1, abs=1e-3)
+        assert fb["hip_right"].torque_actual == pytest.approx(0.2153, abs=1e-3)  # 0x6077 says so
+        net.close()
+
+
+def test_a_drive_that_cannot_deliver_the_torque_limit_is_refused_at_bring_up() -> None:
+    from controller.loop import ControlLoop
+
+    # control.torque_limit 0.275 Nm; the right drive gives at most 0.2153 Nm
+    params = Params()
+    with SimulatedBus(params, channel=f"test-{uuid.uuid4()}",
+                      factories={"hip_right": _weak(2000)}) as sim:  # fmt: skip
+        loop = ControlLoop(params, sim.master_network())
+        with pytest.raises(DriveError) as err:
+            loop.bring_up()
+        assert str(err.value) == (
+            "node 1: control.torque_limit 0.2750 Nm is above what hip_right's drive "
+            "delivers, 0.2153 Nm (0x3001:02 Output current limit 2000 mA x 0x3001:05 "
+            "Torque constant 107636 µNm/A, or 2000 per mille of 0x6076:00 Motor rated "
+            "torque): lower control.torque_limit"
+        )
+        assert all(d.state != "Operation enabled" for d in sim.drives.values())
+        loop.close()
+    # the same drive with a limit it can deliver comes up
+    low = apply_patch(params, {"control": {"torque_limit": 0.2}})
+    with SimulatedBus(low, channel=f"test-{uuid.uuid4()}",
+                      factories={"hip_right": _weak(2000)}) as sim:  # fmt: skip
+        loop = ControlLoop(low, sim.master_network())
+        loop.bring_up()
+        assert all(d.state == "Operation enabled" for d in sim.drives.values())
+        loop.close()
+
+
+def test_raising_the_torque_limit_beyond_a_drive_is_refused_and_changes_nothing() -> None:
+    from controller.loop import ControlLoop
+
+    # 4 A: 0.4305 Nm on the left drive
+    params = Params()
+    with SimulatedBus(params, channel=f"test-{uuid.uuid4()}",
+                      factories={"hip_left": _weak(4000)}) as sim:  # fmt: skip
+        loop = ControlLoop(params, sim.master_network())
+        loop.bring_up()
+        loop.run_for(0.01)
+        with pytest.raises(ConfigError, match=r"^node 2: control.torque_limit 0.5000 Nm is "
+                           r"above what hip_left's drive delivers, 0.4305 Nm"):  # fmt: skip
+            loop.update_params({"control": {"torque_limit": 0.5}}, "test")
+        assert loop.params().control.torque_limit == 0.275
+        assert not [c for c in loop.changes() if c.key == "control.torque_limit"]
+        assert (
+            loop.update_params({"control": {"torque_limit": 0.43}}, "test").control.torque_limit
+            == 0.43
+        )
+        loop.close()
+
+
+def test_drives_names_a_torque_limit_that_a_drive_cannot_deliver() -> None:
+    from controller.canopen import scan
+    from controller.sim.bus import open_virtual
+
+    with SimulatedBus(Params(), channel=f"test-{uuid.uuid4()}",
+                      factories={"hip_left": _weak(2000)}) as sim:  # fmt: skip
+        bus = open_virtual(sim.channel)
+        try:
+            reports = scan.scan(bus, Params().hardware.joints, sdo_timeout_s=0.2,
+                                service=sim.pump)  # fmt: skip
+        finally:
+            bus.shutdown()
+    scan.check(reports, Params().hardware.joints, torque_limit=0.275)
+    by_node = {r.node: r for r in reports}
+    assert by_node[1].problems == []
+    assert by_node[2].problems == [
+        "control.torque_limit 0.2750 Nm is above what hip_left's drive delivers, 0.2153 Nm "
+        "(0x3001:02 Output current limit 2000 mA x 0x3001:05 Torque constant 107636 µNm/A, "
+        "or 2000 per mille of 0x6076:00 Motor rated torque): lower control.torque_limit"
+    ]

@@ -80,7 +80,7 @@ def run(args: argparse.Namespace, params: Params) -> int:
         bus.shutdown()
         if sim is not None:
             sim.close()
-    scan.check(reports, joints, dcf)
+    scan.check(reports, joints, dcf, params.control.torque_limit)
     ok = all(not r.problems for r in reports) and bool(reports)
     if args.json:
         json.dump({"ok": ok, "nodes": [r.as_dict() for r in reports]}, sys.stdout, indent=1)

@@ -90,6 +90,16 @@ class DriveConfiguration:
         return self.values[od.MOTOR_RATED_TORQUE] * od.RATED_TORQUE_UNIT
 
     @property
+    def torque_ceiling(self) -> float:
+        """Nm motor side: the most this drive delivers. The EPOS4 limits the motor's
+        current to 0x3001:02 (times the torque constant 0x3001:05), and 0x6071 reaches
+        at most TARGET_TORQUE_LIMIT per mille of 0x6076."""
+        v = self.values
+        current = v[od.OUTPUT_CURRENT_LIMIT] * od.CURRENT_UNIT
+        by_current = current * v[od.TORQUE_CONSTANT] * od.TORQUE_CONSTANT_UNIT
+        return min(by_current, od.TARGET_TORQUE_LIMIT / 1000.0 * self.rated_torque)
+
+    @property
     def gear_ratio(self) -> float:
         den = self.values[od.GEAR_REDUCTION_DENOMINATOR]
         return self.values[od.GEAR_REDUCTION_NUMERATOR] / den if den else 0.0
@@ -160,6 +170,7 @@ class DriveConfiguration:
         motor_type = v[od.MOTOR_TYPE]
         return {
             "rated_torque_nm": self.rated_torque,
+            "torque_ceiling_nm": self.torque_ceiling,
             "motor_type": {"code": motor_type, "name": MOTOR_TYPES.get(motor_type, "unknown")},
             "motor_data": {
                 "nominal_current_a": v[od.NOMINAL_CURRENT] * od.CURRENT_UNIT,
@@ -196,6 +207,22 @@ class DriveConfiguration:
             "objects": {f"0x{o.index:04X}:{o.subindex:02X}": v[o] for o in OBJECTS},
             "warnings": self.warnings(),
         }
+
+
+def torque_limit_problem(torque_limit: float, name: str, drive: DriveConfiguration) -> str | None:
+    """Why control.torque_limit cannot hold on this drive (None: it can). The law
+    saturates once, at torque_limit; a drive that clips below it would be a second,
+    silent limit (the recorded tau is no longer what the motor gave)."""
+    ceiling = drive.torque_ceiling
+    if torque_limit <= ceiling:
+        return None
+    v = drive.values
+    return (
+        f"control.torque_limit {torque_limit:.4f} Nm is above what {name}'s drive delivers, "
+        f"{ceiling:.4f} Nm ({od.OUTPUT_CURRENT_LIMIT} {v[od.OUTPUT_CURRENT_LIMIT]} mA x "
+        f"{od.TORQUE_CONSTANT} {v[od.TORQUE_CONSTANT]} µNm/A, or {od.TARGET_TORQUE_LIMIT} "
+        f"per mille of {od.MOTOR_RATED_TORQUE}): lower control.torque_limit"
+    )
 
 
 def mismatches(joint: JointParams, drive: DriveConfiguration) -> list[str]:

@@ -28,6 +28,7 @@ from typing import Any
 import can
 
 from controller.canopen import bringup, cia402, od
+from controller.canopen.drive_config import torque_limit_problem
 from controller.canopen.emcy import EmcyFormatError, parse_emcy
 from controller.canopen.errors import DriveError
 from controller.canopen.frames import FrameBus, TracedBus, TraceWriter, frame
@@ -562,6 +563,16 @@ class DriveNetwork:
             for d in self.drives
             if d.drive_config is not None
         }
+
+    def torque_limit_problems(self, torque_limit: float) -> list[DriveError]:
+        """One error per drive brought up that cannot deliver `torque_limit` (Nm motor
+        side, control.torque_limit): drive_config.torque_limit_problem."""
+        return [
+            DriveError(d.node, line)
+            for d in self.drives
+            if d.drive_config is not None
+            and (line := torque_limit_problem(torque_limit, d.joint.name, d.drive_config))
+        ]
 
     def joint_names(self) -> list[str]:
         return [d.joint.name for d in self.drives]

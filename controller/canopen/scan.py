@@ -18,7 +18,12 @@ from typing import Any
 import can
 
 from controller.canopen import cia402, od
-from controller.canopen.drive_config import OBJECTS, DriveConfiguration, mismatches
+from controller.canopen.drive_config import (
+    OBJECTS,
+    DriveConfiguration,
+    mismatches,
+    torque_limit_problem,
+)
 from controller.canopen.emcy import EmcyFormatError, describe_error_code, describe_error_register
 from controller.canopen.emcy import parse_emcy as parse_emcy_frame
 from controller.canopen.nmt import NmtState, nmt_state_name
@@ -192,9 +197,15 @@ def scan(
 
 
 def check(
-    reports: list[NodeReport], joints: list[JointParams], dcf: Any | None = None
+    reports: list[NodeReport],
+    joints: list[JointParams],
+    dcf: Any | None = None,
+    torque_limit: float | None = None,
 ) -> list[NodeReport]:
     """Fill each report's problems (a mismatch or an error: non-zero exit) and warnings.
+
+    `torque_limit`: control.torque_limit, which every joint's drive must deliver (bring-up
+    refuses it otherwise).
 
     `dcf`: a canopen.ObjectDictionary (canopen.import_od of the vendor's DCF); the drive's
     motor, sensor and gear objects must hold the DCF's values."""
@@ -236,6 +247,10 @@ def check(
             r.problems += r.config.problems()
             if joint is not None:
                 r.problems += mismatches(joint, r.config)
+                if torque_limit is not None and (
+                    line := torque_limit_problem(torque_limit, joint.name, r.config)
+                ):
+                    r.problems.append(line)
             r.warnings += r.config.warnings()
             if dcf is not None:
                 r.problems += dcf_mismatches(r.config, dcf)

@@ -38,7 +38,7 @@ from dataclasses import dataclass
 from typing import NamedTuple, Protocol
 
 from controller.canopen import cia402, od
-from controller.canopen.drive_config import DriveConfiguration
+from controller.canopen.drive_config import OBJECTS, DriveConfiguration
 from controller.canopen.emcy import build_emcy, error_register_for
 from controller.canopen.nmt import NmtCommand, NmtState
 from controller.canopen.units import JointScale
@@ -419,6 +419,12 @@ class SimulatedDrive:
         torque = 0.0
         if self.state in _TORQUE_STATES and self._mode_display.value == _MODE_CST:
             torque = self._target_torque.value * self._nm_per_permille  # type: ignore[operator]  # an I16: an int
+            # the current limit 0x3001:02 (times 0x3001:05) as the drive enforces it
+            ceiling = self._torque_ceiling
+            if torque > ceiling:
+                torque = ceiling
+            elif torque < -ceiling:
+                torque = -ceiling
         self._applied_torque = torque
         if not delayed:
             self.plant.step(torque, dt)
@@ -448,10 +454,15 @@ class SimulatedDrive:
             self._check_consumer()
 
     def _update_scales(self) -> None:
-        """Per-mille <-> Nm of the drive's own 0x6076 (µNm), in the joint direction."""
+        """Per-mille <-> Nm of the drive's own 0x6076 (µNm), in the joint direction, and
+        the torque its current limit allows."""
         rated = int(self._rated_torque.value) * od.RATED_TORQUE_UNIT
         self._nm_per_permille = self.joint.motor_sign * rated / 1000.0
         self._permille_per_nm = 1.0 / self._nm_per_permille if rated > 0 else 0.0
+        # where its current controller limits the motor (Nm motor side): the master's
+        # formula, on this drive's own objects
+        values = {o: int(self.od[(o.index, o.subindex)]) for o in OBJECTS}
+        self._torque_ceiling = DriveConfiguration(values).torque_ceiling
 
     def _update_inputs(self) -> None:
         p, scale = self.plant, self._scale
@@ -572,7 +583,7 @@ class SimulatedDrive:
             self._rearm_consumer()
         elif index == 0x60C2:
             self._update_period()
-        elif (index, sub) == (0x6076, 0):
+        elif (index, sub) in ((0x6076, 0), (0x3001, 2), (0x3001, 5)):
             self._update_scales()
         elif (index, sub) == (0x1017, 0):
             self._next_heartbeat = self.t + value / 1000.0 if value else math.inf
