@@ -62,6 +62,7 @@ from controller.gait_eval import (
     Scores,
     evaluate_family,
     evaluate_params,
+    frequency_floor,
     hold_runner,
     law_params,
     worst,
@@ -345,6 +346,10 @@ def main() -> None:
         mid = float(np.median(list(ratio.values())))
         print(f"prediction / holding the angle ({v}): median {mid:.2f}, "
               f"worst {ratio[bad]:.2f} ({bad})")  # fmt: skip
+    # what stride-to-stride variability leaves to any causal estimator of the cadence
+    floors = {f: frequency_floor(family(f, args.seed, args.rate)) for f in names}
+    print("f_err floor (the true frequency over the last 1-3 strides, the best; Hz): "
+          + ", ".join(f"{f} {x:.4f}" for f, x in floors.items() if x > 0))  # fmt: skip
     for v in ("paper", "robust", "normalised"):
         print(f"µs per leg-sample (JointLaw.step, {v}): {us_per_leg_sample(variant(v)):.2f}")
     print(f"wall time {wall:.0f} s with {args.jobs} process(es), {len(cands)} LOFO candidates")

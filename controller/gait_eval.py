@@ -17,7 +17,8 @@ issue's targets as the figures (all at the prediction horizon HORIZON, both legs
 - f_err:  RMS of the estimated stride frequency minus the true one averaged over
           three strides (within the steady run), in steady walking, Hz. Target <= 0.02.
           The true frequency itself scores the stride-to-stride variability's share
-          (0.014-0.019 Hz at 2-3 %, 0.048 Hz at 8 %: `variability`).
+          (0.014-0.019 Hz at 2-3 %, 0.048 Hz at 8 %: `variability`); `frequency_floor`
+          what is left to an estimator that knew every past stride exactly.
 - idle:   the largest assistance w_A (qpred - qhat) while not walking (standing,
           sitting, standing up), deg: what would push a leg that does not walk;
           from STOP_GRACE s after a stop (no estimator can tell a stop from a long
@@ -198,18 +199,9 @@ def score_family(tr: FamilyTrace, runs: dict[str, Run], horizon: float = HORIZON
             ok = (r.w > 0.5) & (np.abs(f_est / np.maximum(tr.freq, 1e-9) - 1.0) < RELOCK_TOL)
             k = _sustained(ok, k0, k1, hold)
             relock.append(MISS if k is None else min(MISS, float(ph[k] - ph[k0])))
-        # steady runs: the true frequency averaged over three strides
-        for a, b in true_runs(tr.steady):
-            f_true = tr.freq[a:b]
-            win = max(1, round(3.0 / float(np.mean(f_true)) * rate))
-            lo, hi = a, b  # within the run: a window across a step would mix cadences
-            c = np.concatenate([[0.0], np.cumsum(tr.freq[lo:hi])])
-            idx = np.arange(a, b) - lo
-            i0 = np.maximum(idx - win // 2, 0)
-            i1 = np.minimum(idx + win // 2 + 1, hi - lo)
-            f_avg = (c[i1] - c[i0]) / (i1 - i0)
-            f_sq += float(np.sum((f_est[a:b] - f_avg) ** 2))
-            n_f += b - a
+        f, n = _frequency_error(tr, f_est)
+        f_sq += f
+        n_f += n
     return Scores(
         pred=math.degrees(math.sqrt(e2 / n_e)) if n_e else 0.0,
         pred_steady=math.degrees(math.sqrt(s2 / n_s)) if n_s else 0.0,
@@ -219,6 +211,40 @@ def score_family(tr: FamilyTrace, runs: dict[str, Run], horizon: float = HORIZON
         f_err=math.sqrt(f_sq / n_f) if n_f else 0.0,
         idle=math.degrees(idle),
     )
+
+
+def _frequency_error(tr: FamilyTrace, f_est: np.ndarray) -> tuple[float, int]:
+    """(sum of squares, samples) of f_est (Hz, per sample) minus the true stride
+    frequency averaged over three strides (centred, within each steady run)."""
+    f_sq, n_f = 0.0, 0
+    for a, b in true_runs(tr.steady):
+        win = max(1, round(3.0 / float(np.mean(tr.freq[a:b])) * tr.rate_hz))
+        c = np.concatenate([[0.0], np.cumsum(tr.freq[a:b])])
+        idx = np.arange(b - a)  # within the run: a window across a step would mix cadences
+        i0 = np.maximum(idx - win // 2, 0)
+        i1 = np.minimum(idx + win // 2 + 1, b - a)
+        f_avg = (c[i1] - c[i0]) / (i1 - i0)
+        f_sq += float(np.sum((f_est[a:b] - f_avg) ** 2))
+        n_f += b - a
+    return f_sq, n_f
+
+
+def frequency_floor(tr: FamilyTrace, strides: Sequence[float] = (1.0, 2.0, 3.0)) -> float:
+    """f_err (Hz) of an estimator that knew every past stride exactly: the true stride
+    frequency averaged over the last `strides` strides, the best of them. What stride-to-
+    stride variability leaves to any causal estimator (it cannot know the next stride,
+    which the centred three-stride truth includes)."""
+    f = tr.freq
+    c = np.concatenate([[0.0], np.cumsum(f)])
+    k = np.arange(len(f))
+    best = math.inf
+    for s in strides:
+        win = max(1, round(s / float(np.mean(f[f > 0])) * tr.rate_hz))
+        i0 = np.maximum(k - win + 1, 0)
+        f_sq, n_f = _frequency_error(tr, (c[k + 1] - c[i0]) / (k + 1 - i0))
+        if n_f:
+            best = min(best, math.sqrt(f_sq / n_f))
+    return best if best < math.inf else 0.0
 
 
 def run_legs(runner: Runner, tr: FamilyTrace) -> dict[str, Run]:

@@ -17,6 +17,7 @@ from controller.gait_eval import (
     evaluate_family,
     freeze_points,
     freeze_withdrawal,
+    frequency_floor,
     frozen,
     frozen_runs,
     law_runner,
@@ -42,6 +43,25 @@ def test_an_oracle_meets_every_target():
     assert s.relock == pytest.approx(0.0, abs=0.01)
     assert s.f_err < 0.02  # the true frequency against its own three-stride mean
     assert s.idle == 0.0
+
+
+def test_the_frequency_floor_is_what_knowing_the_past_strides_scores():
+    # an estimator reporting the true frequency of the last two strides scores the floor
+    # (or more: the floor is the best of 1, 2 and 3 strides); one that is off by a
+    # constant 0.05 Hz adds it in quadrature
+    tr = family("variability", seed=0, rate_hz=250.0)
+    floor = frequency_floor(tr)
+    c = np.concatenate([[0.0], np.cumsum(tr.freq)])
+    k = np.arange(len(tr.freq))
+    win = round(2.0 / float(np.mean(tr.freq[tr.freq > 0])) * tr.rate_hz)
+    i0 = np.maximum(k - win + 1, 0)
+    past2 = (c[k + 1] - c[i0]) / (k + 1 - i0)
+    runs = {leg: Run(tr.q_true[leg], tr.q_true[leg], np.ones_like(tr.t), 2 * math.pi * past2)
+            for leg in ("right", "left")}  # fmt: skip
+    assert floor <= score_family(tr, runs).f_err + 1e-12
+    assert 0.015 < floor < 0.04  # stride-to-stride variability of 8 %: beyond 0.02 Hz
+    steady = frequency_floor(family("steady", seed=0, rate_hz=250.0))
+    assert steady < floor / 2  # 3 %
 
 
 def test_a_silent_estimator_misses_onset_and_relock():
