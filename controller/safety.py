@@ -47,7 +47,8 @@ class Fault:
         return {"t": self.t, "kind": self.kind, "joint": self.joint, "reason": self.reason}
 
 
-_EVENT_KINDS = {"emcy": "emcy", "heartbeat_lost": "heartbeat", "bus": "bus", "state": "drive"}
+_EVENT_KINDS = {"emcy": "emcy", "heartbeat_lost": "heartbeat", "bus": "bus", "state": "drive",
+                "nmt": "drive"}  # fmt: skip
 
 
 class EnableRefused(RuntimeError):

@@ -361,6 +361,53 @@ def test_nmt_stop_is_reported_and_stops_the_pdos(rig) -> None:
         rogue.shutdown()
 
 
+def test_a_drive_sent_to_pre_operational_by_another_device_loses_its_torque(rig) -> None:
+    # A pre-operational drive ignores RPDOs and holds the last target torque: the zero a
+    # trip commands would never reach it. The master disables it by SDO and reports a
+    # fault; at close the drive is disabled, so its watch of the host is cleared.
+    sim, net, _, plants = rig
+    net.bring_up()
+    net.cycle({"hip_left": 0.1})
+    net.cycle({"hip_left": 0.1})
+    assert plants["hip_left"].torque_actual == pytest.approx(0.1)
+    net.events()
+    rogue = can.Bus(interface="virtual", channel=sim.channel)
+    try:
+        rogue.send(can.Message(arbitration_id=0x000, data=b"\x80\x02", is_extended_id=False))
+        events = []
+        cycles = 0
+        for _ in range(150):
+            cycles += 1
+            net.cycle({"hip_left": 0.1})
+            events += net.events()
+            if any(e.kind == "nmt" for e in events):
+                break
+        else:
+            raise AssertionError("the drive's pre-operational heartbeat was not noticed")
+        assert cycles * net.period <= net.heartbeat_period + 0.01  # at its next heartbeat
+        (ev,) = [e for e in events if e.kind == "nmt"]
+        assert ev.node == 2 and ev.message == (
+            "hip_left: left NMT operational (now pre-operational): it ignores the zero "
+            "torque sent by RPDO; disabled by SDO (0x6040 = 0)"
+        )
+        net.cycle({})
+        assert sim.drive(2).state == cia402.SWITCH_ON_DISABLED
+        assert plants["hip_left"].torque_actual == 0.0
+        # the fault it is: the supervisor trips on it
+        from controller.safety import SafetySupervisor
+
+        safety = SafetySupervisor(
+            Params().safety, ["hip_right", "hip_left"], {1: "hip_right", 2: "hip_left"}
+        )
+        safety.check_inputs(0.0, {}, [ev], late=False)
+        assert safety.tripped and safety.reasons()[0].startswith("drive: hip_left ")
+        net.close()
+        assert sim.drive(2).od[(0x1016, 1)] == 0  # disabled: the watch may go
+        assert sim.drive(2).state == cia402.SWITCH_ON_DISABLED
+    finally:
+        rogue.shutdown()
+
+
 def test_four_joints_with_one_absent_and_the_default_plant() -> None:
     joints = [
         {"name": "hip_right", "side": "right", "role": "hip", "node_id": 1},

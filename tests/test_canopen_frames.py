@@ -370,3 +370,34 @@ def test_frame_has_the_fields_of_a_message_built_by_python_can(data) -> None:
         assert getattr(made, field) == getattr(ref, field), field
     assert made.equals(ref, timestamp_delta=None)
     assert copy.deepcopy(made) is made
+
+
+def test_a_late_answer_to_an_earlier_request_is_not_taken_for_this_one(rig) -> None:
+    sim, net, sniffer, _ = rig
+    frames(sniffer)
+    # a read of 0x1000 that the client gave up on: its answer comes in with the next one's
+    request = bytes([0x40, 0, 0x10, 0, 0, 0, 0, 0])
+    net.bus.send(can.Message(arbitration_id=0x601, data=request, is_extended_id=False))
+    client = SdoClient(net.bus, 1, service=sim.pump)
+    assert client.upload_int(od.VENDOR_ID) == od.VENDOR_ID_MAXON
+    answers = [d[1:4] for cob, d in frames(sniffer) if cob == 0x581]
+    assert answers == [bytes([0x00, 0x10, 0x00]), bytes([0x18, 0x10, 0x01])]
+
+
+def test_a_request_that_times_out_is_aborted() -> None:
+    # a node that never answers: the client aborts the transfer (CiA 301) before giving up
+    channel = f"test-{uuid.uuid4()}"
+    bus = can.Bus(interface="virtual", channel=channel)
+    sniffer = can.Bus(interface="virtual", channel=channel)
+    try:
+        client = SdoClient(bus, 7, timeout=0.02)
+        with pytest.raises(SdoError, match=r"node 7: SDO read 0x1018:01 Vendor ID: no answer"):
+            client.upload_int(od.VENDOR_ID)
+        log = frames(sniffer)
+        assert log == [
+            (0x607, bytes([0x40, 0x18, 0x10, 0x01, 0, 0, 0, 0])),
+            (0x607, bytes([0x80, 0x18, 0x10, 0x01, 0x00, 0x00, 0x04, 0x05])),  # 0x05040000
+        ]
+    finally:
+        bus.shutdown()
+        sniffer.shutdown()

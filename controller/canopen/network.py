@@ -33,7 +33,7 @@ from controller.canopen.emcy import EmcyFormatError, parse_emcy
 from controller.canopen.errors import DriveError
 from controller.canopen.frames import FrameBus, TracedBus, TraceWriter, frame
 from controller.canopen.heartbeat import HEARTBEAT_TOLERANCE, HeartbeatWatch
-from controller.canopen.nmt import NmtCommand, NmtState
+from controller.canopen.nmt import NmtCommand, NmtState, nmt_state_name
 from controller.canopen.node import DriveEvent, DriveNode, EventKind, JointFeedback
 from controller.canopen.sdo import SdoClient, SdoError
 from controller.canopen.trace import PREAMBLE_LIMIT, TrialTrace
@@ -50,6 +50,8 @@ _TPDO1 = struct.Struct(od.TPDO1_FORMAT)
 _TPDO2 = struct.Struct(od.TPDO2_FORMAT)
 _PI = math.pi
 _TORQUE_STATES = cia402.TORQUE_STATES
+# the states in which a drive may still drive its motor
+_POWERED_STATES = (cia402.OPERATION_ENABLED, cia402.QUICK_STOP_ACTIVE)
 _isfinite = math.isfinite
 _NUMBER = (int, float)  # isinstance(x, int | float) builds the union object on every call
 
@@ -236,7 +238,11 @@ class DriveNetwork:
         if kind == "emcy":
             self._on_emcy(drive, msg.data)
         elif kind == "heartbeat":
+            was = drive.nmt_state
             self.heartbeats.on_heartbeat(drive, msg.data, self.time)
+            now = drive.nmt_state
+            if self.enabled and was == NmtState.OPERATIONAL and now in bringup.NOT_STARTED:
+                self._left_operational(drive, now)
         else:
             n = 1 if kind == "tpdo1" else 2
             if len(msg.data) != (8 if n == 1 else 4):
@@ -510,9 +516,35 @@ class DriveNetwork:
                 if acquired:  # the simulator's pump is not for two threads at once
                     with contextlib.suppress(Exception):  # a shutdown path must not raise
                         self._service()
+            # and by SDO, which also reaches a drive that left NMT Operational
+            for d in self.drives:
+                self._disable_by_sdo(d)
+            if acquired:
+                with contextlib.suppress(Exception):
+                    self._service()
         finally:
             if acquired:
                 self._lock.release()
+
+    def _left_operational(self, d: DriveNode, state: int) -> None:
+        """A drive that leaves NMT Operational by itself (another device's NMT command,
+        its own communication error) ignores RPDOs from then on and holds the last
+        target torque it got: only an SDO reaches it. Disabled by SDO, and a fault."""
+        self._disable_by_sdo(d)
+        self.report(
+            d.node,
+            "nmt",
+            f"{d.joint.name}: left NMT operational (now {nmt_state_name(state)}): it "
+            "ignores the zero torque sent by RPDO; disabled by SDO (0x6040 = 0)",
+        )
+
+    def _disable_by_sdo(self, d: DriveNode) -> None:
+        """Controlword disable voltage by an SDO write, not waited for: it reaches a
+        drive in any NMT state but stopped (a pre-operational one ignores RPDOs)."""
+        if self.closed:
+            return
+        with contextlib.suppress(Exception):  # a shutdown path must not raise
+            self._sdo[d.node].send_download(od.CONTROLWORD, cia402.CW_DISABLE_VOLTAGE)
 
     def _send_quietly(self, arbitration_id: int, data: bytes) -> None:
         if self.closed:
@@ -531,8 +563,16 @@ class DriveNetwork:
                 sdo = self._sdo[d.node]
                 saved, sdo.timeout = sdo.timeout, min(sdo.timeout, 0.05)
                 try:
-                    # A clean exit must not leave the drives to fault on our silence.
-                    sdo.download(od.CONSUMER_HEARTBEAT_TIME_1, 0)
+                    # A clean exit must not leave the drives to fault on our silence, but
+                    # a drive still enabled keeps that watch: the host's silence is then
+                    # what disables it
+                    sdo.download(od.CONTROLWORD, cia402.CW_DISABLE_VOLTAGE)
+                    state = cia402.state_from_statusword(sdo.upload_int(od.STATUSWORD))
+                    if state in _POWERED_STATES:
+                        still = f"{d.joint.name}: on close: still in {state}"
+                        self.report(d.node, "state", f"{still}; its host-heartbeat watch stays")
+                    else:
+                        sdo.download(od.CONSUMER_HEARTBEAT_TIME_1, 0)
                 except (SdoError, can.CanError) as exc:
                     self.report(d.node, "bus", f"{d.joint.name}: on close: {exc}")
                 finally:

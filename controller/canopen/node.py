@@ -16,7 +16,7 @@ from controller.canopen.drive_config import DriveConfiguration
 from controller.canopen.units import JointScale
 from controller.config import JointParams
 
-EventKind = Literal["emcy", "heartbeat_lost", "state", "bus"]
+EventKind = Literal["emcy", "heartbeat_lost", "state", "bus", "nmt"]
 
 
 @dataclass(slots=True)

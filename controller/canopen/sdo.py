@@ -7,6 +7,7 @@ segmented upload; that is all the bring-up needs.
 
 from __future__ import annotations
 
+import contextlib
 import struct
 import time
 from collections.abc import Callable
@@ -70,6 +71,26 @@ def abort_frame(index: int, subindex: int, code: int) -> bytes:
     return struct.pack("<BHBI", CS_ABORT << 5, index, subindex, code)
 
 
+ABORT_TIMEOUT = 0x0504_0000  # "SDO protocol timed out" (CiA 301)
+
+
+def download_request(obj: Obj, value: int) -> bytes:
+    """The expedited initiate-download request writing `value` to `obj` (struct.error,
+    a ValueError, if the value does not fit its type)."""
+    payload = encode(obj.dtype, value)
+    n = len(payload)
+    cmd = (CCS_INITIATE_DOWNLOAD << 5) | ((4 - n) << 2) | FLAG_EXPEDITED | FLAG_SIZE
+    return struct.pack("<BHB", cmd, obj.index, obj.subindex) + payload.ljust(4, b"\x00")
+
+
+def _multiplexer(answer: bytes | bytearray) -> tuple[int, int] | None:
+    """(index, subindex) of an initiate or abort answer; None for a segment."""
+    if answer[0] >> 5 in (SCS_INITIATE_UPLOAD, SCS_INITIATE_DOWNLOAD, CS_ABORT):
+        index, subindex = struct.unpack_from("<HB", answer, 1)
+        return index, subindex
+    return None
+
+
 class SdoClient:
     """Synchronous SDO client for one node on a raw bus.
 
@@ -94,13 +115,21 @@ class SdoClient:
         self._rx_id = sdo_rx_cob_id(node)
         self._tx_id = sdo_tx_cob_id(node)
 
-    def _request(self, data: bytes, what: str) -> bytes:
+    def _request(self, data: bytes, what: str, mux: tuple[int, int] | None = None) -> bytes:
         try:
-            return self._exchange(data, what)
+            return self._exchange(data, what, mux)
         except can.CanError as exc:
             raise SdoError(self.node, what, f"CAN bus: {exc}") from exc
 
-    def _exchange(self, data: bytes, what: str) -> bytes:
+    def send_download(self, obj: Obj, value: int) -> None:
+        """Send an expedited write without waiting for its answer (a shutdown path: the
+        answer is dropped or skipped by the next request). CAN errors pass through."""
+        self.bus.send(frame(self._rx_id, download_request(obj, value)))
+
+    def _exchange(self, data: bytes, what: str, mux: tuple[int, int] | None) -> bytes:
+        """Send `data`, return the node's answer. With `mux` (an initiate request's
+        object), an initiate or abort answer for another object is a late answer to an
+        earlier request that timed out: skipped, the wait goes on."""
         # Whatever is queued now cannot answer this request: hand it on or drop it.
         while (old := self.bus.recv(timeout=0.0)) is not None:
             if old.arbitration_id != self._tx_id and self.on_other_frame is not None:
@@ -113,10 +142,18 @@ class SdoClient:
             remaining = 0.0 if self.service is not None else deadline - time.monotonic()
             msg = self.bus.recv(timeout=max(remaining, 0.0))
             if msg is None:
+                if mux is not None:
+                    # CiA 301: the client aborts a transfer it gives up on, so that the
+                    # server does not answer it later into the next request
+                    with contextlib.suppress(can.CanError):
+                        self.bus.send(frame(self._rx_id, abort_frame(*mux, ABORT_TIMEOUT)))
                 raise SdoError(self.node, what, f"no answer within {self.timeout:.3f} s")
             if msg.arbitration_id == self._tx_id and not msg.is_extended_id:
                 if len(msg.data) != 8:
                     raise SdoError(self.node, what, f"answer has {len(msg.data)} bytes, not 8")
+                got = _multiplexer(msg.data)
+                if mux is not None and got is not None and got != mux:
+                    continue
                 return bytes(msg.data)
             if self.on_other_frame is not None:
                 self.on_other_frame(msg)
@@ -136,18 +173,16 @@ class SdoClient:
     def download(self, obj: Obj, value: int) -> None:
         """Write an integer object (expedited)."""
         try:
-            payload = encode(obj.dtype, value)
+            data = download_request(obj, value)
         except struct.error:
             raise SdoError(self.node, str(obj), f"value {value} does not fit its type") from None
-        n = len(payload)
-        cmd = (CCS_INITIATE_DOWNLOAD << 5) | ((4 - n) << 2) | FLAG_EXPEDITED | FLAG_SIZE
-        data = struct.pack("<BHB", cmd, obj.index, obj.subindex) + payload.ljust(4, b"\x00")
-        answer = self._request(data, f"write {obj} = {value}")
+        mux = (obj.index, obj.subindex)
+        answer = self._request(data, f"write {obj} = {value}", mux)
         self._check(answer, obj.index, obj.subindex, SCS_INITIATE_DOWNLOAD, f"write {obj}")
 
     def upload_bytes(self, index: int, subindex: int, what: str) -> bytes:
         data = struct.pack("<BHB4x", CCS_INITIATE_UPLOAD << 5, index, subindex)
-        answer = self._request(data, f"read {what}")
+        answer = self._request(data, f"read {what}", (index, subindex))
         self._check(answer, index, subindex, SCS_INITIATE_UPLOAD, f"read {what}")
         cmd = answer[0]
         if cmd & FLAG_EXPEDITED:
