@@ -564,3 +564,39 @@ def test_injection_from_another_thread_while_cycling(rig) -> None:
     assert all(s == cia402.FAULT for s in seen[first_fault + 1 :])  # no flapping back
     assert plants["hip_right"].torque_actual == 0.0
     assert [e.code for e in net.events() if e.kind == "emcy"] == [0x7320]
+
+
+def test_another_device_on_the_masters_own_cob_ids_is_a_fault_while_it_sends() -> None:
+    # A second master, or a tool left connected, sending the host's heartbeat feeds the
+    # drives' watch of a host that may have hung; its RPDOs or SYNCs would command them
+    from controller.loop import ControlLoop
+    from controller.safety import EnableRefused
+
+    params = Params()
+    with SimulatedBus(params, channel=f"test-{uuid.uuid4()}") as sim:
+        loop = ControlLoop(params, sim.master_network())
+        rogue = can.Bus(interface="virtual", channel=sim.channel)
+        try:
+            loop.bring_up()
+            loop.run_for(0.05)
+            assert not loop.safety.tripped
+            rogue.send(can.Message(arbitration_id=0x77F, data=b"\x05", is_extended_id=False))
+            loop.run_for(0.005)
+            assert loop.safety.tripped
+            assert any(
+                "another device sends on 0x77F (the host heartbeat of "
+                "hardware.can.host_node_id 127)" in r
+                for r in loop.safety.reasons()
+            )
+            rogue.send(can.Message(arbitration_id=0x080, data=b"", is_extended_id=False))
+            loop.run_for(0.5)
+            with pytest.raises(
+                EnableRefused, match=r"another device still sends on 0x080 \(SYNC\)"
+            ):
+                loop.enable("test")
+            loop.run_for(1.0)  # silent for a second: enable goes through
+            loop.enable("test")
+            assert not loop.safety.tripped
+        finally:
+            rogue.shutdown()
+            loop.close()

@@ -50,6 +50,9 @@ _TPDO1 = struct.Struct(od.TPDO1_FORMAT)
 _TPDO2 = struct.Struct(od.TPDO2_FORMAT)
 _PI = math.pi
 _TORQUE_STATES = cia402.TORQUE_STATES
+# s: a frame another device sent on one of the master's own COB-IDs keeps the network
+# degraded this long (enable refused): ten of the default 100 ms heartbeats
+INTRUDER_MEMORY_S = 1.0
 # the states in which a drive may still drive its motor
 _POWERED_STATES = (cia402.OPERATION_ENABLED, cia402.QUICK_STOP_ACTIVE)
 _isfinite = math.isfinite
@@ -140,6 +143,20 @@ class DriveNetwork:
             self._dispatch[d.tpdo2_id] = (d, "tpdo2")
             self._dispatch[od.emcy_cob_id(d.node)] = (d, "emcy")
             self._dispatch[od.heartbeat_cob_id(d.node)] = (d, "heartbeat")
+        # What only this master sends: heard from the bus, another device sends it (a
+        # second master, a tool left connected), commanding our drives or feeding their
+        # watch of our heartbeat (a hung host would then go unnoticed by the drives)
+        self._ours: dict[int, str] = {
+            od.NMT_COB_ID: "NMT",
+            od.SYNC_COB_ID: "SYNC",
+            od.heartbeat_cob_id(self.host_node_id): "the host heartbeat of "
+            f"hardware.can.host_node_id {self.host_node_id}",
+        }
+        for d in self.drives:
+            self._ours[d.rpdo1_id] = f"{d.joint.name}'s RPDO1"
+            self._ours[od.sdo_rx_cob_id(d.node)] = f"{d.joint.name}'s SDO requests"
+        self._intruders: dict[int, float] = {}  # COB-ID -> network time last heard
+        self._intruder_until = -math.inf  # a fault while one was heard this recently
         # the TPDOs alone, for the per-cycle collection: COB-ID -> (drive, 1 | 2)
         self._tpdo_dispatch: dict[int, tuple[DriveNode, int]] = {}
         for d in self.drives:
@@ -207,11 +224,15 @@ class DriveNetwork:
         out = self.heartbeats.still_missing()
         if self._bus_failing:
             out.append(DriveEvent(0, "bus", "the bus still fails"))
+        for cob, last in self._intruders.items():
+            if self.time - last <= INTRUDER_MEMORY_S:
+                text = f"another device still sends on 0x{cob:03X} ({self._ours[cob]})"
+                out.append(DriveEvent(0, "bus", text))
         return out
 
     @property
     def degraded(self) -> bool:
-        return self._bus_failing or self.heartbeats.lost > 0
+        return self._bus_failing or self.heartbeats.lost > 0 or self.time <= self._intruder_until
 
     # --- frames --------------------------------------------------------------------
     def _service(self) -> None:
@@ -233,6 +254,14 @@ class DriveNetwork:
             return
         entry = self._dispatch.get(msg.arbitration_id)
         if entry is None or msg.is_extended_id or msg.is_remote_frame:
+            cob = msg.arbitration_id
+            what = None if msg.is_extended_id else self._ours.get(cob)
+            if what is not None:
+                last = self._intruders.get(cob)
+                if last is None or self.time - last > INTRUDER_MEMORY_S:  # news
+                    self.report(0, "bus", f"another device sends on 0x{cob:03X} ({what})")
+                self._intruders[cob] = self.time
+                self._intruder_until = self.time + INTRUDER_MEMORY_S
             return  # another device's traffic
         drive, kind = entry
         if kind == "emcy":
