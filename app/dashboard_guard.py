@@ -11,8 +11,10 @@ of viser is touched and no other server in the process is affected.
 The rules: a foreign Host is refused on every request (421); a socket from another
 Origin is refused (403); with a token, every request needs the session cookie that the
 API's login sets (cookies are per host, not per port), a bearer header or `?token=`. A
-page opened with a good `?token=` also gets the cookie, so that its socket, which viser's
-client opens without the query, carries it.
+page opened with a good `?token=` gets the cookie and a redirect to itself without the
+query, so that its socket, which viser's client opens without the query, carries the
+cookie and the token leaves the address bar (history, bookmarks, a screen's photo).
+No log line carries a query's values: the token would be in the journal.
 
 viser's client also takes orders from its page's URL: `?websocket=` names the server it
 connects to, `?playbackPath=` a recording it fetches. A hostile page that opened the
@@ -50,7 +52,9 @@ PAGE_PARAMETERS = frozenset({"token"})  # the only query parameter the page is s
 # on every answer but a socket upgrade
 HEADERS = {
     **FRAME_HEADERS,
-    "Content-Security-Policy": "frame-ancestors 'none'; connect-src 'self'",
+    # data: for viser's own fetches of inlined assets (a wasm module, the 3D view's HDR
+    # environment): a data: URL reaches no server
+    "Content-Security-Policy": "frame-ancestors 'none'; connect-src 'self' data:",
 }
 _install_lock = threading.Lock()  # one dashboard starts at a time under the wrapper
 
@@ -64,9 +68,11 @@ def guard(policy: TrustPolicy, inner: ProcessRequest | None) -> ProcessRequest:
         url = urlsplit(request.path)
         parameters = parse_qs(url.query, keep_blank_values=True)
         query = parameters.get("token", [None])[0]
+        shown = excerpt(url.path, 80)  # never the query: it may hold the token
         if not socket and parameters.keys() - PAGE_PARAMETERS:
             # ?websocket=, ?playbackPath=, or anything else viser may read: not served
-            log.warning("dashboard: dropped the parameters of %s", excerpt(request.path, 80))
+            names = ", ".join(sorted(parameters.keys() - PAGE_PARAMETERS))
+            log.warning("dashboard: dropped the parameters %s of %s", excerpt(names, 80), shown)
             clean = url.path + (f"?{urlencode({'token': query})}" if query is not None else "")
             return _closing(
                 Response(303, "See Other", Headers({"Location": clean, "Content-Length": "0"}))
@@ -75,7 +81,7 @@ def guard(policy: TrustPolicy, inner: ProcessRequest | None) -> ProcessRequest:
         if refusal is not None:
             log.warning(
                 "dashboard refused %s: %d %s",
-                "a socket" if socket else excerpt(request.path, 80),
+                "a socket" if socket else shown,
                 refusal.status,
                 refusal.message,
             )
@@ -87,6 +93,13 @@ def guard(policy: TrustPolicy, inner: ProcessRequest | None) -> ProcessRequest:
                     refusal.message.encode(),
                 )
             )
+        if query is not None and not socket and policy.session is not None:
+            # the token served its purpose: the cookie from now on, and a URL without it
+            return _closing(
+                Response(303, "See Other", Headers({
+                    "Location": url.path, "Content-Length": "0", "Set-Cookie": _cookie(policy),
+                }))
+            )  # fmt: skip
         response = None
         if inner is not None:
             response = inner(connection, request)
@@ -94,13 +107,13 @@ def guard(policy: TrustPolicy, inner: ProcessRequest | None) -> ProcessRequest:
                 response = await response
         if response is None:
             return None  # a socket upgrade: websockets answers (101, or a refusal of its own)
-        if query is not None and policy.session is not None:
-            response.headers["Set-Cookie"] = (
-                f"{SESSION_COOKIE}={policy.session}; HttpOnly; SameSite=Strict; Path=/"
-            )
         return _closing(response)
 
     return process_request
+
+
+def _cookie(policy: TrustPolicy) -> str:
+    return f"{SESSION_COOKIE}={policy.session}; HttpOnly; SameSite=Strict; Path=/"
 
 
 def _closing(response: Response) -> Response:

@@ -498,6 +498,13 @@ def test_login_then_pages_dashboard_and_preset_import(browser, tmp_path: Path):
             # the dashboard (another port) takes the login cookie of this host
             page.goto(s.gui)
             _control(page, "Assistance gain K_A (Nm/rad)").wait_for()
+            # a new browser opened on the dashboard with ?token=: the cookie, and a
+            # redirect that takes the token out of the address bar (the 303 is never a
+            # page of the history)
+            fresh = _open(browser, f"{s.gui}/?token={token}")
+            _control(fresh, "Assistance gain K_A (Nm/rad)").wait_for()
+            assert token not in fresh.url and "token" not in fresh.url, fresh.url
+            fresh.close()
             # a link to the login page that sends the user on to another site after it
             # ("/\t/evil.example": the URL parser drops the tab) goes to this site's "/"
             page.goto(s.api + "/static/login.html?next=%2F%09%2Fevil.example%2Fphish")

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 import os
 from collections.abc import Iterator
 from pathlib import Path
@@ -582,11 +583,15 @@ def test_the_dashboard_beyond_loopback_needs_the_token(dashboard_on, sim_loop) -
     assert _ws_handshake(port, Origin=EVIL, query=f"?token={TOKEN}") == 403
     with httpx.Client(base_url=own, timeout=10) as http:
         assert http.get("/").status_code == 401
-        page = http.get(f"/?token={TOKEN}")
-        assert page.status_code == 200
+        login = http.get(f"/?token={TOKEN}")
+        # the cookie, and the page again without the token in its URL (address bar,
+        # history, bookmarks)
+        assert login.status_code == 303 and login.headers["location"] == "/"
+        assert "HttpOnly" in login.headers["set-cookie"]
         # the page's socket (opened without the query) carries the cookie set here
         assert http.cookies.get("exoassist_session") == policy.session
-        assert "HttpOnly" in page.headers["set-cookie"]
+        page = http.get("/")
+        assert page.status_code == 200 and "<html" in page.text.lower()
     assert sim_loop.params() == sim_loop.params()  # unchanged by the refusals
     assert sim_loop.params().assistance.k_a == Params().assistance.k_a
 
@@ -619,7 +624,7 @@ def test_the_dashboard_takes_no_server_or_recording_from_its_url(dashboard_on) -
     # viser's client connects to the server ?websocket= names and fetches the recording
     # ?playbackPath= names; a hostile server's panels are HTML that viser renders, scripts
     # and all, in the dashboard's origin. The page is never served with either
-    csp = "frame-ancestors 'none'; connect-src 'self'"
+    csp = "frame-ancestors 'none'; connect-src 'self' data:"
     policy = TrustPolicy.for_bind("127.0.0.1", token=TOKEN)
     for d, token in ((dashboard_on(), None), (dashboard_on(policy), TOKEN)):
         own = f"http://127.0.0.1:{d.port}"
@@ -635,11 +640,28 @@ def test_the_dashboard_takes_no_server_or_recording_from_its_url(dashboard_on) -
                 assert r.status_code == 303, (query, r.status_code)
                 assert r.headers["location"] == "/" + keep
                 assert _unframeable(r.headers, csp)
-            page = http.get("/" + keep)
+            page = http.get("/" + keep, follow_redirects=True)
             assert page.status_code == 200 and "<html" in page.text.lower()
-            assert _unframeable(page.headers, csp)
+            assert page.url.query == b"" and _unframeable(page.headers, csp)
             refused = http.get("/", headers={"host": "evil.example"})
             assert refused.status_code == 421 and _unframeable(refused.headers, csp)
+
+
+def test_the_dashboard_logs_no_token(dashboard_on, caplog) -> None:
+    # a journal, a shared terminal or a log shipper would hand over the key that moves
+    # the device: what the dashboard logs names paths and parameter names, no values
+    policy = TrustPolicy.for_bind("127.0.0.1", token=TOKEN)
+    d = dashboard_on(policy)
+    own = f"http://127.0.0.1:{d.port}"
+    with caplog.at_level(logging.INFO, logger="exoassist"):
+        httpx.get(own + f"/?token={TOKEN}&darkMode", timeout=10)
+        httpx.get(own + f"/?token={TOKEN}", headers={"host": "exo-pc.lab"}, timeout=10)
+        httpx.get(own + "/?token=wrong-token", timeout=10)
+    lines = [r.getMessage() for r in caplog.records]
+    assert any("dropped the parameters darkMode of /" in line for line in lines), lines
+    assert any("dashboard refused /: 421" in line for line in lines), lines
+    assert any("dashboard refused /: 401" in line for line in lines), lines
+    assert not [line for line in lines if TOKEN in line or "wrong-token" in line]
 
 
 # ---- the real server ----------------------------------------------------------------
