@@ -43,11 +43,18 @@ class InstanceLock:
         self.path = folder / LOCK_FILE
         self._file: IO[str] | None = None
         self.crashed = False  # the last server on this folder did not stop cleanly
+        self._found = ""  # what the file said when it was taken
 
     def acquire(self) -> None:
         """Take the folder, or raise DataDirInUse naming the process that has it."""
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        f = open(self.path, "a+", encoding="utf-8")  # noqa: SIM115 - held until release()
+        try:  # a first start is a file created now, never one found empty
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o644)
+            created = True
+        except FileExistsError:
+            fd = os.open(self.path, os.O_RDWR)
+            created = False
+        f = os.fdopen(fd, "r+", encoding="utf-8")  # held until release()
         if fcntl is not None:
             try:
                 fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -60,26 +67,38 @@ class InstanceLock:
                     f"serve ({holder or 'starting'}); stop it first, or give --data-dir"
                 ) from None
         f.seek(0)
-        last = f.read().strip().split(" ", 1)[0]
-        # anything but a clean stop's word (a kill, a write cut short) is a crash; a new
-        # file is a first start
-        self.crashed = last not in ("", STOPPED)
+        self._found = f.read().strip() or "(empty)"
+        last = self._found.split(" ", 1)[0]
+        # anything but a clean stop's word (a kill, a write cut short, an empty file) is
+        # a crash; only a file this start created is a first start
+        self.crashed = not created and last != STOPPED
         self._file = f
         self._write(f"{RUNNING} pid {os.getpid()}")
 
     def release(self) -> None:
         """After a clean stop: say so, and let the folder go."""
+        self._let_go(STOPPED)
+
+    def abandon(self) -> None:
+        """After a start that failed before the server ran: let the folder go as it was
+        found. A crash before it is still one for the next start (this one changed
+        nothing, and may have been meant to come up with assistance off)."""
+        self._let_go(self._found if self.crashed else STOPPED)
+
+    def _let_go(self, text: str) -> None:
         if self._file is None:
             return
-        self._write(STOPPED)
+        self._write(text)
         self._file.close()  # the lock goes with the descriptor
         self._file = None
 
     def _write(self, text: str) -> None:
+        """Over the old text, then cut to length: the file is never empty (a kill between
+        a truncation and the write left a file that read as a first start)."""
         f = self._file
         assert f is not None
         f.seek(0)
-        f.truncate()
         f.write(text + "\n")
         f.flush()
+        f.truncate()
         os.fsync(f.fileno())

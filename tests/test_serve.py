@@ -221,3 +221,30 @@ def test_a_restart_after_a_kill_comes_up_with_assistance_off(serve, tmp_path: Pa
     with httpx.Client(base_url=third.api, timeout=10) as api:
         wait_for(lambda: api.get("/api/params").json()["assistance"]["right"] is True)
     assert "did not stop cleanly" not in third.output
+
+
+@pytest.mark.parametrize("in_the_way", ["recordings", "exoassist.sqlite3"])
+def test_a_data_folder_it_cannot_use_is_one_line_and_keeps_a_crash_in_memory(
+    tmp_path: Path, in_the_way: str
+) -> None:
+    data = tmp_path / "data"
+    data.mkdir()
+    blocker = data / in_the_way
+    if in_the_way == "recordings":
+        blocker.write_text("")  # a file where the store wants a folder
+    else:
+        blocker.mkdir()  # a folder where it wants its database
+    r = _exits(["--port", "0", "--data-dir", str(data)])
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(
+        f"exoassist serve: error: cannot open the data folder {data}: "
+    ), r.stderr
+    assert "Traceback" not in r.stdout + r.stderr
+    # nothing crashed: the next start is no restart after a crash
+    assert (data / "serve.lock").read_text() == "stopped\n"
+    # after a kill, a start that fails changes nothing: the crash is still the next one's
+    (data / "serve.lock").write_text("running pid 4242\n")
+    r = _exits(["--port", "0", "--data-dir", str(data)])
+    assert r.returncode == 2, r.stderr
+    assert (data / "serve.lock").read_text() == "running pid 4242\n"

@@ -31,6 +31,7 @@ import logging
 import os
 import signal
 import socket
+import sqlite3
 import threading
 import time
 from pathlib import Path
@@ -149,6 +150,7 @@ def run(args: argparse.Namespace, params: Params) -> int:
     from app.security import MAX_BODY, TrustPolicy, resolve_token
     from app.storage import Store
     from controller.hardware import DriveError, HardwareError, build_controller
+    from controller.loop_process import ControlProcessError
 
     if not args.no_gui:
         # imported before the control loop starts: viser's import takes the interpreter
@@ -189,7 +191,7 @@ def run(args: argparse.Namespace, params: Params) -> int:
         # the API's port next, before any loop starts (and on real drives brings them up)
         listener = _listen(args.host, args.port)
     except CommandError:
-        instance.release()
+        instance.abandon()
         raise
     if instance.crashed:
         log.warning(
@@ -198,7 +200,12 @@ def run(args: argparse.Namespace, params: Params) -> int:
             folder,
         )
         params = without_assistance(params)
-    store = Store(folder)
+    try:
+        store = Store(folder)
+    except (OSError, sqlite3.Error) as exc:  # a folder it cannot write, a file in the way
+        listener.close()
+        instance.abandon()
+        raise CommandError(f"cannot open the data folder {folder}: {exc}") from None
     hw = {"scenario": args.scenario, "duration": SCENARIO_PERIOD_S, "repeat": True}
     heartbeat: Heartbeat | None = None
     loop: Any = None
@@ -214,14 +221,16 @@ def run(args: argparse.Namespace, params: Params) -> int:
         else:
             loop, _hardware = build_controller(params, rt_priority=rt_priority, **hw)
         loop.start()
-    except (HardwareError, DriveError) as exc:  # one line, not a traceback
+        clinic = Clinic(loop, store)  # recovers what a killed server left
+    except (HardwareError, DriveError, ControlProcessError, OSError, sqlite3.Error) as exc:
+        # one line, not a traceback; and no clean stop to record: a crash before this
+        # start is still one for the next
         if loop is not None:
             loop.close()  # whatever it opened (a bus, drives brought up halfway)
         store.close()
         listener.close()
-        instance.release()
+        instance.abandon()
         raise CommandError(str(exc)) from None
-    clinic = Clinic(loop, store)
     dashboard = None
     exit_code = 0
     try:
