@@ -108,6 +108,15 @@ class Clinic:
                 log.warning("recording %s: its file was never written", trial.id)
                 self.store.set_trial_files(trial.id, models.RecordingFiles())
                 continue
+            # a kill between the recorder's start (which writes the sidecar and the trace)
+            # and the trial's second naming of its files left them unnamed
+            found = _files(csv_path)
+            named = trial.files.model_copy(update={
+                "json_sidecar": trial.files.json_sidecar or found.json_sidecar,
+                "trace": trial.files.trace or found.trace,
+            })  # fmt: skip
+            if named != trial.files:
+                trial = self.store.set_trial_files(trial.id, named)
             if trial.summary is None:
                 try:
                     summary = summarize_file(csv_path, _sidecar(csv_path))
@@ -407,7 +416,10 @@ class Clinic:
         files, summary = _closed_files(csv_path, live)
         trial = self.store.finish_trial(current.id, files, summary)
         self.flush_changes()
-        self._in_background(self._export, trial.id, csv_path)
+        if summary is not None:
+            self._in_background(self._export, trial.id, csv_path)
+        else:  # fewer than two rows, or unreadable (logged): nothing a figure could show
+            log.warning("recording %s: no summary, so no MCAP export or report", trial.id)
         self._notify()
         return trial
 

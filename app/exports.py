@@ -54,6 +54,9 @@ def export(kind: str, csv_path: Path, out: Path) -> Path | None:
         log.warning("%s of %s: %s", kind, csv_path.name, exc)
         return None
     if done.returncode != 0 or not out.exists():
-        log.warning("%s of %s failed: %s", kind, csv_path.name, done.stderr[-2000:])
+        # the child's last line says why; its traceback is for --log-level debug
+        why = (done.stderr.strip().splitlines() or [f"exit code {done.returncode}"])[-1]
+        log.warning("%s of %s failed: %s", kind, csv_path.name, why)
+        log.debug("%s of %s: %s", kind, csv_path.name, done.stderr[-4000:])
         return None
     return out

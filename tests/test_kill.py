@@ -157,12 +157,21 @@ def test_a_kill_as_a_recording_starts_leaves_a_trial_that_names_its_files(
         sim_loop.stop_recording()
         store.close()
     again = Store(tmp_path / "data")  # the next start on the same folder
+    restarted = Clinic(sim_loop, again)
     try:
         (trial,) = again.list_trials()
         assert trial.status == "interrupted"
         assert trial.files.csv is not None and Path(trial.files.csv).exists()
         assert len(load_recording(Path(trial.files.csv))["t"]) > 100
+        # its sidecar (config, subject, changes) was written by the recorder's start but
+        # named only after it: the next start's recovery names it, and it can be fetched
+        restarted.start()
+        wait_for(lambda: again.list_trials()[0].files.json_sidecar is not None)
+        (trial,) = again.list_trials()
+        assert trial.files.json_sidecar is not None and Path(trial.files.json_sidecar).exists()
+        assert "json_sidecar" in restarted.get_recording(trial.id).urls
     finally:
+        restarted.close()
         again.close()
 
 
