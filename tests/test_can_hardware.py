@@ -162,3 +162,43 @@ def test_a_drive_that_boots_after_the_host_is_waited_for() -> None:
         finally:
             net.close()
             bus.shutdown()
+
+
+def test_the_host_heartbeat_goes_on_while_an_sdo_answer_is_awaited() -> None:
+    """Configuring a rebooted drive again takes some fifty SDO requests, each waited for;
+    no host heartbeat went out meanwhile, and the other drive's 0x1016 watch tripped."""
+    import time
+
+    from controller.canopen import od
+    from controller.canopen.network import DriveNetwork, NetworkSettings
+    from controller.canopen.sdo import SdoError
+
+    channel = f"test-hb-sdo-{uuid.uuid4()}"
+    p = apply_patch(Params(), {"hardware": {"kind": "can", "can": {
+        "interface": "virtual", "channel": channel, "sdo_timeout_s": 0.6}}})  # fmt: skip
+    host = od.heartbeat_cob_id(p.hardware.can.host_node_id)
+    with drives_on_a_bus(p, channel) as sim:
+        bus = can.Bus(interface="virtual", channel=channel)
+        sniffer = can.Bus(interface="virtual", channel=channel)
+        net = DriveNetwork(bus, p.hardware.joints, NetworkSettings.of(p), clock=time.monotonic)
+        try:
+            net.bring_up()
+            net.cycle({})
+            sim.drive(1).sdo_server.answer = lambda data: None  # it answers no SDO
+            while sniffer.recv(timeout=0.0) is not None:
+                pass
+            with pytest.raises(SdoError, match=r"no answer within 0\.600 s"):
+                net.sdo(1).upload_int(od.DEVICE_TYPE)
+            beats = []
+            while (msg := sniffer.recv(timeout=0.0)) is not None:
+                if msg.arbitration_id == host:
+                    beats.append(msg.timestamp)
+            # the other drive's watch saw the host all along
+            assert sim.drive(2).error_code == 0
+        finally:
+            net.close()
+            sniffer.shutdown()
+            bus.shutdown()
+    gaps = [b - a for a, b in itertools.pairwise(beats)]
+    assert len(beats) >= 5, beats
+    assert max(gaps) < 0.1 + 0.02, gaps

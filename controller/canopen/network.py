@@ -169,6 +169,7 @@ class DriveNetwork:
                 settings.sdo_timeout_s,
                 self._service if after_sync is not None else None,  # real drives: wait
                 self._handle_frame,
+                self._beat_while_waiting,
             )
             for d in self.drives
         }
@@ -554,6 +555,18 @@ class DriveNetwork:
         finally:
             if acquired:
                 self._lock.release()
+
+    def _beat_while_waiting(self) -> None:
+        """The host heartbeat, when due, while an SDO answer is awaited (bring-up of a
+        rebooted drive takes some fifty requests: the other drives' watch of the host
+        tripped during them). Real drives only, once the first cycle has started it."""
+        clock, origin = self._clock, self._clock_origin
+        if clock is None or origin is None:
+            return
+        now = clock() - origin
+        if now >= self._next_heartbeat:
+            self._next_heartbeat = now + self.heartbeat_period
+            self._send_quietly(self._heartbeat_id, _HEARTBEAT_OPERATIONAL)
 
     def _left_operational(self, d: DriveNode, state: int) -> None:
         """A drive that leaves NMT Operational by itself (another device's NMT command,

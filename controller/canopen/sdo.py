@@ -72,6 +72,7 @@ def abort_frame(index: int, subindex: int, code: int) -> bytes:
 
 
 ABORT_TIMEOUT = 0x0504_0000  # "SDO protocol timed out" (CiA 301)
+WAIT_SLICE_S = 0.01  # s: how long a wait for an answer goes without its while_waiting
 
 
 def download_request(obj: Obj, value: int) -> bytes:
@@ -106,8 +107,12 @@ class SdoClient:
         timeout: float = 0.5,
         service: Callable[[], None] | None = None,
         on_other_frame: Callable[[can.Message], None] | None = None,
+        while_waiting: Callable[[], None] | None = None,
     ) -> None:
+        """`while_waiting`: called at least every WAIT_SLICE_S while an answer is awaited
+        from a real drive (the host heartbeat, which the drives' 0x1016 watch times)."""
         self.bus = bus
+        self.while_waiting = while_waiting
         self.node = node
         self.timeout = timeout
         self.service = service
@@ -138,9 +143,19 @@ class SdoClient:
         if self.service is not None:
             self.service()
         deadline = time.monotonic() + self.timeout
+        idle = self.while_waiting if self.service is None else None
         while True:
             remaining = 0.0 if self.service is not None else deadline - time.monotonic()
-            msg = self.bus.recv(timeout=max(remaining, 0.0))
+            if idle is not None:
+                idle()
+                if remaining > WAIT_SLICE_S:
+                    msg = self.bus.recv(timeout=WAIT_SLICE_S)
+                    if msg is None:
+                        continue
+                else:
+                    msg = self.bus.recv(timeout=max(remaining, 0.0))
+            else:
+                msg = self.bus.recv(timeout=max(remaining, 0.0))
             if msg is None:
                 if mux is not None:
                     # CiA 301: the client aborts a transfer it gives up on, so that the
