@@ -235,6 +235,8 @@ def frequency_floor(tr: FamilyTrace, strides: Sequence[float] = (1.0, 2.0, 3.0))
     stride variability leaves to any causal estimator (it cannot know the next stride,
     which the centred three-stride truth includes)."""
     f = tr.freq
+    if not (f > 0).any():
+        return 0.0  # no walking: no cadence to estimate
     c = np.concatenate([[0.0], np.cumsum(f)])
     k = np.arange(len(f))
     best = math.inf

@@ -62,6 +62,7 @@ def test_the_frequency_floor_is_what_knowing_the_past_strides_scores():
     assert 0.015 < floor < 0.04  # stride-to-stride variability of 8 %: beyond 0.02 Hz
     steady = frequency_floor(family("steady", seed=0, rate_hz=250.0))
     assert steady < floor / 2  # 3 %
+    assert frequency_floor(family("sit_stand", seed=0, rate_hz=250.0)) == 0.0  # no walking
 
 
 def test_a_silent_estimator_misses_onset_and_relock():
