@@ -283,7 +283,12 @@ class Clinic:
         """E-stop, and return once the loop has taken it (its next cycle)."""
         self.control.estop(source)
         deadline = time.monotonic() + ESTOP_CONFIRM_S
-        while self.control.snapshot()["mode"] != "estop" and time.monotonic() < deadline:
+        while self.control.snapshot()["mode"] != "estop":
+            if time.monotonic() >= deadline:
+                # never "zero torque" unless it was seen: the caller must know (503)
+                raise TimeoutError(
+                    f"the emergency stop was sent but not seen taken within {ESTOP_CONFIRM_S} s"
+                )
             time.sleep(0.0005)
 
     def enable(self, source: str) -> None:

@@ -161,6 +161,7 @@ class ControlLoop:
         self.change_log = ChangeLog()
         self._mailbox = Mailbox(self._execute)
         self._estop_request: str | None = None  # set from any thread, taken at cycle top
+        self._estops = 0  # e-stops requested so far: an enable asked before one is void
         # (kind, reason) latched from another thread (the web-side watchdog): the same
         self._fault_requests: collections.deque[tuple[str, str]] = collections.deque()
         self._active = False  # a thread or run_for() is cycling
@@ -197,6 +198,7 @@ class ControlLoop:
     def estop(self, source: str) -> None:
         # Taken at the top of the next cycle without waiting for the queue; if no loop is
         # cycling, the torques are zeroed and the drives disabled right here.
+        self._estops += 1  # before the request: an enable still queued is older than it
         self._estop_request = source
         if not self._active:
             self._take_estop()
@@ -206,7 +208,9 @@ class ControlLoop:
                 self._disabled = True
 
     def enable(self, source: str) -> None:
-        self._submit("enable", None, source)
+        # with the e-stops seen so far: one that comes while this waits in the queue
+        # is the later request, and the enable is refused (it used to undo the e-stop)
+        self._submit("enable", self._estops, source)
 
     def request_fault(self, kind: str, reason: str) -> None:
         """Latch a fault from any thread (for example the watchdog of a silent web side):
@@ -575,6 +579,9 @@ class ControlLoop:
                 self._log("oscillators.reset", None, None, cmd.source)
             elif cmd.kind == "enable":
                 blocked = True
+                if cmd.arg != self._estops:
+                    self._log("enable", self.safety.mode, self.safety.mode, cmd.source)
+                    raise EnableRefused("enable refused: an emergency stop came after it")
                 self._enable(cmd.source)
             elif cmd.kind == "record":
                 writer, params, trace = cmd.arg

@@ -331,3 +331,48 @@ def test_enable_is_refused_while_the_encoders_disagree(bench) -> None:
     with pytest.raises(EnableRefused, match="encoder disagreement: hip_left"):
         b.loop.enable("test")
     assert b.loop.mode == "fault"
+
+
+def test_an_enable_queued_before_an_estop_does_not_undo_it() -> None:
+    """An enable waiting in the loop's queue when an e-stop comes is the older request:
+    the e-stop is taken at the top of the cycle and the queued enable, run just after
+    it, used to clear it (torque flowed again, the audit log read e-stop then enable)."""
+    import threading
+
+    loop, _hw = build_controller(Params(), scenario="walk", duration=2.0)
+    outcome: list[BaseException | None] = []
+
+    def enable_from_another_thread() -> None:
+        try:
+            loop.enable("A")
+            outcome.append(None)
+        except BaseException as exc:  # the test reads it
+            outcome.append(exc)
+
+    def on_cycle(k: int) -> None:
+        if k != 200:
+            return
+        worker = threading.Thread(target=enable_from_another_thread)
+        worker.start()
+        deadline = time.monotonic() + 5.0
+        while loop._mailbox._queue.empty() and time.monotonic() < deadline:
+            time.sleep(0.0001)  # the enable is queued for the next cycle
+        loop.estop("B")  # ... and the e-stop comes after it
+
+    try:
+        loop.bring_up()
+        loop.estop("start")
+        loop.run_for(0.1)
+        loop.enable("test")
+        assert loop.safety.mode == "running"
+        loop.run_for(0.5, on_cycle=on_cycle)
+        assert loop.safety.mode == "estop"
+        assert len(outcome) == 1 and isinstance(outcome[0], EnableRefused)
+        assert "an emergency stop came after it" in str(outcome[0])
+        taus = [abs(v) for v in loop._tau_out.values()]
+        assert max(taus) == 0.0
+        # a later enable is a new request, and it holds
+        loop.enable("C")
+        assert loop.safety.mode == "running"
+    finally:
+        loop.close()
