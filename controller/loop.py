@@ -164,6 +164,9 @@ class ControlLoop:
         self._estops = 0  # e-stops requested so far: an enable asked before one is void
         # (kind, reason) latched from another thread (the web-side watchdog): the same
         self._fault_requests: collections.deque[tuple[str, str]] = collections.deque()
+        # kind -> reason of a cause another thread sees persist (a silent web side):
+        # enable is refused while it is held (hold_fault / release_fault)
+        self._held_faults: dict[str, str] = {}
         self._active = False  # a thread or run_for() is cycling
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -218,6 +221,16 @@ class ControlLoop:
         self._fault_requests.append((kind, reason))
         if not self._active:
             self._take_fault_requests()
+
+    def hold_fault(self, kind: str, reason: str) -> None:
+        """A fault whose cause persists, seen from another thread: latched as
+        request_fault does, and every enable is refused until release_fault(kind)."""
+        self._held_faults[kind] = reason
+        self.request_fault(kind, reason)
+
+    def release_fault(self, kind: str) -> None:
+        """Its cause is gone: enable may clear the latched fault again."""
+        self._held_faults.pop(kind, None)
 
     def snapshot(self) -> dict[str, Any]:
         return state_body(
@@ -602,6 +615,10 @@ class ControlLoop:
         """Fault reset, then one zero-torque cycle to re-check every fault source; the
         latched faults are cleared only if none of their causes is still present."""
         was = self.safety.mode
+        held = list(self._held_faults.values())
+        if held:  # checked first: nothing is reset for an enable that cannot be
+            self._log("enable", was, was, source)
+            raise EnableRefused("enable refused, still present: " + "; ".join(held))
         network = self.network
         try:
             network.fault_reset()

@@ -101,9 +101,8 @@ def _watch_web_side(
     switched on, as configured (unless assistance was changed meanwhile). None: a parent
     that never beats (a bench): nothing is watched before a beat. Once the word says
     SHUTTING_DOWN, an e-stop (source "shutdown"), then nothing. While the silence lasts
-    the fault request is repeated every poll, so an enable that came through some other
-    path cannot clear it for more than one poll; the loop's supervisor keeps one entry
-    per kind while latched."""
+    the fault is held (ControlLoop.hold_fault): every enable is refused until the beats
+    are back; the loop's supervisor keeps one entry per kind while latched."""
     assist_off = False  # this silence has switched assistance off already
     stopping = False
     pending = held  # the configured legs, until the API first beats
@@ -113,6 +112,7 @@ def _watch_web_side(
             if not stopping:
                 stopping = True
                 loop.estop("shutdown")
+                loop.release_fault("web")  # no longer watched: the e-stop holds instead
             continue
         if pending is not None:
             if not api.value:
@@ -126,10 +126,13 @@ def _watch_web_side(
         s = loop.params().safety
         if silent_s <= s.web_timeout_s:
             assist_off = False
+            loop.release_fault("web")  # beating again: an enable may clear the fault
             continue
         quiet = f"web side silent for {silent_s * 1000:.0f} ms"
         if silent_s > s.web_timeout_s + s.web_fault_delay_s:
-            loop.request_fault(
+            # held while the silence lasts: an enable meanwhile is refused (it used to
+            # clear the fault, and torque flowed until the next poll tripped it again)
+            loop.hold_fault(
                 "web",
                 f"{quiet} (safety.web_timeout_s + web_fault_delay_s = "
                 f"{(s.web_timeout_s + s.web_fault_delay_s) * 1000:.0f} ms): zero torque",

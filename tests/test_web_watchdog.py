@@ -222,6 +222,37 @@ def test_the_first_beat_assists_as_configured_and_a_clean_shutdown_stops_the_tor
         proc.close()
 
 
+def test_no_enable_clears_the_web_fault_while_the_web_side_is_silent(sim_params) -> None:
+    """Enable re-checks every source: an enable while the web side is still silent was
+    accepted, and torque flowed until the watchdog's next poll tripped again."""
+    from controller.safety import EnableRefused
+
+    proc = _watched(sim_params, web_timeout_s=0.1, web_fault_delay_s=0.1)
+    try:
+        wait_for(lambda: proc.telemetry_ring.seq > 100, timeout=20)
+        for _ in range(20):  # beating: walking, as configured
+            proc.beat()
+            time.sleep(0.05)
+        assert proc.snapshot()["mode"] == "running"
+        wait_for(lambda: proc.snapshot()["mode"] == "fault", timeout=5)  # silence
+        seq = proc.telemetry_ring.seq
+        with pytest.raises(EnableRefused, match="still present: web side silent for"):
+            proc.enable("dashboard")
+        time.sleep(0.1)
+        rows, _, _ = proc.telemetry_ring.since(seq)
+        col = proc.telemetry_ring.index
+        assert np.all(rows[:, col["tau_right"]] == 0.0) and np.all(rows[:, col["tau_left"]] == 0.0)
+        assert proc.snapshot()["mode"] == "fault"
+        # beating again: the cause is gone, and enable goes through
+        proc.beat()
+        time.sleep(0.05)
+        proc.beat()
+        proc.enable("dashboard")
+        assert proc.snapshot()["mode"] == "running"
+    finally:
+        proc.close()
+
+
 def test_ctrl_c_stops_the_torque_before_the_shutdown_that_follows(serve) -> None:
     """SIGTERM (or Ctrl-C) starts uvicorn's graceful shutdown, then the dashboard's and
     the recording's: a web side that hung there (SIGSTOP 0.05 s after the SIGTERM) left
