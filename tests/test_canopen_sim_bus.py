@@ -247,15 +247,15 @@ def test_master_network_on_the_lean_bus_and_a_sniffer_sees_everything() -> None:
 
 @pytest.mark.parametrize(
     ("tau", "permille"),
-    [(0.0, 0), (0.1, 200), (-0.1, -200), (0.0004, 1), (-0.00025, 0), (0.27, 540),
+    [(0.0, 0), (0.1, 200), (-0.1, -200), (0.0004, 0), (-0.00025, 0), (0.27, 540), (0.3, 600),
      (0.275, 550), (0.5, 1000), (-7.0, -2000), (1e300, 2000), (-1e-300, 0), (3, 2000),
      (-2, -2000), (True, 0), (math.nan, 0), (math.inf, 0), (-math.inf, 0), (None, 0),
      ("0.1", 0), (10**400, 0)],
 )  # fmt: skip
 def test_rpdo_torque_is_per_mille_of_rated_torque_clipped_to_the_object(tau, permille) -> None:
-    # rated torque 0.5 Nm: 0x6071 = tau / 0.5 Nm * 1000, within ±2000 (the object's
-    # range); no torque limit on this layer (the loop saturates once, before it), and
-    # anything that is not a number is zero torque
+    # rated torque 0.5 Nm: 0x6071 = tau / 0.5 Nm * 1000 toward zero (0.8 per mille is
+    # 0), within ±2000 (the object's range); no torque limit on this layer (the loop
+    # saturates once, before it), and anything that is not a number is zero torque
     channel = _channel()
     params = Params()
     plants = {"hip_right": RigidLink(0.0), "hip_left": RigidLink(0.0)}

@@ -43,9 +43,22 @@ def joint(
 def test_torque_in_per_mille_of_rated_torque() -> None:
     j = joint(rated_torque=0.5)
     assert j.permille(0.1) == 200  # 0.1 / 0.5 * 1000
-    assert j.permille(-0.0123) == -25  # -24.6 rounds to -25
+    assert j.permille(-0.0123) == -24  # -24.6 toward zero: never more than commanded
     assert j.torque(200) == pytest.approx(0.1)
     assert j.torque(-25) == pytest.approx(-0.0125)
+
+
+@pytest.mark.parametrize("limit", [0.275, 0.2001, 0.0337, 0.05, 1.0, 0.3])
+def test_what_the_drive_applies_never_exceeds_the_command(limit: float) -> None:
+    # the loop saturates at control.torque_limit; the per mille sent must not round it
+    # up (537 per mille of 0.512347 Nm was 0.275130 Nm for a 0.275 Nm limit)
+    for sign in (1, -1):
+        j = joint(rated_torque=0.512347, motor_sign=sign)
+        for tau in (limit, -limit):
+            applied = j.torque(j.permille(tau))
+            assert abs(applied) <= limit + 1e-12, (limit, tau, applied)
+            assert abs(applied) > limit - 0.512347 / 1000  # within one per mille of it
+            assert applied * tau > 0
 
 
 def test_torque_clips_to_the_object_range_and_non_finite_is_zero() -> None:

@@ -172,13 +172,14 @@ def test_a_traced_can_run_replays_to_its_recording_sample_for_sample(tmp_path) -
     assert _assert_rows_equal(cols, rows_t, trace["first_sync"]) >= 0.9 * 2 * n
     assert s_t["loop_cycles"] == n
     # the torque commands: the RPDO before SYNC first_sync + k + 1 carries row k's tau,
-    # in per mille of the drive's rated torque
+    # in per mille of the drive's rated torque, toward zero (never more than row k's)
     by_sync = {int(r["sync"]): r for r in rows_t}
     for k in range(n - 1):
         for leg in LEGS:
             rated = meta["drives"][f"hip_{leg}"]["rated_torque_nm"]
             sent = float(by_sync[trace["first_sync"] + k + 1][f"tau_command_{leg}"])
-            assert sent == pytest.approx(cols[f"tau_{leg}"][k], abs=rated / 1000 / 2 + 1e-9)
+            tau = cols[f"tau_{leg}"][k]
+            assert abs(sent) <= abs(tau) + 1e-9 and abs(tau - sent) < rated / 1000 + 1e-9
 
     # the session trace: the same rows from session_first_sync on
     rc_s, s_s, rows_s = _replay(session)

@@ -269,12 +269,12 @@ def test_torque_never_exceeds_the_limit(bench) -> None:
     # a huge gain asks for far more than the limit; every frame stays within it
     b = bench({"transparency": {"k_t": 200.0}, "control": {"torque_limit": 0.1}})
     b.run(800)
-    # per mille of the drive's own 0x6076, as bring-up read it
+    # per mille of the drive's own 0x6076, as bring-up read it: what the drive applies
+    # (per mille x rated) never beyond the limit itself, not merely its rounding
     rated = b.loop.network.drive_config()["hip_right"]["rated_torque_nm"]
-    limit_permille = round(0.1 / rated * 1000)
     values = [v for c in b.torques for v in c.values()]
-    assert max(abs(v) for v in values) == limit_permille  # it does saturate
-    assert all(abs(v) <= limit_permille for v in values)
+    peak = max(abs(v) for v in values) * rated / 1000
+    assert peak <= 0.1 and peak > 0.1 - rated / 1000  # it does saturate, within it
 
 
 def test_supervisor_unit_checks() -> None:

@@ -25,6 +25,7 @@ TWO_PI = 2.0 * math.pi
 _PI = math.pi
 _NUMBER = (int, float)  # isinstance(x, int | float) builds the union object on every call
 _isfinite = math.isfinite
+_WHOLE = 1e-9  # per mille: a float error below a whole one is that one
 
 
 def wrap_angle(x: float) -> float:
@@ -75,8 +76,8 @@ class JointScale:
         return self.motor_sign * counts * self.motor_rad_per_count - offset
 
     def permille(self, tau: float) -> int:
-        """Nm (joint direction, motor side) -> 0x6071 per mille, rounded and clipped to
-        the object's range. Anything that is not a finite number becomes zero torque.
+        """Nm (joint direction, motor side) -> 0x6071 per mille, rounded toward zero and
+        clipped to the object's range. Anything that is not a finite number becomes zero torque.
         No torque limit here: the loop saturates once, before the bus."""
         if tau.__class__ is not float:  # the usual case is one identity test
             if isinstance(tau, bool) or not isinstance(tau, _NUMBER):
@@ -87,7 +88,12 @@ class JointScale:
                 return 0
         if not _isfinite(tau):
             return 0
-        value = round(self.motor_sign * tau / self.rated_torque * 1000.0)
+        # Toward zero, not to the nearest: what the drive applies is never more than
+        # the command, so never beyond the loop's saturation (0.275 Nm rounded to the
+        # nearest 537 per mille of 0.512 Nm was 0.27513 Nm at the motor). A float error
+        # just below a whole per mille (0.3 Nm of 0.5 as 599.99...) is that per mille.
+        x = self.motor_sign * tau / self.rated_torque * 1000.0
+        value = int(x + _WHOLE) if x >= 0.0 else int(x - _WHOLE)
         if value > TARGET_TORQUE_LIMIT:
             return TARGET_TORQUE_LIMIT
         return -TARGET_TORQUE_LIMIT if value < -TARGET_TORQUE_LIMIT else value
