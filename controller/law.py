@@ -238,8 +238,12 @@ class JointLaw:
 
     def set_params(self, params: Params) -> None:
         if self.pool is not None:
-            if pool_class(params.oscillator) is not type(self.pool):
-                self.pool = make_pool(params.oscillator, self.dt)  # another variant: anew
+            # another variant starts anew, also between two of one class (paper and
+            # robust are both OscillatorPool: the old variant's state was kept)
+            if params.oscillator.variant != self._params.oscillator.variant or (
+                pool_class(params.oscillator) is not type(self.pool)
+            ):
+                self.pool = make_pool(params.oscillator, self.dt)
             else:
                 self.pool.set_params(params.oscillator)
             self.assist_enabled = bool(getattr(params.assistance, self.side))

@@ -482,6 +482,27 @@ def test_variant_switch_between_cycles_rebuilds_the_estimator():
     assert isinstance(law.pool, OscillatorPool)
 
 
+@pytest.mark.parametrize(("before", "after"), [("paper", "robust"), ("robust", "paper")])
+def test_a_switch_between_variants_of_one_class_starts_anew(before: str, after: str) -> None:
+    # paper and robust are both OscillatorPool: the switch kept the old variant's state
+    # (ω, α and φ learnt under other rules), where the docs promise initial conditions
+    old = apply_patch(Params(), {"oscillator": {"variant": before}})
+    new = apply_patch(Params(), {"oscillator": {"variant": after}})
+    law = JointLaw(old, "right", hip=True)
+    tr = family("steady", seed=0)
+    for x in tr.q["right"][:4000].tolist():
+        law.step(x, x)
+    assert law.pool.state.alpha[1] > 0.1  # it has learnt the stride
+    law.set_params(new)
+    fresh = JointLaw(new, "right", hip=True)
+    assert law.pool.state.to_dict() == fresh.pool.state.to_dict()
+    assert law.pool.pp == fresh.pool.pp  # the new variant's rules
+    # and parameters of the same variant keep the state (a slider moved)
+    learnt = law.pool.state.to_dict()
+    law.set_params(apply_patch(new, {"oscillator": {"k_alpha": new.oscillator.k_alpha * 0.9}}))
+    assert law.pool.state.to_dict() == learnt
+
+
 def test_run_with_the_normalised_variant(tmp_path):
     met = tmp_path / "m.json"
     argv = ["run", "--scenario", "walk", "--duration", "20", "--metrics", str(met),
