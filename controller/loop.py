@@ -99,7 +99,7 @@ def state_body(
         for c in leg_cols:
             v = row[f"{c}_{leg}"] if row else 0.0
             d[c] = bool(v) if c == "assist" else v
-        d["interaction"] = row[f"interaction_{leg}"] if row else 0.0
+        d["interaction"] = row[f"interaction_{leg}"] if row else math.nan  # not measured
         by_leg[leg] = d
     return {"t": row["t"] if row else 0.0, "legs": by_leg, **status}
 
@@ -570,9 +570,11 @@ class ControlLoop:
         rec = self._recorder
         if rec is not None:  # the by-leg view only when something records it
             rec.append(t, {leg: outputs[legs[leg]] for leg in self.leg_order})
+        # the simulated human's cuff torque; NaN where nothing measures it (real drives):
+        # a zero would read as a perfectly transparent device
         inter = self._interaction() if self._interaction is not None else {}
-        row.append(inter.get("right", 0.0))
-        row.append(inter.get("left", 0.0))
+        row.append(inter.get("right", math.nan))
+        row.append(inter.get("left", math.nan))
         row.append(self._period_err_us)
         self.telemetry_ring.write(row)
 

@@ -30,6 +30,9 @@ def test_run_on_a_can_bus_is_always_paced(tmp_path) -> None:
     # no --realtime: SYNC still follows 0x60C2's period on a real bus
     assert m["loop"]["paced"] is True and m["loop"]["cycles"] == 300
     assert rc == (1 if m["faults"] else 0)
+    # nothing measures the cuff on real drives: not measured, rather than a perfect 0
+    assert m["interaction_rms"] is None
+    assert all(v is None for v in m["interaction_rms_by_leg"].values())
 
 
 def test_python_can_environment_chooses_the_bus_when_the_config_does_not(monkeypatch) -> None:
