@@ -566,7 +566,7 @@ def test_the_replayed_master_is_the_recorded_one_cycle_for_cycle(tmp_path) -> No
         n: lost for n, (_, lost) in watch.items()
     }
     for name, (t, _) in replayed.items():
-        assert t == pytest.approx(watch[name][0], abs=0.001), name
+        assert t == pytest.approx(watch[name][0], abs=1e-6), name
     assert events_lost == result.network.heartbeats.lost == 1
 
 

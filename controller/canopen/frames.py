@@ -63,6 +63,12 @@ class TracedBus:
         self.writer = writer
         self.answer_window = answer_window  # s: hardware.can.tpdo_timeout_periods
         self._answer_by: float | None = None  # while the answers to a SYNC are collected
+        # Stamps are time.monotonic() (never stepped, like the master's clock on real
+        # drives) carried to the wall clock by one offset taken now: the file's times are
+        # wall times, and a SYNC can be stamped with the master's own reading of its
+        # clock at the top of that cycle (`sync_at`), the network time a replay gives it
+        self._wall = time.time() - time.monotonic()
+        self.sync_at: float | None = None  # time.monotonic() for the next SYNC sent
         self.trial: TraceWriter | None = None
         self.capture: list[can.Message] | None = None
         self.capture_limit = 0  # frames kept in `capture` at most
@@ -75,8 +81,8 @@ class TracedBus:
         """The collection of this SYNC's answers is over: what comes next is late."""
         self._answer_by = None
 
-    def _write(self, msg: can.Message, is_rx: bool) -> float:
-        stamp = time.time()
+    def _write(self, msg: can.Message, is_rx: bool, at: float | None = None) -> float:
+        stamp = (time.monotonic() if at is None else at) + self._wall
         if is_rx and (by := self._answer_by) is not None and stamp > by:
             stamp = by
         # Stamped on the message itself: nothing allocated per frame (a tuple would be,
@@ -96,9 +102,12 @@ class TracedBus:
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         self.bus.send(msg, timeout)  # a frame that did not go out is not in the trace
-        stamp = self._write(msg, False)
         # the answers to a SYNC are read right after it, before anything else is sent
         sync = msg.arbitration_id == SYNC_COB_ID and not msg.is_extended_id
+        at = None
+        if sync:
+            at, self.sync_at = self.sync_at, None
+        stamp = self._write(msg, False, at)
         self._answer_by = stamp + self.answer_window if sync else None
 
     def recv(self, timeout: float | None = None) -> can.Message | None:

@@ -320,6 +320,12 @@ class DriveNetwork:
                 if self._clock_origin is None:
                     self._clock_origin = now - self.period
                 self.time = now - self._clock_origin
+                if self._traced is not None and clock is time.monotonic:
+                    # the trace stamps this cycle's SYNC with the reading the network
+                    # time comes from: a replay's network time is then this one, and
+                    # its heartbeat verdicts the same (stamped at the send, a loaded
+                    # machine's few ms between the two moved them)
+                    self._traced.sync_at = now
             self.cycles += 1
             self._drain()
             send, pack = self._io.send, _RPDO1.pack
