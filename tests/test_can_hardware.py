@@ -96,6 +96,25 @@ def test_no_python_can_configuration_is_an_error_not_a_silent_virtual_bus(
         open_can_bus(apply_patch(Params(), patch))
 
 
+@pytest.mark.parametrize("command", [["run", "--duration", "0.5"], ["drives"]])
+def test_run_and_drives_without_a_bus_say_so_in_one_line(
+    monkeypatch, tmp_path, capsys, command
+) -> None:
+    # serve said it in one line; run and drives printed python-can's traceback
+    for var in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setenv("HOME", str(tmp_path))
+    rc = main([*command, "--hardware", "can"])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert err.strip().splitlines() == [
+        f"exoassist {command[0]}: error: no CAN interface is configured: set "
+        "hardware.can.interface and hardware.can.channel (e.g. --set "
+        "hardware.can.interface=socketcan --set hardware.can.channel=can0) or python-can's "
+        "own configuration (~/.canrc, /etc/can.conf, CAN_INTERFACE / CAN_CHANNEL)"
+    ]
+
+
 def test_the_host_heartbeat_keeps_real_time_when_cycles_run_late() -> None:
     """A real drive's 0x1016 watch times our heartbeat in real time (3 x 100 ms). The
     master counted it in cycles: with cycles running late (1.47 ms instead of 1 ms, seen

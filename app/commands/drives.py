@@ -17,6 +17,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from app.commands import CommandError
 from controller.config import ConfigError, Params
 
 
@@ -69,9 +70,12 @@ def run(args: argparse.Namespace, params: Params) -> int:
         bus: Any = open_virtual(sim.channel)
         service = sim.pump
     else:
-        from controller.hardware import open_can_bus
+        from controller.hardware import HardwareError, open_can_bus
 
-        bus = open_can_bus(params)
+        try:
+            bus = open_can_bus(params)
+        except HardwareError as exc:  # one line, not a traceback
+            raise CommandError(str(exc)) from None
         service = None
     try:
         reports = scan.scan(bus, joints, nodes=nodes, listen_s=args.listen,

@@ -147,7 +147,7 @@ def run(args: argparse.Namespace, params: Params) -> int:
             raise ConfigError(f"folder does not exist: {path.parent}")
     params = apply_patch(params, drive_mode_patch(args.drive))
 
-    from controller.hardware import DriveError, build_controller
+    from controller.hardware import DriveError, HardwareError, build_controller
 
     if args.rt_priority is not None and not 1 <= args.rt_priority <= 99:
         raise ConfigError("--rt-priority must be within 1..99")
@@ -170,6 +170,9 @@ def run(args: argparse.Namespace, params: Params) -> int:
     except DriveError as exc:
         scheduling.close()
         raise CommandError(str(exc), code=1) from None
+    except HardwareError as exc:  # no bus to open: one line, as serve says it
+        scheduling.close()
+        raise CommandError(str(exc)) from None
     except BaseException:
         scheduling.close()
         raise
