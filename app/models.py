@@ -14,7 +14,15 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Annotated, Any, Literal, Optional
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StrictBool, create_model
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    StrictBool,
+    create_model,
+    model_validator,
+)
 from pydantic.fields import FieldInfo
 
 from controller.config import (
@@ -92,11 +100,28 @@ _SECTION_MODELS: dict[str, type[BaseModel]] = {
     "safety": SafetyParams,
 }
 assert tuple(_SECTION_MODELS) == TUNABLE_SECTIONS
+FIXED_SECTIONS = ("hardware", "sim")  # in Params, fixed while the controller runs
+assert set(Params.model_fields) == {*TUNABLE_SECTIONS, *FIXED_SECTIONS}
+
+
+def _no_fixed_section(data: Any) -> Any:
+    """GET /api/params returns `hardware` and `sim` too: sent back, they are refused
+    by name (not as unknown keys) and nothing changes."""
+    if isinstance(data, dict):
+        for section in FIXED_SECTIONS:
+            if section in data:
+                raise ValueError(
+                    f"{section}: cannot change while the controller runs (set it in the "
+                    "config or with --set, then restart)"
+                )
+    return data
+
 
 ParamsPatch: type[BaseModel] = create_model(  # type: ignore[call-overload]
     "ParamsPatch",
     __config__=_STRICT,
     __doc__="PATCH /api/params: tunable sections and keys, nested, all optional.",
+    __validators__={"_fixed": model_validator(mode="before")(_no_fixed_section)},
     **{name: (_partial(m) | None, None) for name, m in _SECTION_MODELS.items()},
 )
 

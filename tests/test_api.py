@@ -141,6 +141,24 @@ def test_bad_params_get_422_and_change_nothing(client: TestClient, sim_loop) -> 
     assert len(sim_loop.changes()) == n_changes  # the one-key-good, one-key-bad patch too
 
 
+def test_what_get_params_returns_can_be_sent_back_but_fixed_sections_are_named(
+    client: TestClient, sim_loop
+) -> None:
+    # GET returns hardware and sim too; a client sending (part of) it back was told
+    # "Extra inputs are not permitted", as if the section did not exist
+    got = client.get("/api/params").json()
+    assert {"hardware", "sim"} <= set(got)
+    n_changes = len(sim_loop.changes())
+    for section in ("hardware", "sim"):
+        r = client.patch("/api/params", json={section: got[section]})
+        assert r.status_code == 422
+        assert f"{section}: cannot change while the controller runs" in r.json()["detail"]
+    tunable = {k: v for k, v in got.items() if k not in ("hardware", "sim")}
+    assert client.patch("/api/params", json=tunable).status_code == 200
+    assert client.get("/api/params").json() == got
+    assert len(sim_loop.changes()) == n_changes  # the same values: nothing changed
+
+
 def test_bad_commands_and_unknown_ids(client: TestClient, sim_loop) -> None:
     before = sim_loop.params()
     assert client.put("/api/legs/middle/assist", json={"enabled": False}).status_code == 422
