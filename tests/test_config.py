@@ -1,4 +1,5 @@
 import math
+from pathlib import Path
 
 import pytest
 
@@ -61,3 +62,42 @@ def test_set_on_an_unknown_joint_names_the_joints():
         load_params(None, ["hardware.joints.knee.rated_torque=0.5"])
     with pytest.raises(ConfigError, match=r"hardware.joints.0.nope: Extra inputs"):
         load_params(None, ["hardware.joints.hip_right.nope=1"])
+
+
+# ---- the profiles and sample presets configs/ ships -----------------------------------
+
+CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+
+
+@pytest.mark.parametrize("profile", sorted((CONFIGS / "hardware").glob("*.toml")), ids=str)
+def test_every_hardware_profile_loads(profile) -> None:
+    params = load_params(profile)
+    hips = {j.side for j in params.hardware.joints if j.role == "hip" and j.present}
+    assert hips == {"right", "left"}
+    assert len({j.node_id for j in params.hardware.joints}) == len(params.hardware.joints)
+
+
+def test_the_four_joint_profile_runs_on_the_simulator(tmp_path) -> None:
+    import json
+
+    from app.cli import main
+
+    met = tmp_path / "m.json"
+    profile = CONFIGS / "hardware" / "hips_and_knees.toml"
+    rc = main(["run", "--config", str(profile), "--duration", "0.3", "--metrics", str(met)])
+    assert rc == 0
+    assert json.loads(met.read_text())["loop"]["cycles"] == 300
+
+
+@pytest.mark.parametrize("preset", sorted((CONFIGS / "presets").glob("*.toml")), ids=str)
+def test_every_sample_preset_imports(preset, tmp_path) -> None:
+    from app.storage import Store
+
+    store = Store(tmp_path / "data")
+    try:
+        subject = store.create_subject("Sample")
+        stored = store.import_preset_toml(subject.id, preset.read_text(encoding="utf-8"))
+        assert stored.name and stored.notes
+        apply_patch(Params(), stored.params, running=True)  # it applies while running
+    finally:
+        store.close()
