@@ -51,6 +51,7 @@ from controller.config import (
     OscillatorParams,
     Params,
     TransparencyParams,
+    apply_patch,
     hip_joint,
 )
 from controller.loop_process import ControlProcessError
@@ -182,13 +183,15 @@ KNOBS = (
 
 @dataclass
 class _Control:
-    """A GUI input bound to one parameter: `to_gui` and `from_gui` convert units."""
+    """A GUI input bound to one parameter: `to_gui` and `from_gui` convert units;
+    `bounds` the range its box is given (in the unit shown), None for other inputs."""
 
     handle: Any
     section: str
     key: str
     to_gui: Callable[[Any], Any] = lambda v: v
     from_gui: Callable[[Any], Any] = lambda v: v
+    bounds: tuple[float, float] | None = None
 
 
 @dataclass
@@ -234,7 +237,10 @@ class Dashboard:
         self.server: viser.ViserServer | None = None
         self._controls: list[_Control] = []
         # per control: the newest entry not yet applied (its event, when it came)
-        self._pending: dict[int, tuple[_Control, Any, float]] = {}
+        # per control: (control, the newest event, its time, and a value typed since the
+        # last apply beyond the box's range: the bound it lies beyond and why it was
+        # refused, or None)
+        self._pending: dict[int, tuple[_Control, Any, float, tuple[float, str] | None]] = {}
         self._pending_lock = threading.Lock()
         self._assist: dict[str, Any] = {}
         self._plots: dict[str, dict[str, Any]] = {}
@@ -538,7 +544,7 @@ class Dashboard:
             handle = gui.add_number(
                 knob.label, initial_value=value, min=lo, max=hi, step=knob.step, hint=hint
             )
-        self._bind(handle, knob.section, knob.key, knob.show, knob.from_gui)
+        self._bind(handle, knob.section, knob.key, knob.show, knob.from_gui, (lo, hi))
 
     def _bind(
         self,
@@ -547,36 +553,72 @@ class Dashboard:
         key: str,
         to_gui: Callable[[Any], Any] = lambda v: v,
         from_gui: Callable[[Any], Any] = lambda v: v,
+        bounds: tuple[float, float] | None = None,
     ) -> None:
-        control = _Control(handle, section, key, to_gui, from_gui)
+        control = _Control(handle, section, key, to_gui, from_gui, bounds)
         self._controls.append(control)
         handle.on_update(lambda event: self._set_param(event, control))
 
     def _set_param(self, event: Any, control: _Control) -> None:
         if event.client is None:  # the update thread mirroring a change: nothing to do
             return
+        # The browser's box clamps a value typed beyond its range to the bound when it
+        # loses focus, and sends the bound: 1999 Nm typed, then Tab, came as 1.0 Nm, the
+        # highest allowed, and was applied without a word. A value beyond a bound on the
+        # way, then that bound, is that clamp: refused as what was typed.
+        beyond = self._beyond(control)
         with self._pending_lock:  # applied by _apply_settled once it has stood SETTLE_S
-            self._pending[id(control)] = (control, event, time.monotonic())
+            prior = self._pending.get(id(control))
+            if prior is not None and prior[3] is not None:
+                beyond = prior[3]
+            self._pending[id(control)] = (control, event, time.monotonic(), beyond)
+
+    def _beyond(self, control: _Control) -> tuple[float, str] | None:
+        """(the bound, why refused) if the box holds a value beyond its range now."""
+        if control.bounds is None:
+            return None
+        lo, hi = control.bounds
+        shown = control.handle.value
+        if not isinstance(shown, int | float) or lo <= shown <= hi:
+            return None
+        bound = hi if shown > hi else lo
+        value = control.from_gui(shown)
+        try:
+            patch = {control.section: {control.key: value}}
+            apply_patch(self.clinic.params(), patch, running=True)
+        except ConfigError as exc:
+            return bound, str(exc)
+        except (TimeoutError, ControlProcessError):
+            pass
+        return bound, f"{shown} is beyond the range {lo} .. {hi}"
 
     def _apply_settled(self) -> None:
-        """The entries that have stood SETTLE_S, each as it reads now."""
+        """The entries that have stood SETTLE_S, each as it reads now (a bound reached
+        from beyond it is the box's clamp of a value refused: refused)."""
         now = time.monotonic()
         with self._pending_lock:
-            due = [(c, e) for c, e, t in self._pending.values() if now - t >= SETTLE_S]
-            for c, _ in due:
+            due = [(c, e, b) for c, e, t, b in self._pending.values() if now - t >= SETTLE_S]
+            for c, _, _ in due:
                 del self._pending[id(c)]
-        for control, event in due:
-            self._apply(event, control)
+        for control, event, beyond in due:
+            if beyond is not None and control.handle.value == beyond[0]:
+                self._refuse(event, control, beyond[1])
+            else:
+                self._apply(event, control)
 
     def _apply(self, event: Any, control: _Control) -> None:
         value = control.from_gui(control.handle.value)
         try:
             self.clinic.update_params({control.section: {control.key: value}}, SOURCE)
         except (ConfigError, TimeoutError, ControlProcessError) as exc:
-            self._notify(event, f"{control.section}.{control.key} not applied", str(exc), "red")
-            if self.clinic.control_down is None:
-                current = getattr(getattr(self.clinic.params(), control.section), control.key)
-                control.handle.value = control.to_gui(current)
+            self._refuse(event, control, str(exc))
+
+    def _refuse(self, event: Any, control: _Control, why: str) -> None:
+        """Say why in red; the control goes back to the value in effect."""
+        self._notify(event, f"{control.section}.{control.key} not applied", why, "red")
+        if self.clinic.control_down is None:
+            current = getattr(getattr(self.clinic.params(), control.section), control.key)
+            control.handle.value = control.to_gui(current)
 
     def _on_assist_box(self, leg: str, event: Any) -> None:
         self._set_assist(event, leg)
@@ -587,7 +629,7 @@ class Dashboard:
         box = self._assist[leg]
         try:
             self.clinic.set_assist(leg, bool(box.value), SOURCE)
-        except (ConfigError, NotFound, TimeoutError, ControlProcessError) as exc:
+        except (ConfigError, NotFound, Conflict, TimeoutError, ControlProcessError) as exc:
             self._notify(event, "Assistance not changed", str(exc), "red")
             if self.clinic.control_down is None:
                 box.value = bool(getattr(self.clinic.params().assistance, leg))

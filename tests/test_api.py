@@ -159,6 +159,23 @@ def test_what_get_params_returns_can_be_sent_back_but_fixed_sections_are_named(
     assert len(sim_loop.changes()) == n_changes  # the same values: nothing changed
 
 
+def test_assistance_is_not_switched_on_during_an_estop(client: TestClient, sim_loop) -> None:
+    # accepted, then switched off again by the loop in the same cycle, without a word
+    assert client.post("/api/estop").status_code == 200
+    n_changes = len(sim_loop.changes())
+    r = client.put("/api/legs/right/assist", json={"enabled": True})
+    assert r.status_code == 409
+    assert r.json()["detail"] == (
+        "assistance cannot be switched on during an e-stop: press Enable first"
+    )
+    assert not sim_loop.params().assistance.right
+    assert len(sim_loop.changes()) == n_changes
+    assert client.put("/api/legs/right/assist", json={"enabled": False}).status_code == 200
+    assert client.post("/api/enable").status_code == 200
+    assert client.put("/api/legs/right/assist", json={"enabled": True}).status_code == 200
+    assert sim_loop.params().assistance.right
+
+
 def test_bad_commands_and_unknown_ids(client: TestClient, sim_loop) -> None:
     before = sim_loop.params()
     assert client.put("/api/legs/middle/assist", json={"enabled": False}).status_code == 422

@@ -325,6 +325,22 @@ def test_a_value_typed_digit_by_digit_is_applied_whole(browser, server: ServePro
     changes = api.get("/api/changes").json()[: len(api.get("/api/changes").json()) - seen]
     assert not [c for c in changes if c["key"] == "control.torque_limit"], changes
     assert api.get("/api/params").json()["control"]["torque_limit"] == before
+    # the same left with Tab: the box clamps 1999 to its highest value, 1 Nm, and sends
+    # that; it was applied without a word. It is the typed value, refused
+    notes = page.locator(".mantine-Notification-root", has_text="not applied").count()
+    seen = len(api.get("/api/changes").json())
+    box.click()
+    box.press("Control+a")
+    box.press("Delete")
+    box.press_sequentially("1999", delay=150)
+    box.press("Tab")
+    wait_for(lambda: page.locator(".mantine-Notification-root",
+                                  has_text="not applied").count() > notes, timeout=10)  # fmt: skip
+    page.wait_for_timeout(1500)
+    every = api.get("/api/changes").json()  # newest first
+    changes = every[: len(every) - seen]
+    assert not [c for c in changes if c["key"] == "control.torque_limit"], changes
+    assert api.get("/api/params").json()["control"]["torque_limit"] == before
     # a good value typed the same way is applied, once, as typed
     box.click()
     box.press("Control+a")
