@@ -18,6 +18,10 @@ import can
 
 from controller.canopen.od import SYNC_COB_ID
 
+# s past a SYNC's answer window at least, for a frame read after the collection ended:
+# beyond the 5 µs a replay allows for a file's time resolution (canopen/replay.py)
+LATE_STAMP_S = 1e-5
+
 
 class Frame(can.Message):
     __slots__ = ()
@@ -63,6 +67,7 @@ class TracedBus:
         self.writer = writer
         self.answer_window = answer_window  # s: hardware.can.tpdo_timeout_periods
         self._answer_by: float | None = None  # while the answers to a SYNC are collected
+        self._late_after = -float("inf")  # the last SYNC's window, once collected
         # Stamps are time.monotonic() (never stepped, like the master's clock on real
         # drives) carried to the wall clock by one offset taken now: the file's times are
         # wall times, and a SYNC can be stamped with the master's own reading of its
@@ -79,12 +84,23 @@ class TracedBus:
 
     def answered(self) -> None:
         """The collection of this SYNC's answers is over: what comes next is late."""
+        if self._answer_by is not None:
+            self._late_after = self._answer_by
         self._answer_by = None
 
     def _write(self, msg: can.Message, is_rx: bool, at: float | None = None) -> float:
         stamp = (time.monotonic() if at is None else at) + self._wall
-        if is_rx and (by := self._answer_by) is not None and stamp > by:
-            stamp = by
+        if is_rx:
+            by = self._answer_by
+            if by is not None:
+                if stamp > by:
+                    stamp = by
+            elif stamp <= self._late_after + LATE_STAMP_S:
+                # read after the collection ended (the next cycle's drain), yet within
+                # the window of a SYNC stamped early (a cycle that began late, the next
+                # on time): stamped past it, so that a replay reads it as late, as the
+                # master did, not as an answer to that SYNC
+                stamp = self._late_after + LATE_STAMP_S
         # Stamped on the message itself: nothing allocated per frame (a tuple would be,
         # and the garbage collector's passes it triggers cost milliseconds). Done once
         # the frame is through the bus: the virtual bus stamps the very Frame it hands
