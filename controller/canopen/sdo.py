@@ -146,16 +146,12 @@ class SdoClient:
         idle = self.while_waiting if self.service is None else None
         while True:
             remaining = 0.0 if self.service is not None else deadline - time.monotonic()
+            sliced = idle is not None and remaining > WAIT_SLICE_S
             if idle is not None:
                 idle()
-                if remaining > WAIT_SLICE_S:
-                    msg = self.bus.recv(timeout=WAIT_SLICE_S)
-                    if msg is None:
-                        continue
-                else:
-                    msg = self.bus.recv(timeout=max(remaining, 0.0))
-            else:
-                msg = self.bus.recv(timeout=max(remaining, 0.0))
+            msg = self.bus.recv(timeout=WAIT_SLICE_S if sliced else max(remaining, 0.0))
+            if msg is None and sliced:
+                continue  # the deadline is still ahead: wait on
             if msg is None:
                 if mux is not None:
                     # CiA 301: the client aborts a transfer it gives up on, so that the
