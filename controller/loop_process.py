@@ -55,7 +55,6 @@ STATUS_MAX_AGE_S = 0.02
 START_TIMEOUT_S = 30.0
 HEARTBEAT_PERIOD_S = 0.05  # how often the web side beats (app/api.py feeds it)
 WATCHDOG_POLL_S = 0.01  # how often the child looks at the newest beat
-SHUTTING_DOWN = -1  # the beat word's value once the web side shuts down cleanly
 
 # Methods the parent may call in the child (and nothing else).
 _CALLS = frozenset(
@@ -90,7 +89,12 @@ def exit_description(exitcode: int | None) -> str:
 
 
 def _watch_web_side(
-    loop: Any, beat: Any, api: Any, stop: threading.Event, held: dict[str, bool] | None
+    loop: Any,
+    beat: Any,
+    api: Any,
+    shutdown: Any,
+    stop: threading.Event,
+    held: dict[str, bool] | None,
 ) -> None:
     """Assistance off once the newest beat is older than safety.web_timeout_s; a "web"
     fault (zero torque, latched) after safety.web_fault_delay_s more.
@@ -99,21 +103,22 @@ def _watch_web_side(
     with no leg assisted: until the API's first beat (`api` set) none is (assistance is
     switched off wherever it is switched on), and then the legs `held` marks are
     switched on, as configured (unless assistance was changed meanwhile). None: a parent
-    that never beats (a bench): nothing is watched before a beat. Once the word says
-    SHUTTING_DOWN, an e-stop (source "shutdown"), then nothing. While the silence lasts
+    that never beats (a bench): nothing is watched before a beat. Once `shutdown` is
+    set, an e-stop (source "shutdown"), then nothing: a word of its own, which no beat
+    writes (the beats go on through uvicorn's graceful shutdown). While the silence lasts
     the fault is held (ControlLoop.hold_fault): every enable is refused until the beats
     are back; the loop's supervisor keeps one entry per kind while latched."""
     assist_off = False  # this silence has switched assistance off already
     stopping = False
     pending = held  # the configured legs, until the API first beats
     while not stop.wait(WATCHDOG_POLL_S):
-        last = beat.value
-        if last == SHUTTING_DOWN:
+        if shutdown.value:
             if not stopping:
                 stopping = True
                 loop.estop("shutdown")
                 loop.release_fault("web")  # no longer watched: the e-stop holds instead
             continue
+        last = beat.value
         if pending is not None:
             if not api.value:
                 _no_assistance_yet(loop)
@@ -179,6 +184,7 @@ def _child_main(
     cpu: int | None = None,
     beat: Any = None,
     api: Any = None,
+    shutdown: Any = None,
     watch_from_start: bool = False,
 ) -> None:
     import signal
@@ -229,7 +235,8 @@ def _child_main(
         if beat is not None:
             threading.Thread(
                 target=_watch_web_side,
-                args=(loop, beat, api, watchdog_stop, held if watch_from_start else None),
+                args=(loop, beat, api, shutdown, watchdog_stop,
+                      held if watch_from_start else None),
                 name="web-watchdog", daemon=True,
             ).start()  # fmt: skip
         conn.send((0, "ok", None))
@@ -298,7 +305,7 @@ class ControlProcess:
         # A RawValue lives in an unlinked file shared by descriptor: nothing to leak.
         self._beat: Any = None
         self._api: Any = None  # set at the API's first beat (watch_web_side)
-        self._beats_lock = threading.Lock()  # the startup beats and disarm() on one word
+        self._shutdown: Any = None  # set by disarm() only, for good
         self._startup_over = threading.Event()  # the API beats (or shuts down) itself
         self._closing = False  # close() is under way: the child's exit is expected
         self._down: str | None = None  # why the child ended by itself, until restart()
@@ -333,6 +340,7 @@ class ControlProcess:
             ctypes.c_int64, time.monotonic_ns() if self._watch_from_start else 0
         )
         self._api = ctx.RawValue(ctypes.c_int8, 0)
+        self._shutdown = ctx.RawValue(ctypes.c_int8, 0)
         self._startup_over.clear()
         if self._watch_from_start:  # from before the child starts: it watches at once
             threading.Thread(
@@ -343,7 +351,7 @@ class ControlProcess:
             target=_child_main,
             args=(self._params, self._hw_kwargs, self._rt_priority,
                   self.telemetry_ring.name, self._capacity, child, self.cpu, self._beat,
-                  self._api, self._watch_from_start),
+                  self._api, self._shutdown, self._watch_from_start),
             name="exoassist-control", daemon=True,
         )  # fmt: skip
         self._proc.start()
@@ -392,9 +400,7 @@ class ControlProcess:
                     "the control process stops the torque", limit,
                 )  # fmt: skip
                 return
-            with self._beats_lock:
-                if not self._startup_over.is_set():
-                    beat.value = time.monotonic_ns()
+            beat.value = time.monotonic_ns()
 
     def _watch_exit(self, proc: Any) -> None:
         """Wait for the child's sentinel; if nobody asked it to end, say how it ended."""
@@ -478,10 +484,9 @@ class ControlProcess:
     def disarm(self) -> None:
         """A clean shutdown is on its way: zero torque now (the child e-stops, source
         "shutdown", within a poll), and the web side is no longer watched."""
-        with self._beats_lock:
-            self._startup_over.set()
-            if self._beat is not None:
-                self._beat.value = SHUTTING_DOWN
+        self._startup_over.set()
+        if self._shutdown is not None:
+            self._shutdown.value = 1
 
     def _call(self, method: str, *args: Any) -> Any:
         if self._down is not None:

@@ -222,6 +222,26 @@ def test_the_first_beat_assists_as_configured_and_a_clean_shutdown_stops_the_tor
         proc.close()
 
 
+def test_beats_after_a_disarm_do_not_undo_it(sim_params) -> None:
+    """uvicorn's graceful shutdown runs the API's event loop on after the signal, and
+    its beat task with it until the lifespan ends: those beats wrote over the shutdown
+    mark, and a watchdog poll that fell between the two missed it (1 CI run in a few:
+    the torque then only stopped at the web side's silence)."""
+    proc = _watched(sim_params, web_timeout_s=1.0)
+    try:
+        wait_for(lambda: proc.telemetry_ring.seq > 100, timeout=20)
+        proc.beat()
+        wait_for(lambda: proc.telemetry_ring.latest()["assist_right"] == 1.0, timeout=5)
+        proc.disarm()
+        proc.beat()  # before the child's next poll (10 ms): it must still see the disarm
+        for _ in range(20):
+            time.sleep(0.01)
+            proc.beat()
+        wait_for(lambda: proc.snapshot()["mode"] == "estop", timeout=2)
+    finally:
+        proc.close()
+
+
 def test_no_enable_clears_the_web_fault_while_the_web_side_is_silent(sim_params) -> None:
     """Enable re-checks every source: an enable while the web side is still silent was
     accepted, and torque flowed until the watchdog's next poll tripped again."""
