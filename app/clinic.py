@@ -10,11 +10,12 @@ process) and the restart of the control process.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -43,6 +44,10 @@ class Heartbeat(Protocol):
 
     def beat(self) -> None: ...
     def disarm(self) -> None: ...
+
+
+class _Closed(Exception):
+    """The clinic was closed while a background worker ran: it stops there."""
 
 
 class Busy(RuntimeError):
@@ -74,6 +79,10 @@ class Clinic:
         self._stop = threading.Event()
         self._pump: threading.Thread | None = None
         self._workers: list[threading.Thread] = []
+        # the background workers' store access against close(): the store is closed by
+        # the caller after it, and an export can outlast close()'s wait for it
+        self._store_lock = threading.Lock()
+        self._closed = False
         # the last recording that failed to write: (trial id, reason), until the next one
         self.recording_failure: tuple[int, str] | None = None
         if isinstance(control, ControlProcess):
@@ -91,14 +100,14 @@ class Clinic:
                     log.info("removed %s, left by a killed writer", tmp.name)
             self._pump = threading.Thread(target=self._pump_loop, name="audit", daemon=True)
             self._pump.start()
-            worker = threading.Thread(target=self._recover, name="recover", daemon=True)
-            self._workers.append(worker)
-            worker.start()
+            self._in_background(self._recover)
 
     def _recover(self) -> None:
         """Finish what a kill or a quick shutdown left undone: the summary of a trial cut
         short, and MCAP/figure exports that were never recorded."""
-        for trial in self.store.list_trials():
+        with self._open_store() as store:
+            trials = store.list_trials()
+        for trial in trials:
             if trial.status == "recording" or not trial.files.csv:
                 continue
             csv_path = Path(trial.files.csv)
@@ -106,7 +115,8 @@ class Clinic:
                 # killed as the recording started, before its first line: nothing to
                 # list (it names its files from before the recorder starts)
                 log.warning("recording %s: its file was never written", trial.id)
-                self.store.set_trial_files(trial.id, models.RecordingFiles())
+                with self._open_store() as store:
+                    store.set_trial_files(trial.id, models.RecordingFiles())
                 continue
             # a kill between the recorder's start (which writes the sidecar and the trace)
             # and the trial's second naming of its files left them unnamed
@@ -116,14 +126,16 @@ class Clinic:
                 "trace": trial.files.trace or found.trace,
             })  # fmt: skip
             if named != trial.files:
-                trial = self.store.set_trial_files(trial.id, named)
+                with self._open_store() as store:
+                    trial = store.set_trial_files(trial.id, named)
             if trial.summary is None:
                 try:
                     summary = summarize_file(csv_path, _sidecar(csv_path))
                 except (OSError, ValueError) as exc:
                     log.warning("summary of recording %s: %s", trial.id, exc)
                     continue
-                self.store.set_trial_summary(trial.id, summary)
+                with self._open_store() as store:
+                    store.set_trial_summary(trial.id, summary)
             if trial.files.mcap is None or trial.files.report_png is None:
                 self._export(trial.id, csv_path)
 
@@ -139,6 +151,8 @@ class Clinic:
                 log.exception("stopping the recording at shutdown")
         for w in self._workers:  # exports still running finish in their own processes;
             w.join(timeout=2.0)  # what they leave unrecorded, the next start picks up
+        with self._store_lock:
+            self._closed = True
         try:
             self.flush_changes()
         except Exception:  # a signal to the process group may have stopped the loop first
@@ -241,14 +255,32 @@ class Clinic:
         except (OSError, ValueError) as exc:
             log.warning("summary of recording %s: %s", rec_id, exc)
         else:
-            self.store.set_trial_summary(rec_id, summary)
+            with self._open_store() as store:
+                store.set_trial_summary(rec_id, summary)
         self._export(rec_id, csv_path)
         self._notify()
 
     def _in_background(self, target: Callable[..., None], *args: Any) -> None:
-        worker = threading.Thread(target=target, args=args, name=target.__name__, daemon=True)
+        def work() -> None:
+            try:
+                target(*args)
+            except _Closed:
+                log.info("%s: shut down before it ended; the next start finishes it",
+                         target.__name__)  # fmt: skip
+
+        worker = threading.Thread(target=work, name=target.__name__, daemon=True)
         self._workers.append(worker)
         worker.start()
+
+    @contextlib.contextmanager
+    def _open_store(self) -> Iterator[Store]:
+        """The store for a background worker, held open while it is used; _Closed once
+        close() has returned (what the worker would have recorded, the next start's
+        recovery records)."""
+        with self._store_lock:
+            if self._closed:
+                raise _Closed
+            yield self.store
 
     def restart_control(self) -> None:
         """Start the control process again after it ended by itself (explicit only)."""
@@ -444,8 +476,9 @@ class Clinic:
                 if made is None:
                     continue
             # written now, or (atomically) by an export this process did not see finish
-            trial = self.store.get_trial(rec_id)
-            self.store.set_trial_files(rec_id, trial.files.model_copy(update={kind: str(out)}))
+            with self._open_store() as store:
+                trial = store.get_trial(rec_id)
+                store.set_trial_files(rec_id, trial.files.model_copy(update={kind: str(out)}))
             self._notify()
 
     def get_recording(self, rec_id: int) -> models.Recording:

@@ -205,3 +205,66 @@ def test_a_kill_before_the_first_line_leaves_a_trial_without_files(
     finally:
         restarted.close()
         again.close()
+
+
+def test_a_shutdown_during_the_recovery_leaves_its_exports_to_the_next_start(
+    sim_loop, tmp_path: Path, monkeypatch
+) -> None:
+    """An export outlasts close()'s wait for it (2 s): its worker then wrote to the
+    store its caller had closed meanwhile (a traceback in a thread, "Cannot operate on a
+    closed database"). Now it records nothing once the clinic is closed, and the next
+    start's recovery records the files the export made."""
+    import app.clinic
+    from app.clinic import Clinic
+    from app.models import RecordingStart
+
+    store = Store(tmp_path / "data")
+    clinic = Clinic(sim_loop, store)
+    start = sim_loop.start_recording
+
+    def start_then_die(path: Path, meta: dict) -> None:
+        start(path, meta)
+        raise _Killed
+
+    sim_loop.start_recording = start_then_die
+    try:
+        with pytest.raises(_Killed):
+            clinic.start_recording(RecordingStart(), "test")
+        t0 = sim_loop.snapshot()["t"]
+        wait_for(lambda: sim_loop.snapshot()["t"] > t0 + 0.5)
+    finally:
+        sim_loop.stop_recording()
+        store.close()
+
+    real_export = app.clinic.export
+    released = threading.Event()
+
+    def slow_export(kind: str, csv: Path, out: Path) -> Path | None:
+        released.wait(10)  # past close()'s wait for its workers
+        return real_export(kind, csv, out)
+
+    monkeypatch.setattr(app.clinic, "export", slow_export)
+    crashed: list[BaseException | None] = []
+    monkeypatch.setattr(threading, "excepthook", lambda a: crashed.append(a.exc_value))
+    again = Store(tmp_path / "data")
+    restarted = Clinic(sim_loop, again)
+    restarted.start()
+    wait_for(lambda: again.list_trials()[0].summary is not None)
+    restarted.close()
+    again.close()
+    released.set()
+    for worker in restarted._workers:
+        worker.join(30)
+        assert not worker.is_alive()
+    assert crashed == []
+
+    monkeypatch.setattr(app.clinic, "export", real_export)
+    third = Store(tmp_path / "data")
+    last = Clinic(sim_loop, third)
+    try:
+        last.start()
+        wait_for(lambda: third.list_trials()[0].files.mcap is not None, timeout=60)
+        wait_for(lambda: third.list_trials()[0].files.report_png is not None, timeout=60)
+    finally:
+        last.close()
+        third.close()
