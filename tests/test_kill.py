@@ -131,15 +131,13 @@ class _Killed(BaseException):
     """The server process ends here (a kill lands between two statements)."""
 
 
-def test_a_kill_as_a_recording_starts_leaves_a_trial_that_names_its_files(
-    sim_loop, tmp_path: Path
-) -> None:
-    """Killed after the recorder started but before the trial named its files, the
-    trial came back "interrupted" with no files, its CSV on disk unreachable."""
+def _killed_as_a_recording_starts(sim_loop, data: Path) -> None:
+    """A kill after the recorder started (0.5 s of rows), before the trial named its
+    files; the store is left as the kill leaves it."""
     from app.clinic import Clinic
     from app.models import RecordingStart
 
-    store = Store(tmp_path / "data")
+    store = Store(data)
     clinic = Clinic(sim_loop, store)
     start = sim_loop.start_recording
 
@@ -156,6 +154,16 @@ def test_a_kill_as_a_recording_starts_leaves_a_trial_that_names_its_files(
     finally:
         sim_loop.stop_recording()
         store.close()
+
+
+def test_a_kill_as_a_recording_starts_leaves_a_trial_that_names_its_files(
+    sim_loop, tmp_path: Path
+) -> None:
+    """Killed after the recorder started but before the trial named its files, the
+    trial came back "interrupted" with no files, its CSV on disk unreachable."""
+    from app.clinic import Clinic
+
+    _killed_as_a_recording_starts(sim_loop, tmp_path / "data")
     again = Store(tmp_path / "data")  # the next start on the same folder
     restarted = Clinic(sim_loop, again)
     try:
@@ -216,25 +224,8 @@ def test_a_shutdown_during_the_recovery_leaves_its_exports_to_the_next_start(
     start's recovery records the files the export made."""
     import app.clinic
     from app.clinic import Clinic
-    from app.models import RecordingStart
 
-    store = Store(tmp_path / "data")
-    clinic = Clinic(sim_loop, store)
-    start = sim_loop.start_recording
-
-    def start_then_die(path: Path, meta: dict) -> None:
-        start(path, meta)
-        raise _Killed
-
-    sim_loop.start_recording = start_then_die
-    try:
-        with pytest.raises(_Killed):
-            clinic.start_recording(RecordingStart(), "test")
-        t0 = sim_loop.snapshot()["t"]
-        wait_for(lambda: sim_loop.snapshot()["t"] > t0 + 0.5)
-    finally:
-        sim_loop.stop_recording()
-        store.close()
+    _killed_as_a_recording_starts(sim_loop, tmp_path / "data")
 
     real_export = app.clinic.export
     released = threading.Event()
