@@ -162,6 +162,7 @@ class ControlLoop:
         self._mailbox = Mailbox(self._execute)
         self._estop_request: str | None = None  # set from any thread, taken at cycle top
         self._estops = 0  # e-stops requested so far: an enable asked before one is void
+        self._shut_down: str | None = None  # a clean shutdown's e-stop: no enable after it
         # (kind, reason) latched from another thread (the web-side watchdog): the same
         self._fault_requests: collections.deque[tuple[str, str]] = collections.deque()
         # kind -> reason of a cause another thread sees persist (a silent web side):
@@ -209,6 +210,12 @@ class ControlLoop:
                 with contextlib.suppress(Exception):
                     self.network.disable_all()
                 self._disabled = True
+
+    def shut_down(self, source: str) -> None:
+        """A clean shutdown has begun: an e-stop that no enable undoes (a request still
+        in flight as the server stopped re-enabled the torque, and nothing watched it)."""
+        self._shut_down = source
+        self.estop(source)
 
     def enable(self, source: str) -> None:
         # with the e-stops seen so far: one that comes while this waits in the queue
@@ -617,6 +624,9 @@ class ControlLoop:
         """Fault reset, then one zero-torque cycle to re-check every fault source; the
         latched faults are cleared only if none of their causes is still present."""
         was = self.safety.mode
+        if self._shut_down is not None:
+            self._log("enable", was, was, source)
+            raise EnableRefused("enable refused: the server is shutting down")
         held = list(self._held_faults.values())
         if held:  # checked first: nothing is reset for an enable that cannot be
             self._log("enable", was, was, source)

@@ -115,7 +115,7 @@ def _watch_web_side(
         if shutdown.value:
             if not stopping:
                 stopping = True
-                loop.estop("shutdown")
+                loop.shut_down("shutdown")
                 loop.release_fault("web")  # no longer watched: the e-stop holds instead
             continue
         last = beat.value
@@ -232,6 +232,8 @@ def _child_main(
     watchdog_stop = threading.Event()
     try:
         loop.start()
+        if shutdown is not None and shutdown.value:  # started after the shutdown began
+            loop.shut_down("shutdown")
         if beat is not None:
             threading.Thread(
                 target=_watch_web_side,
@@ -248,6 +250,8 @@ def _child_main(
             if method == "close":
                 break
             try:
+                if method == "enable" and shutdown is not None and shutdown.value:
+                    loop.shut_down("shutdown")  # before the watchdog's next poll: refused
                 if method == "faults":
                     result = loop.faults
                 elif method in _CALLS:
@@ -306,6 +310,7 @@ class ControlProcess:
         self._beat: Any = None
         self._api: Any = None  # set at the API's first beat (watch_web_side)
         self._shutdown: Any = None  # set by disarm() only, for good
+        self._disarmed = False  # ... and so is this: a child started after it stops at once
         self._startup_over = threading.Event()  # the API beats (or shuts down) itself
         self._closing = False  # close() is under way: the child's exit is expected
         self._down: str | None = None  # why the child ended by itself, until restart()
@@ -340,7 +345,7 @@ class ControlProcess:
             ctypes.c_int64, time.monotonic_ns() if self._watch_from_start else 0
         )
         self._api = ctx.RawValue(ctypes.c_int8, 0)
-        self._shutdown = ctx.RawValue(ctypes.c_int8, 0)
+        self._shutdown = ctx.RawValue(ctypes.c_int8, 1 if self._disarmed else 0)
         self._startup_over.clear()
         if self._watch_from_start:  # from before the child starts: it watches at once
             threading.Thread(
@@ -394,6 +399,8 @@ class ControlProcess:
         limit = self._params.safety.web_start_s
         end = time.monotonic() + limit
         while not self._startup_over.wait(HEARTBEAT_PERIOD_S):
+            if self._disarmed:
+                return
             if time.monotonic() > end:
                 log.error(
                     "the web side did not come up within safety.web_start_s = %g s: "
@@ -438,6 +445,8 @@ class ControlProcess:
         assistance off on every leg (switched on again deliberately, as after enable)."""
         if self._proc is not None and self._down is None:
             raise ControlProcessError("the control process is running")
+        if self._disarmed:
+            raise ControlProcessError("the server is shutting down")
         self.close()
         self._params = without_assistance(self._params)
         self.start()
@@ -483,8 +492,11 @@ class ControlProcess:
 
     def disarm(self) -> None:
         """A clean shutdown is on its way: zero torque now (the child e-stops, source
-        "shutdown", within a poll), and the web side is no longer watched."""
-        self._startup_over.set()
+        "shutdown", within a poll, and refuses every enable after it), and the web side
+        is no longer watched. Called from a signal handler (uvicorn's handle_exit): it
+        takes no lock and sets no Event, which the thread it interrupts may hold (a
+        SIGTERM during the first beat's Event.set() waited on itself for good)."""
+        self._disarmed = True
         if self._shutdown is not None:
             self._shutdown.value = 1
 

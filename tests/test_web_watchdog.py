@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import signal
+import threading
 import time
 
 import httpx
@@ -118,9 +119,9 @@ def test_a_control_process_nobody_beats_to_is_not_watched() -> None:
         assert any("web side silent" in f for f in cp.snapshot()["faults"])
         cp.disarm()  # a clean shutdown: zero torque at once, and no longer watched
         wait_for(lambda: cp.snapshot()["mode"] == "estop", timeout=5)
-        cp.enable("test")
         time.sleep(0.5)
-        assert cp.snapshot()["mode"] == "running"  # the silence trips nothing any more
+        state = cp.snapshot()  # the silence trips nothing any more: still the e-stop
+        assert state["mode"] == "estop", state
     finally:
         cp.close()
 
@@ -238,6 +239,75 @@ def test_beats_after_a_disarm_do_not_undo_it(sim_params) -> None:
             time.sleep(0.01)
             proc.beat()
         wait_for(lambda: proc.snapshot()["mode"] == "estop", timeout=2)
+    finally:
+        proc.close()
+
+
+def test_no_enable_after_a_clean_shutdown_began(sim_params) -> None:
+    """An enable in flight as SIGTERM came (an API request, a dashboard click) ran after
+    the shutdown's e-stop: the torque came back, and nothing watched it any more while
+    the web side hung in its graceful shutdown."""
+    from controller.safety import EnableRefused
+
+    proc = _watched(sim_params, web_timeout_s=1.0)
+    try:
+        wait_for(lambda: proc.telemetry_ring.seq > 100, timeout=20)
+        proc.beat()
+        wait_for(lambda: proc.telemetry_ring.latest()["assist_right"] == 1.0, timeout=5)
+        proc.disarm()
+        # at once, before the child's watchdog has polled (10 ms), and again after it
+        with pytest.raises(EnableRefused, match="shutting down"):
+            proc.enable("api")
+        wait_for(lambda: proc.snapshot()["mode"] == "estop", timeout=2)
+        seq = proc.telemetry_ring.seq
+        with pytest.raises(EnableRefused, match="shutting down"):
+            proc.enable("gui")
+        time.sleep(0.3)
+        rows, _, _ = proc.telemetry_ring.since(seq)
+        col = proc.telemetry_ring.index
+        assert len(rows) > 100
+        assert np.all(rows[:, col["tau_right"]] == 0.0) and np.all(rows[:, col["tau_left"]] == 0.0)
+        assert proc.snapshot()["mode"] == "estop"
+    finally:
+        proc.close()
+
+
+def test_a_signal_during_the_first_beat_does_not_hang_the_shutdown(sim_params) -> None:
+    """uvicorn calls disarm() from its signal handler, on the main thread, which may be
+    inside the first beat's Event.set(): disarm() set the same Event, whose lock is not
+    reentrant, and the server hung for good (no e-stop, no exit)."""
+    proc = _watched(sim_params, web_timeout_s=1.0)
+    try:
+        wait_for(lambda: proc.telemetry_ring.seq > 100, timeout=20)
+        inside_set = proc._startup_over._cond  # what Event.set() holds while it runs
+        done = threading.Event()
+
+        def first_beat_interrupted() -> None:
+            with inside_set:
+                proc.disarm()
+            done.set()
+
+        threading.Thread(target=first_beat_interrupted, daemon=True).start()
+        assert done.wait(2.0), "disarm() waited on the lock its own thread holds"
+        wait_for(lambda: proc.snapshot()["mode"] == "estop", timeout=2)
+    finally:
+        proc.close()
+
+
+def test_no_restart_once_the_shutdown_began(sim_params) -> None:
+    """A restart of a dead control process in flight as SIGTERM came started a loop
+    that commanded torque for up to 1.2 s after it."""
+    from controller.loop_process import ControlProcessError
+
+    proc = _watched(sim_params, web_timeout_s=1.0)
+    try:
+        wait_for(lambda: proc.telemetry_ring.seq > 100, timeout=20)
+        proc.beat()
+        os.kill(proc._proc.pid, signal.SIGKILL)
+        wait_for(lambda: proc.down_reason is not None, timeout=5)
+        proc.disarm()
+        with pytest.raises(ControlProcessError, match="shutting down"):
+            proc.restart()
     finally:
         proc.close()
 
