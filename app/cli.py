@@ -148,7 +148,7 @@ def _logging(prog: str, verbose: int, quiet: bool) -> Iterator[None]:
 
 @contextmanager
 def _stop_on_signals() -> Iterator[None]:
-    """SIGINT and SIGTERM raise Interrupted in the main thread, once.
+    """SIGINT, SIGTERM and SIGHUP raise Interrupted in the main thread, once.
 
     The SIGINT handler is installed explicitly: a shell that starts a command in the
     background (`exoassist run ... &` from a script) starts it with SIGINT ignored, and
@@ -168,6 +168,10 @@ def _stop_on_signals() -> Iterator[None]:
         raise Interrupted(signum)
 
     saved = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    # a closed terminal or a dropped ssh session (SIGHUP) stops as cleanly, unless the
+    # command was started to outlive it (nohup: SIGHUP ignored, and kept so)
+    if signal.getsignal(signal.SIGHUP) is not signal.SIG_IGN:
+        saved[signal.SIGHUP] = signal.signal(signal.SIGHUP, handler)
     try:
         yield
     finally:

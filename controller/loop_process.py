@@ -207,6 +207,7 @@ def _child_main(
     # Ctrl-C in a terminal reaches the whole process group: the parent decides the
     # shutdown order (recording, web side, then this loop), so the child ignores it.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGHUP, signal.SIG_IGN)  # a closed terminal, the same way
     if rt_priority:
         # Every thread of this process may hold the GIL the loop thread waits for: if a
         # normal-priority one were preempted while holding it, the real-time loop would

@@ -127,6 +127,31 @@ def test_sigterm_and_ctrl_c_shut_down_cleanly(serve, tmp_path: Path, sig: int) -
         assert api.get(got["urls"]["report_png"]).content[:4] == b"\x89PNG"
 
 
+def test_a_closed_terminal_shuts_down_cleanly(serve, tmp_path: Path) -> None:
+    """SIGHUP to the whole process group (the terminal closed, an ssh session dropped)
+    killed both processes by the signal: the control process disabled nothing (real
+    drives hold their last setpoint until their heartbeat watch trips) and the next
+    start saw a crash. Now it stops as Ctrl-C does, and exits 129."""
+    import os
+
+    data = tmp_path / "data"
+    server = serve("--no-gui", "--scenario", "walk", data_dir=data, new_session=True)
+    with httpx.Client(base_url=server.api, timeout=10) as api:
+        rec = api.post("/api/recordings", json={}).json()
+        t0 = api.get("/api/state").json()["t"]
+        wait_for(lambda: api.get("/api/state").json()["t"] > t0 + 1.0, timeout=30)
+    os.killpg(server.proc.pid, signal.SIGHUP)
+    assert server.proc.wait(30) == 128 + signal.SIGHUP, server.output
+    assert "stopped, drives disabled" in server.output, server.output
+    store = Store(data)
+    try:
+        assert store.get_trial(rec["id"]).status == "done"  # closed, not cut off
+    finally:
+        store.close()
+    again = serve("--no-gui", data_dir=data)  # a clean stop before it: no crash to report
+    assert "did not stop cleanly" not in again.output, again.output
+
+
 class _Killed(BaseException):
     """The server process ends here (a kill lands between two statements)."""
 

@@ -27,6 +27,7 @@ refuse state changes and sockets from other origins (app/security.py, docs/secur
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import os
 import signal
@@ -34,6 +35,7 @@ import socket
 import sqlite3
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -270,6 +272,21 @@ def run(args: argparse.Namespace, params: Params) -> int:
                 if watched is not None:
                     watched.disarm()  # the control process e-stops (source "shutdown")
                 super().handle_exit(sig, frame)
+
+            @contextlib.contextmanager
+            def capture_signals(self) -> Iterator[None]:
+                """uvicorn's SIGINT and SIGTERM, and SIGHUP the same way where app/cli.py
+                handles it (a closed terminal): uvicorn raises it again afterwards."""
+                with super().capture_signals():
+                    hup = signal.getsignal(signal.SIGHUP)
+                    ours = callable(hup) and threading.current_thread() is threading.main_thread()
+                    if ours:
+                        signal.signal(signal.SIGHUP, self.handle_exit)
+                    try:
+                        yield
+                    finally:
+                        if ours:
+                            signal.signal(signal.SIGHUP, hup)
 
         server = Server(config)
         threading.Thread(
