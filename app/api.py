@@ -46,7 +46,7 @@ from controller.loop_process import (
     ControlProcessError,
 )
 from controller.resources import shipped_dir
-from controller.safety import EnableRefused
+from controller.safety import AssistanceRefused, EnableRefused
 
 log = logging.getLogger("exoassist.api")
 STATIC_DIR = shipped_dir("app", "static")
@@ -315,6 +315,7 @@ ERROR_STATUS: dict[type[Exception], tuple[int, str]] = {
     Conflict: (status.HTTP_409_CONFLICT, ""),
     Busy: (status.HTTP_409_CONFLICT, ""),
     EnableRefused: (status.HTTP_409_CONFLICT, ""),  # a fault's cause is still present
+    AssistanceRefused: (status.HTTP_409_CONFLICT, ""),  # during an e-stop or a fault
     Unauthorized: (status.HTTP_401_UNAUTHORIZED, ""),
     TimeoutError: (status.HTTP_503_SERVICE_UNAVAILABLE, "the control loop is not responding: "),
     # the control process ended (the exit code or signal) or does not answer

@@ -23,7 +23,7 @@ from app import models
 from app.exports import export, export_current, export_targets
 from app.models import tunable_params, without_restart_keys
 from app.session import LiveSession
-from app.storage import Conflict, NotFound, Store
+from app.storage import NotFound, Store
 from app.summary import summarize_file
 from app.summary_view import summary_view
 from controller.config import LEGS, ConfigError, Params, apply_patch
@@ -306,13 +306,7 @@ class Clinic:
     def set_assist(self, leg: str, enabled: bool, source: str) -> None:
         if leg not in LEGS:
             raise NotFound(f"leg {leg!r} not found (legs: {', '.join(LEGS)})")
-        mode = self.control.snapshot()["mode"]
-        if enabled and mode in ("estop", "fault"):
-            # the loop switches it off again at once (a trip holds assistance off): the
-            # tick was accepted and vanished without a word
-            during = "an e-stop" if mode == "estop" else "a fault"
-            raise Conflict(f"assistance cannot be switched on during {during}: press Enable first")
-        self.control.set_assist(leg, enabled, source)
+        self.control.set_assist(leg, enabled, source)  # refused during an e-stop or a fault
 
     def reset_oscillators(self, source: str) -> None:
         self.control.reset_oscillators(source)

@@ -41,7 +41,7 @@ from controller.mailbox import ChangeLog, Command, Mailbox
 from controller.pacing import LoopStats, Pacer, choose_pacing, rt_budget
 from controller.realtime import cpu_latency, fifo_scheduling
 from controller.recording import RecordingWriter, columns, leg_signals, trace_path
-from controller.safety import EnableRefused, SafetySupervisor
+from controller.safety import AssistanceRefused, EnableRefused, SafetySupervisor
 from controller.telemetry import EXTRA_SIGNALS, TelemetryRing
 
 SWITCH_INTERVAL_S = float(os.environ.get("EXOASSIST_SWITCH_INTERVAL", "0.0001"))
@@ -654,6 +654,15 @@ class ControlLoop:
         old = self._params
         if new.oscillator.n != old.oscillator.n or new.control.rate_hz != old.control.rate_hz:
             raise ConfigError("oscillator.n and control.rate_hz need a restart")
+        mode = self.safety.mode
+        if mode in ("estop", "fault") and any(
+            getattr(new.assistance, leg) and not getattr(old.assistance, leg)
+            for leg in self.leg_order
+        ):
+            during = "an e-stop" if mode == "estop" else "a fault"
+            raise AssistanceRefused(
+                f"assistance cannot be switched on during {during}: press Enable first"
+            )
         limit = new.control.torque_limit
         if limit > old.control.torque_limit and (problems := self._torque_limit_problems(limit)):
             raise ConfigError(str(problems[0]))

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 from controller.canopen.cia402 import OPERATION_ENABLED
-from controller.config import SafetyParams
+from controller.config import ConfigError, SafetyParams
 
 STATUSWORD_FAULT = 1 << 3  # CiA 402 statusword bit 3: Fault
 
@@ -53,6 +53,13 @@ _EVENT_KINDS = {"emcy": "emcy", "heartbeat_lost": "heartbeat", "bus": "bus", "st
 
 class EnableRefused(RuntimeError):
     """enable() found a fault's cause still present: the faults stay latched."""
+
+
+class AssistanceRefused(ConfigError):
+    """A change that switches assistance on during an e-stop or a fault: refused whole
+    (a trip holds assistance off, and the change was accepted, then undone a cycle
+    later without a word). A ConfigError: every path that says why a change was not
+    applied says this too."""
 
 
 class SafetySupervisor:

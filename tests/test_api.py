@@ -170,6 +170,14 @@ def test_assistance_is_not_switched_on_during_an_estop(client: TestClient, sim_l
     )
     assert not sim_loop.params().assistance.right
     assert len(sim_loop.changes()) == n_changes
+    # every path: PATCH /api/params answered 200 with the leg on, and the loop switched
+    # it off a cycle later (source "safety"); refused whole, with the gain beside it
+    r = client.patch("/api/params", json={"assistance": {"right": True, "k_a": 0.5}})
+    assert r.status_code == 409, r.text
+    assert "cannot be switched on during an e-stop" in r.json()["detail"]
+    assert not sim_loop.params().assistance.right and sim_loop.params().assistance.k_a != 0.5
+    assert len(sim_loop.changes()) == n_changes
+    assert client.patch("/api/params", json={"assistance": {"k_a": 0.5}}).status_code == 200
     assert client.put("/api/legs/right/assist", json={"enabled": False}).status_code == 200
     assert client.post("/api/enable").status_code == 200
     assert client.put("/api/legs/right/assist", json={"enabled": True}).status_code == 200
