@@ -79,6 +79,7 @@ class Clinic:
         self._stop = threading.Event()
         self._pump: threading.Thread | None = None
         self._workers: list[threading.Thread] = []
+        self._trial_files: dict[str, int] = {}  # trial ids by recording file name
         # the background workers' store access against close(): the store is closed by
         # the caller after it, and an export can outlast close()'s wait for it
         self._store_lock = threading.Lock()
@@ -211,8 +212,10 @@ class Clinic:
                         new[0].seq - 1,
                     )
                 self._changes_seen = new[-1].seq + 1
-            rec = self._recording
-        return self.store.add_changes(new, None if rec is None else rec.id)
+        # each with the trial whose recording ran as the loop logged it, as its sidecar has
+        # it (tagged with the one running at the flush, a change just before a start or
+        # just before a stop went to the wrong trial)
+        return self.store.add_changes(new, self._trial_files)
 
     def on_change(self, listener: Callable[[], None]) -> None:
         """Call `listener` after subjects, presets or recordings changed (the GUI)."""
@@ -414,9 +417,11 @@ class Clinic:
             # the files are the trial's before the recorder writes them: a kill from here
             # on leaves a trial that names its files (recovered as "interrupted")
             trial = self.store.set_trial_files(trial.id, _files(csv_path))
+            self._trial_files[csv_path.name] = trial.id
             try:
                 self.control.start_recording(csv_path, meta)
             except Exception as exc:
+                del self._trial_files[csv_path.name]
                 self.store.delete_trial_row(trial.id)
                 if isinstance(exc, ControlProcessError):
                     raise  # 503 with the reason, like every control route

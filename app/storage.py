@@ -16,7 +16,7 @@ import json
 import sqlite3
 import threading
 import tomllib
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Mapping
 from contextlib import contextmanager
 from datetime import UTC, datetime
 from pathlib import Path
@@ -445,11 +445,16 @@ class Store:
 
     # ---- audit log -------------------------------------------------------------------
 
-    def add_changes(self, changes: Iterable[ParamChange], trial_id: int | None = None) -> int:
+    def add_changes(
+        self, changes: Iterable[ParamChange], trials: Mapping[str, int] | None = None
+    ) -> int:
+        """Store changes; `trials`: trial ids by recording file name (ParamChange.recording)."""
+        by_file = trials or {}
         rows = [
-            (c.t, c.wall, c.key, _json_safe(c.old), _json_safe(c.new), c.source, trial_id)
+            (c.t, c.wall, c.key, _json_safe(c.old), _json_safe(c.new), c.source,
+             by_file.get(c.recording) if c.recording is not None else None)
             for c in changes
-        ]
+        ]  # fmt: skip
         if not rows:
             return 0
         with self._tx() as db:

@@ -29,6 +29,9 @@ class ParamChange:
     new: Any
     source: str  # "api", "gui", "cli", "preset:3", ...
     seq: int = -1  # its place in the loop's log: changes(since) reads from here on
+    # the file name of the recording running as it was logged (whose sidecar lists it),
+    # None while none runs: decided by the loop, as the sidecar is
+    recording: str | None = None
 
 
 class ControlInterface(Protocol):

@@ -685,8 +685,9 @@ class ControlLoop:
         self._apply_params(apply_patch(self._params, patch, running=True), source)
 
     def _log(self, key: str, old: Any, new: Any, source: str) -> None:
-        change = self.change_log.append(self.t, key, old, new, source)
         rec = self._recorder
+        name = None if rec is None else rec.path.name
+        change = self.change_log.append(self.t, key, old, new, source, name)
         if rec is not None:
             rec.log_change(change.t, key, old, new, source, change.wall)
 

@@ -103,8 +103,10 @@ class ChangeLog:
         self._log: collections.deque[ParamChange] = collections.deque(maxlen=CHANGE_LOG_MAX)
         self._seq = 0
 
-    def append(self, t: float, key: str, old: Any, new: Any, source: str) -> ParamChange:
-        change = ParamChange(t, time.time(), key, old, new, source, self._seq)
+    def append(
+        self, t: float, key: str, old: Any, new: Any, source: str, recording: str | None = None
+    ) -> ParamChange:
+        change = ParamChange(t, time.time(), key, old, new, source, self._seq, recording)
         self._seq += 1
         self._log.append(change)
         return change

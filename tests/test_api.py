@@ -440,3 +440,24 @@ def test_the_api_on_the_control_process(sim_process, store) -> None:
         assert c.post("/api/enable").json()["mode"] == "running"
         with c.websocket_connect(f"{WS}/api/stream") as ws:
             assert ws.receive_json()["mode"] == "running"
+
+
+def test_the_audit_log_gives_each_trial_the_changes_its_sidecar_has(
+    client: TestClient, sim_loop
+) -> None:
+    """The audit pump tagged changes with the trial running when it flushed them (every
+    0.2 s): a change just before a start went to the trial, one just before the stop
+    to none, and the database and the sidecar told two stories of one trial."""
+    for k in range(4):
+        client.patch("/api/params", json={"assistance": {"k_a": 0.40 + 0.01 * k}})
+        rec = client.post("/api/recordings", json={}).json()
+        t0 = client.get("/api/state").json()["t"]
+        wait_for(lambda t0=t0: client.get("/api/state").json()["t"] > t0 + 0.3)
+        client.patch("/api/params", json={"assistance": {"k_a": 0.60 + 0.01 * k}})
+        client.post(f"/api/recordings/{rec['id']}/stop")
+        meta = client.get(f"/api/recordings/{rec['id']}/meta.json").json()
+        in_sidecar = [(c["key"], c["new"]) for c in meta["changes"]]
+        audit = client.get(f"/api/changes?recording_id={rec['id']}").json()
+        assert sorted((c["key"], c["new"]) for c in audit) == sorted(in_sidecar)
+        assert ("assistance.k_a", 0.60 + 0.01 * k) in in_sidecar
+        assert ("assistance.k_a", 0.40 + 0.01 * k) not in in_sidecar
