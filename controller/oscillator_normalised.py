@@ -140,6 +140,12 @@ INV_TWO_PI = 1.0 / TWO_PI
 # 82:866; Schenkman et al. 1990, Clin Biomech 5:173). The joint zero is the upright hip.
 FLEXION_MAX = math.radians(80.0)
 POSTURE_HOLD = 0.05  # s beyond it: longer than a sensor spike, far shorter than a sit
+# Nor does any gait hold the hip this flexed on average over a stride: level walking about
+# 10-15°, stair ascent about 30° (3-63°; Riener et al. above, more on steeper stairs). A
+# hip whose learnt stride mean α_0 is beyond it is seated: a high seat, a stool or a
+# plinth holds it at 45-80° (below FLEXION_MAX), and legs swung from there alternate at a
+# stride's pace as walking does (assisted at 60-70° with up to 16° of assistance position)
+MEAN_FLEXION_MAX = math.radians(50.0)
 RESEAT_RATIO = 2.0  # harmonic j above twice the fundamental: locked to ω_true / j (in hip
 # gait the second harmonic is below a third of the fundamental; any fit of a partial
 # stride early in a start can briefly put a harmonic just above it)
@@ -396,7 +402,14 @@ class NormalisedPool:
         # both hips moving together is standing up, sitting down or a squat, however
         # periodic and whatever the flexion (a chair stand from a high seat peaks below
         # FLEXION_MAX). It closes the gate, and the pool starts anew meanwhile (below)
-        walking = periodic and a1 >= a_min and not j_lock and upright >= 1.0 and hips == ALTERNATE
+        walking = (
+            periodic
+            and a1 >= a_min
+            and not j_lock
+            and upright >= 1.0
+            and hips == ALTERNATE
+            and alpha[0] < MEAN_FLEXION_MAX
+        )
         s.walking = walking
         gate = s.gate
         if walking:

@@ -100,6 +100,25 @@ def test_a_periodic_motion_of_a_seated_hip_is_not_walking():
         assert np.all(out["w"] == 0.0)
 
 
+@pytest.mark.parametrize("seat", [55.0, 60.0, 70.0, 78.0])
+def test_legs_swung_alternately_from_a_high_seat_are_not_walking(seat):
+    # seated on a stool or a plinth the hip is held below 80°, and the two legs swung in
+    # turn (±5-10° at 0.5-1.5 Hz) alternate at a stride's pace as walking does: assisted
+    # for up to 13 of 15 s (16° of assistance position) before the stride-mean rule
+    t = np.arange(0.0, 40.0, 0.001)
+    swing = np.where(t < 2.0, 0.0, np.sin(2 * np.pi * np.where(t < 20.0, 0.7, 1.4) * t)) * np.where(
+        t < 20.0, math.radians(10.0), math.radians(6.0)
+    )
+    legs = {"right": math.radians(seat) + swing, "left": math.radians(seat) - swing}
+    rng = np.random.default_rng(int(seat))
+    q = {leg: v + rng.normal(0.0, math.radians(0.3), len(t)) for leg, v in legs.items()}
+    hips = alternation(q["right"], q["left"], 0.001)
+    assert np.mean(np.asarray(hips) == ALTERNATE) > 0.8  # the two hips cannot tell it
+    run = law_runner(law_params(NORMALISED))
+    for leg in ("right", "left"):
+        assert np.all(run(q[leg], 1000.0, leg, hips).w == 0.0), leg
+
+
 def test_a_spike_beyond_any_gaits_flexion_is_no_posture():
     # stair ascent peaks near 63°: a 5-30° spike there passes 80° for a few samples, and
     # taken for a sit it reset the pool each time (steady prediction 16.9° instead of 2.3°)
