@@ -592,6 +592,14 @@ class Dashboard:
             pass
         return bound, f"{shown} is beyond the range {lo} .. {hi}"
 
+    def _hold_pending(self, stalled_s: float) -> None:
+        """This process did not run for `stalled_s` (a loaded machine, a stop): that time
+        does not count towards a value's SETTLE_S. The keystrokes typed meanwhile are
+        still queued, and the first digit of 1999 had "stood" 0.6 s: 1 Nm applied."""
+        with self._pending_lock:
+            for key, (control, event, t, beyond) in self._pending.items():
+                self._pending[key] = (control, event, t + stalled_s, beyond)
+
     def _apply_settled(self) -> None:
         """The entries that have stood SETTLE_S, each as it reads now (a bound reached
         from beyond it is the box's clamp of a value refused: refused)."""
@@ -696,8 +704,12 @@ class Dashboard:
 
     def _run(self) -> None:
         period = 1.0 / UPDATE_HZ
-        next_t = time.monotonic()
+        next_t = last = time.monotonic()
         while not self._stop.is_set():
+            now = time.monotonic()
+            if now - last > 2.0 * period:
+                self._hold_pending(now - last - period)
+            last = now
             start = time.perf_counter()
             try:
                 self._tick()

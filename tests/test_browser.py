@@ -21,6 +21,7 @@ import shutil
 import signal
 import socket
 import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -353,6 +354,40 @@ def test_a_value_typed_digit_by_digit_is_applied_whole(browser, server: ServePro
     assert [c["new"] for c in typed][:1] == [0.25]
     page.close()
     assert api.patch("/api/params", json={"control": {"torque_limit": before}}).status_code == 200
+
+
+def test_a_stall_between_two_keystrokes_applies_no_first_digit(browser, server: ServeProcess, api):
+    """A value applies once it has stood 0.6 s, timed by the server: a server that did
+    not run between two keystrokes (a loaded machine) counted its stall as standing, and
+    the 1 of 1999 was applied as 1 Nm, the highest torque limit."""
+    before = api.get("/api/params").json()["control"]["torque_limit"]
+    page = _open(browser, server.gui)
+    page.get_by_text("Advanced gains").click()
+    lab = page.locator("label", has_text="Torque limit (Nm)").first
+    lab.wait_for()
+    row = "xpath=ancestor::div[contains(@class, 'mantine-Flex-root')][1]//input[@type='text']"
+    box = lab.locator(row).first
+    seen = len(api.get("/api/changes").json())
+    box.click()
+    box.press("Control+a")
+    box.press("Delete")
+    box.press_sequentially("1")
+    page.wait_for_timeout(100)  # the 1 has reached the server
+    os.kill(server.proc.pid, signal.SIGSTOP)  # below safety.web_timeout_s: nothing trips
+    try:
+        time.sleep(0.8)
+    finally:
+        os.kill(server.proc.pid, signal.SIGCONT)
+    page.wait_for_timeout(200)
+    box.press_sequentially("999", delay=150)
+    box.press("Enter")
+    page.locator(".mantine-Notification-root", has_text="not applied").first.wait_for()
+    page.wait_for_timeout(1000)
+    every = api.get("/api/changes").json()  # newest first
+    changes = every[: len(every) - seen]
+    assert not [c for c in changes if c["key"] == "control.torque_limit"], changes
+    assert api.get("/api/params").json()["control"]["torque_limit"] == before
+    page.close()
 
 
 def test_every_page_has_the_navigation_and_the_emergency_stop(browser, server: ServeProcess, api):
