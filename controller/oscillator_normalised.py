@@ -141,11 +141,16 @@ INV_TWO_PI = 1.0 / TWO_PI
 FLEXION_MAX = math.radians(80.0)
 POSTURE_HOLD = 0.05  # s beyond it: longer than a sensor spike, far shorter than a sit
 # Nor does any gait hold the hip this flexed on average over a stride: level walking about
-# 10-15°, stair ascent about 30° (3-63°; Riener et al. above, more on steeper stairs). A
-# hip whose learnt stride mean α_0 is beyond it is seated: a high seat, a stool or a
-# plinth holds it at 45-80° (below FLEXION_MAX), and legs swung from there alternate at a
-# stride's pace as walking does (assisted at 60-70° with up to 16° of assistance position)
-MEAN_FLEXION_MAX = math.radians(50.0)
+# 10-15°, stair ascent about 35° (42° on Riener et al.'s steepest, 42° stairs), a severe
+# crouch gait about 46° (Steele et al. 2010, J Biomech 43:2099), about 10° more with a
+# walker in front.
+# A hip whose learnt stride mean α_0 is beyond it is seated: a high seat or a stool
+# holds it at 60-80° (below FLEXION_MAX), and legs swung from there alternate at a
+# stride's pace as walking does (assisted at 60-70° with up to 16° of assistance
+# position). Walking again needs α_0 back below MEAN_FLEXION_ON: a gait whose mean
+# wanders about the bound would switch its assistance on and off mid-walk
+MEAN_FLEXION_MAX = math.radians(58.0)
+MEAN_FLEXION_ON = math.radians(55.0)
 RESEAT_RATIO = 2.0  # harmonic j above twice the fundamental: locked to ω_true / j (in hip
 # gait the second harmonic is below a third of the fundamental; any fit of a partial
 # stride early in a start can briefly put a harmonic just above it)
@@ -172,6 +177,7 @@ class NormalisedState:
     upright: float = 1.0  # strides since the hip was last held beyond FLEXION_MAX (at a
     # reset none is known: a seated hip is found within POSTURE_HOLD, long before a stride)
     flexed: float = 0.0  # s for which it has been beyond it
+    perched: bool = False  # the stride mean is beyond MEAN_FLEXION_MAX (until _ON)
     history: list[float] = field(default_factory=list)  # ring buffer of q, one per sample
     applied: list[float] = field(default_factory=list)  # ... and of the assistance's share
     moved: list[float] = field(default_factory=list)  # ... and of the motion
@@ -402,13 +408,15 @@ class NormalisedPool:
         # both hips moving together is standing up, sitting down or a squat, however
         # periodic and whatever the flexion (a chair stand from a high seat peaks below
         # FLEXION_MAX). It closes the gate, and the pool starts anew meanwhile (below)
+        a0 = alpha[0]
+        perched = s.perched = a0 > MEAN_FLEXION_MAX or (s.perched and a0 >= MEAN_FLEXION_ON)
         walking = (
             periodic
             and a1 >= a_min
             and not j_lock
             and upright >= 1.0
             and hips == ALTERNATE
-            and alpha[0] < MEAN_FLEXION_MAX
+            and not perched
         )
         s.walking = walking
         gate = s.gate

@@ -304,21 +304,30 @@ def test_a_hostile_page_can_neither_frame_nor_redirect_the_controls(
     assert api.post("/api/enable").status_code == 200  # as the other tests find it
 
 
+def _torque_limit_box(page):
+    """The dashboard's "Torque limit" value box: the text input in its label's row."""
+    page.get_by_text("Advanced gains").click()
+    lab = page.locator("label", has_text="Torque limit (Nm)").first
+    lab.wait_for()
+    row = "xpath=ancestor::div[contains(@class, 'mantine-Flex-root')][1]//input[@type='text']"
+    return lab.locator(row).first
+
+
+def _clear(box) -> None:
+    box.click()
+    box.press("Control+a")
+    box.press("Delete")
+
+
 def test_a_value_typed_digit_by_digit_is_applied_whole(browser, server: ServeProcess, api):
     """The browser sends a box's value at every keystroke: typing 1999 into "Torque
     limit" passed through 1 (1 Nm, the highest allowed) on its way to a refusal, and the
     1 stayed in effect while the dashboard said "not applied"."""
     before = api.get("/api/params").json()["control"]["torque_limit"]
     page = _open(browser, server.gui)
-    page.get_by_text("Advanced gains").click()
-    lab = page.locator("label", has_text="Torque limit (Nm)").first
-    lab.wait_for()  # its value box: the text input in the label's row
-    row = "xpath=ancestor::div[contains(@class, 'mantine-Flex-root')][1]//input[@type='text']"
-    box = lab.locator(row).first
+    box = _torque_limit_box(page)
     seen = len(api.get("/api/changes").json())
-    box.click()
-    box.press("Control+a")
-    box.press("Delete")
+    _clear(box)
     box.press_sequentially("1999", delay=150)
     box.press("Enter")
     page.locator(".mantine-Notification-root", has_text="not applied").first.wait_for()
@@ -330,9 +339,7 @@ def test_a_value_typed_digit_by_digit_is_applied_whole(browser, server: ServePro
     # that; it was applied without a word. It is the typed value, refused
     notes = page.locator(".mantine-Notification-root", has_text="not applied").count()
     seen = len(api.get("/api/changes").json())
-    box.click()
-    box.press("Control+a")
-    box.press("Delete")
+    _clear(box)
     box.press_sequentially("1999", delay=150)
     box.press("Tab")
     wait_for(lambda: page.locator(".mantine-Notification-root",
@@ -343,9 +350,7 @@ def test_a_value_typed_digit_by_digit_is_applied_whole(browser, server: ServePro
     assert not [c for c in changes if c["key"] == "control.torque_limit"], changes
     assert api.get("/api/params").json()["control"]["torque_limit"] == before
     # a good value typed the same way is applied, once, as typed
-    box.click()
-    box.press("Control+a")
-    box.press("Delete")
+    _clear(box)
     box.press_sequentially("0.25", delay=150)
     box.press("Enter")
     wait_for(lambda: api.get("/api/params").json()["control"]["torque_limit"] == 0.25)
@@ -362,15 +367,9 @@ def test_a_stall_between_two_keystrokes_applies_no_first_digit(browser, server: 
     the 1 of 1999 was applied as 1 Nm, the highest torque limit."""
     before = api.get("/api/params").json()["control"]["torque_limit"]
     page = _open(browser, server.gui)
-    page.get_by_text("Advanced gains").click()
-    lab = page.locator("label", has_text="Torque limit (Nm)").first
-    lab.wait_for()
-    row = "xpath=ancestor::div[contains(@class, 'mantine-Flex-root')][1]//input[@type='text']"
-    box = lab.locator(row).first
+    box = _torque_limit_box(page)
     seen = len(api.get("/api/changes").json())
-    box.click()
-    box.press("Control+a")
-    box.press("Delete")
+    _clear(box)
     box.press_sequentially("1")
     page.wait_for_timeout(100)  # the 1 has reached the server
     os.kill(server.proc.pid, signal.SIGSTOP)  # below safety.web_timeout_s: nothing trips

@@ -100,7 +100,7 @@ def test_a_periodic_motion_of_a_seated_hip_is_not_walking():
         assert np.all(out["w"] == 0.0)
 
 
-@pytest.mark.parametrize("seat", [55.0, 60.0, 70.0, 78.0])
+@pytest.mark.parametrize("seat", [60.0, 70.0, 78.0])
 def test_legs_swung_alternately_from_a_high_seat_are_not_walking(seat):
     # seated on a stool or a plinth the hip is held below 80°, and the two legs swung in
     # turn (±5-10° at 0.5-1.5 Hz) alternate at a stride's pace as walking does: assisted
@@ -117,6 +117,23 @@ def test_legs_swung_alternately_from_a_high_seat_are_not_walking(seat):
     run = law_runner(law_params(NORMALISED))
     for leg in ("right", "left"):
         assert np.all(run(q[leg], 1000.0, leg, hips).w == 0.0), leg
+
+
+@pytest.mark.parametrize("mean", [45.0, 55.0])
+def test_a_gait_flexed_as_a_severe_crouch_with_a_walker_is_walking(mean):
+    # a severe crouch gait holds the hip at about 46° over a stride, 56° with a walker in
+    # front: the rule that tells a high seat (60-80°) from a gait must leave it walking,
+    # as assisted as the same gait about the upright hip
+    tr = family("steady", 0)
+    shift = math.radians(mean) - float(np.mean(tr.q_true["right"][tr.steady]))
+    flexed = replace(tr, q={leg: q + shift for leg, q in tr.q.items()},
+                     q_true={leg: q + shift for leg, q in tr.q_true.items()})  # fmt: skip
+    run = law_runner(law_params(NORMALISED))
+    upright, bent = run_legs(run, tr), run_legs(run, flexed)
+    for leg in ("right", "left"):
+        on = np.mean(upright[leg].w[tr.steady] > 0.5)
+        assert on > 0.8
+        assert np.mean(bent[leg].w[tr.steady] > 0.5) > on - 0.02, leg
 
 
 def test_a_spike_beyond_any_gaits_flexion_is_no_posture():

@@ -223,16 +223,26 @@ def test_the_first_beat_assists_as_configured_and_a_clean_shutdown_stops_the_tor
         proc.close()
 
 
-def test_beats_after_a_disarm_do_not_undo_it(sim_params) -> None:
-    """uvicorn's graceful shutdown runs the API's event loop on after the signal, and
-    its beat task with it until the lifespan ends: those beats wrote over the shutdown
-    mark, and a watchdog poll that fell between the two missed it (1 CI run in a few:
-    the torque then only stopped at the web side's silence)."""
+def _assisting(sim_params) -> ControlProcess:
+    """A watched control process whose API has beaten: the right leg is assisted."""
     proc = _watched(sim_params, web_timeout_s=1.0)
     try:
         wait_for(lambda: proc.telemetry_ring.seq > 100, timeout=20)
         proc.beat()
         wait_for(lambda: proc.telemetry_ring.latest()["assist_right"] == 1.0, timeout=5)
+    except BaseException:
+        proc.close()
+        raise
+    return proc
+
+
+def test_beats_after_a_disarm_do_not_undo_it(sim_params) -> None:
+    """uvicorn's graceful shutdown runs the API's event loop on after the signal, and
+    its beat task with it until the lifespan ends: those beats wrote over the shutdown
+    mark, and a watchdog poll that fell between the two missed it (1 CI run in a few:
+    the torque then only stopped at the web side's silence)."""
+    proc = _assisting(sim_params)
+    try:
         proc.disarm()
         proc.beat()  # before the child's next poll (10 ms): it must still see the disarm
         for _ in range(20):
@@ -249,11 +259,8 @@ def test_no_enable_after_a_clean_shutdown_began(sim_params) -> None:
     the web side hung in its graceful shutdown."""
     from controller.safety import EnableRefused
 
-    proc = _watched(sim_params, web_timeout_s=1.0)
+    proc = _assisting(sim_params)
     try:
-        wait_for(lambda: proc.telemetry_ring.seq > 100, timeout=20)
-        proc.beat()
-        wait_for(lambda: proc.telemetry_ring.latest()["assist_right"] == 1.0, timeout=5)
         proc.disarm()
         # at once, before the child's watchdog has polled (10 ms), and again after it
         with pytest.raises(EnableRefused, match="shutting down"):
