@@ -601,6 +601,9 @@ class ControlLoop:
                 self._log("oscillators.reset", None, None, cmd.source)
             elif cmd.kind == "enable":
                 blocked = True
+                if self._shut_down is not None:  # whichever e-stop came first
+                    self._log("enable", self.safety.mode, self.safety.mode, cmd.source)
+                    raise EnableRefused("enable refused: the server is shutting down")
                 if cmd.arg != self._estops:
                     self._log("enable", self.safety.mode, self.safety.mode, cmd.source)
                     raise EnableRefused("enable refused: an emergency stop came after it")
@@ -624,9 +627,6 @@ class ControlLoop:
         """Fault reset, then one zero-torque cycle to re-check every fault source; the
         latched faults are cleared only if none of their causes is still present."""
         was = self.safety.mode
-        if self._shut_down is not None:
-            self._log("enable", was, was, source)
-            raise EnableRefused("enable refused: the server is shutting down")
         held = list(self._held_faults.values())
         if held:  # checked first: nothing is reset for an enable that cannot be
             self._log("enable", was, was, source)

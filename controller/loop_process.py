@@ -35,6 +35,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import logging
+import math
 import multiprocessing as mp
 import multiprocessing.connection
 import signal
@@ -47,10 +48,17 @@ from typing import Any
 from controller.config import Params, hip_legs, without_assistance
 from controller.interface import ParamChange
 from controller.loop import state_body, telemetry_columns
+from controller.mailbox import APPLY_TIMEOUT_S
 from controller.realtime import allowed_cpus, fifo_scheduling, loop_cpu, set_process_affinity
 from controller.telemetry import SharedTelemetryRing, remove_stale_segments
 
 REPLY_TIMEOUT_S = 5.0
+# A request is run only if it reaches the child with this much of its caller's wait
+# left: the loop takes a command within the mailbox's 2 s or drops it, and the answer
+# then still comes in time. One that waited longer in the pipe (a stopped or stalled
+# child) is not run: its caller gave up, or is about to, and said it failed (an enable
+# reported as failed ran 7 s later, when a stopped child went on)
+TAKE_MARGIN_S = APPLY_TIMEOUT_S + 0.5
 STATUS_MAX_AGE_S = 0.02
 START_TIMEOUT_S = 30.0
 HEARTBEAT_PERIOD_S = 0.05  # how often the web side beats (app/api.py feeds it)
@@ -232,8 +240,13 @@ def _child_main(
     loop.cpu_status = cpu_status
     watchdog_stop = threading.Event()
     try:
-        loop.start()
-        if shutdown is not None and shutdown.value:  # started after the shutdown began
+        if shutdown is not None and shutdown.value:
+            # started after the shutdown began (a restart in flight at SIGTERM): the
+            # drives are never brought up (started first, it commanded torque ~0.1 s)
+            loop.shut_down("shutdown")
+        else:
+            loop.start()
+        if shutdown is not None and shutdown.value:  # came while it started
             loop.shut_down("shutdown")
         if beat is not None:
             threading.Thread(
@@ -245,11 +258,16 @@ def _child_main(
         conn.send((0, "ok", None))
         while True:
             try:
-                seq, method, args = conn.recv()
+                seq, method, args, deadline = conn.recv()
             except (EOFError, OSError):
                 break  # the parent is gone: stop, zero torque, drives disabled
             if method == "close":
                 break
+            late = time.monotonic() - (deadline - TAKE_MARGIN_S)
+            if late > 0.0:
+                why = f"{method} reached the control process {late:.1f} s too late: not run"
+                conn.send((seq, "err", ControlProcessError(why)))
+                continue
             try:
                 if method == "enable" and shutdown is not None and shutdown.value:
                     loop.shut_down("shutdown")  # before the watchdog's next poll: refused
@@ -260,6 +278,8 @@ def _child_main(
                 else:
                     raise AttributeError(f"not a control call: {method}")
                 conn.send((seq, "ok", result))
+            except (SystemExit, KeyboardInterrupt):
+                raise  # SIGTERM (_terminate) during a request: through the finally below
             except BaseException as exc:  # sent back, raised in the parent
                 try:
                     conn.send((seq, "err", exc))
@@ -271,6 +291,22 @@ def _child_main(
         ring.close()
         with contextlib.suppress(Exception):
             conn.send((-1, "ok", "closed"))
+
+
+def _start_resource_tracker() -> None:
+    """multiprocessing's resource tracker (it unlinks the telemetry segment of a process
+    that dies) starts with SIGHUP ignored: it is in the terminal's process group, and a
+    closed terminal killed it, so the clean stop that followed printed its traceback."""
+    from multiprocessing import resource_tracker
+
+    if threading.current_thread() is not threading.main_thread():
+        resource_tracker.ensure_running()  # a restart: it runs already
+        return
+    old = signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    try:
+        resource_tracker.ensure_running()
+    finally:
+        signal.signal(signal.SIGHUP, old)
 
 
 class ControlProcess:
@@ -335,6 +371,7 @@ class ControlProcess:
 
         self.leg_cols = leg_signals(self._params.oscillator.n)
         remove_stale_segments()  # what earlier runs killed with their process group left
+        _start_resource_tracker()
         self.telemetry_ring = SharedTelemetryRing.create(
             telemetry_columns(self._params), self._capacity
         )
@@ -459,7 +496,7 @@ class ControlProcess:
         with self._lock:
             if self._conn is not None:
                 with contextlib.suppress(Exception):
-                    self._conn.send((-1, "close", ()))
+                    self._conn.send((-1, "close", (), math.inf))
                     if self._conn.poll(REPLY_TIMEOUT_S):
                         self._conn.recv()
                 with contextlib.suppress(Exception):
@@ -515,7 +552,7 @@ class ControlProcess:
             seq = self._seq
             deadline = time.monotonic() + REPLY_TIMEOUT_S
             try:
-                self._conn.send((seq, method, args))
+                self._conn.send((seq, method, args, deadline))
                 while True:
                     left = deadline - time.monotonic()
                     if left <= 0 or not self._conn.poll(left):

@@ -19,6 +19,7 @@ from controller.loop import telemetry_columns
 from controller.loop_process import ControlProcess
 from controller.recording import read_recording
 from controller.telemetry import SharedTelemetryRing
+from tests.conftest import wait_for
 
 _channels = itertools.count()
 
@@ -152,6 +153,33 @@ def test_a_late_reply_does_not_answer_the_next_call(monkeypatch) -> None:
         time.sleep(0.2)  # the reply to changes() is now waiting in the pipe
         assert isinstance(cp.params(), Params)
         assert cp.changes() == [] or all(hasattr(c, "key") for c in cp.changes())
+    finally:
+        cp.close()
+
+
+def test_an_enable_reported_as_failed_is_never_run_later(monkeypatch) -> None:
+    """A stopped child left the request in the pipe: its caller was told "did not
+    answer" after 5 s, and when the child went on it ran the enable anyway (estop ->
+    running, torque on). A request that comes too late for its caller is not run."""
+    import controller.loop_process as lp
+
+    cp = ControlProcess(_params(), scenario="walk", duration=30.0)
+    cp.start()
+    try:
+        _wait_rows(cp, 200)
+        cp.estop("test")
+        wait_for(lambda: cp.snapshot()["mode"] == "estop")
+        monkeypatch.setattr(lp, "REPLY_TIMEOUT_S", 3.0)  # the caller's wait, kept short
+        os.kill(cp._proc.pid, signal.SIGSTOP)
+        try:
+            with pytest.raises(lp.ControlProcessError, match="did not answer enable"):
+                cp.enable("late")
+        finally:
+            os.kill(cp._proc.pid, signal.SIGCONT)
+        monkeypatch.setattr(lp, "REPLY_TIMEOUT_S", 5.0)
+        time.sleep(0.5)
+        assert cp.snapshot()["mode"] == "estop"
+        assert not [c for c in cp.changes() if c.source == "late"]
     finally:
         cp.close()
 

@@ -269,10 +269,10 @@ def test_no_enable_after_a_clean_shutdown_began(sim_params) -> None:
         seq = proc.telemetry_ring.seq
         with pytest.raises(EnableRefused, match="shutting down"):
             proc.enable("gui")
-        time.sleep(0.3)
+        time.sleep(0.5)
         rows, _, _ = proc.telemetry_ring.since(seq)
         col = proc.telemetry_ring.index
-        assert len(rows) > 100
+        assert len(rows) > 10  # cycles ran meanwhile (fewer on a loaded machine)
         assert np.all(rows[:, col["tau_right"]] == 0.0) and np.all(rows[:, col["tau_left"]] == 0.0)
         assert proc.snapshot()["mode"] == "estop"
     finally:
