@@ -127,6 +127,19 @@ def test_sigterm_and_ctrl_c_shut_down_cleanly(serve, tmp_path: Path, sig: int) -
         assert api.get(got["urls"]["report_png"]).content[:4] == b"\x89PNG"
 
 
+def test_the_first_of_two_signals_names_the_exit(serve, tmp_path: Path) -> None:
+    """SIGTERM, then Ctrl-C while the shutdown runs: uvicorn raised the signals it caught
+    again, the last first, and serve exited 130 for a SIGTERM."""
+    import time
+
+    server = serve("--no-gui", data_dir=tmp_path / "data")
+    server.proc.send_signal(signal.SIGTERM)
+    time.sleep(0.1)
+    server.proc.send_signal(signal.SIGINT)
+    assert server.proc.wait(30) == 128 + signal.SIGTERM, server.output
+    assert "drives disabled" in server.output
+
+
 def test_a_closed_terminal_shuts_down_cleanly(serve, tmp_path: Path) -> None:
     """SIGHUP to the whole process group (the terminal closed, an ssh session dropped)
     killed both processes by the signal: the control process disabled nothing (real
@@ -143,6 +156,9 @@ def test_a_closed_terminal_shuts_down_cleanly(serve, tmp_path: Path) -> None:
     os.killpg(server.proc.pid, signal.SIGHUP)
     assert server.proc.wait(30) == 128 + signal.SIGHUP, server.output
     assert "stopped, drives disabled" in server.output, server.output
+    # multiprocessing's resource tracker, in the same group, was killed by the SIGHUP
+    # and the stop printed its traceback
+    assert "Traceback" not in server.output, server.output
     store = Store(data)
     try:
         assert store.get_trial(rec["id"]).status == "done"  # closed, not cut off

@@ -272,6 +272,11 @@ def run(args: argparse.Namespace, params: Params) -> int:
                 if watched is not None:
                     watched.disarm()  # the control process e-stops (source "shutdown")
                 super().handle_exit(sig, frame)
+                # uvicorn raises the signals it caught again, the last first: the first
+                # one names the exit (SIGTERM then Ctrl-C exited 130, not 143)
+                captured = getattr(self, "_captured_signals", None)
+                if isinstance(captured, list):
+                    del captured[1:]
 
             @contextlib.contextmanager
             def capture_signals(self) -> Iterator[None]:
@@ -364,7 +369,10 @@ def _announce(server: object, host: str, gui_url: str | None, store: object) -> 
         if getattr(server, "should_exit", False):
             return
         time.sleep(0.05)
-    port = server.servers[0].sockets[0].getsockname()[1]  # type: ignore[attr-defined]
+    try:
+        port = server.servers[0].sockets[0].getsockname()[1]  # type: ignore[attr-defined]
+    except (IndexError, OSError):  # stopped as it started: nothing to open
+        return
     # every URL printed answers: a wildcard bind is reached through loopback here
     shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
     base = f"http://{shown}:{port}"
