@@ -82,6 +82,13 @@ CADENCE_PER_OMEGA = 2.0 * 60.0 / (2.0 * math.pi)
 # 1 (1 Nm, the highest allowed) on its way to a refusal, and the 1 stayed in effect. A
 # slider dragged applies when it rests.
 SETTLE_S = 0.6
+# The 0.6 s are those of a live receiver: a keystroke typed while viser's event loop did
+# not run (a loaded machine: the 1 of 1999 "stood" 0.6 s and 1 Nm was applied) is still
+# queued. The loop stamps itself every STAMP_S; a value applies only once it has run
+# again for LIVE_S (the queued keystrokes are taken meanwhile), and its silence does not
+# count towards SETTLE_S
+STAMP_S = 0.05
+LIVE_S = 0.1
 TOUCH_GRACE_S = SETTLE_S + 0.5  # the mirror leaves a control alone this long after a touch
 PANEL_WIDTH_PX = 440  # with the 400 px control panel, 440 px of 3D view stay at 1280 px
 PLOT_HEIGHT_PX = 150
@@ -242,6 +249,7 @@ class Dashboard:
         # refused, or None)
         self._pending: dict[int, tuple[_Control, Any, float, tuple[float, str] | None]] = {}
         self._pending_lock = threading.Lock()
+        self._stamped = self._live_since = time.monotonic()  # viser's loop, last seen
         self._assist: dict[str, Any] = {}
         self._plots: dict[str, dict[str, Any]] = {}
         self._readout: dict[str, Any] = {}
@@ -273,6 +281,8 @@ class Dashboard:
         self._chatter = {leg: LiveChatter(params.control.rate_hz) for leg in LEGS}
         self._build(params)
         self.clinic.on_change(self._session_dirty.set)
+        self._stamped = self._live_since = time.monotonic()
+        self.server.get_event_loop().call_soon_threadsafe(self._stamp)
         self._thread = threading.Thread(target=self._run, name="dashboard", daemon=True)
         self._thread.start()
 
@@ -592,20 +602,33 @@ class Dashboard:
             pass
         return bound, f"{shown} is beyond the range {lo} .. {hi}"
 
-    def _hold_pending(self, stalled_s: float) -> None:
-        """This process did not run for `stalled_s` (a loaded machine, a stop): that time
-        does not count towards a value's SETTLE_S. The keystrokes typed meanwhile are
-        still queued, and the first digit of 1999 had "stood" 0.6 s: 1 Nm applied."""
-        with self._pending_lock:
-            for key, (control, event, t, beyond) in self._pending.items():
-                self._pending[key] = (control, event, t + stalled_s, beyond)
+    def _stamp(self) -> None:
+        """On viser's event loop, every STAMP_S: a gap is a time it did not run, which
+        does not count towards a pending value's SETTLE_S."""
+        now = time.monotonic()
+        gap = now - self._stamped
+        if gap > 2.0 * STAMP_S:
+            with self._pending_lock:
+                for key, (control, event, t, beyond) in self._pending.items():
+                    self._pending[key] = (control, event, t + gap - STAMP_S, beyond)
+            self._live_since = now
+        self._stamped = now
+        if not self._stop.is_set() and self.server is not None:
+            self.server.get_event_loop().call_later(STAMP_S, self._stamp)
 
     def _apply_settled(self) -> None:
         """The entries that have stood SETTLE_S, each as it reads now (a bound reached
         from beyond it is the box's clamp of a value refused: refused)."""
         now = time.monotonic()
+        if now - self._stamped > 2.0 * STAMP_S or now - self._live_since < LIVE_S:
+            return  # viser's loop has not run (long enough): keystrokes may be queued
+        wall = time.time()  # viser stamps the newest value it took for a control
         with self._pending_lock:
-            due = [(c, e, b) for c, e, t, b in self._pending.values() if now - t >= SETTLE_S]
+            due = [
+                (c, e, b)
+                for c, e, t, b in self._pending.values()
+                if now - t >= SETTLE_S and wall - c.handle.update_timestamp >= SETTLE_S
+            ]
             for c, _, _ in due:
                 del self._pending[id(c)]
         for control, event, beyond in due:
@@ -704,12 +727,8 @@ class Dashboard:
 
     def _run(self) -> None:
         period = 1.0 / UPDATE_HZ
-        next_t = last = time.monotonic()
+        next_t = time.monotonic()
         while not self._stop.is_set():
-            now = time.monotonic()
-            if now - last > 2.0 * period:
-                self._hold_pending(now - last - period)
-            last = now
             start = time.perf_counter()
             try:
                 self._tick()
