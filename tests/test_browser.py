@@ -373,18 +373,19 @@ def test_a_stall_between_two_keystrokes_applies_no_first_digit(browser, server: 
     box.press_sequentially("1")
     page.wait_for_timeout(100)  # the 1 has reached the server
     os.kill(server.proc.pid, signal.SIGSTOP)  # below safety.web_timeout_s: nothing trips
-    try:
-        time.sleep(0.8)
+    try:  # typed on while the server does not run: queued until it does
+        stopped = time.monotonic()
+        box.press_sequentially("999", delay=100)
+        time.sleep(max(0.0, 0.8 - (time.monotonic() - stopped)))
     finally:
         os.kill(server.proc.pid, signal.SIGCONT)
-    page.wait_for_timeout(200)
-    box.press_sequentially("999", delay=150)
     box.press("Enter")
     page.locator(".mantine-Notification-root", has_text="not applied").first.wait_for()
     page.wait_for_timeout(1000)
     every = api.get("/api/changes").json()  # newest first
-    changes = every[: len(every) - seen]
-    assert not [c for c in changes if c["key"] == "control.torque_limit"], changes
+    applied = [(c["new"], c["source"], c["t"]) for c in every[: len(every) - seen]
+               if c["key"] == "control.torque_limit"]  # fmt: skip
+    assert not applied, applied
     assert api.get("/api/params").json()["control"]["torque_limit"] == before
     page.close()
 
