@@ -88,6 +88,7 @@ SETTLE_S = 0.6
 # again for LIVE_S (the queued keystrokes are taken meanwhile), and its silence does not
 # count towards SETTLE_S
 STAMP_S = 0.05
+STALL_S = 2.0 * STAMP_S  # a stamp this late: the loop did not run meanwhile
 LIVE_S = 0.1
 TOUCH_GRACE_S = SETTLE_S + 0.5  # the mirror leaves a control alone this long after a touch
 PANEL_WIDTH_PX = 440  # with the 400 px control panel, 440 px of 3D view stay at 1280 px
@@ -281,7 +282,6 @@ class Dashboard:
         self._chatter = {leg: LiveChatter(params.control.rate_hz) for leg in LEGS}
         self._build(params)
         self.clinic.on_change(self._session_dirty.set)
-        self._stamped = self._live_since = time.monotonic()
         self.server.get_event_loop().call_soon_threadsafe(self._stamp)
         self._thread = threading.Thread(target=self._run, name="dashboard", daemon=True)
         self._thread.start()
@@ -607,7 +607,7 @@ class Dashboard:
         does not count towards a pending value's SETTLE_S."""
         now = time.monotonic()
         gap = now - self._stamped
-        if gap > 2.0 * STAMP_S:
+        if gap > STALL_S:
             with self._pending_lock:
                 for key, (control, event, t, beyond) in self._pending.items():
                     self._pending[key] = (control, event, t + gap - STAMP_S, beyond)
@@ -620,7 +620,7 @@ class Dashboard:
         """The entries that have stood SETTLE_S, each as it reads now (a bound reached
         from beyond it is the box's clamp of a value refused: refused)."""
         now = time.monotonic()
-        if now - self._stamped > 2.0 * STAMP_S or now - self._live_since < LIVE_S:
+        if now - self._stamped > STALL_S or now - self._live_since < LIVE_S:
             return  # viser's loop has not run (long enough): keystrokes may be queued
         wall = time.time()  # viser stamps the newest value it took for a control
         with self._pending_lock:
@@ -660,7 +660,7 @@ class Dashboard:
         box = self._assist[leg]
         try:
             self.clinic.set_assist(leg, bool(box.value), SOURCE)
-        except (ConfigError, NotFound, Conflict, TimeoutError, ControlProcessError) as exc:
+        except (ConfigError, NotFound, TimeoutError, ControlProcessError) as exc:
             self._notify(event, "Assistance not changed", str(exc), "red")
             if self.clinic.control_down is None:
                 box.value = bool(getattr(self.clinic.params().assistance, leg))

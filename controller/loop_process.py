@@ -239,14 +239,16 @@ def _child_main(
     loop.telemetry_ring = ring
     loop.cpu_status = cpu_status
     watchdog_stop = threading.Event()
+
+    def shutting_down() -> bool:
+        return shutdown is not None and bool(shutdown.value)
+
     try:
-        if shutdown is not None and shutdown.value:
-            # started after the shutdown began (a restart in flight at SIGTERM): the
-            # drives are never brought up (started first, it commanded torque ~0.1 s)
-            loop.shut_down("shutdown")
-        else:
+        # a child started after the shutdown began (a restart in flight at SIGTERM)
+        # never brings the drives up: started first, it commanded torque for ~0.1 s
+        if not shutting_down():
             loop.start()
-        if shutdown is not None and shutdown.value:  # came while it started
+        if shutting_down():  # before the start, or while it ran
             loop.shut_down("shutdown")
         if beat is not None:
             threading.Thread(
@@ -269,7 +271,7 @@ def _child_main(
                 conn.send((seq, "err", ControlProcessError(why)))
                 continue
             try:
-                if method == "enable" and shutdown is not None and shutdown.value:
+                if method == "enable" and shutting_down():
                     loop.shut_down("shutdown")  # before the watchdog's next poll: refused
                 if method == "faults":
                     result = loop.faults

@@ -223,6 +223,15 @@ def test_the_first_beat_assists_as_configured_and_a_clean_shutdown_stops_the_tor
         proc.close()
 
 
+def _no_torque_since(proc: ControlProcess, seq: int) -> int:
+    """Assert that every cycle after telemetry row `seq` commanded exactly zero torque;
+    the number of those cycles."""
+    rows, _, _ = proc.telemetry_ring.since(seq)
+    col = proc.telemetry_ring.index
+    assert np.all(rows[:, col["tau_right"]] == 0.0) and np.all(rows[:, col["tau_left"]] == 0.0)
+    return len(rows)
+
+
 def _assisting(sim_params) -> ControlProcess:
     """A watched control process whose API has beaten: the right leg is assisted."""
     proc = _watched(sim_params, web_timeout_s=1.0)
@@ -270,10 +279,7 @@ def test_no_enable_after_a_clean_shutdown_began(sim_params) -> None:
         with pytest.raises(EnableRefused, match="shutting down"):
             proc.enable("gui")
         time.sleep(0.5)
-        rows, _, _ = proc.telemetry_ring.since(seq)
-        col = proc.telemetry_ring.index
-        assert len(rows) > 10  # cycles ran meanwhile (fewer on a loaded machine)
-        assert np.all(rows[:, col["tau_right"]] == 0.0) and np.all(rows[:, col["tau_left"]] == 0.0)
+        assert _no_torque_since(proc, seq) > 10  # cycles ran (fewer on a loaded machine)
         assert proc.snapshot()["mode"] == "estop"
     finally:
         proc.close()
@@ -336,9 +342,7 @@ def test_no_enable_clears_the_web_fault_while_the_web_side_is_silent(sim_params)
         with pytest.raises(EnableRefused, match="still present: web side silent for"):
             proc.enable("dashboard")
         time.sleep(0.1)
-        rows, _, _ = proc.telemetry_ring.since(seq)
-        col = proc.telemetry_ring.index
-        assert np.all(rows[:, col["tau_right"]] == 0.0) and np.all(rows[:, col["tau_left"]] == 0.0)
+        _no_torque_since(proc, seq)
         assert proc.snapshot()["mode"] == "fault"
         # beating again: the cause is gone, and enable goes through
         proc.beat()
