@@ -340,57 +340,48 @@ def test_context_manager_disables_on_exception() -> None:
         assert plants["hip_right"].torque_actual == 0.0
 
 
-def test_nmt_stop_is_reported_and_stops_the_pdos(rig) -> None:
-    sim, net, _, plants = rig
+SDO_DISABLE = bytes([0x2B, 0x40, 0x60, 0x00, 0x00, 0x00, 0x00, 0x00])  # 0x6040 = 0
+
+
+def _torque_on_hip_left(rig) -> can.BusABC:
+    """Drives up, 0.1 Nm on hip_left, the sniffer emptied: a rogue bus on the channel."""
+    sim, net, sniffer, plants = rig
     net.bring_up()
     net.cycle({"hip_left": 0.1})
     net.cycle({"hip_left": 0.1})  # applied from the first SYNC on: in the plant one period later
     assert plants["hip_left"].torque_actual == pytest.approx(0.1)
     net.events()
-    rogue = can.Bus(interface="virtual", channel=sim.channel)
-    try:
-        rogue.send(can.Message(arbitration_id=0x000, data=b"\x02\x02", is_extended_id=False))
-        events = []
-        for _ in range(150):
-            fb = net.cycle({"hip_left": 0.1})
-            events += net.events()
-        assert fb["hip_left"] is None and fb["hip_right"] is not None
-        assert plants["hip_left"].torque_actual == 0.0  # no PDOs, no torque
-        assert any(e.node == 2 and "NMT operational -> stopped" in e.message for e in events)
-    finally:
-        rogue.shutdown()
+    frames(sniffer)
+    return can.Bus(interface="virtual", channel=sim.channel)
 
 
-def test_a_drive_sent_to_pre_operational_by_another_device_loses_its_torque(rig) -> None:
+def _nmt_events(net: DriveNetwork, cycles: int) -> list:
+    events = []
+    for _ in range(cycles):
+        net.cycle({"hip_left": 0.1})
+        events += [e for e in net.events() if e.kind == "nmt"]
+    return events
+
+
+def test_a_drive_sent_to_pre_operational_by_another_device_is_disabled_at_once(rig) -> None:
     # A pre-operational drive ignores RPDOs and holds the last target torque: the zero a
-    # trip commands would never reach it. The master disables it by SDO and reports a
-    # fault; at close the drive is disabled, so its watch of the host is cleared.
-    sim, net, _, plants = rig
-    net.bring_up()
-    net.cycle({"hip_left": 0.1})
-    net.cycle({"hip_left": 0.1})
-    assert plants["hip_left"].torque_actual == pytest.approx(0.1)
-    net.events()
-    rogue = can.Bus(interface="virtual", channel=sim.channel)
+    # trip commands would never reach it. The master hears the command itself, disables
+    # the drive by SDO in the same cycle (its heartbeat says so only up to 0.1 s later)
+    # and reports a fault; at close the drive is disabled, so its watch of the host goes.
+    sim, net, sniffer, plants = rig
+    rogue = _torque_on_hip_left(rig)
     try:
         rogue.send(can.Message(arbitration_id=0x000, data=b"\x80\x02", is_extended_id=False))
-        events = []
-        cycles = 0
-        for _ in range(150):
-            cycles += 1
-            net.cycle({"hip_left": 0.1})
-            events += net.events()
-            if any(e.kind == "nmt" for e in events):
-                break
-        else:
-            raise AssertionError("the drive's pre-operational heartbeat was not noticed")
-        assert cycles * net.period <= net.heartbeat_period + 0.01  # at its next heartbeat
-        (ev,) = [e for e in events if e.kind == "nmt"]
-        assert ev.node == 2 and ev.message == (
-            "hip_left: left NMT operational (now pre-operational): it ignores the zero "
-            "torque sent by RPDO; disabled by SDO (0x6040 = 0)"
-        )
-        net.cycle({})
+        events = _nmt_events(net, 1)
+        assert [(e.node, e.message) for e in events] == [
+            (
+                2,
+                "hip_left: another device sent NMT enter pre-operational (0x000 80 02): it "
+                "ignores the zero torque sent by RPDO; disabled by SDO (0x6040 = 0)",
+            )
+        ]
+        assert (0x602, SDO_DISABLE) in frames(sniffer)
+        assert [e.node for e in _nmt_events(net, 150)] == [2]  # and at its heartbeat
         assert sim.drive(2).state == cia402.SWITCH_ON_DISABLED
         assert plants["hip_left"].torque_actual == 0.0
         # the fault it is: the supervisor trips on it
@@ -399,13 +390,88 @@ def test_a_drive_sent_to_pre_operational_by_another_device_loses_its_torque(rig)
         safety = SafetySupervisor(
             Params().safety, ["hip_right", "hip_left"], {1: "hip_right", 2: "hip_left"}
         )
-        safety.check_inputs(0.0, {}, [ev], late=False)
+        safety.check_inputs(0.0, {}, events, late=False)
         assert safety.tripped and safety.reasons()[0].startswith("drive: hip_left ")
         net.close()
         assert sim.drive(2).od[(0x1016, 1)] == 0  # disabled: the watch may go
         assert sim.drive(2).state == cia402.SWITCH_ON_DISABLED
     finally:
         rogue.shutdown()
+
+
+def test_a_drive_stopped_by_another_device_is_sent_to_pre_operational_and_disabled(
+    rig,
+) -> None:
+    # a stopped drive answers no SDO: the master sends it back to pre-operational first
+    sim, net, sniffer, plants = rig
+    rogue = _torque_on_hip_left(rig)
+    try:
+        rogue.send(can.Message(arbitration_id=0x000, data=b"\x02\x00", is_extended_id=False))
+        events = _nmt_events(net, 1)
+        assert [e.node for e in events] == [1, 2]  # node 0: both drives
+        assert "another device sent NMT stop (0x000 02 00)" in events[1].message
+        log = frames(sniffer)
+        for node in (1, 2):
+            nmt = log.index((0x000, bytes([0x80, node])))
+            assert log.index((0x600 + node, SDO_DISABLE)) > nmt
+        fb = net.cycle({"hip_left": 0.1})
+        assert fb["hip_left"] is None and fb["hip_right"] is None  # no PDOs
+        assert sim.drive(2).nmt_state == NmtState.PRE_OPERATIONAL
+        assert sim.drive(2).state == cia402.SWITCH_ON_DISABLED
+        assert plants["hip_left"].torque_actual == 0.0
+    finally:
+        rogue.shutdown()
+
+
+def test_a_drive_that_boots_while_running_is_disabled_by_sdo(rig) -> None:
+    # A reset of communication (another device's, or the drive's own) leaves the power
+    # stage as it was: the boot-up is the master's news that its RPDOs no longer count
+    _, net, sniffer, _ = rig
+    rogue = _torque_on_hip_left(rig)
+    try:
+        rogue.send(can.Message(arbitration_id=0x702, data=b"\x00", is_extended_id=False))
+        events = _nmt_events(net, 1)
+        assert [e.message for e in events] == [
+            "hip_left: left NMT operational (now boot-up): it ignores the zero torque sent "
+            "by RPDO; disabled by SDO (0x6040 = 0)"
+        ]
+        assert (0x602, SDO_DISABLE) in frames(sniffer)
+    finally:
+        rogue.shutdown()
+
+
+def test_a_quick_stop_from_elsewhere_is_not_undone_by_the_master(rig) -> None:
+    # A drive that reports Quick stop active (its own quick-stop input, another tool's
+    # command) takes the enable command the master sends every cycle as transition 16,
+    # back to Operation enabled: the master disables it by SDO instead, and only an
+    # Enable (fault reset) walks it up again. The simulated drive's state machine acts before
+    # its TPDOs, so the drive's report is set in its TPDO2 as it reaches the master.
+    sim, net, sniffer, plants = rig
+    _torque_on_hip_left(rig).shutdown()
+    recv = net._io.recv
+    reported = cia402.STATUSWORD_OF_STATE[cia402.QUICK_STOP_ACTIVE] | cia402.SW_REMOTE
+    armed = [True]
+
+    def drive_reports_quick_stop(timeout: float | None = None) -> can.Message | None:
+        msg = recv(timeout)
+        if msg is not None and msg.arbitration_id == 0x282 and armed[0]:
+            armed[0] = False
+            msg.data = bytearray(struct.pack("<Hh", reported, 0))
+        return msg
+
+    net._io.recv = drive_reports_quick_stop  # type: ignore[method-assign]
+    for _ in range(20):
+        net.cycle({"hip_left": 0.1})
+    assert not armed[0]
+    log = frames(sniffer)
+    assert log.count((0x602, SDO_DISABLE)) == 1
+    # the RPDOs after it (enable operation) do not walk a disabled drive up
+    assert rpdo_controlwords(log[log.index((0x602, SDO_DISABLE)) :], cob=0x202)
+    assert sim.drive(2).state == cia402.SWITCH_ON_DISABLED
+    assert plants["hip_left"].torque_actual == 0.0
+    assert sim.drive(1).state == cia402.OPERATION_ENABLED  # the other drive: as it was
+    net.fault_reset()
+    assert sim.drive(2).state == cia402.OPERATION_ENABLED
 
 
 def test_four_joints_with_one_absent_and_the_default_plant() -> None:

@@ -78,18 +78,28 @@ def test_random_frames_at_the_master_are_reported_not_raised(frames) -> None:
                 rogue.send(can.Message(arbitration_id=cob, data=data, is_extended_id=False))
             net.cycle({})  # the rogue frames are read (and judged) here
             events = net.events()
-            assert all(e.kind in ("emcy", "bus", "state", "heartbeat_lost") for e in events)
+            # a heartbeat that says boot-up, stopped or pre-operational is a drive that no
+            # longer takes RPDOs (no frame tells it from one): disabled by SDO, a fault
+            told_off = {
+                cob & 0x7F
+                for cob, data in frames
+                if cob & 0x780 == 0x700 and len(data) == 1 and data[0] & 0x7F in (0, 4, 0x7F)
+            }
+            assert {e.node for e in events if e.kind == "nmt"} <= told_off
+            allowed = ("emcy", "bus", "state", "heartbeat_lost", "nmt")
+            assert all(e.kind in allowed for e in events)
             wrong_length = [(c, d) for c, d in frames if (c & 0x780) == 0x180 and len(d) != 8] + [
                 (c, d) for c, d in frames if (c & 0x780) == 0x280 and len(d) != 4
             ]
             assert len([e for e in events if "TPDO" in e.message]) == len(wrong_length)
             fb = net.cycle({})
-            for name in ("hip_right", "hip_left"):
+            for node, name in ((1, "hip_right"), (2, "hip_left")):
                 # frames queued before a SYNC are stale by definition: the feedback is
                 # what the drives sent, the held link reads as before
                 assert fb[name] is not None and fb[name].fresh
                 assert abs(fb[name].q - good[name].q) < 1e-9
-                assert fb[name].state == cia402.OPERATION_ENABLED
+                if node not in told_off:
+                    assert fb[name].state == cia402.OPERATION_ENABLED
         finally:
             rogue.shutdown()
             net.close()

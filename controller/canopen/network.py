@@ -33,7 +33,7 @@ from controller.canopen.emcy import EmcyFormatError, parse_emcy
 from controller.canopen.errors import DriveError
 from controller.canopen.frames import FrameBus, TracedBus, TraceWriter, frame
 from controller.canopen.heartbeat import HEARTBEAT_TOLERANCE, HeartbeatWatch
-from controller.canopen.nmt import NmtCommand, NmtState, nmt_state_name
+from controller.canopen.nmt import NmtCommand, NmtState, nmt_command_name, nmt_state_name
 from controller.canopen.node import DriveEvent, DriveNode, EventKind, JointFeedback
 from controller.canopen.sdo import SdoClient, SdoError
 from controller.canopen.trace import PREAMBLE_LIMIT, TrialTrace
@@ -50,6 +50,9 @@ _TPDO1 = struct.Struct(od.TPDO1_FORMAT)
 _TPDO2 = struct.Struct(od.TPDO2_FORMAT)
 _PI = math.pi
 _TORQUE_STATES = cia402.TORQUE_STATES
+# heartbeat states of a drive that no longer takes RPDOs (a boot-up too: a reset of
+# communication leaves the power stage as it was)
+_OUT_OF_OPERATIONAL = (*bringup.NOT_STARTED, NmtState.BOOT_UP)
 # s: a frame another device sent on one of the master's own COB-IDs keeps the network
 # degraded this long (enable refused): ten of the default 100 ms heartbeats
 INTRUDER_MEMORY_S = 1.0
@@ -263,6 +266,8 @@ class DriveNetwork:
                     self.report(0, "bus", f"another device sends on 0x{cob:03X} ({what})")
                 self._intruders[cob] = self.time
                 self._intruder_until = self.time + INTRUDER_MEMORY_S
+                if cob == od.NMT_COB_ID and self.enabled:
+                    self._foreign_nmt(msg.data)
             return  # another device's traffic
         drive, kind = entry
         if kind == "emcy":
@@ -271,8 +276,12 @@ class DriveNetwork:
             was = drive.nmt_state
             self.heartbeats.on_heartbeat(drive, msg.data, self.time)
             now = drive.nmt_state
-            if self.enabled and was == NmtState.OPERATIONAL and now in bringup.NOT_STARTED:
-                self._left_operational(drive, now)
+            if self.enabled and was == NmtState.OPERATIONAL and now in _OUT_OF_OPERATIONAL:
+                self._left_operational(
+                    drive,
+                    f"left NMT operational (now {nmt_state_name(now)})",
+                    stopped=now == NmtState.STOPPED,
+                )
         else:
             n = 1 if kind == "tpdo1" else 2
             if len(msg.data) != (8 if n == 1 else 4):
@@ -433,6 +442,12 @@ class DriveNetwork:
             d.decoded_statusword = statusword
         if state != d.state:
             self.report(d.node, "state", f"{d.name}: {d.state} -> {state}", statusword)
+            if self.enabled and d.state == cia402.OPERATION_ENABLED:
+                # left Operation enabled unasked (a quick stop from elsewhere, a fault):
+                # the enable command of the next RPDOs would take it back by itself
+                # (from Quick stop active, transition 16). Disabled by SDO, before
+                # them on the bus, it stays off (they walk no further) until an Enable
+                self._disable_by_sdo(d)
             d.state = state
         scale = d.scale
         if scale is None:
@@ -574,16 +589,35 @@ class DriveNetwork:
             self._next_heartbeat = now + self.heartbeat_period
             self._send_quietly(self._heartbeat_id, _HEARTBEAT_OPERATIONAL)
 
-    def _left_operational(self, d: DriveNode, state: int) -> None:
-        """A drive that leaves NMT Operational by itself (another device's NMT command,
-        its own communication error) ignores RPDOs from then on and holds the last
-        target torque it got: only an SDO reaches it. Disabled by SDO, and a fault."""
+    def _foreign_nmt(self, data: bytearray) -> None:
+        """Another device's NMT command: any but start takes the drives it names out of
+        Operational at once, so they are disabled at once (their next heartbeat says so
+        only up to one 0x1017 period later, and they held their torque meanwhile)."""
+        if len(data) != 2 or data[0] == NmtCommand.START:
+            return
+        try:
+            command = NmtCommand(data[0])
+        except ValueError:
+            return  # a command no drive acts on
+        name = nmt_command_name(command)
+        for d in self.drives:
+            if data[1] in (0, d.node):
+                why = f"another device sent NMT {name} (0x000 {bytes(data).hex(' ')})"
+                self._left_operational(d, why, stopped=command == NmtCommand.STOP)
+
+    def _left_operational(self, d: DriveNode, why: str, stopped: bool) -> None:
+        """A drive out of NMT Operational (another device's NMT command, its own
+        communication error) ignores RPDOs and holds the last target torque it got:
+        only an SDO reaches it, and a stopped drive answers SDOs only once sent back to
+        pre-operational. Disabled by SDO, and a fault."""
+        if stopped:
+            self._send_quietly(od.NMT_COB_ID, bytes([NmtCommand.ENTER_PRE_OPERATIONAL, d.node]))
         self._disable_by_sdo(d)
         self.report(
             d.node,
             "nmt",
-            f"{d.joint.name}: left NMT operational (now {nmt_state_name(state)}): it "
-            "ignores the zero torque sent by RPDO; disabled by SDO (0x6040 = 0)",
+            f"{d.joint.name}: {why}: it ignores the zero torque sent by RPDO; disabled by "
+            "SDO (0x6040 = 0)",
         )
 
     def _disable_by_sdo(self, d: DriveNode) -> None:

@@ -29,3 +29,8 @@ def nmt_state_name(value: int) -> str:
         return NmtState(value).name.replace("_", "-").lower()
     except ValueError:
         return f"unknown NMT state 0x{value:02X}"
+
+
+def nmt_command_name(command: NmtCommand) -> str:
+    """'enter pre-operational', 'reset node', ... as CiA 301 names them."""
+    return command.name.lower().replace("_", " ").replace("pre operational", "pre-operational")
