@@ -349,6 +349,37 @@ def resolve_token(
 # ---- the middleware -----------------------------------------------------------------
 
 
+# the loggers of the servers that name a request's target: uvicorn logs each socket it
+# accepts or refuses with its path and query ('"WebSocket /api/stream?token=..."'), at
+# info, which `serve -v` shows; viser's websockets server names rejected requests
+REQUEST_LOGGERS = ("uvicorn.error", "uvicorn.access", "websockets.server", "websockets")
+_QUERY = re.compile(r"\?[^\s\"'=?]*=[^\s\"']*")  # "?key=value&...", up to a space or quote
+
+
+class QueryRedaction(logging.Filter):
+    """Drops every query from a log record's message and arguments: a socket's
+    `?token=` must not land in a log (a log file is read by more people than the token
+    is given to)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if isinstance(record.msg, str):
+            record.msg = _QUERY.sub("?…", record.msg)
+        if isinstance(record.args, tuple):
+            record.args = tuple(
+                _QUERY.sub("?…", a) if isinstance(a, str) else a for a in record.args
+            )
+        return True
+
+
+def redact_queries_in_logs() -> None:
+    """Installs QueryRedaction on the servers' loggers (once: after uvicorn configured
+    its logging, which does not remove it)."""
+    for name in REQUEST_LOGGERS:
+        logger = logging.getLogger(name)
+        if not any(isinstance(f, QueryRedaction) for f in logger.filters):
+            logger.addFilter(QueryRedaction())
+
+
 def _query_token(scope: Scope) -> str | None:
     values = parse_qs(scope.get("query_string", b"").decode("latin-1")).get("token")
     return values[0] if values else None

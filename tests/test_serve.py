@@ -248,3 +248,27 @@ def test_a_data_folder_it_cannot_use_is_one_line_and_keeps_a_crash_in_memory(
     r = _exits(["--port", "0", "--data-dir", str(data)])
     assert r.returncode == 2, r.stderr
     assert (data / "serve.lock").read_text() == "running pid 4242\n"
+
+
+def test_no_log_line_carries_the_token_a_socket_came_with(serve, tmp_path: Path) -> None:
+    # uvicorn logs every socket it accepts or refuses with its path and query, at info
+    import asyncio
+
+    import websockets
+
+    token = "a-long-enough-log-test-token-0123"
+    token_file = tmp_path / "token"
+    token_file.write_text(token + "\n")
+    s = serve("--no-gui", "--token-file", str(token_file), "--log-level", "info")
+    url = s.api.replace("http://", "ws://") + f"/api/stream?token={token}"
+
+    async def go() -> None:
+        async with websockets.connect(url, open_timeout=10) as ws:
+            await asyncio.wait_for(ws.recv(), 10)
+        with pytest.raises(websockets.InvalidStatus):  # a wrong token: refused, and logged
+            async with websockets.connect(url.replace(token, "x" + token[1:]), open_timeout=10):
+                pass
+
+    asyncio.run(go())
+    wait_for(lambda: sum('"WebSocket /api/stream?…"' in line for line in s.lines) >= 2)
+    assert token not in s.output and token[1:] not in s.output

@@ -149,7 +149,7 @@ def run(args: argparse.Namespace, params: Params) -> int:
 
     from app.api import create_app
     from app.clinic import Clinic, Heartbeat
-    from app.security import MAX_BODY, TrustPolicy, resolve_token
+    from app.security import MAX_BODY, TrustPolicy, redact_queries_in_logs, resolve_token
     from app.storage import Store
     from controller.hardware import DriveError, HardwareError, build_controller
     from controller.loop_process import ControlProcessError
@@ -261,6 +261,7 @@ def run(args: argparse.Namespace, params: Params) -> int:
             ws_max_size=MAX_BODY,  # nothing a client sends on the stream is that large
             timeout_keep_alive=KEEP_ALIVE_S,
         )
+        redact_queries_in_logs()  # after the Config, which set uvicorn's logging up
         watched = heartbeat
 
         class Server(uvicorn.Server):
