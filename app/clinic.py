@@ -148,8 +148,11 @@ class Clinic:
         if self.recording is not None:
             try:
                 self.stop_recording(source="shutdown")
-            except Exception:  # the controller may already be gone
+            except Exception as exc:  # the controller may already be gone, or hung
                 log.exception("stopping the recording at shutdown")
+                # the trial is over either way: left 'recording', the next start took
+                # this clean stop for a kill or a crash
+                self._control_died(f"not stopped at shutdown: {exc}")
         for w in self._workers:  # exports still running finish in their own processes;
             w.join(timeout=2.0)  # what they leave unrecorded, the next start picks up
         with self._store_lock:
@@ -238,9 +241,9 @@ class Clinic:
         return control.down_reason if isinstance(control, ControlProcess) else None
 
     def _control_died(self, reason: str) -> None:
-        """The control process ended by itself: the trial it recorded is over. Its CSV
-        keeps every row up to the recorder's last flush; summary and exports follow in
-        the background."""
+        """The control process ended by itself (or did not answer at shutdown): the
+        trial it recorded is over. Its CSV keeps every row up to the recorder's last
+        flush; summary and exports follow in the background."""
         with self._lock:
             rec, self._recording = self._recording, None
             self._set_live(None)

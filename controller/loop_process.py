@@ -509,6 +509,13 @@ class ControlProcess:
                 if self._proc.is_alive():
                     self._proc.terminate()
                     self._proc.join(1.0)
+                if self._proc.is_alive():  # stopped, or deaf to SIGTERM: exit waited on it
+                    self._proc.kill()
+                    self._proc.join(1.0)
+                    log.warning(
+                        "the control process did not stop: killed (real drives disable "
+                        "themselves when the host's heartbeat stops)"
+                    )
                 self._proc = None
         if self.telemetry_ring is not None:
             self.telemetry_ring.close()

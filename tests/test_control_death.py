@@ -6,6 +6,7 @@ kills with SIGKILL; HTTP and the telemetry WebSocket from outside.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -150,3 +151,29 @@ def test_the_exit_of_a_control_process_is_noticed_within_100_ms() -> None:
         cp.close()
     # a deliberate close is not a death
     assert cp.down_reason is None and len(noticed) == 1
+
+
+def test_a_trial_the_control_process_cannot_stop_at_shutdown_ends_with_the_reason(
+    serve, tmp_path: Path
+) -> None:
+    # a control process that does not answer as serve stops (hung, starved): the trial
+    # was left 'recording', and the next start called that clean stop a kill or a crash
+    data = tmp_path / "data"
+    server = serve("--no-gui", data_dir=data)
+    api = httpx.Client(base_url=server.api, timeout=10)
+    rec = api.post("/api/recordings", json={}).json()
+    child = control_child_pid(server.proc.pid)
+    os.kill(child, signal.SIGSTOP)
+    try:
+        assert server.stop(signal.SIGTERM, timeout=60) == 143
+    finally:
+        with contextlib.suppress(ProcessLookupError):  # serve kills it once it waited
+            os.kill(child, signal.SIGKILL)
+    assert "the control process did not stop: killed" in server.output
+    store = Store(data)
+    try:
+        trial = store.get_trial(rec["id"])
+    finally:
+        store.close()
+    assert trial.status == "interrupted"
+    assert trial.reason is not None and trial.reason.startswith("not stopped at shutdown: ")
