@@ -169,10 +169,7 @@ class Clinic:
         while not self._stop.wait(0.2):
             if self.control_down is not None:
                 continue  # nothing to read until a restart
-            try:
-                self.flush_changes()
-            except Exception:
-                log.exception("audit log")
+            self._log_changes()
             try:
                 self._check_recording()
             except Exception:
@@ -219,6 +216,15 @@ class Clinic:
         # it (tagged with the one running at the flush, a change just before a start or
         # just before a stop went to the wrong trial)
         return self.store.add_changes(new, self._trial_files)
+
+    def _log_changes(self) -> None:
+        """The audit log of a change the caller is about to acknowledge, now: the pump
+        stores it only within 0.2 s, and a control process that died meanwhile took it
+        along. Never raises: the change is in effect, whatever the log's fate (logged)."""
+        try:
+            self.flush_changes()
+        except Exception:
+            log.exception("audit log")
 
     def on_change(self, listener: Callable[[], None]) -> None:
         """Call `listener` after subjects, presets or recordings changed (the GUI)."""
@@ -307,15 +313,19 @@ class Clinic:
         return self.control.params()
 
     def update_params(self, patch: dict[str, Any], source: str) -> Params:
-        return self.control.update_params(patch, source)
+        params = self.control.update_params(patch, source)
+        self._log_changes()
+        return params
 
     def set_assist(self, leg: str, enabled: bool, source: str) -> None:
         if leg not in LEGS:
             raise NotFound(f"leg {leg!r} not found (legs: {', '.join(LEGS)})")
         self.control.set_assist(leg, enabled, source)  # refused during an e-stop or a fault
+        self._log_changes()
 
     def reset_oscillators(self, source: str) -> None:
         self.control.reset_oscillators(source)
+        self._log_changes()
 
     def estop(self, source: str) -> None:
         """E-stop, and return once the loop has taken it (its next cycle)."""
@@ -328,9 +338,11 @@ class Clinic:
                     f"the emergency stop was sent but not seen taken within {ESTOP_CONFIRM_S} s"
                 )
             time.sleep(0.0005)
+        self._log_changes()
 
     def enable(self, source: str) -> None:
         self.control.enable(source)
+        self._log_changes()
 
     def state(self) -> dict[str, Any]:
         state = finite(self.control.snapshot())
@@ -391,7 +403,7 @@ class Clinic:
         preset = self.store.get_preset(preset_id)
         # presets saved by older versions also hold the restart-only keys: not theirs to set
         patch = without_restart_keys(preset.params)
-        return self.control.update_params(patch, source or f"preset:{preset_id}")
+        return self.update_params(patch, source or f"preset:{preset_id}")
 
     # ---- recordings ------------------------------------------------------------------
 

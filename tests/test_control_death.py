@@ -177,3 +177,30 @@ def test_a_trial_the_control_process_cannot_stop_at_shutdown_ends_with_the_reaso
         store.close()
     assert trial.status == "interrupted"
     assert trial.reason is not None and trial.reason.startswith("not stopped at shutdown: ")
+
+
+def test_a_change_acknowledged_just_before_the_control_process_dies_is_in_the_audit_log(
+    sim_params, tmp_path: Path
+) -> None:
+    # the audit pump stores the controller's changes every 0.2 s: a change acknowledged
+    # in between, and the process killed, left no trace of what was in effect
+    from app.clinic import Clinic
+
+    proc = ControlProcess(sim_params, scenario="walk", duration=60.0, repeat=True)
+    proc.start()
+    store = Store(tmp_path / "data")
+    clinic = Clinic(proc, store)
+    clinic.start()
+    try:
+        for k_t in (21.0, 22.0, 23.0):
+            clinic.update_params({"transparency": {"k_t": k_t}}, "api")
+            time.sleep(0.05)
+        assert proc._proc is not None
+        os.kill(proc._proc.pid, signal.SIGKILL)  # as the last change is acknowledged
+        wait_for(lambda: clinic.control_down is not None)
+        logged = [c["new"] for c in store.list_changes(100) if c["key"] == "transparency.k_t"]
+        assert sorted(logged) == [21.0, 22.0, 23.0]
+    finally:
+        clinic.close()
+        proc.close()
+        store.close()
