@@ -27,6 +27,7 @@ log = logging.getLogger("exoassist.stream")
 
 STREAM_HZ = 50.0
 SEND_TIMEOUT_S = 1.0  # a client that takes longer to take a message is dropped
+MAX_CLIENTS = 32  # far beyond a clinic's browsers; each costs the server a send per tick
 
 
 class StreamHub:
@@ -49,6 +50,11 @@ class StreamHub:
         self.subscribers: dict[WebSocket, int] = {}
         self._told_down: set[WebSocket] = set()
         self._task: asyncio.Task[None] | None = None
+        # each subscriber's message in flight: a client slow to take one (a stalled
+        # browser tab, a script that stopped reading) misses the ticks meanwhile, the
+        # others do not wait for it (sent in turn, ten such clients held every browser's
+        # telemetry up for ten seconds a tick)
+        self._sending: dict[WebSocket, asyncio.Task[None]] = {}
 
     def subscribe(self, ws: WebSocket, every: int) -> None:
         self.subscribers[ws] = every
@@ -58,6 +64,14 @@ class StreamHub:
     def unsubscribe(self, ws: WebSocket) -> None:
         self.subscribers.pop(ws, None)
         self._told_down.discard(ws)
+        self._sending.pop(ws, None)
+
+    def _post(self, ws: WebSocket, text: str) -> None:
+        """Send `text` to `ws` unless it is still taking the last message (then this one
+        is dropped for it alone)."""
+        task = self._sending.get(ws)
+        if task is None or task.done():
+            self._sending[ws] = asyncio.get_running_loop().create_task(self._send(ws, text))
 
     def _read(self, seq: int) -> tuple[list[dict[str, Any]], int, dict[str, Any]]:
         frames, seq = self.control.telemetry(seq)
@@ -69,12 +83,23 @@ class StreamHub:
         except (TimeoutError, WebSocketDisconnect, RuntimeError, ConnectionError):
             self.unsubscribe(ws)
 
+    async def _tell(self, clients: list[WebSocket], text: str) -> None:
+        """An event every client must get: sent to all at once, waited for (at most
+        SEND_TIMEOUT_S, behind any message still in flight to one)."""
+        await asyncio.gather(*(self._after_last(ws, text) for ws in clients))
+
+    async def _after_last(self, ws: WebSocket, text: str) -> None:
+        task = self._sending.get(ws)
+        if task is not None:
+            await asyncio.wait([task])
+        if ws in self.subscribers:
+            await self._send(ws, text)
+
     async def _tell_down(self, reason: str) -> None:
         text = json.dumps({"event": "control_down", "reason": reason, "wall": time.time()})
-        for ws in list(self.subscribers):
-            if ws not in self._told_down:
-                self._told_down.add(ws)
-                await self._send(ws, text)
+        new = [ws for ws in self.subscribers if ws not in self._told_down]
+        self._told_down.update(new)
+        await self._tell(new, text)
 
     async def _run(self) -> None:
         period = 1.0 / STREAM_HZ
@@ -84,9 +109,8 @@ class StreamHub:
             reason = self._down()
             if reason is None and self._told_down:
                 text = json.dumps({"event": "control_up", "wall": time.time()})
-                for ws in list(self._told_down):
-                    await self._send(ws, text)
-                self._told_down.clear()
+                told, self._told_down = list(self._told_down), set()
+                await self._tell(told, text)
             try:
                 if reason is not None:
                     raise ControlProcessError(reason)
@@ -106,7 +130,7 @@ class StreamHub:
                         texts[every] = json.dumps(
                             finite({**head, "frames": picked}), separators=(",", ":")
                         )
-                    await self._send(ws, texts[every])
+                    self._post(ws, texts[every])
             next_t += period
             await asyncio.sleep(max(0.0, next_t - time.monotonic()))
             if time.monotonic() - next_t > 1.0:  # fell far behind: don't try to catch up
@@ -119,6 +143,9 @@ async def stream(ws: WebSocket, every: int = 10) -> None:
     (Origin, Host and token were checked by TrustMiddleware before this runs.)"""
     await ws.accept()
     hub: StreamHub = ws.app.state.stream_hub
+    if len(hub.subscribers) >= MAX_CLIENTS:
+        await ws.close(code=1013, reason=f"the stream has {MAX_CLIENTS} clients already")
+        return
     hub.subscribe(ws, max(1, min(every, 1000)))
     try:
         while True:  # nothing to read; this notices the client going away

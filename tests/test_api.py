@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import csv
 import importlib.util
 import io
@@ -376,6 +377,40 @@ def test_stream_sends_telemetry_frames(client: TestClient, sim_loop) -> None:
     for m in msgs:
         s = [f["seq"] for f in m["frames"]]
         assert all(b - a == 5 for a, b in itertools.pairwise(s))
+
+
+class _Peer:
+    """The far end of a stream socket as the hub sees it: one that takes every message,
+    or one that takes none (a stalled tab, a script that stopped reading: its socket
+    buffers full, every send waits; reached on a real socket only after megabytes)."""
+
+    def __init__(self, reads: bool) -> None:
+        self.reads = reads
+        self.got = 0
+
+    async def send_text(self, text: str) -> None:
+        if not self.reads:
+            await asyncio.Event().wait()
+        self.got += 1
+
+
+def test_clients_that_stop_reading_the_stream_do_not_hold_up_the_others(sim_loop) -> None:
+    # sent in turn, each stalled client held every browser's telemetry up for a second
+    # (SEND_TIMEOUT_S): five of them, five seconds without a message
+    from app.stream import SEND_TIMEOUT_S, StreamHub
+
+    async def go() -> tuple[_Peer, list[_Peer], StreamHub]:
+        hub = StreamHub(sim_loop)
+        reader, stalled = _Peer(True), [_Peer(False) for _ in range(5)]
+        for peer in [reader, *stalled]:
+            hub.subscribe(peer, 10)  # type: ignore[arg-type]
+        await asyncio.sleep(SEND_TIMEOUT_S + 1.0)
+        return reader, stalled, hub
+
+    reader, stalled, hub = asyncio.run(go())
+    assert reader.got >= 40  # 100 at 50 Hz in 2 s; at most two before
+    assert all(p.got == 0 for p in stalled)
+    assert list(hub.subscribers) == [reader]  # dropped after SEND_TIMEOUT_S
 
 
 def test_token_guards_state_changes(sim_loop, store) -> None:

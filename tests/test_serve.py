@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import signal
@@ -272,3 +273,30 @@ def test_no_log_line_carries_the_token_a_socket_came_with(serve, tmp_path: Path)
     asyncio.run(go())
     wait_for(lambda: sum('"WebSocket /api/stream?…"' in line for line in s.lines) >= 2)
     assert token not in s.output and token[1:] not in s.output
+
+
+def test_the_stream_takes_so_many_clients_and_says_so(serve) -> None:
+    import asyncio
+
+    from websockets.asyncio.client import connect
+
+    s = serve("--no-gui")
+    url = s.api.replace("http://", "ws://") + "/api/stream"
+
+    async def go() -> tuple[int, str]:
+        clients = []
+        try:
+            for k in range(40):
+                ws = await connect(url)
+                clients.append(ws)
+                with contextlib.suppress(Exception):
+                    await asyncio.wait_for(ws.recv(), 5)  # a subscriber gets telemetry
+                if ws.close_code is not None:
+                    return k, f"{ws.close_code} {ws.close_reason}"
+            return 40, ""
+        finally:
+            for ws in clients:
+                await ws.close()
+
+    k, why = asyncio.run(go())
+    assert (k, why) == (32, "1013 the stream has 32 clients already")
