@@ -312,3 +312,17 @@ def test_drives_names_a_torque_limit_that_a_drive_cannot_deliver() -> None:
         "(0x3001:02 Output current limit 2000 mA x 0x3001:05 Torque constant 107636 µNm/A, "
         "or 2000 per mille of 0x6076:00 Motor rated torque): lower control.torque_limit"
     ]
+
+
+def test_a_drive_not_set_up_to_read_the_output_encoder_is_named_at_bring_up(caplog) -> None:
+    # maxon's DCF has no sensor 2: a drive left so streams 0 as the output position,
+    # and only `exoassist drives` said why the encoder check then faulted
+    factory = dataclasses.replace(FACTORY, sensors_configuration=0x0010_0001)
+    with SimulatedBus(Params(), channel=f"test-{uuid.uuid4()}", factory=factory) as sim:
+        net = sim.master_network()
+        with caplog.at_level("WARNING", logger="exoassist.canopen"):
+            net.bring_up()
+        net.close()
+    named = [r.getMessage() for r in caplog.records if r.name == "exoassist.canopen"]
+    assert len(named) == 2 and all("sensor 2 is none" in m for m in named)
+    assert named[0].startswith("hip_right: 0x3000:01 Sensors configuration 0x00100001")

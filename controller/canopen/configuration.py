@@ -7,6 +7,7 @@ and both heartbeat directions. Run in NMT pre-operational (the EPOS4 refuses PDO
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable
 from functools import partial
@@ -20,6 +21,8 @@ from controller.canopen.units import interpolation_period
 from controller.config import JointParams
 
 T = TypeVar("T")
+
+log = logging.getLogger("exoassist.canopen")
 
 
 def configure_drive(
@@ -68,6 +71,10 @@ def configure_drive(
         raise DriveError(node, f"{name}: {problems[0]} (commission the drive with EPOS Studio)")
     if disagree := mismatches(joint, drive):  # one line: the first; `exoassist drives` lists all
         raise DriveError(node, f"{name}: {disagree[0]}")
+    for warning in drive.warnings():  # at every bring-up, not only in `exoassist drives`
+        log.warning(
+            "%s: %s (the loop's encoder check faults if it streams no position)", name, warning
+        )
     try:
         value, index = interpolation_period(period)
     except ValueError as exc:
