@@ -68,9 +68,14 @@ def finite(obj: Any) -> Any:
 class Clinic:
     """Controller commands, subjects, presets, recordings and the audit log."""
 
-    def __init__(self, control: ControlInterface, store: Store) -> None:
+    def __init__(
+        self, control: ControlInterface, store: Store, after_crash: str | None = None
+    ) -> None:
         self.control = control
         self.store = store
+        # what this start found: the last server on its data folder did not stop cleanly
+        # (the clinician is told on every page and the dashboard, not only on stderr)
+        self.after_crash = after_crash
         self._lock = threading.RLock()
         self._recording: models.Recording | None = None
         self._live: LiveSession | None = None  # the running trial's summary so far
@@ -366,6 +371,7 @@ class Clinic:
                 "it may starve under load"
             )
         state["warnings"] = warnings
+        state["after_crash"] = self.after_crash
         return state
 
     # ---- subjects and presets --------------------------------------------------------

@@ -282,9 +282,17 @@ class Dashboard:
         self._chatter = {leg: LiveChatter(params.control.rate_hz) for leg in LEGS}
         self._build(params)
         self.clinic.on_change(self._session_dirty.set)
+        self.server.on_client_connect(self._greet)
         self.server.get_event_loop().call_soon_threadsafe(self._stamp)
         self._thread = threading.Thread(target=self._run, name="dashboard", daemon=True)
         self._thread.start()
+
+    def _greet(self, client: viser.ClientHandle) -> None:
+        """What this start found, told to every browser that connects (until closed)."""
+        if self.clinic.after_crash is not None:
+            client.add_notification(
+                "Restarted after a crash", self.clinic.after_crash + ".", color="yellow"
+            )
 
     def stop(self) -> None:
         self._stop.set()

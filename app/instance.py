@@ -75,6 +75,11 @@ class InstanceLock:
         self._file = f
         self._write(f"{RUNNING} pid {os.getpid()}")
 
+    @property
+    def found(self) -> str:
+        """What the lock file said when this start took it (`running pid N`, ...)."""
+        return self._found
+
     def release(self) -> None:
         """After a clean stop: say so, and let the folder go."""
         self._let_go(STOPPED)

@@ -96,6 +96,7 @@ function statusStrip() {
   banner.hidden = true;
   document.querySelector("header").after(banner);
   let shownRecError = null;
+  let toldCrash = false;
   async function refresh() {
     try {
       const s = await api("GET", "/api/state");
@@ -107,6 +108,10 @@ function statusStrip() {
         say("Recording stopped, what was written is kept: " + s.recording_error, "error");
       }
       shownRecError = s.recording_error;
+      if (s.after_crash && !toldCrash) {
+        toldCrash = true;
+        say("Restarted after a crash: " + s.after_crash + ".", "error");
+      }
     } catch (err) {
       if (err.status === 503) {  // the server answers, the control process does not
         mode.textContent = "CONTROL DOWN";

@@ -566,3 +566,24 @@ def test_login_then_pages_dashboard_and_preset_import(browser, tmp_path: Path):
             page.close()
     finally:
         assert s.stop() == 128 + signal.SIGINT, s.output  # Ctrl-C: 130, as a shell reports it
+
+
+def test_a_start_after_a_crash_tells_the_clinician_on_the_pages_and_the_dashboard(
+    browser, tmp_path: Path
+) -> None:
+    data = tmp_path / "data"
+    start_serve(data, "--no-gui").stop(signal.SIGKILL)
+    again = start_serve(data)
+    try:
+        page = _open(browser, again.api + "/static/subjects.html")
+        message = page.locator("#message")
+        message.filter(has_text="Restarted after a crash").wait_for()
+        assert "assistance started off on every leg" in message.inner_text()
+        page.close()
+        assert again.gui is not None
+        dash = _open(browser, again.gui)
+        dash.get_by_text("Restarted after a crash").first.wait_for()
+        dash.get_by_text("did not stop cleanly").first.wait_for()
+        dash.close()
+    finally:
+        again.stop()

@@ -213,6 +213,10 @@ def test_a_restart_after_a_kill_comes_up_with_assistance_off(serve, tmp_path: Pa
     with httpx.Client(base_url=again.api, timeout=10) as api:
         legs = api.get("/api/params").json()["assistance"]
         assert legs["right"] is False and legs["left"] is False
+        # and the clinician is told, not only the terminal: every page says it once
+        told = api.get("/api/state").json()["after_crash"]
+        assert told.startswith("the last server on this data folder did not stop cleanly ")
+        assert f"(it left 'running pid {first.proc.pid}')" in told
         t0 = api.get("/api/state").json()["t"]
         wait_for(lambda: api.get("/api/state").json()["t"] > t0 + 1.0, timeout=30)
         state = api.get("/api/state").json()
@@ -221,6 +225,7 @@ def test_a_restart_after_a_kill_comes_up_with_assistance_off(serve, tmp_path: Pa
     third = serve(data_dir=data)
     with httpx.Client(base_url=third.api, timeout=10) as api:
         wait_for(lambda: api.get("/api/params").json()["assistance"]["right"] is True)
+        assert api.get("/api/state").json()["after_crash"] is None
     assert "did not stop cleanly" not in third.output
 
 

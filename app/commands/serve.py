@@ -195,7 +195,12 @@ def run(args: argparse.Namespace, params: Params) -> int:
     except CommandError:
         instance.abandon()
         raise
+    after_crash = None
     if instance.crashed:
+        after_crash = (
+            f"the last server on this data folder did not stop cleanly (it left "
+            f"'{instance.found}'): assistance started off on every leg"
+        )
         log.warning(
             "the last server on %s did not stop cleanly: assistance starts off on every "
             "leg (switch it on again leg by leg)",
@@ -223,7 +228,7 @@ def run(args: argparse.Namespace, params: Params) -> int:
         else:
             loop, _hardware = build_controller(params, rt_priority=rt_priority, **hw)
         loop.start()
-        clinic = Clinic(loop, store)  # recovers what a killed server left
+        clinic = Clinic(loop, store, after_crash)  # recovers what a killed server left
     except (HardwareError, DriveError, ControlProcessError, OSError, sqlite3.Error) as exc:
         # one line, not a traceback; and no clean stop to record: a crash before this
         # start is still one for the next
