@@ -9,7 +9,8 @@ repeat every 2-3 s with the same range. The two legs together can:
     x = q_s - lowpass(q_s, MEAN_S)          each hip about its mean of the last 0.3 s
                                             (q_s: q low-passed over SMOOTH_S, 30 ms)
     c = lowpass(x_right x_left, PRODUCT_S)  their covariance
-    ALTERNATE  if c < 0 and each hip moves  (lowpass x² > MOVING_DEG², 1° RMS)
+    ALTERNATE  if c < 0 and each hip moves  (lowpass x² > MOVING_DEG², 1° RMS, and
+               comparably                    at least MIN_RANGE_RATIO of the other's RMS)
     TOGETHER   if c > TOGETHER_DEG²         (both hips moving the same way, > (5°)²,
                and x_right x_left > 0        and doing so now)
     NEITHER    otherwise                    (quiet standing, sway of ~1°; one leg swung
@@ -65,6 +66,13 @@ TOGETHER_RAD2 = math.radians(TOGETHER_DEG) ** 2
 # (±5° at 0.45 Hz) 2.3°
 MOVING_DEG = 1.0
 MOVING_RAD2 = math.radians(MOVING_DEG) ** 2
+# the least ratio of the two hips' RMS motion (the smaller over the larger) at which they
+# alternate: a leg kicked or swung while the other stands moves the standing hip too, a
+# few degrees against each kick (4° at a kick to 80°: a ratio of 0.04-0.07), and that
+# reads as alternation; walking's two hips, a hemiparetic leg at half the range among
+# them, never came below 0.25 on any gait family (seeds 0-2)
+MIN_RANGE_RATIO = 0.15
+MIN_POWER_RATIO = MIN_RANGE_RATIO**2
 
 # the verdicts (an int, cheap to hand through the 1 kHz path)
 ALTERNATE = 1  # the legs alternate (also what a leg with no other hip is told)
@@ -107,7 +115,8 @@ class Alternation:
         p_r = self.power_right = self.power_right + a * (x_r * x_r - self.power_right)
         p_l = self.power_left = self.power_left + a * (x_l * x_l - self.power_left)
         if c < 0.0:  # apart, if both legs move (not a leg swung while the other stands)
-            v = ALTERNATE if p_r > MOVING_RAD2 and p_l > MOVING_RAD2 else NEITHER
+            low, high = (p_r, p_l) if p_r < p_l else (p_l, p_r)
+            v = ALTERNATE if low > MOVING_RAD2 and low > MIN_POWER_RATIO * high else NEITHER
         else:
             v = TOGETHER if c > TOGETHER_RAD2 and x_r * x_l > 0.0 else NEITHER
         self.verdict = v

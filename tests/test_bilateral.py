@@ -72,6 +72,20 @@ def test_a_leg_swung_while_the_other_stands_does_not_alternate():
         assert ALTERNATE not in alternation(stand, swing, DT)
 
 
+def test_a_leg_kicked_while_the_other_stands_does_not_alternate():
+    # the standing hip answers each kick, a few degrees the other way: enough motion for
+    # the 1° test, and against the kick (the normalised variant assisted such kicks to
+    # the torque limit); a limping gait's hips (a quarter of the range) still alternate
+    t = np.arange(round(20.0 / DT)) * DT
+    for f, peak, answer in ((0.8, 80.0, 4.0), (0.6, 60.0, 5.0), (1.0, 45.0, 3.0)):
+        kick = np.radians(peak / 2) * (1.0 - np.cos(2 * math.pi * f * t))
+        stand = -np.radians(answer / 2) * (1.0 - np.cos(2 * math.pi * f * t))
+        assert ALTERNATE not in alternation(kick, stand, DT)
+        assert ALTERNATE not in alternation(stand, kick, DT)
+    right, left = _legs(0.7, 0.4, left_scale=0.25, noise=math.radians(0.5))
+    assert _share(alternation(right, left, DT), ALTERNATE, 3.0) > 0.99
+
+
 def test_sway_and_a_shared_posture_are_not_moving_together():
     # quiet standing: both hips sway by about 1° in phase; neither alternating nor a sit
     t = np.arange(round(10.0 / DT)) * DT
