@@ -15,7 +15,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from tests.conftest import ROOT, wait_for
+from tests.conftest import ROOT, control_child_pid, wait_for
 
 
 def test_serve_with_the_dashboard_restarts_after_a_finished_trial(serve, tmp_path: Path) -> None:
@@ -305,3 +305,24 @@ def test_the_stream_takes_so_many_clients_and_says_so(serve) -> None:
 
     k, why = asyncio.run(go())
     assert (k, why) == (32, "1013 the stream has 32 clients already")
+
+
+def test_a_stop_as_it_starts_is_a_clean_stop(serve, tmp_path: Path) -> None:
+    # SIGTERM while the control process starts: the lock said "running" (the next start
+    # called it a crash and came up with assistance off) and its telemetry leaked
+    data = tmp_path / "data"
+    cmd = [sys.executable, "-m", "app.cli", "serve", "--port", "0", "--no-gui", "--no-rt",
+           "--data-dir", str(data)]  # fmt: skip
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen(
+        cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
+    control_child_pid(proc.pid)  # spawned: the parent waits for it to come up
+    proc.send_signal(signal.SIGTERM)
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 143, out
+    assert "ready" not in out  # stopped as it started, not after
+    assert (data / "serve.lock").read_text().startswith("stopped"), out
+    assert "leaked" not in out and "Traceback" not in out, out
+    again = serve(data_dir=data)
+    assert "did not stop cleanly" not in again.output

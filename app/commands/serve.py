@@ -232,12 +232,11 @@ def run(args: argparse.Namespace, params: Params) -> int:
     except (HardwareError, DriveError, ControlProcessError, OSError, sqlite3.Error) as exc:
         # one line, not a traceback; and no clean stop to record: a crash before this
         # start is still one for the next
-        if loop is not None:
-            loop.close()  # whatever it opened (a bus, drives brought up halfway)
-        store.close()
-        listener.close()
-        instance.abandon()
+        _abandon_start(loop, store, listener, instance)
         raise CommandError(str(exc)) from None
+    except Interrupted:  # Ctrl-C, SIGTERM as it started (the lock said "running": a crash)
+        _abandon_start(loop, store, listener, instance)
+        raise
     dashboard = None
     exit_code = 0
     try:
@@ -367,6 +366,16 @@ def _raise_web_priority() -> None:
             "may be late and stop the assistance",
             getattr(exc, "strerror", None) or exc,
         )
+
+
+def _abandon_start(loop: Any, store: Any, listener: socket.socket, instance: InstanceLock) -> None:
+    """A start that did not get to serve: whatever it opened closed (a bus, drives
+    brought up halfway, the control process), the folder let go as it was found."""
+    if loop is not None:
+        loop.close()
+    store.close()
+    listener.close()
+    instance.abandon()
 
 
 def _announce(server: object, host: str, gui_url: str | None, store: object) -> None:
