@@ -189,6 +189,9 @@ class TrustPolicy:
     hosts: frozenset[str] = frozenset(LOOPBACK_NAMES)
     token: str | None = None
     max_body: int = MAX_BODY
+    # the port whose server has the login page, where it is another's (the dashboard's
+    # refusal names it in full: on its own port the page's path is nowhere)
+    login_port: int | None = None
 
     @classmethod
     def for_bind(
@@ -255,10 +258,14 @@ class TrustPolicy:
                 return Refusal(403, f"refused a request from another site ({foreign})")
         needs_token = self.token is not None and (method, path) not in OPEN_ROUTES
         if needs_token and not self._authorized(headers, query_token):
+            login = LOGIN_PAGE
+            if self.login_port is not None:
+                name = f"[{host[0]}]" if ":" in host[0] else host[0]
+                login = f"http://{name}:{self.login_port}{LOGIN_PAGE} (then open this page again)"
             return Refusal(
                 401,
                 "this server is bound beyond loopback: send Authorization: Bearer "
-                f"<token>, or log in at {LOGIN_PAGE}",
+                f"<token>, or log in at {login}",
                 {"WWW-Authenticate": "Bearer"},
             )
         return None

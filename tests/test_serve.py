@@ -326,3 +326,18 @@ def test_a_stop_as_it_starts_is_a_clean_stop(serve, tmp_path: Path) -> None:
     assert "leaked" not in out and "Traceback" not in out, out
     again = serve(data_dir=data)
     assert "did not stop cleanly" not in again.output
+
+
+def test_the_dashboard_without_the_token_names_the_login_page_in_full(
+    serve, tmp_path: Path
+) -> None:
+    # the login page is the API's: its path alone, on the dashboard's port, was a 404
+    token_file = tmp_path / "token"
+    token_file.write_text("a-long-enough-login-test-token-0123\n")
+    s = serve("--token-file", str(token_file))
+    assert s.gui is not None
+    refused = httpx.get(s.gui + "/", timeout=10)
+    assert refused.status_code == 401
+    login = f"{s.api}/static/login.html"
+    assert f"log in at {login} (then open this page again)" in refused.text
+    assert httpx.get(login, timeout=10).status_code == 200

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import logging
 import os
 import signal
@@ -243,7 +244,9 @@ def run(args: argparse.Namespace, params: Params) -> int:
         clinic.start()
         gui_url = None
         if not args.no_gui:
-            dashboard = Dashboard(clinic, args.gui_host, args.gui_port, policy=gui_policy)
+            # its refusal names the API's login page (a cookie is the host's, any port's)
+            policy = dataclasses.replace(gui_policy, login_port=listener.getsockname()[1])
+            dashboard = Dashboard(clinic, args.gui_host, args.gui_port, policy=policy)
             dashboard.start()
             gui_url = dashboard.url
         app = create_app(
