@@ -343,16 +343,27 @@ def test_context_manager_disables_on_exception() -> None:
 SDO_DISABLE = bytes([0x2B, 0x40, 0x60, 0x00, 0x00, 0x00, 0x00, 0x00])  # 0x6040 = 0
 
 
-def _torque_on_hip_left(rig) -> can.BusABC:
-    """Drives up, 0.1 Nm on hip_left, the sniffer emptied: a rogue bus on the channel."""
-    sim, net, sniffer, plants = rig
+def _torque_on_hip_left(rig) -> None:
+    """Drives up, 0.1 Nm on hip_left, the sniffer emptied."""
+    _, net, sniffer, plants = rig
     net.bring_up()
     net.cycle({"hip_left": 0.1})
     net.cycle({"hip_left": 0.1})  # applied from the first SYNC on: in the plant one period later
     assert plants["hip_left"].torque_actual == pytest.approx(0.1)
     net.events()
     frames(sniffer)
-    return can.Bus(interface="virtual", channel=sim.channel)
+
+
+def _another_device_sends(rig, cob: int, data: bytes) -> list:
+    """With 0.1 Nm on hip_left, another device sends one frame: the `nmt` events of the
+    cycle that reads it."""
+    _torque_on_hip_left(rig)
+    rogue = can.Bus(interface="virtual", channel=rig[0].channel)
+    try:
+        rogue.send(can.Message(arbitration_id=cob, data=data, is_extended_id=False))
+    finally:
+        rogue.shutdown()
+    return _nmt_events(rig[1], 1)
 
 
 def _nmt_events(net: DriveNetwork, cycles: int) -> list:
@@ -369,34 +380,29 @@ def test_a_drive_sent_to_pre_operational_by_another_device_is_disabled_at_once(r
     # the drive by SDO in the same cycle (its heartbeat says so only up to 0.1 s later)
     # and reports a fault; at close the drive is disabled, so its watch of the host goes.
     sim, net, sniffer, plants = rig
-    rogue = _torque_on_hip_left(rig)
-    try:
-        rogue.send(can.Message(arbitration_id=0x000, data=b"\x80\x02", is_extended_id=False))
-        events = _nmt_events(net, 1)
-        assert [(e.node, e.message) for e in events] == [
-            (
-                2,
-                "hip_left: another device sent NMT enter pre-operational (0x000 80 02): it "
-                "ignores the zero torque sent by RPDO; disabled by SDO (0x6040 = 0)",
-            )
-        ]
-        assert (0x602, SDO_DISABLE) in frames(sniffer)
-        assert [e.node for e in _nmt_events(net, 150)] == [2]  # and at its heartbeat
-        assert sim.drive(2).state == cia402.SWITCH_ON_DISABLED
-        assert plants["hip_left"].torque_actual == 0.0
-        # the fault it is: the supervisor trips on it
-        from controller.safety import SafetySupervisor
-
-        safety = SafetySupervisor(
-            Params().safety, ["hip_right", "hip_left"], {1: "hip_right", 2: "hip_left"}
+    events = _another_device_sends(rig, 0x000, b"\x80\x02")
+    assert [(e.node, e.message) for e in events] == [
+        (
+            2,
+            "hip_left: another device sent NMT enter pre-operational (0x000 80 02): it "
+            "ignores the zero torque sent by RPDO; disabled by SDO (0x6040 = 0)",
         )
-        safety.check_inputs(0.0, {}, events, late=False)
-        assert safety.tripped and safety.reasons()[0].startswith("drive: hip_left ")
-        net.close()
-        assert sim.drive(2).od[(0x1016, 1)] == 0  # disabled: the watch may go
-        assert sim.drive(2).state == cia402.SWITCH_ON_DISABLED
-    finally:
-        rogue.shutdown()
+    ]
+    assert (0x602, SDO_DISABLE) in frames(sniffer)
+    assert [e.node for e in _nmt_events(net, 150)] == [2]  # and at its heartbeat
+    assert sim.drive(2).state == cia402.SWITCH_ON_DISABLED
+    assert plants["hip_left"].torque_actual == 0.0
+    # the fault it is: the supervisor trips on it
+    from controller.safety import SafetySupervisor
+
+    safety = SafetySupervisor(
+        Params().safety, ["hip_right", "hip_left"], {1: "hip_right", 2: "hip_left"}
+    )
+    safety.check_inputs(0.0, {}, events, late=False)
+    assert safety.tripped and safety.reasons()[0].startswith("drive: hip_left ")
+    net.close()
+    assert sim.drive(2).od[(0x1016, 1)] == 0  # disabled: the watch may go
+    assert sim.drive(2).state == cia402.SWITCH_ON_DISABLED
 
 
 def test_a_drive_stopped_by_another_device_is_sent_to_pre_operational_and_disabled(
@@ -404,40 +410,30 @@ def test_a_drive_stopped_by_another_device_is_sent_to_pre_operational_and_disabl
 ) -> None:
     # a stopped drive answers no SDO: the master sends it back to pre-operational first
     sim, net, sniffer, plants = rig
-    rogue = _torque_on_hip_left(rig)
-    try:
-        rogue.send(can.Message(arbitration_id=0x000, data=b"\x02\x00", is_extended_id=False))
-        events = _nmt_events(net, 1)
-        assert [e.node for e in events] == [1, 2]  # node 0: both drives
-        assert "another device sent NMT stop (0x000 02 00)" in events[1].message
-        log = frames(sniffer)
-        for node in (1, 2):
-            nmt = log.index((0x000, bytes([0x80, node])))
-            assert log.index((0x600 + node, SDO_DISABLE)) > nmt
-        fb = net.cycle({"hip_left": 0.1})
-        assert fb["hip_left"] is None and fb["hip_right"] is None  # no PDOs
-        assert sim.drive(2).nmt_state == NmtState.PRE_OPERATIONAL
-        assert sim.drive(2).state == cia402.SWITCH_ON_DISABLED
-        assert plants["hip_left"].torque_actual == 0.0
-    finally:
-        rogue.shutdown()
+    events = _another_device_sends(rig, 0x000, b"\x02\x00")
+    assert [e.node for e in events] == [1, 2]  # node 0: both drives
+    assert "another device sent NMT stop (0x000 02 00)" in events[1].message
+    log = frames(sniffer)
+    for node in (1, 2):
+        nmt = log.index((0x000, bytes([0x80, node])))
+        assert log.index((0x600 + node, SDO_DISABLE)) > nmt
+    fb = net.cycle({"hip_left": 0.1})
+    assert fb["hip_left"] is None and fb["hip_right"] is None  # no PDOs
+    assert sim.drive(2).nmt_state == NmtState.PRE_OPERATIONAL
+    assert sim.drive(2).state == cia402.SWITCH_ON_DISABLED
+    assert plants["hip_left"].torque_actual == 0.0
 
 
 def test_a_drive_that_boots_while_running_is_disabled_by_sdo(rig) -> None:
     # A reset of communication (another device's, or the drive's own) leaves the power
     # stage as it was: the boot-up is the master's news that its RPDOs no longer count
-    _, net, sniffer, _ = rig
-    rogue = _torque_on_hip_left(rig)
-    try:
-        rogue.send(can.Message(arbitration_id=0x702, data=b"\x00", is_extended_id=False))
-        events = _nmt_events(net, 1)
-        assert [e.message for e in events] == [
-            "hip_left: left NMT operational (now boot-up): it ignores the zero torque sent "
-            "by RPDO; disabled by SDO (0x6040 = 0)"
-        ]
-        assert (0x602, SDO_DISABLE) in frames(sniffer)
-    finally:
-        rogue.shutdown()
+    sniffer = rig[2]
+    events = _another_device_sends(rig, 0x702, b"\x00")
+    assert [e.message for e in events] == [
+        "hip_left: left NMT operational (now boot-up): it ignores the zero torque sent "
+        "by RPDO; disabled by SDO (0x6040 = 0)"
+    ]
+    assert (0x602, SDO_DISABLE) in frames(sniffer)
 
 
 def test_a_quick_stop_from_elsewhere_is_not_undone_by_the_master(rig) -> None:
@@ -447,7 +443,7 @@ def test_a_quick_stop_from_elsewhere_is_not_undone_by_the_master(rig) -> None:
     # Enable (fault reset) walks it up again. The simulated drive's state machine acts before
     # its TPDOs, so the drive's report is set in its TPDO2 as it reaches the master.
     sim, net, sniffer, plants = rig
-    _torque_on_hip_left(rig).shutdown()
+    _torque_on_hip_left(rig)
     recv = net._io.recv
     reported = cia402.STATUSWORD_OF_STATE[cia402.QUICK_STOP_ACTIVE] | cia402.SW_REMOTE
     armed = [True]
