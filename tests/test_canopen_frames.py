@@ -384,6 +384,28 @@ def test_a_late_answer_to_an_earlier_request_is_not_taken_for_this_one(rig) -> N
     assert answers == [bytes([0x00, 0x10, 0x00]), bytes([0x18, 0x10, 0x01])]
 
 
+def test_a_late_segment_of_a_transfer_given_up_on_is_not_taken_for_the_next_answer() -> None:
+    # the answer to a segment request of a read given up on (it has no multiplexer)
+    # comes in just before the next read's own answer (seen under load: "SDO read
+    # 0x6502:00 Supported drive modes: unexpected answer 0x10")
+    channel = f"test-{uuid.uuid4()}"
+    bus = can.Bus(interface="virtual", channel=channel)
+    node = can.Bus(interface="virtual", channel=channel)
+
+    def answer() -> None:
+        late_segment = bytes([0x10]) + b"exoassi"
+        vendor = bytes([0x43, 0x18, 0x10, 0x01]) + od.VENDOR_ID_MAXON.to_bytes(4, "little")
+        for data in (late_segment, vendor):
+            node.send(can.Message(arbitration_id=0x587, data=data, is_extended_id=False))
+
+    try:
+        client = SdoClient(bus, 7, timeout=0.5, service=answer)
+        assert client.upload_int(od.VENDOR_ID) == od.VENDOR_ID_MAXON
+    finally:
+        bus.shutdown()
+        node.shutdown()
+
+
 def test_a_request_that_times_out_is_aborted() -> None:
     # a node that never answers: the client aborts the transfer (CiA 301) before giving up
     channel = f"test-{uuid.uuid4()}"

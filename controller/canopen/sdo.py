@@ -133,8 +133,9 @@ class SdoClient:
 
     def _exchange(self, data: bytes, what: str, mux: tuple[int, int] | None) -> bytes:
         """Send `data`, return the node's answer. With `mux` (an initiate request's
-        object), an initiate or abort answer for another object is a late answer to an
-        earlier request that timed out: skipped, the wait goes on."""
+        object), an initiate or abort answer for another object, or a segment, is a late
+        answer to an earlier request that timed out: skipped, the wait goes on; without
+        (a segment request), so is an initiate answer."""
         # Whatever is queued now cannot answer this request: hand it on or drop it.
         while (old := self.bus.recv(timeout=0.0)) is not None:
             if old.arbitration_id != self._tx_id and self.on_other_frame is not None:
@@ -163,8 +164,10 @@ class SdoClient:
                 if len(msg.data) != 8:
                     raise SdoError(self.node, what, f"answer has {len(msg.data)} bytes, not 8")
                 got = _multiplexer(msg.data)
-                if mux is not None and got is not None and got != mux:
-                    continue
+                if mux is not None and got != mux:
+                    continue  # another object's answer, or a segment: not this one's
+                if mux is None and got is not None and msg.data[0] >> 5 != CS_ABORT:
+                    continue  # an initiate answer while a segment is awaited
                 return bytes(msg.data)
             if self.on_other_frame is not None:
                 self.on_other_frame(msg)
