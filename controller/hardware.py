@@ -15,15 +15,19 @@ from __future__ import annotations
 import contextlib
 import logging
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
-from typing import Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import can
 
 from controller.canopen.errors import DriveError
-from controller.config import Params
+from controller.config import ConfigError, Params
 from controller.loop import ControlLoop, DriveNetworkLike
+
+if TYPE_CHECKING:
+    from controller.canopen.scan import NodeReport
 
 __all__ = [
     "DriveError",
@@ -32,6 +36,7 @@ __all__ = [
     "build_controller",
     "open_can_bus",
     "open_hardware",
+    "scan_drives",
 ]
 
 
@@ -108,6 +113,47 @@ def open_can_bus(params: Params) -> can.BusABC:
             else f"interface {c.interface!r}, channel {c.channel!r}"
         )
         raise HardwareError(f"cannot open the CAN bus: {what}: {reason}") from None
+
+
+def scan_drives(
+    params: Params, nodes: Iterable[int] = (), listen_s: float = 0.3, dcf: Path | None = None
+) -> list[NodeReport]:
+    """`exoassist drives`: every drive on the configured bus (the simulator's own drives
+    when hardware.kind is "sim" and no interface is given) scanned without changing
+    anything, and checked against the config and, with `dcf`, a vendor DCF/EDS
+    (controller/canopen/scan.py). HardwareError if the bus cannot be opened,
+    ConfigError if the DCF cannot be read."""
+    import canopen
+
+    from controller.canopen import scan
+
+    dcf_od = None
+    if dcf is not None:
+        try:
+            dcf_od = canopen.import_od(str(dcf))
+        except Exception as exc:  # a file that is not a DCF: one line, not a traceback
+            raise ConfigError(f"--dcf {dcf}: cannot read it: {exc}") from None
+    joints = params.hardware.joints
+    timeout = min(params.hardware.can.sdo_timeout_s, 0.2)
+    sim = None
+    service = None
+    if params.hardware.kind == "sim" and params.hardware.can.interface is None:
+        from controller.sim.bus import open_virtual
+        from controller.sim.channel import SimulatedBus
+
+        sim = SimulatedBus(params)
+        bus: can.BusABC = open_virtual(sim.channel)
+        service = sim.pump
+    else:
+        bus = open_can_bus(params)
+    try:
+        reports = scan.scan(bus, joints, nodes=nodes, listen_s=listen_s,
+                            sdo_timeout_s=timeout, service=service)  # fmt: skip
+    finally:
+        bus.shutdown()
+        if sim is not None:
+            sim.close()
+    return scan.check(reports, joints, dcf_od, params.control.torque_limit)
 
 
 def open_hardware(

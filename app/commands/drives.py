@@ -46,45 +46,15 @@ def _nodes(text: str) -> list[int]:
 
 
 def run(args: argparse.Namespace, params: Params) -> int:
-    from controller.canopen import scan
+    from controller.hardware import HardwareError, scan_drives
 
     nodes = _nodes(args.nodes)
     if not 0 <= args.listen <= 60:
         raise ConfigError("--listen must be within 0..60 s")
-    dcf = None
-    if args.dcf is not None:
-        import canopen
-
-        try:
-            dcf = canopen.import_od(str(args.dcf))
-        except Exception as exc:  # a file that is not a DCF: one line, not a traceback
-            raise ConfigError(f"--dcf {args.dcf}: cannot read it: {exc}") from None
-    joints = params.hardware.joints
-    timeout = min(params.hardware.can.sdo_timeout_s, 0.2)
-    sim = None
-    if params.hardware.kind == "sim" and params.hardware.can.interface is None:
-        from controller.sim.bus import open_virtual
-        from controller.sim.channel import SimulatedBus
-
-        sim = SimulatedBus(params)
-        bus: Any = open_virtual(sim.channel)
-        service = sim.pump
-    else:
-        from controller.hardware import HardwareError, open_can_bus
-
-        try:
-            bus = open_can_bus(params)
-        except HardwareError as exc:  # one line, not a traceback
-            raise CommandError(str(exc)) from None
-        service = None
     try:
-        reports = scan.scan(bus, joints, nodes=nodes, listen_s=args.listen,
-                            sdo_timeout_s=timeout, service=service)  # fmt: skip
-    finally:
-        bus.shutdown()
-        if sim is not None:
-            sim.close()
-    scan.check(reports, joints, dcf, params.control.torque_limit)
+        reports = scan_drives(params, nodes=nodes, listen_s=args.listen, dcf=args.dcf)
+    except HardwareError as exc:  # one line, not a traceback
+        raise CommandError(str(exc)) from None
     ok = all(not r.problems for r in reports) and bool(reports)
     if args.json:
         json.dump({"ok": ok, "nodes": [r.as_dict() for r in reports]}, sys.stdout, indent=1)
