@@ -423,3 +423,32 @@ def test_a_request_that_times_out_is_aborted() -> None:
     finally:
         bus.shutdown()
         sniffer.shutdown()
+
+
+def test_a_segment_that_times_out_aborts_its_transfer() -> None:
+    # a node that starts a segmented read (0x1008, the device name) and then goes silent
+    channel = f"test-{uuid.uuid4()}"
+    bus = can.Bus(interface="virtual", channel=channel)
+    node = can.Bus(interface="virtual", channel=channel)
+    sniffer = can.Bus(interface="virtual", channel=channel)
+    started = [False]
+
+    def answer_the_initiate_only() -> None:
+        if not started[0]:
+            started[0] = True
+            data = bytes([0x41, 0x08, 0x10, 0x00, 25, 0, 0, 0])
+            node.send(can.Message(arbitration_id=0x587, data=data, is_extended_id=False))
+
+    try:
+        client = SdoClient(bus, 7, timeout=0.02, service=answer_the_initiate_only)
+        with pytest.raises(SdoError, match="no answer"):
+            client.upload(od.MANUFACTURER_DEVICE_NAME)
+        sent = [d for cob, d in frames(sniffer) if cob == 0x607]
+        assert sent == [
+            bytes([0x40, 0x08, 0x10, 0x00, 0, 0, 0, 0]),
+            bytes([0x60, 0, 0, 0, 0, 0, 0, 0]),
+            bytes([0x80, 0x08, 0x10, 0x00, 0x00, 0x00, 0x04, 0x05]),  # 0x05040000
+        ]
+    finally:
+        for b in (bus, node, sniffer):
+            b.shutdown()

@@ -120,9 +120,17 @@ class SdoClient:
         self._rx_id = sdo_rx_cob_id(node)
         self._tx_id = sdo_tx_cob_id(node)
 
-    def _request(self, data: bytes, what: str, mux: tuple[int, int] | None = None) -> bytes:
+    def _request(
+        self,
+        data: bytes,
+        what: str,
+        mux: tuple[int, int] | None = None,
+        transfer: tuple[int, int] | None = None,
+    ) -> bytes:
+        """`mux`: an initiate request's object; `transfer`: the object a segment request
+        belongs to (what a timeout aborts)."""
         try:
-            return self._exchange(data, what, mux)
+            return self._exchange(data, what, mux, transfer or mux)
         except can.CanError as exc:
             raise SdoError(self.node, what, f"CAN bus: {exc}") from exc
 
@@ -131,7 +139,13 @@ class SdoClient:
         answer is dropped or skipped by the next request). CAN errors pass through."""
         self.bus.send(frame(self._rx_id, download_request(obj, value)))
 
-    def _exchange(self, data: bytes, what: str, mux: tuple[int, int] | None) -> bytes:
+    def _exchange(
+        self,
+        data: bytes,
+        what: str,
+        mux: tuple[int, int] | None,
+        transfer: tuple[int, int] | None,
+    ) -> bytes:
         """Send `data`, return the node's answer. With `mux` (an initiate request's
         object), an initiate or abort answer for another object, or a segment, is a late
         answer to an earlier request that timed out: skipped, the wait goes on; without
@@ -154,11 +168,12 @@ class SdoClient:
             if msg is None and sliced:
                 continue  # the deadline is still ahead: wait on
             if msg is None:
-                if mux is not None:
+                if transfer is not None:
                     # CiA 301: the client aborts a transfer it gives up on, so that the
                     # server does not answer it later into the next request
                     with contextlib.suppress(can.CanError):
-                        self.bus.send(frame(self._rx_id, abort_frame(*mux, ABORT_TIMEOUT)))
+                        abort = abort_frame(*transfer, ABORT_TIMEOUT)
+                        self.bus.send(frame(self._rx_id, abort))
                 raise SdoError(self.node, what, f"no answer within {self.timeout:.3f} s")
             if msg.arbitration_id == self._tx_id and not msg.is_extended_id:
                 if len(msg.data) != 8:
@@ -205,7 +220,8 @@ class SdoClient:
         out = bytearray()
         toggle = 0
         while True:
-            answer = self._request(bytes([(CCS_UPLOAD_SEGMENT << 5) | toggle]) + bytes(7), what)
+            segment = bytes([(CCS_UPLOAD_SEGMENT << 5) | toggle]) + bytes(7)
+            answer = self._request(segment, what, transfer=(index, subindex))
             if answer[0] >> 5 == CS_ABORT:
                 self._check(answer, index, subindex, SCS_UPLOAD_SEGMENT, f"read {what}")
             if answer[0] >> 5 != SCS_UPLOAD_SEGMENT or answer[0] & TOGGLE != toggle:
