@@ -637,10 +637,12 @@ class ControlLoop:
         except DriveError as exc:
             raise EnableRefused(f"enable refused: {exc}") from None
         self._disabled = False
-        network.events()  # the reset's own reports (EMCY 0x0000, state changes)
+        # the reset's own reports (EMCY 0x0000, state changes) are no fault to the
+        # supervisor; whatever else came in meanwhile (another drive's EMCY) is
+        events = network.events()
         zero = dict.fromkeys(self.joint_names, 0.0)
         feedback = network.cycle(zero)
-        events = network.events()
+        events += network.events()
         if network.degraded:
             events += network.persistent_faults()
         blockers = self.safety.blockers(feedback, events)

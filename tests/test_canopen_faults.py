@@ -662,3 +662,172 @@ def test_another_device_on_the_masters_own_cob_ids_is_a_fault_while_it_sends() -
         finally:
             rogue.shutdown()
             loop.close()
+
+
+def _hook_recv(net: DriveNetwork, change) -> None:
+    """Every frame the master reads passes through `change(msg) -> msg | None`."""
+    recv = net._io.recv
+
+    def hooked(timeout: float | None = None) -> can.Message | None:
+        return change(recv(timeout))
+
+    net._io.recv = hooked  # type: ignore[method-assign]
+
+
+def test_a_quick_stop_seen_only_in_a_late_tpdo2_is_a_fault_and_disables(rig) -> None:
+    # A real drive's TPDO2 may come after the master's deadline (read in the next
+    # cycle's drain, counted late). If it was the one that said Quick stop active, the
+    # enable command of the RPDO already sent takes the drive back to Operation enabled
+    # (transition 16) and every later TPDO2 says so: the late one must be read too.
+    _, net, sniffer, _ = rig
+    _torque_on_hip_left(rig)
+    reported = cia402.STATUSWORD_OF_STATE[cia402.QUICK_STOP_ACTIVE] | cia402.SW_REMOTE
+    held: list[can.Message] = []
+    state = {"armed": True}
+
+    def late_quick_stop(msg: can.Message | None) -> can.Message | None:
+        if msg is not None and msg.arbitration_id == 0x282 and state["armed"]:
+            state["armed"] = False
+            msg.data = bytearray(struct.pack("<Hh", reported, 0))
+            held.append(msg)  # past the deadline: this cycle's collection misses it
+            return None
+        if msg is None and held and not state["armed"] and state.get("next"):
+            return held.pop()  # the next cycle's drain reads it
+        return msg
+
+    _hook_recv(net, late_quick_stop)
+    net.cycle({"hip_left": 0.1})
+    assert held  # its cycle went without it
+    state["next"] = True
+    events = []
+    for _ in range(3):
+        net.cycle({"hip_left": 0.1})
+        events += net.events()
+    from controller.safety import SafetySupervisor
+
+    safety = SafetySupervisor(
+        Params().safety, ["hip_right", "hip_left"], {1: "hip_right", 2: "hip_left"}
+    )
+    safety.check_inputs(0.0, {}, events, late=False)
+    assert safety.tripped and "hip_left" in safety.reasons()[0]
+    assert "Quick stop active" in safety.reasons()[0]
+    log = frames(sniffer)
+    assert (0x602, SDO_DISABLE) in log
+
+
+def test_the_rpdos_to_a_drive_that_left_operation_unasked_say_disable(rig) -> None:
+    # A real drive takes an SDO write some milliseconds after the RPDOs of the next
+    # SYNCs: until then they must not carry the enable command that undoes its quick stop
+    sim, net, sniffer, _ = rig
+    _torque_on_hip_left(rig)
+    reported = cia402.STATUSWORD_OF_STATE[cia402.QUICK_STOP_ACTIVE] | cia402.SW_REMOTE
+    state = {"armed": True}
+
+    def quick_stop(msg: can.Message | None) -> can.Message | None:
+        if msg is not None and msg.arbitration_id == 0x282 and state["armed"]:
+            state["armed"] = False
+            msg.data = bytearray(struct.pack("<Hh", reported, 0))
+        return msg
+
+    _hook_recv(net, quick_stop)
+    for _ in range(5):
+        net.cycle({"hip_left": 0.1})
+    log = frames(sniffer)
+    after = log[log.index((0x602, SDO_DISABLE)) :]
+    assert set(rpdo_controlwords(after, cob=0x202)) == {cia402.CW_DISABLE_VOLTAGE}
+    assert set(rpdo_controlwords(after, cob=0x201)) == {cia402.CW_ENABLE_OPERATION}
+    net.fault_reset()  # Enable walks it up again
+    assert sim.drive(2).state == cia402.OPERATION_ENABLED
+    net.cycle({"hip_left": 0.1})
+    assert rpdo_controlwords(frames(sniffer), cob=0x202)[-1] == cia402.CW_ENABLE_OPERATION
+
+
+@pytest.mark.parametrize("kind", ["error", "extended"])
+def test_an_error_frame_or_an_extended_frame_on_a_tpdo_id_is_not_feedback(rig, kind) -> None:
+    # socketcan gives an error frame its error class as the id: 0x181 is RESTARTED |
+    # BUSERROR | TX_TIMEOUT, the TPDO1 of node 1; a 29-bit frame is another protocol
+    net = rig[1]
+    net.bring_up()
+    good = net.cycle({})["hip_right"]
+    assert good is not None
+    extra = {"error": {"is_error_frame": True}, "extended": {"is_extended_id": True}}[kind]
+
+    recv = net._io.recv
+    pending: list[can.Message] = []
+
+    def after_tpdo1(timeout: float | None = None) -> can.Message | None:
+        if pending:
+            return pending.pop()
+        msg = recv(timeout)
+        if msg is not None and msg.arbitration_id == 0x181:
+            data = bytes([0, 0, 8, 0, 0, 0, 128, 0])
+            pending.append(can.Message(arbitration_id=0x181, data=data, **extra))
+        return msg
+
+    net._io.recv = after_tpdo1  # type: ignore[method-assign]
+    fb = net.cycle({})["hip_right"]
+    assert fb is not None and fb.q == pytest.approx(good.q, abs=1e-3)
+    assert fb.q_motor == pytest.approx(good.q_motor, abs=1e-3)
+
+
+def test_a_second_device_with_a_drives_node_id_is_a_fault() -> None:
+    # Two units set to the same node id: both take the master's configuration, both
+    # are enabled, both answer every SYNC and both apply the torque. Their TPDOs twice
+    # per SYNC give them away.
+    from controller.loop import ControlLoop
+    from controller.safety import EnableRefused
+
+    params = Params()
+    channel = f"test-{uuid.uuid4()}"
+    with SimulatedBus(params, channel=channel) as sim:
+        one = [j for j in params.hardware.joints if j.node_id == 1]
+        twin = SimulatedBus(apply_joints(params, one), channel=channel)
+        try:
+            net = sim.master_network()
+            net.after_sync = lambda: (sim.pump(), twin.pump())
+            loop = ControlLoop(params, net)
+            loop.bring_up()
+            loop.run_for(0.02)
+            assert loop.safety.tripped
+            assert any("another device sends on 0x181" in r for r in loop.safety.reasons())
+            with pytest.raises(EnableRefused, match="another device still sends on 0x181"):
+                loop.enable("test")
+        finally:
+            loop.close()
+            twin.close()
+
+
+def apply_joints(params: Params, joints: list) -> Params:
+    from controller.config import apply_patch
+
+    return apply_patch(params, {"hardware": {"joints": [j.model_dump() for j in joints]}})
+
+
+def test_an_emcy_during_the_enable_s_fault_reset_refuses_the_enable() -> None:
+    # The reset's own reports (EMCY 0x0000, state changes) are no fault; an EMCY of
+    # another drive that comes in meanwhile is
+    from controller.loop import ControlLoop
+    from controller.safety import EnableRefused
+
+    params = Params()
+    with SimulatedBus(params, channel=f"test-{uuid.uuid4()}") as sim:
+        loop = ControlLoop(params, sim.master_network())
+        rogue = can.Bus(interface="virtual", channel=sim.channel)
+        try:
+            loop.bring_up()
+            loop.run_for(0.02)
+            loop.estop("test")
+            loop.run_for(0.01)
+            reset = loop.network.fault_reset
+
+            def reset_with_an_emcy() -> None:
+                emcy = bytes([0x20, 0x81, 0x11, 0, 0, 0, 0, 0])  # 0x8120, CAN error passive
+                rogue.send(can.Message(arbitration_id=0x082, data=emcy, is_extended_id=False))
+                reset()
+
+            loop.network.fault_reset = reset_with_an_emcy  # type: ignore[method-assign]
+            with pytest.raises(EnableRefused, match="emcy: hip_left 0x8120"):
+                loop.enable("test")
+        finally:
+            rogue.shutdown()
+            loop.close()

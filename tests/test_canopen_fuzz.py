@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import struct
 import uuid
 
 import can
@@ -86,12 +87,25 @@ def test_random_frames_at_the_master_are_reported_not_raised(frames) -> None:
                 if cob & 0x780 == 0x700 and len(data) == 1 and data[0] & 0x7F in (0, 4, 0x7F)
             }
             assert {e.node for e in events if e.kind == "nmt"} <= told_off
-            allowed = ("emcy", "bus", "state", "heartbeat_lost", "nmt")
+            # a TPDO2 read outside its SYNC's collection (late, or forged: no frame
+            # tells them apart) that says the drive left Operation enabled: disabled
+            left = {
+                cob & 0x7F
+                for cob, data in frames
+                if cob & 0x780 == 0x280
+                and len(data) == 4
+                and cia402.state_from_statusword(struct.unpack_from("<H", data)[0])
+                != cia402.OPERATION_ENABLED
+            }
+            assert {e.node for e in events if e.kind == "drive"} <= left
+            told_off |= left
+            allowed = ("emcy", "bus", "state", "heartbeat_lost", "nmt", "drive")
             assert all(e.kind in allowed for e in events)
             wrong_length = [(c, d) for c, d in frames if (c & 0x780) == 0x180 and len(d) != 8] + [
                 (c, d) for c, d in frames if (c & 0x780) == 0x280 and len(d) != 4
             ]
-            assert len([e for e in events if "TPDO" in e.message]) == len(wrong_length)
+            malformed = [e for e in events if e.kind == "bus" and "TPDO" in e.message]
+            assert len(malformed) == len(wrong_length)
             fb = net.cycle({})
             for node, name in ((1, "hip_right"), (2, "hip_left")):
                 # frames queued before a SYNC are stale by definition: the feedback is

@@ -175,6 +175,7 @@ def enable(net: DriveNetwork) -> None:
     net.enabled = False
     net.disable_requested = False
     for d in net.drives:
+        d.disabled_unasked = False
         if d.state not in FAULT_STATES:
             d.controlword = cia402.COMMAND_TOWARDS_ENABLED.get(d.state, cia402.CW_SHUTDOWN)
     walk(net, net.drives, cia402.OPERATION_ENABLED)

@@ -56,6 +56,10 @@ _OUT_OF_OPERATIONAL = (*bringup.NOT_STARTED, NmtState.BOOT_UP)
 # s: a frame another device sent on one of the master's own COB-IDs keeps the network
 # degraded this long (enable refused): ten of the default 100 ms heartbeats
 INTRUDER_MEMORY_S = 1.0
+# SYNCs in a row that each got two TPDO1s from one node: two devices with its node id
+# (one drive answers each SYNC once; a TPDO late by a period puts two in one SYNC's
+# window once, not three times in a row)
+DOUBLED_SYNCS = 3
 # the states in which a drive may still drive its motor
 _POWERED_STATES = (cia402.OPERATION_ENABLED, cia402.QUICK_STOP_ACTIVE)
 _isfinite = math.isfinite
@@ -158,7 +162,8 @@ class DriveNetwork:
         for d in self.drives:
             self._ours[d.rpdo1_id] = f"{d.joint.name}'s RPDO1"
             self._ours[od.sdo_rx_cob_id(d.node)] = f"{d.joint.name}'s SDO requests"
-        self._intruders: dict[int, float] = {}  # COB-ID -> network time last heard
+        # COB-ID -> (network time last heard, what it is)
+        self._intruders: dict[int, tuple[float, str]] = {}
         self._intruder_until = -math.inf  # a fault while one was heard this recently
         # the TPDOs alone, for the per-cycle collection: COB-ID -> (drive, 1 | 2)
         self._tpdo_dispatch: dict[int, tuple[DriveNode, int]] = {}
@@ -228,9 +233,9 @@ class DriveNetwork:
         out = self.heartbeats.still_missing()
         if self._bus_failing:
             out.append(DriveEvent(0, "bus", "the bus still fails"))
-        for cob, last in self._intruders.items():
+        for cob, (last, what) in self._intruders.items():
             if self.time - last <= INTRUDER_MEMORY_S:
-                text = f"another device still sends on 0x{cob:03X} ({self._ours[cob]})"
+                text = f"another device still sends on 0x{cob:03X} ({what})"
                 out.append(DriveEvent(0, "bus", text))
         return out
 
@@ -261,11 +266,7 @@ class DriveNetwork:
             cob = msg.arbitration_id
             what = None if msg.is_extended_id else self._ours.get(cob)
             if what is not None:
-                last = self._intruders.get(cob)
-                if last is None or self.time - last > INTRUDER_MEMORY_S:  # news
-                    self.report(0, "bus", f"another device sends on 0x{cob:03X} ({what})")
-                self._intruders[cob] = self.time
-                self._intruder_until = self.time + INTRUDER_MEMORY_S
+                self._intruder(cob, what)
                 if cob == od.NMT_COB_ID and self.enabled:
                     self._foreign_nmt(msg.data)
             return  # another device's traffic
@@ -286,8 +287,39 @@ class DriveNetwork:
             n = 1 if kind == "tpdo1" else 2
             if len(msg.data) != (8 if n == 1 else 4):
                 self._malformed(drive, n, msg)
-            else:
-                self.late_tpdos += 1  # a TPDO outside its cycle: stale, ignored
+                return
+            self.late_tpdos += 1  # a TPDO outside its cycle: its values are stale
+            if n == 1:
+                drive.seen1 += 1
+                return
+            # its statusword is news all the same: a drive that reported leaving
+            # Operation enabled only in this TPDO2 is back there at the next SYNC (the
+            # enable command of the RPDO sent meanwhile, transition 16), and every later
+            # TPDO2 says Operation enabled
+            statusword = _TPDO2.unpack(msg.data)[0]
+            state = cia402.state_from_statusword(statusword)
+            if self.enabled and drive.state == cia402.OPERATION_ENABLED and state != drive.state:
+                self.report(
+                    drive.node,
+                    "drive",
+                    f"{drive.name}: left Operation enabled unasked ({state}, statusword "
+                    f"0x{statusword:04X}, in a TPDO2 that came late); disabled",
+                    statusword,
+                )
+                self._left_enabled(drive, state)
+
+    def _doubled(self, d: DriveNode) -> None:
+        what = f"{d.name}'s TPDO1, twice per SYNC: two devices with node id {d.node}"
+        self._intruder(d.tpdo1_id, what)
+
+    def _intruder(self, cob: int, what: str) -> None:
+        """Another device sends on a COB-ID only the master or one drive may use: a bus
+        fault, present while it was heard within INTRUDER_MEMORY_S."""
+        last = self._intruders.get(cob)
+        if last is None or self.time - last[0] > INTRUDER_MEMORY_S:  # news
+            self.report(0, "bus", f"another device sends on 0x{cob:03X} ({what})")
+        self._intruders[cob] = (self.time, what)
+        self._intruder_until = self.time + INTRUDER_MEMORY_S
 
     def _on_emcy(self, drive: DriveNode, data: bytearray) -> None:
         try:
@@ -340,6 +372,13 @@ class DriveNetwork:
             send, pack = self._io.send, _RPDO1.pack
             enabled = self.enabled
             for d in self.drives:
+                if d.seen1 > 1:  # since the last SYNC: two devices answer as this node?
+                    d.doubled += 1
+                    if d.doubled >= DOUBLED_SYNCS:
+                        self._doubled(d)
+                elif d.doubled:
+                    d.doubled = 0
+                d.seen1 = 0
                 value = 0
                 # (enabled: bring-up has built every drive's scale from its configuration)
                 if enabled and d.state in _TORQUE_STATES and (scale := d.scale) is not None:
@@ -398,8 +437,10 @@ class DriveNetwork:
             if msg is None:
                 return False
             entry = tpdos.get(msg.arbitration_id)
-            if entry is None or msg.is_remote_frame:
-                self._handle_frame(msg)  # EMCY, heartbeat, other traffic
+            if entry is None or msg.is_remote_frame or msg.is_extended_id or msg.is_error_frame:
+                # EMCY, heartbeat, other traffic (socketcan gives an error frame its
+                # error class as the id: 0x181 is RESTARTED | BUSERROR | TX_TIMEOUT)
+                self._handle_frame(msg)
                 continue
             d, n = entry
             data = msg.data
@@ -408,6 +449,7 @@ class DriveNetwork:
                     self._malformed(d, 1, msg)
                     continue
                 d.counts = unpack1(data)
+                d.seen1 += 1
                 if not d.got1:
                     pending -= 1
                     d.got1 = True
@@ -443,11 +485,7 @@ class DriveNetwork:
         if state != d.state:
             self.report(d.node, "state", f"{d.name}: {d.state} -> {state}", statusword)
             if self.enabled and d.state == cia402.OPERATION_ENABLED:
-                # left Operation enabled unasked (a quick stop from elsewhere, a fault):
-                # the enable command of the next RPDOs would take it back by itself
-                # (from Quick stop active, transition 16). Disabled by SDO, before
-                # them on the bus, it stays off (they walk no further) until an Enable
-                self._disable_by_sdo(d)
+                self._left_enabled(d, state)
             d.state = state
         scale = d.scale
         if scale is None:
@@ -619,6 +657,19 @@ class DriveNetwork:
             f"{d.joint.name}: {why}: it ignores the zero torque sent by RPDO; disabled by "
             "SDO (0x6040 = 0)",
         )
+
+    def _left_enabled(self, d: DriveNode, state: str) -> None:
+        """`d` left Operation enabled unasked, now in `state` (a quick stop from
+        elsewhere, a fault): the enable command of the next RPDOs would take it back by
+        itself (from Quick stop active, transition 16; from Switched on, 4). Out of a
+        fault only a fault reset takes it; from any other state its RPDOs say disable
+        voltage from now on. An SDO write says so too (it reaches a drive that takes no
+        RPDO; a real drive acts on it some milliseconds later, after the next SYNCs): it
+        stays off until an Enable walks it up."""
+        if state not in bringup.FAULT_STATES:
+            d.controlword = cia402.CW_DISABLE_VOLTAGE
+            d.disabled_unasked = True
+        self._disable_by_sdo(d)
 
     def _disable_by_sdo(self, d: DriveNode) -> None:
         """Controlword disable voltage by an SDO write, not waited for: it reaches a

@@ -16,7 +16,7 @@ from controller.canopen.drive_config import DriveConfiguration
 from controller.canopen.units import JointScale
 from controller.config import JointParams
 
-EventKind = Literal["emcy", "heartbeat_lost", "state", "bus", "nmt"]
+EventKind = Literal["emcy", "heartbeat_lost", "state", "bus", "nmt", "drive"]
 
 
 @dataclass(slots=True)
@@ -53,6 +53,10 @@ class DriveNode:
         self.status: tuple[int, int] | None = None  # last TPDO2 (statusword, torque)
         self.got1 = False
         self.got2 = False
+        # the master disabled it by its RPDOs after it left Operation enabled unasked
+        self.disabled_unasked = False
+        self.seen1 = 0  # TPDO1s since the last SYNC was sent, late ones included
+        self.doubled = 0  # SYNCs in a row that got two or more
         self.state = cia402.NOT_READY_TO_SWITCH_ON
         self.last_heartbeat: float | None = None
         self.heartbeat_lost = False

@@ -320,9 +320,11 @@ class _Replay:
         scale = d.scale
         torque = scale.torque(permille) if scale is not None else math.nan
         self.commands[d.name] = Command(cw, permille, torque)
-        if cw != cia402.CW_ENABLE_OPERATION:
+        if cw != cia402.CW_ENABLE_OPERATION and not (d.disabled_unasked and cw == d.controlword):
+            # disabled, walking, resetting a fault: not the loop (the master's own
+            # disable of a drive that left Operation enabled unasked is: decided here too)
             self.walk_ok = False
-            self.armed = False  # disabled, walking, resetting a fault: not the loop
+            self.armed = self.net.enabled = False
 
     def _request(self, msg: can.Message) -> None:
         cob, data = msg.arbitration_id, bytes(msg.data)
@@ -395,10 +397,11 @@ class _Replay:
             for f in feedback.values()
         ):
             # walk() is done: the loop's cycles start with the next SYNC
-            self.armed = True
+            self.armed = net.enabled = True  # as the master's once the walk is done
             self.arms += 1
-            if self.arms > 1:  # the clinician's enable(): fault reset, faults cleared
-                net.events()  # the reset's own reports, as _enable() discards them
+            # a second walk is the clinician's enable(): fault reset, the faults cleared
+            # unless the reset's own reports hold one, as _enable() decides
+            if self.arms > 1 and not self.safety.blockers(feedback, net.events()):
                 self.safety.enable()
         self.result.rows.append(
             SyncRow(self.result.syncs, sync_time - (self.t0 or 0.0), t, feedback,
