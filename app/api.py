@@ -32,10 +32,13 @@ from app.clinic import DOWNLOADS, Busy, Clinic, Heartbeat, public_recording
 from app.models import Leg, ParamsPatch, patch_dict
 from app.security import (
     SESSION_COOKIE,
+    Sessions,
     TrustMiddleware,
     TrustPolicy,
     excerpt,
     openapi_with_bearer,
+    session_cookie,
+    session_cookie_header,
 )
 from app.storage import Conflict, NotFound, Store
 from app.stream import StreamHub, stream
@@ -289,13 +292,17 @@ def login(body: models.LoginRequest, request: Request, response: Response) -> No
     if not policy.token_matches(body.token):
         log.warning("login with a wrong token from %s", request.client)
         raise Unauthorized("wrong token")
-    response.set_cookie(
-        SESSION_COOKIE, policy.session or "", httponly=True, samesite="strict", path="/"
-    )
+    response.headers.append("set-cookie", session_cookie_header(policy.sessions.new()))
 
 
 @access_routes.post("/logout", status_code=204)
-def logout(response: Response) -> None:
+def logout(request: Request, response: Response) -> None:
+    """End this browser's session: the server forgets it (a copy of the cookie elsewhere
+    no longer opens anything) and the browser drops it."""
+    policy: TrustPolicy = request.app.state.trust
+    sid = session_cookie(request.headers.get("cookie", ""))
+    if sid is not None:
+        policy.sessions.revoke(sid)
     response.delete_cookie(SESSION_COOKIE, httponly=True, samesite="strict", path="/")
 
 
@@ -306,7 +313,7 @@ class Unauthorized(PermissionError):
     """A wrong token at the login step."""
 
 
-MAX_DETAIL = 600  # characters of an error message: a 1 MiB key name is not repeated back
+MAX_DETAIL = 600  # characters of an error message: a 64 KiB key name is not repeated back
 
 # Every exception a route may raise on purpose, and the status that says what went wrong.
 ERROR_STATUS: dict[type[Exception], tuple[int, str]] = {
@@ -374,6 +381,7 @@ def create_app(
     heartbeat: Heartbeat | None = None,
     host: str = "127.0.0.1",
     allowed_hosts: tuple[str, ...] = (),
+    sessions: Sessions | None = None,
 ) -> FastAPI:
     """The FastAPI app around a running controller and a store (both owned by the caller).
 
@@ -403,7 +411,7 @@ def create_app(
         summary="Control and clinician API of the exoassist hip exoskeleton (SI units).",
         lifespan=lifespan,
     )
-    policy = TrustPolicy.for_bind(host, allowed_hosts, token)
+    policy = TrustPolicy.for_bind(host, allowed_hosts, token, sessions)
     clinic = clinic or Clinic(control, store)
     app.state.clinic = clinic
     app.state.stream_hub = StreamHub(control, lambda: clinic.control_down)

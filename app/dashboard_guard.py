@@ -43,7 +43,13 @@ import websockets.asyncio.server
 from websockets.datastructures import Headers
 from websockets.http11 import Request, Response
 
-from app.security import FRAME_HEADERS, SESSION_COOKIE, TrustPolicy, excerpt, header_map
+from app.security import (
+    FRAME_HEADERS,
+    TrustPolicy,
+    excerpt,
+    header_map,
+    session_cookie_header,
+)
 
 log = logging.getLogger("exoassist.dashboard")
 
@@ -73,7 +79,8 @@ def guard(policy: TrustPolicy, inner: ProcessRequest | None) -> ProcessRequest:
             # ?websocket=, ?playbackPath=, or anything else viser may read: not served
             names = ", ".join(sorted(parameters.keys() - PAGE_PARAMETERS))
             log.warning("dashboard: dropped the parameters %s of %s", excerpt(names, 80), shown)
-            clean = url.path + (f"?{urlencode({'token': query})}" if query is not None else "")
+            clean = _own_path(url.path)
+            clean += f"?{urlencode({'token': query})}" if query is not None else ""
             return _closing(
                 Response(303, "See Other", Headers({"Location": clean, "Content-Length": "0"}))
             )
@@ -93,11 +100,12 @@ def guard(policy: TrustPolicy, inner: ProcessRequest | None) -> ProcessRequest:
                     refusal.message.encode(),
                 )
             )
-        if query is not None and not socket and policy.session is not None:
+        if query is not None and not socket and policy.token is not None:
             # the token served its purpose: the cookie from now on, and a URL without it
+            cookie = session_cookie_header(policy.sessions.new())
             return _closing(
                 Response(303, "See Other", Headers({
-                    "Location": url.path, "Content-Length": "0", "Set-Cookie": _cookie(policy),
+                    "Location": _own_path(url.path), "Content-Length": "0", "Set-Cookie": cookie,
                 }))
             )  # fmt: skip
         response = None
@@ -112,8 +120,10 @@ def guard(policy: TrustPolicy, inner: ProcessRequest | None) -> ProcessRequest:
     return process_request
 
 
-def _cookie(policy: TrustPolicy) -> str:
-    return f"{SESSION_COOKIE}={policy.session}; HttpOnly; SameSite=Strict; Path=/"
+def _own_path(path: str) -> str:
+    """`path` as a redirect's Location on this server: `//host` and `/\\host` name
+    another one (a browser reads a backslash as a slash)."""
+    return "/" if not path.startswith("/") or path[1:2] in ("/", "\\") else path
 
 
 def _closing(response: Response) -> Response:

@@ -24,7 +24,10 @@ policy to the viser dashboard's page and socket.
 - Token: bound beyond loopback, `serve` needs a token (`--token-file`, EXOASSIST_TOKEN,
   or `--token`), and then everything but `GET /api/health` and the login page needs it:
   `Authorization: Bearer <token>`, or the session cookie that `POST /api/login` sets for
-  browsers (HttpOnly, SameSite=Strict), or on a socket `?token=`.
+  browsers (HttpOnly, SameSite=Strict), or on a socket `?token=`. A session is a random
+  id the server keeps (`Sessions`): it lasts SESSION_S, a logout revokes it, a restart
+  of serve ends them all. Browsers send a host's cookies to every port of that host, so
+  whatever else serves on it receives the cookie too (docs/security.md).
 """
 
 from __future__ import annotations
@@ -36,7 +39,9 @@ import logging
 import os
 import re
 import secrets
-from collections.abc import Iterable, Mapping
+import threading
+import time
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from http.cookies import CookieError, SimpleCookie
 from pathlib import Path
@@ -50,12 +55,18 @@ log = logging.getLogger("exoassist.security")
 
 TOKEN_ENV = "EXOASSIST_TOKEN"
 MIN_TOKEN_LENGTH = 16
-MAX_BODY = 1 << 20  # bytes: presets and patches are a few kB
+# bytes: presets and patches are a few kB, a note at most 4000 characters. Bounded this
+# low, the hostile body that costs most (a maximal `[[],[],...]`, bracket-counted and
+# parsed on the event loop) takes a few ms: at 1 MiB it took 0.2 s, 2-3 s on a loaded
+# machine, and stalled the web side's heartbeat past the control side's watchdog
+MAX_BODY = 64 << 10
 MAX_JSON_DEPTH = (
     32  # a parameter patch is 3 deep; anything near Python's recursion limit is hostile
 )
 EXCERPT_CHARS = 120  # the most of a client's input an error message repeats
 SESSION_COOKIE = "exoassist_session"
+SESSION_S = 12 * 3600  # a clinic day; then the browser logs in again
+MAX_SESSIONS = 64  # the oldest goes first: a login loop cannot grow the table
 LOGIN_PAGE = "/static/login.html"
 STATE_CHANGING = frozenset({"POST", "PUT", "PATCH", "DELETE"})
 LOOPBACK_NAMES = ("localhost", "127.0.0.1", "::1")
@@ -182,6 +193,47 @@ class Refusal:
     headers: dict[str, str] = field(default_factory=dict)
 
 
+class Sessions:
+    """The browsers' sessions: a random id per login, valid for SESSION_S, revoked by a
+    logout, all gone when serve restarts. Shared by the API and the dashboard (the
+    browser sends the cookie to both ports). Kept as hashes: a lookup's timing says
+    nothing of the ids."""
+
+    def __init__(self, clock: Callable[[], float] = time.monotonic) -> None:
+        self._clock = clock
+        self._expiry: dict[bytes, float] = {}
+        self._lock = threading.Lock()  # the API's and the dashboard's threads
+
+    @staticmethod
+    def _key(sid: str) -> bytes:
+        return hashlib.sha256(sid.encode("utf-8", "replace")).digest()
+
+    def new(self) -> str:
+        sid = secrets.token_urlsafe(32)
+        now = self._clock()
+        with self._lock:
+            for key in [k for k, until in self._expiry.items() if until <= now]:
+                del self._expiry[key]
+            while len(self._expiry) >= MAX_SESSIONS:
+                del self._expiry[min(self._expiry, key=self._expiry.__getitem__)]
+            self._expiry[self._key(sid)] = now + SESSION_S
+        return sid
+
+    def valid(self, sid: str) -> bool:
+        with self._lock:
+            until = self._expiry.get(self._key(sid))
+        return until is not None and until > self._clock()
+
+    def revoke(self, sid: str) -> None:
+        with self._lock:
+            self._expiry.pop(self._key(sid), None)
+
+
+def session_cookie_header(sid: str) -> str:
+    """The Set-Cookie value of a session (the API's login, the dashboard's ?token=)."""
+    return f"{SESSION_COOKIE}={sid}; HttpOnly; SameSite=Strict; Path=/; Max-Age={SESSION_S}"
+
+
 @dataclass(frozen=True)
 class TrustPolicy:
     """The trust rules for one server (the API's, or the dashboard's)."""
@@ -192,10 +244,15 @@ class TrustPolicy:
     # the port whose server has the login page, where it is another's (the dashboard's
     # refusal names it in full: on its own port the page's path is nowhere)
     login_port: int | None = None
+    sessions: Sessions = field(default_factory=Sessions, compare=False)
 
     @classmethod
     def for_bind(
-        cls, bound_host: str, allowed_hosts: Iterable[str] = (), token: str | None = None
+        cls,
+        bound_host: str,
+        allowed_hosts: Iterable[str] = (),
+        token: str | None = None,
+        sessions: Sessions | None = None,
     ) -> TrustPolicy:
         """Loopback names, the bound address (unless it is 0.0.0.0 or ::) and `allowed_hosts`.
 
@@ -211,15 +268,7 @@ class TrustPolicy:
             if name is None:
                 raise ValueError(f"--allowed-host {raw!r} is not a host name or IP address")
             names.add(name)
-        return cls(hosts=frozenset(names), token=token)
-
-    @property
-    def session(self) -> str | None:
-        """The session cookie's value: derived from the token, so the browser does not
-        hold the token itself."""
-        if self.token is None:
-            return None
-        return hmac.new(self.token.encode(), b"exoassist session", hashlib.sha256).hexdigest()
+        return cls(hosts=frozenset(names), token=token, sessions=sessions or Sessions())
 
     def token_matches(self, presented: str | None) -> bool:
         return (
@@ -275,8 +324,7 @@ class TrustPolicy:
         if scheme.lower() == "bearer" and self.token_matches(value.strip()):
             return True
         cookie = session_cookie(headers.get("cookie", ""))
-        session = self.session
-        if cookie is not None and session is not None and self._same(session, cookie):
+        if cookie is not None and self.token is not None and self.sessions.valid(cookie):
             return True
         return self.token_matches(query_token)
 

@@ -26,7 +26,7 @@ from starlette.websockets import WebSocketDisconnect
 
 from app.api import create_app
 from app.clinic import Clinic
-from app.security import MAX_BODY, TrustPolicy, split_host
+from app.security import MAX_BODY, MAX_SESSIONS, SESSION_S, Sessions, TrustPolicy, split_host
 from app.storage import Store
 from controller.config import LEGS, Params
 from tests.conftest import wait_for
@@ -254,7 +254,7 @@ def test_the_stream_refuses_a_foreign_origin(client: TestClient) -> None:
 # ---- oversized and hostile bodies ---------------------------------------------------
 
 
-def test_bodies_over_one_mebibyte_get_413_unread(
+def test_bodies_over_the_limit_get_413_unread(
     client: TestClient, sim_loop, store: Store, subject: int
 ) -> None:
     before = observed(sim_loop, store)
@@ -287,11 +287,19 @@ def test_hostile_input_gets_a_4xx_that_echoes_an_excerpt_only(
         ("POST", "/api/subjects", b'{"name": "\\ud800"}'),  # a lone surrogate
         ("POST", "/api/subjects", b'{"name": "A", "notes": "\\udfff\\ud800"}'),
         ("POST", "/api/subjects", b'{"name": "' + b"\\ud800" * 5000 + b'"}'),
-        ("POST", "/api/subjects", json.dumps({"name": "x" * 900_000}).encode()),
-        ("POST", "/api/subjects", json.dumps({"x" * 500_000: 1, "name": "A"}).encode()),
-        ("PATCH", "/api/params", json.dumps({"assistance": {"k_a": "9" * 800_000}}).encode()),
+        ("POST", "/api/subjects", json.dumps({"name": "x" * (MAX_BODY - 100)}).encode()),
+        ("POST", "/api/subjects", json.dumps({"x" * (MAX_BODY // 2): 1, "name": "A"}).encode()),
+        (
+            "PATCH",
+            "/api/params",
+            json.dumps({"assistance": {"k_a": "9" * (MAX_BODY - 100)}}).encode(),
+        ),
         ("PATCH", "/api/params", b'{"assistance": {"\\ud800": 1.0}}'),
-        ("PATCH", "/api/params", b"[" * 100_000 + b"]" * 100_000),  # RecursionError before
+        (
+            "PATCH",
+            "/api/params",
+            b"[" * (MAX_BODY // 2) + b"]" * (MAX_BODY // 2),
+        ),  # RecursionError before
         ("PATCH", "/api/params", b'{"assistance": ' + b'{"a": ' * 5000 + b"1" + b"}" * 5001),
         ("POST", "/api/recordings", b'{"subject_id": 99999999999999999999999}'),
         ("POST", "/api/recordings", b'{"preset_id": -1}'),
@@ -342,7 +350,7 @@ def test_toml_import_is_as_strict_as_json(
         assert len(r.content) < 6000
     r = client.post(url, json={"toml": "[assistance]\nk_a = 1.0\n", "name": 5})
     assert r.status_code == 422
-    assert client.post(url, json={"toml": "x" * 300_000, "name": "n"}).status_code == 422
+    assert client.post(url, json={"toml": "x" * (MAX_BODY - 100), "name": "n"}).status_code == 422
     assert observed(sim_loop, store) == before
     good = client.post(url, json={"toml": '[preset]\nname = "ok"\n[assistance]\nk_a = 2\n'})
     assert good.status_code == 201, good.text
@@ -464,8 +472,9 @@ def test_the_login_sets_a_strict_http_only_cookie(
     r = guarded.post("/api/login", json={"token": TOKEN}, headers=origin)
     assert r.status_code == 204, r.text
     cookie = r.headers["set-cookie"]
-    assert "HttpOnly" in cookie and "SameSite=strict" in cookie and "Path=/" in cookie
-    assert TOKEN not in cookie  # the cookie is derived from the token, not the token
+    assert "HttpOnly" in cookie and "samesite=strict" in cookie.lower() and "Path=/" in cookie
+    assert f"Max-Age={SESSION_S}" in cookie  # a clinic day, then log in again
+    assert TOKEN not in cookie  # a random session id, not the token
     # the client keeps the cookie: pages, routes and the stream now answer
     assert guarded.get("/api/subjects").json()[0]["name"] == "Ada"
     assert guarded.get("/static/index.html").status_code == 200
@@ -473,9 +482,32 @@ def test_the_login_sets_a_strict_http_only_cookie(
         assert "frames" in ws.receive_json()
     # the cookie does not lift the Origin rule: a foreign page still cannot change anything
     assert guarded.post("/api/enable", headers={"origin": EVIL}).status_code == 403
+    kept = guarded.cookies.get("exoassist_session")
     assert guarded.post("/api/logout", headers=origin).status_code == 204
     guarded.cookies.clear()
     assert guarded.get("/api/subjects").status_code == 401
+    # the logout ended the session on the server: a copy of the cookie (a browser sends a
+    # host's cookies to its every port, so another server on this host saw it) is void
+    copied = {"cookie": f"exoassist_session={kept}"}
+    assert guarded.get("/api/subjects", headers=copied).status_code == 401
+    # each login its own session
+    one = guarded.post("/api/login", json={"token": TOKEN}, headers=origin).headers["set-cookie"]
+    two = guarded.post("/api/login", json={"token": TOKEN}, headers=origin).headers["set-cookie"]
+    assert one.split(";")[0] != two.split(";")[0]
+
+
+def test_a_session_ends_after_a_clinic_day_and_the_table_stays_small() -> None:
+    now = [1000.0]
+    sessions = Sessions(clock=lambda: now[0])
+    sid = sessions.new()
+    assert sessions.valid(sid) and not sessions.valid(sid + "x") and not sessions.valid("")
+    now[0] += SESSION_S - 1
+    assert sessions.valid(sid)
+    now[0] += 2
+    assert not sessions.valid(sid)
+    ids = [sessions.new() for _ in range(MAX_SESSIONS + 5)]  # a login loop
+    assert len(sessions._expiry) == MAX_SESSIONS
+    assert not sessions.valid(ids[0]) and sessions.valid(ids[-1])
 
 
 def test_openapi_declares_the_bearer_scheme(guarded: TestClient) -> None:
@@ -578,7 +610,8 @@ def test_the_dashboard_beyond_loopback_needs_the_token(dashboard_on, sim_loop) -
     own = f"http://127.0.0.1:{port}"
     assert _ws_handshake(port, Origin=own) == 401
     assert _ws_handshake(port, Origin=own, Cookie="exoassist_session=forged") == 401
-    assert _ws_handshake(port, Origin=own, Cookie=f"exoassist_session={policy.session}") == 101
+    sid = policy.sessions.new()
+    assert _ws_handshake(port, Origin=own, Cookie=f"exoassist_session={sid}") == 101
     assert _ws_handshake(port, Origin=own, query=f"?token={TOKEN}") == 101
     assert _ws_handshake(port, Origin=EVIL, query=f"?token={TOKEN}") == 403
     with httpx.Client(base_url=own, timeout=10) as http:
@@ -589,7 +622,7 @@ def test_the_dashboard_beyond_loopback_needs_the_token(dashboard_on, sim_loop) -
         assert login.status_code == 303 and login.headers["location"] == "/"
         assert "HttpOnly" in login.headers["set-cookie"]
         # the page's socket (opened without the query) carries the cookie set here
-        assert http.cookies.get("exoassist_session") == policy.session
+        assert policy.sessions.valid(http.cookies["exoassist_session"])
         page = http.get("/")
         assert page.status_code == 200 and "<html" in page.text.lower()
     assert sim_loop.params() == sim_loop.params()  # unchanged by the refusals
@@ -742,3 +775,20 @@ def test_serve_refuses_bad_access_options(tmp_path: Path, monkeypatch, capsys) -
     assert main(["serve", "--gui-host", "0.0.0.0", "--data-dir", str(data)]) == 2
     assert "needs a token" in capsys.readouterr().err
     assert not data.exists()  # refused before anything started
+
+
+def test_the_dashboard_never_redirects_to_another_server(dashboard_on) -> None:
+    # `/\evil.example` and `//evil.example` as a Location are another host to a browser
+    import socket
+
+    policy = TrustPolicy.for_bind("127.0.0.1", token=TOKEN)
+    for d in (dashboard_on(), dashboard_on(policy)):
+        for path in ("/\\evil.example?x=1", "//evil.example?x=1", f"//evil.example?token={TOKEN}"):
+            with socket.create_connection(("127.0.0.1", d.port), timeout=10) as s:
+                s.sendall(f"GET {path} HTTP/1.1\r\nHost: 127.0.0.1:{d.port}\r\n\r\n".encode())
+                head = s.recv(4096).decode("latin-1")
+            location = [ln for ln in head.split("\r\n") if ln.lower().startswith("location:")]
+            for line in location:  # a redirect (the unknown parameter), or none (404)
+                target = line.split(":", 1)[1].strip()
+                assert target.startswith("/") and target[1:2] not in ("/", "\\"), (path, target)
+            assert location or " 404 " in head.split("\r\n")[0], head

@@ -258,6 +258,7 @@ def run(args: argparse.Namespace, params: Params) -> int:
             heartbeat=heartbeat,
             host=args.host,
             allowed_hosts=allowed,
+            sessions=gui_policy.sessions,  # one login for both ports: the cookie reaches both
         )
         config = uvicorn.Config(
             app,
