@@ -23,6 +23,26 @@ from typing import IO
 log = logging.getLogger("exoassist.serve")
 
 LOCK_FILE = "serve.lock"
+# A data folder holds subjects' names and notes and their trials: this account only
+PRIVATE_DIR = 0o700
+PRIVATE_FILE = 0o600
+
+
+def private_folder(path: Path) -> None:
+    """Create `path` (and its parents) for this account only; an existing folder is
+    left as its owner set it, with a warning if other accounts may read it."""
+    try:
+        path.mkdir(parents=True, mode=PRIVATE_DIR)
+    except FileExistsError:
+        mode = path.stat().st_mode & 0o777
+        if mode & 0o077:
+            log.warning(
+                "%s can be read by other accounts of this machine (mode %03o): it holds "
+                "subjects' names, notes and trials; chmod 700 it unless they need them",
+                path, mode,
+            )  # fmt: skip
+
+
 RUNNING = "running"
 STOPPED = "stopped"
 
@@ -47,9 +67,9 @@ class InstanceLock:
 
     def acquire(self) -> None:
         """Take the folder, or raise DataDirInUse naming the process that has it."""
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        private_folder(self.path.parent)
         try:  # a first start is a file created now, never one found empty
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o644)
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_EXCL, PRIVATE_FILE)
             created = True
         except FileExistsError:
             fd = os.open(self.path, os.O_RDWR)

@@ -12,7 +12,9 @@ import/export as TOML, read as strictly as the API's JSON (app/models.py's model
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import sqlite3
 import threading
 import tomllib
@@ -25,6 +27,7 @@ from typing import Any, Literal
 import tomli_w
 from pydantic import ValidationError
 
+from app.instance import PRIVATE_DIR, PRIVATE_FILE, private_folder
 from app.models import (
     Preset,
     PresetFile,
@@ -138,10 +141,13 @@ class Store:
 
     def __init__(self, data_dir: str | Path) -> None:
         self.data_dir = Path(data_dir)
-        self.data_dir.mkdir(parents=True, exist_ok=True)
+        if not self.data_dir.is_dir():  # serve's lock took it first and warned already
+            private_folder(self.data_dir)
         self.recordings_dir = self.data_dir / "recordings"
-        self.recordings_dir.mkdir(exist_ok=True)
+        self.recordings_dir.mkdir(mode=PRIVATE_DIR, exist_ok=True)
         self.path = self.data_dir / DB_NAME
+        with contextlib.suppress(FileExistsError):  # SQLite gives its -wal and -shm its mode
+            os.close(os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, PRIVATE_FILE))
         self._lock = threading.RLock()
         self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
         self._db.row_factory = sqlite3.Row

@@ -251,3 +251,37 @@ def test_a_version_1_database_migrates_with_its_trials_and_audit(tmp_path: Path)
         assert failed.status == "error" and failed.reason == "recording x.csv: disk full"
     finally:
         store.close()
+
+
+def test_a_new_data_folder_is_this_accounts_only(tmp_path, caplog) -> None:
+    # subjects' names, notes and trials: no other account of the machine reads them
+    import stat
+
+    from app.instance import InstanceLock
+
+    folder = tmp_path / "new" / "data"
+    lock = InstanceLock(folder)
+    lock.acquire()
+    try:
+        store = Store(folder)
+        store.create_subject("Ada", notes="left knee")
+        mode = lambda p: stat.S_IMODE(p.stat().st_mode)  # noqa: E731
+        assert mode(folder) == 0o700 and mode(folder / "recordings") == 0o700
+        assert mode(store.path) == 0o600 and mode(lock.path) == 0o600
+        for extra in ("-wal", "-shm"):
+            side = store.path.with_name(store.path.name + extra)
+            if side.exists():
+                assert mode(side) == 0o600, extra
+        store.close()
+    finally:
+        lock.release()
+    # a folder someone made readable is left as it is, and said so
+    shared = tmp_path / "shared"
+    shared.mkdir(mode=0o755)
+    shared.chmod(0o755)
+    taken = InstanceLock(shared)
+    with caplog.at_level("WARNING"):
+        taken.acquire()
+    taken.release()
+    assert stat.S_IMODE(shared.stat().st_mode) == 0o755
+    assert any("can be read by other accounts" in r.getMessage() for r in caplog.records)
