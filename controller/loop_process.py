@@ -38,6 +38,7 @@ import logging
 import math
 import multiprocessing as mp
 import multiprocessing.connection
+import os
 import signal
 import threading
 import time
@@ -194,6 +195,7 @@ def _child_main(
     api: Any = None,
     shutdown: Any = None,
     watch_from_start: bool = False,
+    parent_pid: int | None = None,
 ) -> None:
     import signal
 
@@ -208,10 +210,21 @@ def _child_main(
     else:
         cpu_status = "any"
 
+    closing = threading.Event()  # the finally below runs: nothing may cut it short
+
     def _terminate(signum: int, frame: object) -> None:
-        raise SystemExit(0)  # through the finally below: the drives get disabled
+        if not closing.is_set():
+            raise SystemExit(0)  # through the finally below: the drives get disabled
 
     signal.signal(signal.SIGTERM, _terminate)
+    if parent_pid is not None:
+        # A parent killed while this process starts (seconds: the interpreter, the
+        # imports, the hardware) would leave it to bring the drives up and run the loop
+        # with nobody to command or watch it, alongside the next serve on the folder
+        # its parent held: an orphan stops before it starts the loop, or at once
+        threading.Thread(
+            target=_stop_when_orphaned, args=(parent_pid,), name="orphan-watch", daemon=True
+        ).start()
     # Ctrl-C in a terminal reaches the whole process group: the parent decides the
     # shutdown order (recording, web side, then this loop), so the child ignores it.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -233,7 +246,8 @@ def _child_main(
             rt_priority=rt_priority, own_interpreter=True, **hw_kwargs,
         )  # fmt: skip
     except BaseException as exc:
-        conn.send((0, "err", exc))
+        with contextlib.suppress(OSError):  # an orphan's parent reads nothing
+            conn.send((0, "err", exc))
         ring.close()
         return
     loop.telemetry_ring = ring
@@ -246,6 +260,8 @@ def _child_main(
     try:
         # a child started after the shutdown began (a restart in flight at SIGTERM)
         # never brings the drives up: started first, it commanded torque for ~0.1 s
+        if parent_pid is not None and os.getppid() != parent_pid:
+            return  # orphaned while it started: the loop is never started
         if not shutting_down():
             loop.start()
         if shutting_down():  # before the start, or while it ran
@@ -288,11 +304,25 @@ def _child_main(
                 except Exception:
                     conn.send((seq, "err", RuntimeError(repr(exc))))
     finally:
+        closing.set()
         watchdog_stop.set()
         loop.close()
         ring.close()
         with contextlib.suppress(Exception):
             conn.send((-1, "ok", "closed"))
+
+
+ORPHAN_POLL_S = 0.05
+
+
+def _stop_when_orphaned(parent_pid: int) -> None:
+    """SIGTERM to this process once its parent is gone (re-parented: another parent
+    pid), through the same path as the parent's own SIGTERM."""
+    import signal
+
+    while os.getppid() == parent_pid:
+        time.sleep(ORPHAN_POLL_S)
+    os.kill(os.getpid(), signal.SIGTERM)
 
 
 def _start_resource_tracker() -> None:
@@ -396,7 +426,7 @@ class ControlProcess:
             target=_child_main,
             args=(self._params, self._hw_kwargs, self._rt_priority,
                   self.telemetry_ring.name, self._capacity, child, self.cpu, self._beat,
-                  self._api, self._shutdown, self._watch_from_start),
+                  self._api, self._shutdown, self._watch_from_start, os.getpid()),
             name="exoassist-control", daemon=True,
         )  # fmt: skip
         self._proc.start()

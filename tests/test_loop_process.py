@@ -253,3 +253,70 @@ def test_calls_during_a_restart_wait_for_it_and_never_hang() -> None:
         assert cp.snapshot()["mode"] == "running" and cp.generation == 2
     finally:
         cp.close()
+
+
+def _children_of(pid: int) -> list[int]:
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def test_a_control_process_orphaned_while_it_starts_never_starts_the_loop(tmp_path) -> None:
+    # serve killed while its control process starts (the interpreter, imports, the
+    # hardware: seconds): the orphan must not bring the drives up and run a loop that
+    # nobody commands, alongside the next serve on the same folder. The CAN trace shows
+    # whether the master ever sent a frame (bring-up: NMT, SDO, SYNC)
+    import can
+
+    trace = tmp_path / "orphan.blf"
+    script = tmp_path / "parent.py"
+    script.write_text(
+        "from controller.config import Params, apply_patch\n"
+        "from controller.loop_process import ControlProcess\n"
+        "if __name__ == '__main__':\n"
+        f"    p = apply_patch(Params(), {{'hardware': {{'can': {{'channel': 'orphan-start', "
+        f"'trace': {str(trace)!r}}}}}}})\n"
+        "    ControlProcess(p, scenario='stand', duration=30.0).start()\n"
+    )
+    root = Path(__file__).resolve().parent.parent
+    env = {**os.environ, "PYTHONPATH": str(root)}
+    parent = subprocess.Popen([sys.executable, str(script)], cwd=root, env=env,
+                              stderr=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        children: list[int] = []
+        deadline = time.monotonic() + 30
+        while not children and time.monotonic() < deadline:
+            # the spawned interpreter; multiprocessing's resource tracker is another
+            children = [
+                c for c in _children_of(parent.pid)
+                if "spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes().decode(errors="replace")
+            ]  # fmt: skip
+            time.sleep(0.005)
+        assert children, "no control process started"
+        parent.send_signal(signal.SIGKILL)  # before it could have started the loop
+        parent.wait(10)
+        child = children[0]
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            try:
+                os.kill(child, 0)
+            except ProcessLookupError:
+                break
+            time.sleep(0.05)
+        else:
+            os.kill(child, signal.SIGKILL)
+            pytest.fail("the orphaned control process outlived its parent")
+        stderr = parent.stderr.read() if parent.stderr else ""
+        assert "Traceback" not in stderr, stderr
+        if trace.exists():
+            with can.BLFReader(str(trace)) as frames:
+                sent = [m.arbitration_id for m in frames]
+            assert 0x080 not in sent and 0x000 not in sent, sent[:20]
+    finally:
+        parent.kill()
