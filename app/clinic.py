@@ -80,6 +80,9 @@ class Clinic:
         self._recording: models.Recording | None = None
         self._live: LiveSession | None = None  # the running trial's summary so far
         self._changes_seen = 0
+        self._changes_epoch = 0  # control processes started again (each numbers from 0)
+        self._flush_lock = threading.Lock()  # one audit flush at a time (flush_changes)
+        self._audit_failing = False  # the last flush failed (logged once: _log_changes)
         self._listeners: list[Callable[[], None]] = []
         self._stop = threading.Event()
         self._pump: threading.Thread | None = None
@@ -206,30 +209,44 @@ class Clinic:
         self._notify()
 
     def flush_changes(self) -> int:
-        with self._lock:
-            new = self.control.changes(self._changes_seen)
+        """Store the changes the controller logged since the last flush. One flush at a
+        time, and only stored changes count as seen: a request's flush that comes while
+        the pump commits waits for that commit, so that its answer never goes out before
+        the change it made is stored (a kill meanwhile lost it)."""
+        with self._flush_lock:
+            with self._lock:
+                seen, epoch = self._changes_seen, self._changes_epoch
+                new = self.control.changes(seen)
+            if new and new[0].seq > seen:
+                log.warning(
+                    "audit log: changes %d..%d left the controller's memory before they "
+                    "were stored", seen, new[0].seq - 1,
+                )  # fmt: skip
+            # each with the trial whose recording ran as the loop logged it, as its
+            # sidecar has it (tagged with the one running at the flush, a change just
+            # before a start or just before a stop went to the wrong trial)
+            stored = self.store.add_changes(new, self._trial_files)
             if new:
-                if new[0].seq > self._changes_seen:
-                    log.warning(
-                        "audit log: changes %d..%d left the controller's memory before they "
-                        "were stored",
-                        self._changes_seen,
-                        new[0].seq - 1,
-                    )
-                self._changes_seen = new[-1].seq + 1
-        # each with the trial whose recording ran as the loop logged it, as its sidecar has
-        # it (tagged with the one running at the flush, a change just before a start or
-        # just before a stop went to the wrong trial)
-        return self.store.add_changes(new, self._trial_files)
+                with self._lock:
+                    if self._changes_epoch == epoch:  # no restart's new numbering meanwhile
+                        self._changes_seen = new[-1].seq + 1
+            return stored
 
     def _log_changes(self) -> None:
         """The audit log of a change the caller is about to acknowledge, now: the pump
         stores it only within 0.2 s, and a control process that died meanwhile took it
-        along. Never raises: the change is in effect, whatever the log's fate (logged)."""
+        along. Never raises: the change is in effect, whatever the log's fate (logged
+        once while the store keeps failing; the changes not stored are tried again)."""
         try:
             self.flush_changes()
         except Exception:
-            log.exception("audit log")
+            if not self._audit_failing:
+                log.exception("audit log: not stored (tried again every 0.2 s)")
+            self._audit_failing = True
+        else:
+            if self._audit_failing:
+                log.warning("audit log: stored again")
+            self._audit_failing = False
 
     def on_change(self, listener: Callable[[], None]) -> None:
         """Call `listener` after subjects, presets or recordings changed (the GUI)."""
@@ -309,6 +326,7 @@ class Clinic:
         with self._lock:
             control.restart()
             self._changes_seen = 0  # the new process numbers its changes from 0
+            self._changes_epoch += 1
         log.warning("control process restarted (assistance off until switched on)")
         self._notify()
 

@@ -204,3 +204,47 @@ def test_a_change_acknowledged_just_before_the_control_process_dies_is_in_the_au
         clinic.close()
         proc.close()
         store.close()
+
+
+def test_a_flush_returns_only_once_the_changes_it_read_or_another_flush_took_are_stored(
+    tmp_path,
+) -> None:
+    # The pump flushes every 0.2 s; a request flushes before its answer. Had the pump
+    # just taken the change and not yet committed it, the request's flush found nothing
+    # new and the answer went out before the row was stored: a kill then lost an
+    # acknowledged change
+    from app.clinic import Clinic
+    from controller.interface import ParamChange
+
+    change = ParamChange(1.0, time.time(), "assistance.k_a", 0.35, 0.5, "api", seq=0)
+
+    class Control:
+        def changes(self, since: int = 0) -> list[ParamChange]:
+            return [change] if since == 0 else []
+
+    store = Store(tmp_path / "data")
+    committing, release = threading.Event(), threading.Event()
+    add = store.add_changes
+
+    def slow_add(changes, trials=None):  # the pump's commit, held in its fsync
+        changes = list(changes)
+        if changes and threading.current_thread().name == "pump":
+            committing.set()
+            release.wait(10)
+        return add(changes, trials)
+
+    store.add_changes = slow_add  # type: ignore[method-assign]
+    clinic = Clinic(Control(), store)  # type: ignore[arg-type]
+    pump = threading.Thread(target=clinic.flush_changes, name="pump")
+    pump.start()
+    assert committing.wait(10)
+    done = threading.Event()
+    request = threading.Thread(target=lambda: (clinic.flush_changes(), done.set()))
+    request.start()
+    assert not done.wait(0.3)  # the request's flush waits for the pump's commit ...
+    release.set()
+    request.join(10)
+    pump.join(10)
+    assert done.is_set()
+    assert [c["key"] for c in store.list_changes()] == ["assistance.k_a"]  # ... stored once
+    store.close()
