@@ -8,7 +8,7 @@ leg-sample of the 1 kHz path.
                                          [--validate-seeds 1,2,3]
     .venv/bin/python bench/bench_gait.py --closed-loop [--seed 0 | --seeds 0,1,2]
                                          [--jobs 2] [--families steady,starts]
-                                         [--variants normalised]
+                                         [--variants normalised] [--set KEY=VALUE]
 
 Families: controller/sim/gait_families.py (published normative data, independent of the
 tuning generator). Scoring: controller/gait_eval.py (prediction at Δt = 0.1 s, both
@@ -51,10 +51,11 @@ import time
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import fields
+from typing import Any
 
 import numpy as np
 
-from controller.config import LEGS, Params, apply_patch
+from controller.config import LEGS, Params, apply_patch, load_params
 from controller.gait_eval import (
     HORIZON,
     MISS,
@@ -74,8 +75,13 @@ from controller.tuning import NORMALISED_SPACE, normalised_candidates
 COLUMNS = [f.name for f in fields(Scores)]
 
 
-def variant(name: str, extra: dict[str, float] | None = None) -> Params:
-    return apply_patch(Params(), {"oscillator": {"variant": name, **(extra or {})}})
+def variant(name: str, extra: dict[str, float] | None = None, base: Params | None = None) -> Params:
+    return apply_patch(base or Params(), {"oscillator": {"variant": name, **(extra or {})}})
+
+
+def _patched(sets: list[str]) -> Params:
+    """The defaults with the --set overrides (closed loop: config values of the loop)."""
+    return load_params(None, sets)
 
 
 def peer_runner(omega_init: float):
@@ -150,24 +156,25 @@ def table(rows: dict[str, list[Scores]], names: list[str]) -> None:
 CLOSED_VARIANTS = ("paper", "robust", "normalised")
 
 
-def _closed_task(v: str | None, name: str, seed: int) -> dict:
+def _closed_task(v: str | None, name: str, seed: int, sets: list[str]) -> dict:
     """One closed-loop run (v None: transparent, the effort baseline) as plain figures."""
     from app.gait_closed_loop import run_family
 
-    p = Params() if v is None else variant(v)
+    p = _patched(sets) if v is None else variant(v, base=_patched(sets))
     return run_family(p, name, seed, mode="transparent" if v is None else "assist").as_dict()
 
 
-def _pendulum_task(v: str | None, mode: str) -> float:
+def _pendulum_task(v: str | None, mode: str, sets: list[str]) -> float:
     from app.gait_closed_loop import pendulum_swing
 
-    return pendulum_swing(Params() if v is None else variant(v), mode)
+    p = _patched(sets)
+    return pendulum_swing(p if v is None else variant(v, base=p), mode)
 
 
 def _mean_runs(ds: list[dict]) -> dict:
     """The closed-loop figures of one family over its seeds: the mean of each (positive
     work None if any run had none), the faults of all."""
-    out = {c: float(np.mean([d[c] for d in ds])) for c in (*COLUMNS, "off")}
+    out: dict[str, Any] = {c: float(np.mean([d[c] for d in ds])) for c in (*COLUMNS, "off")}
     works = [d["positive_work_j"] for d in ds]
     out["positive_work_j"] = None if any(w is None for w in works) else float(np.mean(works))
     out["faults"] = [f for d in ds for f in d["faults"]]
@@ -181,11 +188,12 @@ def closed_loop(args: argparse.Namespace) -> None:
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=args.jobs) as ex:
         variants = [v for v in args.variants.split(",") if v in CLOSED_VARIANTS]
-        pend = {v: ex.submit(_pendulum_task, v, "assist") for v in variants}
-        pend_ref = {m: ex.submit(_pendulum_task, None, m) for m in ("passive", "transparent")}
+        sets = args.set
+        pend = {v: ex.submit(_pendulum_task, v, "assist", sets) for v in variants}
+        pend_ref = {m: ex.submit(_pendulum_task, None, m, sets) for m in ("passive", "transparent")}
         seeds = [int(x) for x in args.seeds.split(",") if x] if args.seeds else [args.seed]
-        base = {f: [ex.submit(_closed_task, None, f, sd) for sd in seeds] for f in names}
-        futs = {v: [[ex.submit(_closed_task, v, f, sd) for sd in seeds] for f in names]
+        base = {f: [ex.submit(_closed_task, None, f, sd, sets) for sd in seeds] for f in names}
+        futs = {v: [[ex.submit(_closed_task, v, f, sd, sets) for sd in seeds] for f in names]
                 for v in variants}  # fmt: skip
         transparent = {f: _mean_runs([fu.result() for fu in fs]) for f, fs in base.items()}
         per_seed = {v: [[fu.result() for fu in per] for per in fs] for v, fs in futs.items()}
@@ -193,14 +201,16 @@ def closed_loop(args: argparse.Namespace) -> None:
         swings = {v: fu.result() for v, fu in pend.items()}
         swings_ref = {m: fu.result() for m, fu in pend_ref.items()}
     wall = time.perf_counter() - t0
-    horizon = Params().assistance.horizon
+    used = _patched(args.set)
+    horizon = used.assistance.horizon
     which = (
         f"seed {seeds[0]}"
         if len(seeds) == 1
         else (f"seeds {', '.join(map(str, seeds))} (each figure the mean over them)")
     )
     print(f"closed loop: gait families {', '.join(names)}; {which}; the config's "
-          f"gains (K_A {Params().assistance.k_a:g}, horizon {horizon:g} s); both legs")  # fmt: skip
+          f"gains (K_A {used.assistance.k_a:g}, horizon {horizon:g} s"
+          + (f"; {' '.join(args.set)}" if args.set else "") + "); both legs")  # fmt: skip
     cols = [*COLUMNS, "work", "off", "faults"]
     print(f"{'estimator':<14} {'family':<17}" + "".join(f"{c:>12}" for c in cols))
     targets = (
@@ -268,7 +278,12 @@ def main() -> None:
                     help="also report on the families drawn with these seeds (1,2,3)")  # fmt: skip
     ap.add_argument("--variants", default=",".join(CLOSED_VARIANTS),
                     help="--closed-loop: the estimators to run")  # fmt: skip
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="--closed-loop: a config value for every run, e.g. "
+                         "assistance.horizon=0.1 (repeatable)")  # fmt: skip
     args = ap.parse_args()
+    if args.set and not args.closed_loop:
+        ap.error("--set is for --closed-loop (open loop scores each variant's own defaults)")
     if args.closed_loop:
         closed_loop(args)
         return
