@@ -638,8 +638,10 @@ class ControlLoop:
             raise EnableRefused(f"enable refused: {exc}") from None
         self._disabled = False
         # the reset's own reports (EMCY 0x0000, state changes) are no fault to the
-        # supervisor; whatever else came in meanwhile (another drive's EMCY) is
-        events = network.events()
+        # supervisor; whatever else came in meanwhile (another drive's EMCY) is. A
+        # heartbeat lost meanwhile counts only if it still is (persistent_faults below):
+        # a reconfiguration's seconds of SDO are no lost heartbeat of a drive heard since
+        events = [e for e in network.events() if e.kind != "heartbeat_lost"]
         zero = dict.fromkeys(self.joint_names, 0.0)
         feedback = network.cycle(zero)
         events += network.events()

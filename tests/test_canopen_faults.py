@@ -831,3 +831,88 @@ def test_an_emcy_during_the_enable_s_fault_reset_refuses_the_enable() -> None:
         finally:
             rogue.shutdown()
             loop.close()
+
+
+def test_a_heartbeat_heard_between_cycles_is_timed_by_the_clock(rig) -> None:
+    # Real drives: network time follows the clock at each cycle. A reconfiguration's
+    # SDO exchanges take about a second without a cycle; the heartbeats heard meanwhile
+    # were stamped with the last cycle's time and seemed lost at the next cycle (and
+    # the Enable after a reboot was refused for a drive heard every 0.1 s)
+    _, net, _, _ = rig
+    now = [100.0]
+    net._clock = lambda: now[0]
+    net.bring_up()
+    for _ in range(3):
+        now[0] += 0.001
+        net.cycle({})
+    net.events()
+    for _ in range(8):  # 0.8 s of SDO, the drives beating on
+        now[0] += 0.1
+        for node in (1, 2):
+            beat = can.Message(arbitration_id=0x700 + node, data=b"\x05", is_extended_id=False)
+            net._handle_frame(beat)
+    now[0] += 0.001
+    net.cycle({})
+    assert net.heartbeats.lost == 0
+    assert [e for e in net.events() if e.kind == "heartbeat_lost"] == []
+
+
+def _quick_stop_reported_once(net: DriveNetwork) -> None:
+    """The next TPDO2 of hip_left says Quick stop active (the drive itself stays)."""
+    reported = cia402.STATUSWORD_OF_STATE[cia402.QUICK_STOP_ACTIVE] | cia402.SW_REMOTE
+    state = {"armed": True}
+
+    def quick_stop(msg: can.Message | None) -> can.Message | None:
+        if msg is not None and msg.arbitration_id == 0x282 and state["armed"]:
+            state["armed"] = False
+            msg.data = bytearray(struct.pack("<Hh", reported, 0))
+        return msg
+
+    _hook_recv(net, quick_stop)
+
+
+def test_an_enable_confirms_the_disable_sent_unconfirmed_before_it_walks(rig) -> None:
+    # The disable by SDO that follows a quick stop is not waited for: a real drive acts
+    # on it milliseconds later. An Enable pressed meanwhile walked the drive up, and the
+    # late SDO then dropped it to Switch on disabled: the Enable writes it again and
+    # waits for the answer (SDO requests are served in order) before the walk
+    sim, net, sniffer, _ = rig
+    _torque_on_hip_left(rig)
+    _quick_stop_reported_once(net)
+    net.cycle({"hip_left": 0.1})
+    net.fault_reset()
+    log = frames(sniffer)
+    disables = [i for i, f in enumerate(log) if f == (0x602, SDO_DISABLE)]
+    assert len(disables) == 2  # the unconfirmed one, and the Enable's
+    answer = log.index((0x582, struct.pack("<BHB4x", 0x60, 0x6040, 0)), disables[1])
+    walk = [
+        i
+        for i, (cob, data) in enumerate(log)
+        if i > disables[0] and cob == 0x202 and data[:2] != b"\x00\x00"
+    ]
+    assert walk and answer < walk[0]  # answered before the walk's first command
+    assert sim.drive(2).state == cia402.OPERATION_ENABLED
+
+
+def test_a_quick_stop_seen_during_an_enable_refuses_it() -> None:
+    # The statusword that says Quick stop active first read inside the Enable's fault
+    # reset (the clinician pressed Enable just then): no statusword check of the loop
+    # runs there, and the walk took the drive back to Operation enabled unreported
+    from controller.loop import ControlLoop
+    from controller.safety import EnableRefused
+
+    params = Params()
+    with SimulatedBus(params, channel=f"test-{uuid.uuid4()}") as sim:
+        loop = ControlLoop(params, sim.master_network())
+        try:
+            loop.bring_up()
+            loop.run_for(0.02)
+            loop.estop("test")
+            loop.run_for(0.01)
+            _quick_stop_reported_once(loop.network)
+            with pytest.raises(EnableRefused, match="hip_left: left Operation enabled unasked"):
+                loop.enable("test")
+            loop.enable("test")  # pressed again: nothing left
+            assert not loop.safety.tripped
+        finally:
+            loop.close()

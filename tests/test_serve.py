@@ -234,7 +234,7 @@ def test_a_data_folder_it_cannot_use_is_one_line_and_keeps_a_crash_in_memory(
     tmp_path: Path, in_the_way: str
 ) -> None:
     data = tmp_path / "data"
-    data.mkdir()
+    data.mkdir(mode=0o700)  # this account's only: no warning beside the one error line
     blocker = data / in_the_way
     if in_the_way == "recordings":
         blocker.write_text("")  # a file where the store wants a folder

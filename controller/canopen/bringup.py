@@ -12,12 +12,13 @@ from __future__ import annotations
 import time
 from typing import TYPE_CHECKING
 
-from controller.canopen import cia402
+from controller.canopen import cia402, od
 from controller.canopen.configuration import configure_drive
 from controller.canopen.drive_config import DriveConfiguration
 from controller.canopen.errors import DriveError
 from controller.canopen.nmt import NmtCommand, NmtState, nmt_state_name
 from controller.canopen.node import DriveNode, JointFeedback
+from controller.canopen.sdo import SdoError
 from controller.canopen.units import JointScale
 
 if TYPE_CHECKING:
@@ -174,6 +175,18 @@ def enable(net: DriveNetwork) -> None:
     """Walk every drive to Operation enabled (zero torque meanwhile)."""
     net.enabled = False
     net.disable_requested = False
+    for d in net.drives:
+        if d.sdo_disable_pending:
+            # the disable sent unconfirmed (a drive that left Operation enabled or NMT
+            # Operational unasked) is done once this one's answer is back (SDO requests
+            # are served in order): it cannot land after the walk and undo it
+            try:
+                net.sdo(d.node).download(od.CONTROLWORD, cia402.CW_DISABLE_VOLTAGE)
+            except SdoError as exc:
+                raise DriveError(d.node, f"{d.joint.name}: {exc}") from None
+            d.sdo_disable_pending = False
+    if net.disable_requested:  # a disable_all() while those answers were awaited
+        raise DriveError(net.drives[0].node if net.drives else 0, "disabled while enabling")
     for d in net.drives:
         d.disabled_unasked = False
         if d.state not in FAULT_STATES:

@@ -193,6 +193,7 @@ class DriveNetwork:
         self._next_heartbeat = 0.0
         self.cycles = 0
         self.late_tpdos = 0
+        self._cycling = False  # within cycle(): frames are timed at its own reading
         self.closed = False
         self.enabled = False
         self.disable_requested = False  # set by disable_all(), aborts an enable
@@ -275,7 +276,7 @@ class DriveNetwork:
             self._on_emcy(drive, msg.data)
         elif kind == "heartbeat":
             was = drive.nmt_state
-            self.heartbeats.on_heartbeat(drive, msg.data, self.time)
+            self.heartbeats.on_heartbeat(drive, msg.data, self._now())
             now = drive.nmt_state
             if self.enabled and was == NmtState.OPERATIONAL and now in _OUT_OF_OPERATIONAL:
                 self._left_operational(
@@ -298,7 +299,11 @@ class DriveNetwork:
             # TPDO2 says Operation enabled
             statusword = _TPDO2.unpack(msg.data)[0]
             state = cia402.state_from_statusword(statusword)
-            if self.enabled and drive.state == cia402.OPERATION_ENABLED and state != drive.state:
+            if (
+                drive.state == cia402.OPERATION_ENABLED
+                and drive.controlword == cia402.CW_ENABLE_OPERATION
+                and state != drive.state
+            ):
                 self.report(
                     drive.node,
                     "drive",
@@ -309,8 +314,21 @@ class DriveNetwork:
                 self._left_enabled(drive, state)
 
     def _doubled(self, d: DriveNode) -> None:
-        what = f"{d.name}'s TPDO1, twice per SYNC: two devices with node id {d.node}"
+        what = (
+            f"{d.name}'s TPDO1, twice per SYNC: two devices with node id {d.node}, or a "
+            "bus that held its frames"
+        )
         self._intruder(d.tpdo1_id, what)
+
+    def _now(self) -> float:
+        """Network time as it is now. Between cycles (bring-up's and a fault reset's SDO
+        exchanges: a second on a reconfiguration) `time` stays at the last cycle's; a
+        heartbeat heard meanwhile is stamped with the clock's (real drives), or it would
+        seem 0.8 s old at the next cycle and lost."""
+        clock, origin = self._clock, self._clock_origin
+        if self._cycling or clock is None or origin is None:
+            return self.time  # in a cycle: its own reading (a replay has that one only)
+        return clock() - origin
 
     def _intruder(self, cob: int, what: str) -> None:
         """Another device sends on a COB-ID only the master or one drive may use: a bus
@@ -368,54 +386,62 @@ class DriveNetwork:
                     # machine's few ms between the two moved them)
                     self._traced.sync_at = now
             self.cycles += 1
-            self._drain()
-            send, pack = self._io.send, _RPDO1.pack
-            enabled = self.enabled
-            for d in self.drives:
-                if d.seen1 > 1:  # since the last SYNC: two devices answer as this node?
-                    d.doubled += 1
-                    if d.doubled >= DOUBLED_SYNCS:
-                        self._doubled(d)
-                elif d.doubled:
-                    d.doubled = 0
-                d.seen1 = 0
-                value = 0
-                # (enabled: bring-up has built every drive's scale from its configuration)
-                if enabled and d.state in _TORQUE_STATES and (scale := d.scale) is not None:
-                    value = scale.permille(torques.get(d.name, 0.0))
-                try:
-                    send(frame(d.rpdo1_id, pack(d.controlword, value)))
-                except can.CanError as exc:
-                    self._bus_error(f"send 0x{d.rpdo1_id:03X} failed: {exc}")
-                d.got1 = d.got2 = False
-            if self.time >= self._next_heartbeat:
-                self._next_heartbeat = self.time + self.heartbeat_period
-                with contextlib.suppress(can.CanError):
-                    send(frame(self._heartbeat_id, _HEARTBEAT_OPERATIONAL))
+            self._cycling = True
             try:
-                send(frame(od.SYNC_COB_ID))
+                return self._exchange(torques)
+            finally:
+                self._cycling = False
+
+    def _exchange(self, torques: dict[str, float]) -> dict[str, JointFeedback | None]:
+        """The frames of one cycle (cycle(), under the lock)."""
+        self._drain()
+        send, pack = self._io.send, _RPDO1.pack
+        enabled = self.enabled
+        for d in self.drives:
+            if d.seen1 > 1:  # since the last SYNC: two devices answer as this node?
+                d.doubled += 1
+                if d.doubled >= DOUBLED_SYNCS:
+                    self._doubled(d)
+            elif d.doubled:
+                d.doubled = 0
+            d.seen1 = 0
+            value = 0
+            # (enabled: bring-up has built every drive's scale from its configuration)
+            if enabled and d.state in _TORQUE_STATES and (scale := d.scale) is not None:
+                value = scale.permille(torques.get(d.name, 0.0))
+            try:
+                send(frame(d.rpdo1_id, pack(d.controlword, value)))
             except can.CanError as exc:
-                self._bus_error(f"SYNC send failed: {exc}")
-            if self._sync_interval_source is None:
-                now = time.perf_counter()
-                last, self._last_sync = self._last_sync, now
-                if last is not None:
-                    self.sync_interval = now - last
-            if self.after_sync is not None:
-                self.after_sync()
-            if self._sync_interval_source is not None:
-                self.sync_interval = self._sync_interval_source()
-            if self._collect():
-                self._bus_failing = False
-            if self._traced is not None:
-                self._traced.answered()
-            heartbeats = self.heartbeats
-            if self.time > heartbeats.quiet_until:
-                heartbeats.check(self.time)
-            feedback, out = self._feedback, {}
-            for d in self.drives:  # a loop: a comprehension is one more frame per cycle
-                out[d.name] = feedback(d)
-            return out
+                self._bus_error(f"send 0x{d.rpdo1_id:03X} failed: {exc}")
+            d.got1 = d.got2 = False
+        if self.time >= self._next_heartbeat:
+            self._next_heartbeat = self.time + self.heartbeat_period
+            with contextlib.suppress(can.CanError):
+                send(frame(self._heartbeat_id, _HEARTBEAT_OPERATIONAL))
+        try:
+            send(frame(od.SYNC_COB_ID))
+        except can.CanError as exc:
+            self._bus_error(f"SYNC send failed: {exc}")
+        if self._sync_interval_source is None:
+            now = time.perf_counter()
+            last, self._last_sync = self._last_sync, now
+            if last is not None:
+                self.sync_interval = now - last
+        if self.after_sync is not None:
+            self.after_sync()
+        if self._sync_interval_source is not None:
+            self.sync_interval = self._sync_interval_source()
+        if self._collect():
+            self._bus_failing = False
+        if self._traced is not None:
+            self._traced.answered()
+        heartbeats = self.heartbeats
+        if self.time > heartbeats.quiet_until:
+            heartbeats.check(self.time)
+        feedback, out = self._feedback, {}
+        for d in self.drives:  # a loop: a comprehension is one more frame per cycle
+            out[d.name] = feedback(d)
+        return out
 
     def _collect(self) -> bool:
         """Read the TPDOs answering this SYNC; True if all of them came."""
@@ -484,8 +510,17 @@ class DriveNetwork:
             d.decoded_statusword = statusword
         if state != d.state:
             self.report(d.node, "state", f"{d.name}: {d.state} -> {state}", statusword)
-            if self.enabled and d.state == cia402.OPERATION_ENABLED:
+            if d.state == cia402.OPERATION_ENABLED and d.controlword == cia402.CW_ENABLE_OPERATION:
+                # told to stay in Operation enabled, it left: unasked
                 self._left_enabled(d, state)
+                if not self.enabled:
+                    # in a fault reset or a walk (an Enable), where no statusword check
+                    # of the loop's runs: a fault reported, which refuses the Enable
+                    self.report(
+                        d.node, "drive",
+                        f"{d.name}: left Operation enabled unasked ({state}, statusword "
+                        f"0x{statusword:04X}) during an Enable", statusword,
+                    )  # fmt: skip
             d.state = state
         scale = d.scale
         if scale is None:
@@ -673,9 +708,13 @@ class DriveNetwork:
 
     def _disable_by_sdo(self, d: DriveNode) -> None:
         """Controlword disable voltage by an SDO write, not waited for: it reaches a
-        drive in any NMT state but stopped (a pre-operational one ignores RPDOs)."""
+        drive in any NMT state but stopped (a pre-operational one ignores RPDOs). A
+        real drive acts on it some milliseconds later: the next Enable writes it again
+        and waits for the answer first (bringup.enable), so that this one cannot land
+        after the walk and disable the drive again."""
         if self.closed:
             return
+        d.sdo_disable_pending = True
         with contextlib.suppress(Exception):  # a shutdown path must not raise
             self._sdo[d.node].send_download(od.CONTROLWORD, cia402.CW_DISABLE_VOLTAGE)
 

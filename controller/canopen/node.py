@@ -55,6 +55,8 @@ class DriveNode:
         self.got2 = False
         # the master disabled it by its RPDOs after it left Operation enabled unasked
         self.disabled_unasked = False
+        # an SDO write of disable voltage went out unconfirmed (network._disable_by_sdo)
+        self.sdo_disable_pending = False
         self.seen1 = 0  # TPDO1s since the last SYNC was sent, late ones included
         self.doubled = 0  # SYNCs in a row that got two or more
         self.state = cia402.NOT_READY_TO_SWITCH_ON

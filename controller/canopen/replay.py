@@ -274,11 +274,17 @@ class _Replay:
                 pass  # sent with the RPDOs: what came before is this cycle's drain
             else:  # SDO, NMT: the master handled what it had received between cycles
                 while pending:
-                    self.net._handle_frame(pending.popleft())
+                    self._between_cycles(pending.popleft())
                 self._request(msg)
             msg = next(it, None)
         while pending:
-            self.net._handle_frame(pending.popleft())
+            self._between_cycles(pending.popleft())
+
+    def _between_cycles(self, msg: can.Message) -> None:
+        """A frame the master read between two cycles (in an SDO exchange), at the time
+        its trace stamped it: a heartbeat is timed by the clock then (network._now)."""
+        self._sync_time = msg.timestamp
+        self.net._handle_frame(msg)
 
     def _is_ours(self, msg: can.Message) -> bool:
         """Sent by the master (by its COB-ID)."""
@@ -320,11 +326,15 @@ class _Replay:
         scale = d.scale
         torque = scale.torque(permille) if scale is not None else math.nan
         self.commands[d.name] = Command(cw, permille, torque)
-        if cw != cia402.CW_ENABLE_OPERATION and not (d.disabled_unasked and cw == d.controlword):
-            # disabled, walking, resetting a fault: not the loop (the master's own
-            # disable of a drive that left Operation enabled unasked is: decided here too)
+        # the master's own disable of a drive that left Operation enabled unasked is the
+        # loop's (the replay's master decides it too, from the same TPDOs)
+        own = d.disabled_unasked and cw == cia402.CW_DISABLE_VOLTAGE
+        if cw != cia402.CW_ENABLE_OPERATION and not own:
+            # disabled, walking, resetting a fault: not the loop
             self.walk_ok = False
             self.armed = self.net.enabled = False
+            d.disabled_unasked = False
+        d.controlword = cw  # what the master told the drive: "unasked" is judged by it
 
     def _request(self, msg: can.Message) -> None:
         cob, data = msg.arbitration_id, bytes(msg.data)
