@@ -649,7 +649,11 @@ class ControlLoop:
             events += network.persistent_faults()
         blockers = self.safety.blockers(feedback, events)
         if blockers:
-            self._log("enable", was, was, source)  # tried, and refused: in the audit log
+            if not self.safety.tripped:
+                # pressed while running (nothing to clear), the reset found a fault: it
+                # is latched as the cycle's checks latch it, not only refused
+                self.safety.check_inputs(self.t, feedback, events, late=False)
+            self._log("enable", was, self.safety.mode, source)  # tried, and refused
             raise EnableRefused("enable refused, still present: " + "; ".join(blockers))
         self.safety.enable()
         self._log("enable", was, "running", source)

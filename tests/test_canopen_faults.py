@@ -916,3 +916,26 @@ def test_a_quick_stop_seen_during_an_enable_refuses_it() -> None:
             assert not loop.safety.tripped
         finally:
             loop.close()
+
+
+def test_a_fault_an_enable_finds_while_running_is_latched_not_only_refused() -> None:
+    # Enable pressed while running (nothing to clear) runs a fault reset all the same;
+    # a fault it finds (here a quick stop first seen there) was refused and forgotten:
+    # the loop ran on, its torque to a drive the walk had just taken out of quick stop
+    from controller.loop import ControlLoop
+    from controller.safety import EnableRefused
+
+    params = Params()
+    with SimulatedBus(params, channel=f"test-{uuid.uuid4()}") as sim:
+        loop = ControlLoop(params, sim.master_network())
+        try:
+            loop.bring_up()
+            loop.run_for(0.02)
+            assert loop.safety.mode == "running"
+            _quick_stop_reported_once(loop.network)
+            with pytest.raises(EnableRefused, match="left Operation enabled unasked"):
+                loop.enable("test")
+            assert loop.safety.tripped and loop.safety.mode == "fault"
+            assert any("left Operation enabled unasked" in r for r in loop.safety.reasons())
+        finally:
+            loop.close()

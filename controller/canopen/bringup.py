@@ -175,6 +175,7 @@ def enable(net: DriveNetwork) -> None:
     """Walk every drive to Operation enabled (zero torque meanwhile)."""
     net.enabled = False
     net.disable_requested = False
+    confirmed = False
     for d in net.drives:
         if d.sdo_disable_pending:
             # the disable sent unconfirmed (a drive that left Operation enabled or NMT
@@ -185,8 +186,13 @@ def enable(net: DriveNetwork) -> None:
             except SdoError as exc:
                 raise DriveError(d.node, f"{d.joint.name}: {exc}") from None
             d.sdo_disable_pending = False
+            confirmed = True
     if net.disable_requested:  # a disable_all() while those answers were awaited
         raise DriveError(net.drives[0].node if net.drives else 0, "disabled while enabling")
+    if confirmed:
+        # what the drives said before those answers is stale (milliseconds without a
+        # cycle): the walk starts from what they say now
+        zero_cycle(net)
     for d in net.drives:
         d.disabled_unasked = False
         if d.state not in FAULT_STATES:
