@@ -54,6 +54,7 @@ from app.security import (
 log = logging.getLogger("exoassist.dashboard")
 
 ProcessRequest = Callable[[Any, Request], Any]
+MAX_MESSAGE = 256 << 10  # bytes: the largest message a dashboard client may send
 PAGE_PARAMETERS = frozenset({"token"})  # the only query parameter the page is served with
 # on every answer but a socket upgrade
 HEADERS = {
@@ -100,7 +101,8 @@ def guard(policy: TrustPolicy, inner: ProcessRequest | None) -> ProcessRequest:
                     refusal.message.encode(),
                 )
             )
-        if query is not None and not socket and policy.token is not None:
+        if not socket and policy.token_matches(query):
+            # (a good ?token= only: with a session cookie any value passed the check)
             # the token served its purpose: the cookie from now on, and a URL without it
             cookie = session_cookie_header(policy.sessions.new())
             return _closing(
@@ -146,6 +148,10 @@ def guarded_viser(policy: TrustPolicy) -> Iterator[None]:
 
     def serve(*args: Any, **kwargs: Any) -> Any:
         kwargs["process_request"] = guard(policy, kwargs.get("process_request"))
+        # viser takes messages up to 50 MiB; one of 5 MB (empty arrays) held the web
+        # side's interpreter past the control side's watchdog. A GUI update is a few
+        # hundred bytes
+        kwargs["max_size"] = min(kwargs.get("max_size") or MAX_MESSAGE, MAX_MESSAGE)
         return original(*args, **kwargs)
 
     with _install_lock:

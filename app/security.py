@@ -43,7 +43,6 @@ import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
-from http.cookies import CookieError, SimpleCookie
 from pathlib import Path
 from typing import Any
 from urllib.parse import parse_qs, quote, urlsplit
@@ -71,7 +70,12 @@ LOGIN_PAGE = "/static/login.html"
 STATE_CHANGING = frozenset({"POST", "PUT", "PATCH", "DELETE"})
 LOOPBACK_NAMES = ("localhost", "127.0.0.1", "::1")
 # Reachable without the token: the health check (monitoring) and the way to log in.
-OPEN_ROUTES = frozenset({("GET", "/api/health"), ("POST", "/api/login"), ("GET", LOGIN_PAGE)})
+# And the emergency stop: it only takes torque away, and a page whose session ended (a
+# logout in another tab, 12 hours, a restart of serve) must still stop the device (the
+# Origin rule still holds: no other site's page presses it).
+OPEN_ROUTES = frozenset(
+    {("GET", "/api/health"), ("POST", "/api/login"), ("GET", LOGIN_PAGE), ("POST", "/api/estop")}
+)
 # On every answer of both servers: no page is framed by another (not even by this
 # server's own pages: none frames another) and no answer is sniffed into another type
 FRAME_HEADERS = {
@@ -348,14 +352,18 @@ def _foreign_origin(
 
 
 def session_cookie(header: str) -> str | None:
+    """The session id in a Cookie header (the last one named so). Read pair by pair:
+    another application's cookie on this host that is not RFC-clean (a space, a quote,
+    a non-ASCII letter) made the whole header unreadable to http.cookies, and the login
+    went round in circles."""
     if SESSION_COOKIE not in header:
         return None
-    try:
-        jar = SimpleCookie(header)
-    except CookieError:
-        return None
-    morsel = jar.get(SESSION_COOKIE)
-    return None if morsel is None else morsel.value
+    found = None
+    for pair in header.split(";"):
+        name, sep, value = pair.strip().partition("=")
+        if sep and name == SESSION_COOKIE:
+            found = value.strip().strip('"')
+    return found
 
 
 def header_map(pairs: Iterable[tuple[str, str]]) -> dict[str, str]:

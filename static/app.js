@@ -13,7 +13,7 @@ async function api(method, path, body) {
   }
   const res = await fetch(path, { method, headers, body: payload, credentials: "same-origin" });
   if (res.status === 401 && path !== "/api/login") {
-    location.assign("/static/login.html?next=" + encodeURIComponent(location.pathname + location.search));
+    location.assign("/static/login.html?ended=1&next=" + encodeURIComponent(location.pathname + location.search));
     throw new Error("401: log in first");
   }
   if (res.status === 204) return null;
@@ -88,7 +88,9 @@ function statusStrip() {
     el("h1", {}, "exoassist"), nav, el("span", { class: "spacer" }), mode,
     el("button", { id: "enable", class: "ok" }, "Enable"),
     el("button", { id: "estop", class: "estop", title: "zero torque, assistance off (Esc)" },
-      "EMERGENCY STOP"));
+      "EMERGENCY STOP"),
+    el("button", { id: "logout", hidden: "", title: "end this browser's session (both ports)" },
+      "Log out"));
   const banner = el("div", { id: "control-down", class: "banner", role: "alert" });
   const reason = el("span", {});
   const restart = el("button", { id: "restart", class: "ok" }, "Restart control process");
@@ -132,6 +134,12 @@ function statusStrip() {
   document.getElementById("enable").addEventListener("click",
     () => attempt(() => api("POST", "/api/enable"), "Drives enabled").then(refresh));
   document.addEventListener("keydown", (ev) => { if (ev.key === "Escape") estop(); });
+  const logout = document.getElementById("logout");
+  api("GET", "/api/health").then((h) => { logout.hidden = !h.auth_required; }).catch(() => {});
+  logout.addEventListener("click", () => attempt(async () => {
+    await api("POST", "/api/logout");
+    location.assign("/static/login.html?next=" + encodeURIComponent(location.pathname));
+  }, "Logged out"));
   refresh();
   setInterval(refresh, 1000);
 }

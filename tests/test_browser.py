@@ -564,6 +564,29 @@ def test_login_then_pages_dashboard_and_preset_import(browser, tmp_path: Path):
             page.wait_for_url(lambda u: "login.html" not in u)
             assert page.url.startswith("http://127.0.0.1:"), page.url
             page.close()
+            # Log out in one tab: the session ends for every tab of this browser, and
+            # the other tab's EMERGENCY STOP still stops the device
+            ctx = browser.new_context(viewport={"width": 1280, "height": 800})
+            one, other = ctx.new_page(), ctx.new_page()
+            for tab in (one, other):
+                tab.set_default_timeout(TIMEOUT_MS)
+            # (the Live page, index.html, goes on to the dashboard: a page that stays)
+            one.goto(s.api + "/static/login.html?next=%2Fstatic%2Fsubjects.html")
+            one.fill("#token", token)
+            one.click("button[type=submit]")
+            one.wait_for_url(lambda u: "login.html" not in u)
+            other.goto(s.api + "/static/subjects.html")
+            other.wait_for_function(  # the status strip has read the state once
+                "(m => m && m.textContent !== '…')(document.getElementById('mode'))"
+            )
+            one.locator("#logout").click()
+            one.wait_for_url("**/static/login.html*")
+            assert ctx.request.get(s.api + "/api/subjects").status == 401
+            other.locator("#estop").click()
+            wait_for(lambda: api.get("/api/state").json()["mode"] == "estop")
+            other.wait_for_url("**/static/login.html?ended=1*")  # its next refresh
+            other.locator("#ended").wait_for()  # "This browser's session has ended ..."
+            ctx.close()
     finally:
         assert s.stop() == 128 + signal.SIGINT, s.output  # Ctrl-C: 130, as a shell reports it
 

@@ -447,7 +447,7 @@ def test_beyond_loopback_every_route_and_page_needs_the_token(
     for headers in ({}, {"authorization": "Bearer wrong-token-wrong-token"},
                     {"authorization": f"Basic {TOKEN}"},
                     {"cookie": "exoassist_session=forged"}):  # fmt: skip
-        assert guarded.post("/api/estop", headers=headers).status_code == 401
+        assert guarded.post("/api/enable", headers=headers).status_code == 401
         r = guarded.patch("/api/params", json={"assistance": {"k_a": 9.0}}, headers=headers)
         assert r.status_code == 401
         stream = "ws://exo.lan:8000/api/stream"
@@ -750,7 +750,7 @@ def test_the_real_server_with_a_token_file(serve, tmp_path: Path) -> None:
     with httpx.Client(base_url=s.api, timeout=30) as c:
         assert c.get("/api/health").status_code == 200
         assert c.get("/api/subjects").status_code == 401
-        assert c.post("/api/estop").status_code == 401
+        assert c.post("/api/enable").status_code == 401
         assert c.get("/api/state", headers={"authorization": f"Bearer {TOKEN}"}).json()[
             "mode"] == "running"  # fmt: skip
         r = c.post("/api/login", json={"token": TOKEN})
@@ -792,3 +792,66 @@ def test_the_dashboard_never_redirects_to_another_server(dashboard_on) -> None:
                 target = line.split(":", 1)[1].strip()
                 assert target.startswith("/") and target[1:2] not in ("/", "\\"), (path, target)
             assert location or " 404 " in head.split("\r\n")[0], head
+
+
+def test_a_session_cookie_does_not_mint_another_without_the_token(dashboard_on) -> None:
+    # with a session cookie any ?token= passed the check, and a page asked with one got
+    # a new session: a copied cookie then outlived the logout of the one it was copied from
+    policy = TrustPolicy.for_bind("127.0.0.1", token=TOKEN)
+    d = dashboard_on(policy)
+    sid = policy.sessions.new()
+    r = httpx.get(f"http://127.0.0.1:{d.port}/?token=anything", timeout=10,
+                  headers={"cookie": f"exoassist_session={sid}"})  # fmt: skip
+    assert "set-cookie" not in r.headers, r.headers
+    assert len(policy.sessions._expiry) == 1
+
+
+@pytest.mark.parametrize(
+    "other", ['prefs={"theme":"dark"}', "x=a b", "x=ü", 'x="unterminated', "flag"]
+)
+def test_another_applications_cookie_does_not_hide_the_session(other: str) -> None:
+    # http.cookies gave up on the whole header for one cookie that is not RFC-clean (any
+    # program on this host, any port, may set one): the login went round in circles
+    from app.security import session_cookie
+
+    assert session_cookie(f"{other}; exoassist_session=abc") == "abc"
+    assert session_cookie(f"exoassist_session=abc; {other}") == "abc"
+    assert session_cookie(other) is None
+
+
+def test_the_dashboard_closes_a_socket_that_sends_a_huge_message(dashboard_on) -> None:
+    # viser took messages up to 50 MiB: one of 5 MB stalled the web side past the
+    # control side's watchdog. A GUI update is a few hundred bytes
+    from app.dashboard_guard import MAX_MESSAGE
+
+    d = dashboard_on()
+
+    async def go() -> int | None:
+        async with websockets.connect(
+            f"ws://127.0.0.1:{d.port}/",
+            subprotocols=[f"viser-v{viser.__version__}"],  # type: ignore[list-item]
+            origin=f"http://127.0.0.1:{d.port}",  # type: ignore[arg-type]
+            open_timeout=10,
+        ) as ws:
+            await asyncio.wait_for(ws.recv(), 30)
+            await ws.send(b"\x90" * (MAX_MESSAGE + 1))
+            try:
+                while True:
+                    await asyncio.wait_for(ws.recv(), 30)
+            except websockets.ConnectionClosed as exc:
+                return exc.rcvd.code if exc.rcvd else None
+
+    assert asyncio.run(go()) == 1009  # message too big
+
+
+def test_the_emergency_stop_needs_no_session_but_stays_ours(guarded: TestClient, sim_loop) -> None:
+    # a page whose session ended (a logout in another tab, 12 hours, a restart of serve)
+    # went to the login page when its EMERGENCY STOP was pressed, and the device ran on.
+    # The stop only takes torque away; no other site's page may press it
+    own = {"origin": "http://exo.lan:8000"}
+    assert guarded.post("/api/estop", headers={"origin": EVIL}).status_code == 403
+    assert sim_loop.snapshot()["mode"] != "estop"
+    r = guarded.post("/api/estop", headers=own)
+    assert r.status_code == 200, r.text
+    assert sim_loop.snapshot()["mode"] == "estop"
+    assert guarded.post("/api/enable", headers=own).status_code == 401  # the way back: not open
