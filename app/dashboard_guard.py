@@ -31,6 +31,7 @@ connection and, if the request leaves before the close arrives, gets no answer a
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import http
 import logging
@@ -49,6 +50,7 @@ from app.security import (
     excerpt,
     header_map,
     session_cookie_header,
+    socket_session,
 )
 
 log = logging.getLogger("exoassist.dashboard")
@@ -110,6 +112,8 @@ def guard(policy: TrustPolicy, inner: ProcessRequest | None) -> ProcessRequest:
                     "Location": _own_path(url.path), "Content-Length": "0", "Set-Cookie": cookie,
                 }))
             )  # fmt: skip
+        if socket:
+            _close_at_logout(policy, headers, connection)
         response = None
         if inner is not None:
             response = inner(connection, request)
@@ -120,6 +124,36 @@ def guard(policy: TrustPolicy, inner: ProcessRequest | None) -> ProcessRequest:
         return _closing(response)
 
     return process_request
+
+
+_WATCHES: set[asyncio.Task[None]] = set()  # the sockets watched for their session's end
+
+
+def _close_at_logout(policy: TrustPolicy, headers: dict[str, str], connection: Any) -> None:
+    """A socket let in by a session is closed when the session ends (a logout): an open
+    dashboard kept every control of the device after its browser logged out."""
+    sid = socket_session(policy, headers)
+    if sid is None:
+        return
+    loop = asyncio.get_running_loop()
+
+    async def close() -> None:
+        with contextlib.suppress(Exception):  # it may be closing by itself
+            await connection.close(1008, "the session ended (logged out)")
+
+    def ended() -> None:  # in the thread that ended the session
+        asyncio.run_coroutine_threadsafe(close(), loop)
+
+    forget = policy.sessions.on_end(sid, ended)
+
+    async def forget_when_closed() -> None:
+        with contextlib.suppress(Exception):
+            await connection.wait_closed()
+        forget()
+
+    task = loop.create_task(forget_when_closed())
+    _WATCHES.add(task)  # a task only the loop refers to may be collected mid-way
+    task.add_done_callback(_WATCHES.discard)
 
 
 def _own_path(path: str) -> str:

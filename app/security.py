@@ -201,11 +201,13 @@ class Sessions:
     """The browsers' sessions: a random id per login, valid for SESSION_S, revoked by a
     logout, all gone when serve restarts. Shared by the API and the dashboard (the
     browser sends the cookie to both ports). Kept as hashes: a lookup's timing says
-    nothing of the ids."""
+    nothing of the ids. The sockets a session opened (the dashboard's, the stream)
+    are told when it ends (`on_end`): a logout closes them."""
 
     def __init__(self, clock: Callable[[], float] = time.monotonic) -> None:
         self._clock = clock
         self._expiry: dict[bytes, float] = {}
+        self._ends: dict[bytes, list[Callable[[], None]]] = {}
         self._lock = threading.Lock()  # the API's and the dashboard's threads
 
     @staticmethod
@@ -216,11 +218,15 @@ class Sessions:
         sid = secrets.token_urlsafe(32)
         now = self._clock()
         with self._lock:
-            for key in [k for k, until in self._expiry.items() if until <= now]:
-                del self._expiry[key]
-            while len(self._expiry) >= MAX_SESSIONS:
-                del self._expiry[min(self._expiry, key=self._expiry.__getitem__)]
+            gone = [k for k, until in self._expiry.items() if until <= now]
+            while len(self._expiry) - len(gone) >= MAX_SESSIONS:
+                oldest = min(
+                    (k for k in self._expiry if k not in gone), key=self._expiry.__getitem__
+                )
+                gone.append(oldest)
+            ended = self._drop(gone)
             self._expiry[self._key(sid)] = now + SESSION_S
+        _call(ended)
         return sid
 
     def valid(self, sid: str) -> bool:
@@ -230,7 +236,51 @@ class Sessions:
 
     def revoke(self, sid: str) -> None:
         with self._lock:
-            self._expiry.pop(self._key(sid), None)
+            ended = self._drop([self._key(sid)])
+        _call(ended)
+
+    def on_end(self, sid: str, callback: Callable[[], None]) -> Callable[[], None]:
+        """Call `callback` (from whichever thread ends it) when session `sid` ends by
+        a logout or makes room for newer ones; returns the function that forgets it (a
+        socket that closed by itself)."""
+        key = self._key(sid)
+        with self._lock:
+            self._ends.setdefault(key, []).append(callback)
+
+        def forget() -> None:
+            with self._lock:
+                callbacks = self._ends.get(key, [])
+                if callback in callbacks:
+                    callbacks.remove(callback)
+                if not callbacks:
+                    self._ends.pop(key, None)
+
+        return forget
+
+    def _drop(self, keys: list[bytes]) -> list[Callable[[], None]]:
+        """Forget the sessions `keys` (under the lock); their end callbacks."""
+        ended: list[Callable[[], None]] = []
+        for key in keys:
+            self._expiry.pop(key, None)
+            ended += self._ends.pop(key, [])
+        return ended
+
+
+def _call(callbacks: list[Callable[[], None]]) -> None:
+    for callback in callbacks:
+        try:
+            callback()
+        except Exception:  # one socket's trouble ends no other
+            log.exception("closing a socket of an ended session")
+
+
+def socket_session(policy: TrustPolicy, headers: Mapping[str, str]) -> str | None:
+    """The session id a socket was let in with (None: no token configured, or no valid
+    session cookie: a bearer, ?token=, or loopback without a token)."""
+    if policy.token is None:
+        return None
+    sid = session_cookie(headers.get("cookie", ""))
+    return sid if sid is not None and policy.sessions.valid(sid) else None
 
 
 def session_cookie_header(sid: str) -> str:

@@ -420,7 +420,7 @@ def test_token_guards_state_changes(sim_loop, store) -> None:
         assert c.get("/api/state").status_code == 401
         assert c.get("/api/state", headers={"Authorization": f"Bearer {token}"}).status_code == 200
         assert c.get("/api/health").json()["auth_required"] is True
-        r = c.post("/api/estop")
+        r = c.post("/api/enable")
         assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer"
         assert sim_loop.snapshot()["mode"] == "running"
         wrong = {"Authorization": "Bearer nope"}

@@ -10,9 +10,11 @@ the real `exoassist serve` in a subprocess.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import json
 import logging
 import os
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -855,3 +857,46 @@ def test_the_emergency_stop_needs_no_session_but_stays_ours(guarded: TestClient,
     assert r.status_code == 200, r.text
     assert sim_loop.snapshot()["mode"] == "estop"
     assert guarded.post("/api/enable", headers=own).status_code == 401  # the way back: not open
+
+
+def test_a_logout_closes_the_sockets_its_session_opened(guarded: TestClient, dashboard_on) -> None:
+    # an open dashboard kept every control of the device after its browser logged out,
+    # and the stream the subjects' telemetry
+    origin = {"origin": "http://exo.lan:8000"}
+    assert guarded.post("/api/login", json={"token": TOKEN}, headers=origin).status_code == 204
+    sid = guarded.cookies["exoassist_session"]
+    policy: TrustPolicy = guarded.app.state.trust  # type: ignore[attr-defined]
+    # the dashboard on its own port, sharing the API's sessions (as serve builds them)
+    d = dashboard_on(dataclasses.replace(policy, hosts=frozenset({"127.0.0.1"})))
+    own = f"http://127.0.0.1:{d.port}"
+    closed: dict[str, int | None] = {}
+
+    async def dashboard_socket(opened: threading.Event) -> None:
+        async with websockets.connect(
+            f"ws://127.0.0.1:{d.port}/",
+            subprotocols=[f"viser-v{viser.__version__}"],  # type: ignore[list-item]
+            origin=own,  # type: ignore[arg-type]
+            additional_headers={"Cookie": f"exoassist_session={sid}"},
+            open_timeout=10,
+        ) as ws:
+            await asyncio.wait_for(ws.recv(), 30)
+            opened.set()
+            try:
+                while True:
+                    await asyncio.wait_for(ws.recv(), 30)
+            except websockets.ConnectionClosed as exc:
+                closed["dashboard"] = exc.rcvd.code if exc.rcvd else None
+
+    opened = threading.Event()
+    t = threading.Thread(target=lambda: asyncio.run(dashboard_socket(opened)))
+    t.start()
+    assert opened.wait(60)
+    with guarded.websocket_connect("ws://exo.lan:8000/api/stream", headers=origin) as ws:
+        assert "frames" in ws.receive_json()
+        assert guarded.post("/api/logout", headers=origin).status_code == 204
+        with pytest.raises(WebSocketDisconnect) as stream_end:
+            for _ in range(400):  # 20 s of telemetry at most
+                ws.receive_json()
+    assert stream_end.value.code == 1008
+    t.join(30)
+    assert closed.get("dashboard") == 1008
