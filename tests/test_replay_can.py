@@ -609,3 +609,34 @@ def test_a_trial_recorded_after_a_drive_faulted_replays_row_for_row(tmp_path) ->
     rc, text = _main_stdout(["replay-can", str(session), "--json", "--out", str(out)])
     rows = list(csv.DictReader(out.open()))
     assert _assert_rows_equal(cols, rows, trace["session_first_sync"]) == 600
+
+
+def test_a_trace_whose_bring_up_stopped_at_an_sdo_abort_says_so(tmp_path) -> None:
+    # replay-can called such a trace clean (exit 0, no fault, no error): the loop never
+    # ran, and the drive's refusal is what the trace shows
+    from controller.sim.od import SdoAbort
+
+    def refuse_the_mode(sim) -> None:
+        od_ = sim.drive(1).od
+        write = od_.decode_write
+
+        def decode_write(index: int, subindex: int, data: bytes) -> int:
+            if (index, subindex) == (0x6060, 0):
+                raise SdoAbort(0x0609_0030)  # value range of parameter exceeded
+            return write(index, subindex, data)
+
+        od_.decode_write = decode_write
+
+    channel = f"test-replay-{uuid.uuid4()}"
+    session = tmp_path / "session.blf"
+    with drives_on_a_bus(Params(), channel, prepare=refuse_the_mode):
+        rc = main(["run", "--hardware", "can", "--set", "hardware.can.interface=virtual",
+                   "--set", f"hardware.can.channel={channel}", *LENIENT,
+                   "--set", f"hardware.can.trace={session}", "--duration", "0.5"])  # fmt: skip
+    assert rc != 0
+    rc, text = _main_stdout(["replay-can", str(session), "--json"])
+    s = json.loads(text)
+    assert rc == 1, s
+    assert s["loop_cycles"] == 0
+    assert s["sdo_aborts"] and s["sdo_aborts"][0].startswith("node 1: 0x6060:00: ")
+    assert "0x06090030" in s["sdo_aborts"][0]

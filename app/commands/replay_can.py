@@ -59,7 +59,9 @@ def run(args: argparse.Namespace, params: Params) -> int:
         _print(summary)
     if result.errors:
         return 2
-    return 1 if result.faults else 0
+    # a trace whose loop never ran (its bring-up stopped: an SDO abort, a silent drive)
+    # is a failed run, as `run` said it was
+    return 1 if result.faults or not summary["loop_cycles"] else 0
 
 
 def columns(params: Params) -> tuple[list[str], list[tuple[str, str]]]:
@@ -118,6 +120,10 @@ def _print(s: dict[str, Any]) -> None:
         print(f"  the trace ends early ({s['truncated']}): replayed up to there", file=out)
     for e in s["errors"]:
         print(f"  error: {e}", file=out)
+    for a in s["sdo_aborts"]:
+        print(f"  SDO abort: {a}", file=out)
+    if not s["loop_cycles"]:
+        print("  the loop never ran: bring-up did not finish", file=out)
     if not s["faults"]:
         print("  no fault", file=out)
     for f in s["faults"]:

@@ -53,7 +53,7 @@ from controller.canopen.drive_config import OBJECTS, DriveConfiguration, mismatc
 from controller.canopen.network import DriveNetwork, NetworkSettings
 from controller.canopen.nmt import NmtCommand
 from controller.canopen.node import DriveNode, JointFeedback
-from controller.canopen.sdo import expedited_upload
+from controller.canopen.sdo import describe_abort, expedited_upload
 from controller.config import Params
 from controller.safety import SafetySupervisor
 
@@ -122,6 +122,7 @@ class ReplayResult:
     rows: list[SyncRow] = field(default_factory=list)
     faults: list[ReplayFault] = field(default_factory=list)
     errors: list[str] = field(default_factory=list)  # the trace or config problems
+    sdo_aborts: list[str] = field(default_factory=list)  # the drives' refusals, in order
     truncated: str | None = None  # why reading stopped before the end of the file
     network: DriveNetwork | None = None  # the master replayed through, as it ended
 
@@ -136,6 +137,7 @@ class ReplayResult:
             "malformed_frames": self.malformed,
             "truncated": self.truncated,
             "errors": self.errors,
+            "sdo_aborts": self.sdo_aborts,
             "faults": [f.to_dict() for f in self.faults],
         }
 
@@ -426,6 +428,13 @@ class _Replay:
             return
         node = cob & 0x7F
         if node not in self.drives:
+            return
+        data = bytes(msg.data)
+        if len(data) == 8 and data[0] >> 5 == 4:  # an abort: a bring-up that stopped there
+            index, subindex, code = struct.unpack_from("<HBI", data, 1)
+            self.result.sdo_aborts.append(
+                f"node {node}: 0x{index:04X}:{subindex:02X}: {describe_abort(code)}"
+            )
             return
         upload = expedited_upload(msg.data)
         if upload is None:
