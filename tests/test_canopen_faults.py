@@ -3,9 +3,11 @@ malformed frames, and the disable paths — all observed on a virtual bus."""
 
 from __future__ import annotations
 
+import contextlib
 import struct
 import uuid
 from collections.abc import Iterator
+from typing import Any
 
 import can
 import pytest
@@ -720,16 +722,7 @@ def test_the_rpdos_to_a_drive_that_left_operation_unasked_say_disable(rig) -> No
     # SYNCs: until then they must not carry the enable command that undoes its quick stop
     sim, net, sniffer, _ = rig
     _torque_on_hip_left(rig)
-    reported = cia402.STATUSWORD_OF_STATE[cia402.QUICK_STOP_ACTIVE] | cia402.SW_REMOTE
-    state = {"armed": True}
-
-    def quick_stop(msg: can.Message | None) -> can.Message | None:
-        if msg is not None and msg.arbitration_id == 0x282 and state["armed"]:
-            state["armed"] = False
-            msg.data = bytearray(struct.pack("<Hh", reported, 0))
-        return msg
-
-    _hook_recv(net, quick_stop)
+    _quick_stop_reported_once(net)
     for _ in range(5):
         net.cycle({"hip_left": 0.1})
     log = frames(sniffer)
@@ -803,19 +796,30 @@ def apply_joints(params: Params, joints: list) -> Params:
     return apply_patch(params, {"hardware": {"joints": [j.model_dump() for j in joints]}})
 
 
-def test_an_emcy_during_the_enable_s_fault_reset_refuses_the_enable() -> None:
-    # The reset's own reports (EMCY 0x0000, state changes) are no fault; an EMCY of
-    # another drive that comes in meanwhile is
+@contextlib.contextmanager
+def _running_loop() -> Iterator[tuple[SimulatedBus, Any]]:
+    """A ControlLoop on the simulated drives, brought up and run for 20 ms."""
     from controller.loop import ControlLoop
-    from controller.safety import EnableRefused
 
     params = Params()
     with SimulatedBus(params, channel=f"test-{uuid.uuid4()}") as sim:
         loop = ControlLoop(params, sim.master_network())
-        rogue = can.Bus(interface="virtual", channel=sim.channel)
         try:
             loop.bring_up()
             loop.run_for(0.02)
+            yield sim, loop
+        finally:
+            loop.close()
+
+
+def test_an_emcy_during_the_enable_s_fault_reset_refuses_the_enable() -> None:
+    # The reset's own reports (EMCY 0x0000, state changes) are no fault; an EMCY of
+    # another drive that comes in meanwhile is
+    from controller.safety import EnableRefused
+
+    with _running_loop() as (sim, loop):
+        rogue = can.Bus(interface="virtual", channel=sim.channel)
+        try:
             loop.estop("test")
             loop.run_for(0.01)
             reset = loop.network.fault_reset
@@ -830,7 +834,6 @@ def test_an_emcy_during_the_enable_s_fault_reset_refuses_the_enable() -> None:
                 loop.enable("test")
         finally:
             rogue.shutdown()
-            loop.close()
 
 
 def test_a_heartbeat_heard_between_cycles_is_timed_by_the_clock(rig) -> None:
@@ -898,44 +901,28 @@ def test_a_quick_stop_seen_during_an_enable_refuses_it() -> None:
     # The statusword that says Quick stop active first read inside the Enable's fault
     # reset (the clinician pressed Enable just then): no statusword check of the loop
     # runs there, and the walk took the drive back to Operation enabled unreported
-    from controller.loop import ControlLoop
     from controller.safety import EnableRefused
 
-    params = Params()
-    with SimulatedBus(params, channel=f"test-{uuid.uuid4()}") as sim:
-        loop = ControlLoop(params, sim.master_network())
-        try:
-            loop.bring_up()
-            loop.run_for(0.02)
-            loop.estop("test")
-            loop.run_for(0.01)
-            _quick_stop_reported_once(loop.network)
-            with pytest.raises(EnableRefused, match="hip_left: left Operation enabled unasked"):
-                loop.enable("test")
-            loop.enable("test")  # pressed again: nothing left
-            assert not loop.safety.tripped
-        finally:
-            loop.close()
+    with _running_loop() as (_, loop):
+        loop.estop("test")
+        loop.run_for(0.01)
+        _quick_stop_reported_once(loop.network)
+        with pytest.raises(EnableRefused, match="hip_left: left Operation enabled unasked"):
+            loop.enable("test")
+        loop.enable("test")  # pressed again: nothing left
+        assert not loop.safety.tripped
 
 
 def test_a_fault_an_enable_finds_while_running_is_latched_not_only_refused() -> None:
     # Enable pressed while running (nothing to clear) runs a fault reset all the same;
     # a fault it finds (here a quick stop first seen there) was refused and forgotten:
     # the loop ran on, its torque to a drive the walk had just taken out of quick stop
-    from controller.loop import ControlLoop
     from controller.safety import EnableRefused
 
-    params = Params()
-    with SimulatedBus(params, channel=f"test-{uuid.uuid4()}") as sim:
-        loop = ControlLoop(params, sim.master_network())
-        try:
-            loop.bring_up()
-            loop.run_for(0.02)
-            assert loop.safety.mode == "running"
-            _quick_stop_reported_once(loop.network)
-            with pytest.raises(EnableRefused, match="left Operation enabled unasked"):
-                loop.enable("test")
-            assert loop.safety.tripped and loop.safety.mode == "fault"
-            assert any("left Operation enabled unasked" in r for r in loop.safety.reasons())
-        finally:
-            loop.close()
+    with _running_loop() as (_, loop):
+        assert loop.safety.mode == "running"
+        _quick_stop_reported_once(loop.network)
+        with pytest.raises(EnableRefused, match="left Operation enabled unasked"):
+            loop.enable("test")
+        assert loop.safety.tripped and loop.safety.mode == "fault"
+        assert any("left Operation enabled unasked" in r for r in loop.safety.reasons())

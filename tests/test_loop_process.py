@@ -102,6 +102,19 @@ def test_control_process_serves_the_interface(tmp_path) -> None:
         cp.params()
 
 
+def _gone_within(pid: int, seconds: float, why: str) -> None:
+    """Wait for process `pid` to end; killed and failed (`why`) if it outlives `seconds`."""
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.05)
+    os.kill(pid, signal.SIGKILL)
+    pytest.fail(why)
+
+
 def test_parent_death_stops_the_control_process(tmp_path) -> None:
     # a web process killed outright: the child notices the closed pipe and stops the loop
     script = tmp_path / "parent.py"
@@ -126,16 +139,7 @@ def test_parent_death_stops_the_control_process(tmp_path) -> None:
         os.kill(child_pid, 0)  # alive
         parent.send_signal(signal.SIGKILL)
         parent.wait(10)
-        deadline = time.monotonic() + 15
-        while time.monotonic() < deadline:
-            try:
-                os.kill(child_pid, 0)
-            except ProcessLookupError:
-                break
-            time.sleep(0.1)
-        else:
-            os.kill(child_pid, signal.SIGKILL)
-            pytest.fail("the control process outlived its parent")
+        _gone_within(child_pid, 15, "the control process outlived its parent")
     finally:
         parent.kill()
 
@@ -301,17 +305,7 @@ def test_a_control_process_orphaned_while_it_starts_never_starts_the_loop(tmp_pa
         assert children, "no control process started"
         parent.send_signal(signal.SIGKILL)  # before it could have started the loop
         parent.wait(10)
-        child = children[0]
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline:
-            try:
-                os.kill(child, 0)
-            except ProcessLookupError:
-                break
-            time.sleep(0.05)
-        else:
-            os.kill(child, signal.SIGKILL)
-            pytest.fail("the orphaned control process outlived its parent")
+        _gone_within(children[0], 30, "the orphaned control process outlived its parent")
         stderr = parent.stderr.read() if parent.stderr else ""
         assert "Traceback" not in stderr, stderr
         if trace.exists():
