@@ -412,9 +412,14 @@ class _Replay:
             self.armed = net.enabled = True  # as the master's once the walk is done
             self.arms += 1
             # a second walk is the clinician's enable(): fault reset, the faults cleared
-            # unless the reset's own reports hold one, as _enable() decides
-            if self.arms > 1 and not self.safety.blockers(feedback, net.events()):
-                self.safety.enable()
+            # unless the reset's own reports hold one, as _enable() decides (a heartbeat
+            # lost during it only if it still is)
+            if self.arms > 1:
+                reported = [e for e in net.events() if e.kind != "heartbeat_lost"]
+                if net.degraded:
+                    reported += net.persistent_faults()
+                if not self.safety.blockers(feedback, reported):
+                    self.safety.enable()
         self.result.rows.append(
             SyncRow(self.result.syncs, sync_time - (self.t0 or 0.0), t, feedback,
                     {d.name: self.commands.get(d.name) for d in net.drives})
