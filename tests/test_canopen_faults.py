@@ -853,7 +853,7 @@ def test_a_heartbeat_heard_between_cycles_is_timed_by_the_clock(rig) -> None:
         now[0] += 0.1
         for node in (1, 2):
             beat = can.Message(arbitration_id=0x700 + node, data=b"\x05", is_extended_id=False)
-            net._handle_frame(beat)
+            net.handle_frame_between_cycles(beat)  # as the SDO client hands it on
     now[0] += 0.001
     net.cycle({})
     assert net.heartbeats.lost == 0

@@ -176,7 +176,7 @@ class DriveNetwork:
                 d.node,
                 settings.sdo_timeout_s,
                 self._service if after_sync is not None else None,  # real drives: wait
-                self._handle_frame,
+                self.handle_frame_between_cycles,
                 self._beat_while_waiting,
             )
             for d in self.drives
@@ -193,7 +193,6 @@ class DriveNetwork:
         self._next_heartbeat = 0.0
         self.cycles = 0
         self.late_tpdos = 0
-        self._cycling = False  # within cycle(): frames are timed at its own reading
         self.closed = False
         self.enabled = False
         self.disable_requested = False  # set by disable_all(), aborts an enable
@@ -257,8 +256,19 @@ class DriveNetwork:
             return False
         return True
 
-    def _handle_frame(self, msg: can.Message) -> None:
-        """Every received frame outside the TPDO collection goes through here."""
+    def handle_frame_between_cycles(self, msg: can.Message) -> None:
+        """A frame read between two cycles (in an SDO exchange: bring-up's, a fault
+        reset's, about a second on a reconfiguration). Network time stays at the last
+        cycle's meanwhile: a heartbeat heard then is timed by the clock (real drives; a
+        replay's is the frame's stamp), or it would seem 0.8 s old at the next cycle and
+        lost."""
+        clock, origin = self._clock, self._clock_origin
+        now = self.time if clock is None or origin is None else clock() - origin
+        self._handle_frame(msg, now)
+
+    def _handle_frame(self, msg: can.Message, now: float | None = None) -> None:
+        """Every received frame outside the TPDO collection goes through here; `now`:
+        the network time it was read at (None: this cycle's)."""
         if msg.is_error_frame:
             self.report(0, "bus", "error frame on the bus")
             return
@@ -276,7 +286,7 @@ class DriveNetwork:
             self._on_emcy(drive, msg.data)
         elif kind == "heartbeat":
             was = drive.nmt_state
-            self.heartbeats.on_heartbeat(drive, msg.data, self._now())
+            self.heartbeats.on_heartbeat(drive, msg.data, self.time if now is None else now)
             now = drive.nmt_state
             if self.enabled and was == NmtState.OPERATIONAL and now in _OUT_OF_OPERATIONAL:
                 self._left_operational(
@@ -319,16 +329,6 @@ class DriveNetwork:
             "bus that held its frames"
         )
         self._intruder(d.tpdo1_id, what)
-
-    def _now(self) -> float:
-        """Network time as it is now. Between cycles (bring-up's and a fault reset's SDO
-        exchanges: a second on a reconfiguration) `time` stays at the last cycle's; a
-        heartbeat heard meanwhile is stamped with the clock's (real drives), or it would
-        seem 0.8 s old at the next cycle and lost."""
-        clock, origin = self._clock, self._clock_origin
-        if self._cycling or clock is None or origin is None:
-            return self.time  # in a cycle: its own reading (a replay has that one only)
-        return clock() - origin
 
     def _intruder(self, cob: int, what: str) -> None:
         """Another device sends on a COB-ID only the master or one drive may use: a bus
@@ -386,62 +386,54 @@ class DriveNetwork:
                     # machine's few ms between the two moved them)
                     self._traced.sync_at = now
             self.cycles += 1
-            self._cycling = True
+            self._drain()
+            send, pack = self._io.send, _RPDO1.pack
+            enabled = self.enabled
+            for d in self.drives:
+                if d.seen1 > 1:  # since the last SYNC: two devices answer as this node?
+                    d.doubled += 1
+                    if d.doubled >= DOUBLED_SYNCS:
+                        self._doubled(d)
+                elif d.doubled:
+                    d.doubled = 0
+                d.seen1 = 0
+                value = 0
+                # (enabled: bring-up has built every drive's scale from its configuration)
+                if enabled and d.state in _TORQUE_STATES and (scale := d.scale) is not None:
+                    value = scale.permille(torques.get(d.name, 0.0))
+                try:
+                    send(frame(d.rpdo1_id, pack(d.controlword, value)))
+                except can.CanError as exc:
+                    self._bus_error(f"send 0x{d.rpdo1_id:03X} failed: {exc}")
+                d.got1 = d.got2 = False
+            if self.time >= self._next_heartbeat:
+                self._next_heartbeat = self.time + self.heartbeat_period
+                with contextlib.suppress(can.CanError):
+                    send(frame(self._heartbeat_id, _HEARTBEAT_OPERATIONAL))
             try:
-                return self._exchange(torques)
-            finally:
-                self._cycling = False
-
-    def _exchange(self, torques: dict[str, float]) -> dict[str, JointFeedback | None]:
-        """The frames of one cycle (cycle(), under the lock)."""
-        self._drain()
-        send, pack = self._io.send, _RPDO1.pack
-        enabled = self.enabled
-        for d in self.drives:
-            if d.seen1 > 1:  # since the last SYNC: two devices answer as this node?
-                d.doubled += 1
-                if d.doubled >= DOUBLED_SYNCS:
-                    self._doubled(d)
-            elif d.doubled:
-                d.doubled = 0
-            d.seen1 = 0
-            value = 0
-            # (enabled: bring-up has built every drive's scale from its configuration)
-            if enabled and d.state in _TORQUE_STATES and (scale := d.scale) is not None:
-                value = scale.permille(torques.get(d.name, 0.0))
-            try:
-                send(frame(d.rpdo1_id, pack(d.controlword, value)))
+                send(frame(od.SYNC_COB_ID))
             except can.CanError as exc:
-                self._bus_error(f"send 0x{d.rpdo1_id:03X} failed: {exc}")
-            d.got1 = d.got2 = False
-        if self.time >= self._next_heartbeat:
-            self._next_heartbeat = self.time + self.heartbeat_period
-            with contextlib.suppress(can.CanError):
-                send(frame(self._heartbeat_id, _HEARTBEAT_OPERATIONAL))
-        try:
-            send(frame(od.SYNC_COB_ID))
-        except can.CanError as exc:
-            self._bus_error(f"SYNC send failed: {exc}")
-        if self._sync_interval_source is None:
-            now = time.perf_counter()
-            last, self._last_sync = self._last_sync, now
-            if last is not None:
-                self.sync_interval = now - last
-        if self.after_sync is not None:
-            self.after_sync()
-        if self._sync_interval_source is not None:
-            self.sync_interval = self._sync_interval_source()
-        if self._collect():
-            self._bus_failing = False
-        if self._traced is not None:
-            self._traced.answered()
-        heartbeats = self.heartbeats
-        if self.time > heartbeats.quiet_until:
-            heartbeats.check(self.time)
-        feedback, out = self._feedback, {}
-        for d in self.drives:  # a loop: a comprehension is one more frame per cycle
-            out[d.name] = feedback(d)
-        return out
+                self._bus_error(f"SYNC send failed: {exc}")
+            if self._sync_interval_source is None:
+                now = time.perf_counter()
+                last, self._last_sync = self._last_sync, now
+                if last is not None:
+                    self.sync_interval = now - last
+            if self.after_sync is not None:
+                self.after_sync()
+            if self._sync_interval_source is not None:
+                self.sync_interval = self._sync_interval_source()
+            if self._collect():
+                self._bus_failing = False
+            if self._traced is not None:
+                self._traced.answered()
+            heartbeats = self.heartbeats
+            if self.time > heartbeats.quiet_until:
+                heartbeats.check(self.time)
+            feedback, out = self._feedback, {}
+            for d in self.drives:  # a loop: a comprehension is one more frame per cycle
+                out[d.name] = feedback(d)
+            return out
 
     def _collect(self) -> bool:
         """Read the TPDOs answering this SYNC; True if all of them came."""

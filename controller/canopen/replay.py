@@ -284,9 +284,9 @@ class _Replay:
 
     def _between_cycles(self, msg: can.Message) -> None:
         """A frame the master read between two cycles (in an SDO exchange), at the time
-        its trace stamped it: a heartbeat is timed by the clock then (network._now)."""
+        its trace stamped it (the clock its heartbeats are then timed by)."""
         self._sync_time = msg.timestamp
-        self.net._handle_frame(msg)
+        self.net.handle_frame_between_cycles(msg)
 
     def _is_ours(self, msg: can.Message) -> bool:
         """Sent by the master (by its COB-ID)."""
