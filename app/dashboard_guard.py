@@ -46,11 +46,11 @@ from websockets.http11 import Request, Response
 
 from app.security import (
     FRAME_HEADERS,
+    SESSION_ENDED,
     TrustPolicy,
     excerpt,
     header_map,
     session_cookie_header,
-    socket_session,
 )
 
 log = logging.getLogger("exoassist.dashboard")
@@ -132,26 +132,16 @@ _WATCHES: set[asyncio.Task[None]] = set()  # the sockets watched for their sessi
 def _close_at_logout(policy: TrustPolicy, headers: dict[str, str], connection: Any) -> None:
     """A socket let in by a session is closed when the session ends (a logout): an open
     dashboard kept every control of the device after its browser logged out."""
-    sid = socket_session(policy, headers)
-    if sid is None:
+    forget = policy.close_when_session_ends(headers, lambda: connection.close(1008, SESSION_ENDED))
+    if forget is None:
         return
-    loop = asyncio.get_running_loop()
-
-    async def close() -> None:
-        with contextlib.suppress(Exception):  # it may be closing by itself
-            await connection.close(1008, "the session ended (logged out)")
-
-    def ended() -> None:  # in the thread that ended the session
-        asyncio.run_coroutine_threadsafe(close(), loop)
-
-    forget = policy.sessions.on_end(sid, ended)
 
     async def forget_when_closed() -> None:
         with contextlib.suppress(Exception):
             await connection.wait_closed()
         forget()
 
-    task = loop.create_task(forget_when_closed())
+    task = asyncio.get_running_loop().create_task(forget_when_closed())
     _WATCHES.add(task)  # a task only the loop refers to may be collected mid-way
     task.add_done_callback(_WATCHES.discard)
 

@@ -32,6 +32,8 @@ policy to the viser dashboard's page and socket.
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import hashlib
 import hmac
 import ipaddress
@@ -41,7 +43,7 @@ import re
 import secrets
 import threading
 import time
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Awaitable, Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -64,6 +66,7 @@ MAX_JSON_DEPTH = (
 )
 EXCERPT_CHARS = 120  # the most of a client's input an error message repeats
 SESSION_COOKIE = "exoassist_session"
+SESSION_ENDED = "the session ended (logged out)"  # why its sockets are closed (1008)
 SESSION_S = 12 * 3600  # a clinic day; then the browser logs in again
 MAX_SESSIONS = 64  # the oldest goes first: a login loop cannot grow the table
 LOGIN_PAGE = "/static/login.html"
@@ -274,15 +277,6 @@ def _call(callbacks: list[Callable[[], None]]) -> None:
             log.exception("closing a socket of an ended session")
 
 
-def socket_session(policy: TrustPolicy, headers: Mapping[str, str]) -> str | None:
-    """The session id a socket was let in with (None: no token configured, or no valid
-    session cookie: a bearer, ?token=, or loopback without a token)."""
-    if policy.token is None:
-        return None
-    sid = session_cookie(headers.get("cookie", ""))
-    return sid if sid is not None and policy.sessions.valid(sid) else None
-
-
 def session_cookie_header(sid: str) -> str:
     """The Set-Cookie value of a session (the API's login, the dashboard's ?token=)."""
     return f"{SESSION_COOKIE}={sid}; HttpOnly; SameSite=Strict; Path=/; Max-Age={SESSION_S}"
@@ -377,10 +371,38 @@ class TrustPolicy:
         scheme, _, value = headers.get("authorization", "").partition(" ")
         if scheme.lower() == "bearer" and self.token_matches(value.strip()):
             return True
-        cookie = session_cookie(headers.get("cookie", ""))
-        if cookie is not None and self.token is not None and self.sessions.valid(cookie):
+        if self.session_of(headers) is not None:
             return True
         return self.token_matches(query_token)
+
+    def session_of(self, headers: Mapping[str, str]) -> str | None:
+        """The valid session id the request's cookie holds (None: no token configured,
+        no cookie, or one that is not, or no longer, a session)."""
+        if self.token is None:
+            return None
+        sid = session_cookie(headers.get("cookie", ""))
+        return sid if sid is not None and self.sessions.valid(sid) else None
+
+    def close_when_session_ends(
+        self, headers: Mapping[str, str], close: Callable[[], Awaitable[object]]
+    ) -> Callable[[], None] | None:
+        """A socket let in by a session is closed (`close()`, on the event loop this is
+        called from) when that session ends: a logout in any thread. Returns the
+        function that forgets it (a socket that closed by itself); None for a socket
+        let in otherwise (bearer, ?token=, no token), which is not watched."""
+        sid = self.session_of(headers)
+        if sid is None:
+            return None
+        loop = asyncio.get_running_loop()
+
+        async def closing() -> None:
+            with contextlib.suppress(Exception):  # it may be closing by itself
+                await close()
+
+        def ended() -> None:  # in the thread that ended the session
+            asyncio.run_coroutine_threadsafe(closing(), loop)
+
+        return self.sessions.on_end(sid, ended)
 
 
 def _foreign_origin(

@@ -8,7 +8,6 @@ with the number of clients; a dead control process becomes an event, not a close
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import json
 import logging
 import time
@@ -19,7 +18,7 @@ from fastapi import WebSocket
 from starlette.websockets import WebSocketDisconnect
 
 from app.clinic import finite
-from app.security import socket_session
+from app.security import SESSION_ENDED
 from controller.interface import ControlInterface
 from controller.loop_process import (
     ControlProcessError,
@@ -148,7 +147,10 @@ async def stream(ws: WebSocket, every: int = 10) -> None:
     if len(hub.subscribers) >= MAX_CLIENTS:
         await ws.close(code=1013, reason=f"the stream has {MAX_CLIENTS} clients already")
         return
-    forget = _closed_at_logout(ws)
+    # the telemetry of subjects is not for a browser that logged out
+    forget = ws.app.state.trust.close_when_session_ends(  # (its headers: case-blind)
+        ws.headers, lambda: ws.close(code=1008, reason=SESSION_ENDED)
+    )
     hub.subscribe(ws, max(1, min(every, 1000)))
     try:
         while True:  # nothing to read; this notices the client going away
@@ -158,23 +160,5 @@ async def stream(ws: WebSocket, every: int = 10) -> None:
         pass
     finally:
         hub.unsubscribe(ws)
-        forget()
-
-
-def _closed_at_logout(ws: WebSocket) -> Callable[[], None]:
-    """Close `ws` when the session it was opened with ends (a logout: the telemetry of
-    subjects is not for a browser that logged out); the function that forgets that."""
-    sid = socket_session(ws.app.state.trust, {k.lower(): v for k, v in ws.headers.items()})
-    if sid is None:
-        return lambda: None
-    loop = asyncio.get_running_loop()
-
-    async def close() -> None:
-        with contextlib.suppress(Exception):  # it may be closing by itself
-            await ws.close(code=1008, reason="the session ended (logged out)")
-
-    def ended() -> None:  # in the thread that ended the session (the logout's)
-        asyncio.run_coroutine_threadsafe(close(), loop)
-
-    forget: Callable[[], None] = ws.app.state.trust.sessions.on_end(sid, ended)
-    return forget
+        if forget is not None:
+            forget()
