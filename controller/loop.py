@@ -41,7 +41,7 @@ from controller.mailbox import ChangeLog, Command, Mailbox
 from controller.pacing import LoopStats, Pacer, choose_pacing, rt_budget
 from controller.realtime import cpu_latency, fifo_scheduling
 from controller.recording import RecordingWriter, columns, leg_signals, trace_path
-from controller.safety import AssistanceRefused, EnableRefused, SafetySupervisor
+from controller.safety import AssistanceRefused, EnableRefused, SafetySupervisor, reset_reports
 from controller.telemetry import EXTRA_SIGNALS, TelemetryRing
 
 SWITCH_INTERVAL_S = float(os.environ.get("EXOASSIST_SWITCH_INTERVAL", "0.0001"))
@@ -637,11 +637,7 @@ class ControlLoop:
         except DriveError as exc:
             raise EnableRefused(f"enable refused: {exc}") from None
         self._disabled = False
-        # the reset's own reports (EMCY 0x0000, state changes) are no fault to the
-        # supervisor; whatever else came in meanwhile (another drive's EMCY) is. A
-        # heartbeat lost meanwhile counts only if it still is (persistent_faults below):
-        # a reconfiguration's seconds of SDO are no lost heartbeat of a drive heard since
-        events = [e for e in network.events() if e.kind != "heartbeat_lost"]
+        events = reset_reports(network.events())  # then what is still present, below
         zero = dict.fromkeys(self.joint_names, 0.0)
         feedback = network.cycle(zero)
         events += network.events()

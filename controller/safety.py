@@ -182,6 +182,15 @@ class SafetySupervisor:
         return out
 
 
+def reset_reports(events: list[Any]) -> list[Any]:
+    """The reports a fault reset (an Enable's) gathered that still count against it.
+    Its own (EMCY 0x0000, state changes) are no fault anyway (`_event_findings`);
+    whatever else came in meanwhile (another drive's EMCY) is. A heartbeat lost
+    meanwhile counts only if it still is (the network's persistent faults say so): a
+    reconfiguration's second of SDO is no lost heartbeat of a drive heard since."""
+    return [e for e in events if getattr(e, "kind", "") != "heartbeat_lost"]
+
+
 def _event_findings(
     events: list[Any], node_names: dict[int, str]
 ) -> Iterator[tuple[str, str | None, str]]:

@@ -55,7 +55,7 @@ from controller.canopen.nmt import NmtCommand
 from controller.canopen.node import DriveNode, JointFeedback
 from controller.canopen.sdo import describe_abort, expedited_upload
 from controller.config import Params
-from controller.safety import SafetySupervisor
+from controller.safety import SafetySupervisor, reset_reports
 
 _RPDO1 = struct.Struct(od.RPDO1_FORMAT)
 STAMP_RESOLUTION_S = 5e-6  # BLF keeps ns, ASC and candump logs µs
@@ -412,10 +412,9 @@ class _Replay:
             self.armed = net.enabled = True  # as the master's once the walk is done
             self.arms += 1
             # a second walk is the clinician's enable(): fault reset, the faults cleared
-            # unless the reset's own reports hold one, as _enable() decides (a heartbeat
-            # lost during it only if it still is)
+            # unless the reset's reports hold one, as _enable() decides
             if self.arms > 1:
-                reported = [e for e in net.events() if e.kind != "heartbeat_lost"]
+                reported = reset_reports(net.events())
                 if net.degraded:
                     reported += net.persistent_faults()
                 if not self.safety.blockers(feedback, reported):
