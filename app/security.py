@@ -221,13 +221,10 @@ class Sessions:
         sid = secrets.token_urlsafe(32)
         now = self._clock()
         with self._lock:
-            gone = [k for k, until in self._expiry.items() if until <= now]
-            while len(self._expiry) - len(gone) >= MAX_SESSIONS:
-                oldest = min(
-                    (k for k in self._expiry if k not in gone), key=self._expiry.__getitem__
-                )
-                gone.append(oldest)
-            ended = self._drop(gone)
+            # the expired, then the oldest of the rest until the new one fits
+            by_age = sorted(self._expiry, key=self._expiry.__getitem__)
+            expired = sum(1 for k in by_age if self._expiry[k] <= now)
+            ended = self._drop(by_age[: max(expired, len(by_age) - MAX_SESSIONS + 1)])
             self._expiry[self._key(sid)] = now + SESSION_S
         _call(ended)
         return sid
